@@ -1,0 +1,51 @@
+"""Weighted averages and linear paths between models; FedAvg."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+
+from fleetmerge.merge.result import MergeResult, check_models, normalise_weights
+from fleetmerge.symmetry.spec import Params, PermutationSpec, identity_perms
+
+
+def weighted_average(models: Sequence[Mapping[str, torch.Tensor]], weights: Sequence[float]) -> Params:
+    """``sum_i weights[i] * models[i]`` key by key; non-float tensors are taken from the first model.
+
+    ``weights`` must already sum to one.
+    """
+    out: Params = {}
+    for key, first in models[0].items():
+        if not first.is_floating_point():
+            out[key] = first.clone()
+            continue
+        acc = torch.zeros_like(first)
+        for weight, model in zip(weights, models, strict=True):
+            acc.add_(model[key], alpha=weight)
+        out[key] = acc
+    return out
+
+
+def interpolate(a: Mapping[str, torch.Tensor], b: Mapping[str, torch.Tensor], lam: float) -> Params:
+    """The point ``(1 - lam) * a + lam * b`` on the linear path (non-float tensors from ``a``)."""
+    return {
+        key: torch.lerp(value, b[key], lam) if value.is_floating_point() else value.clone()
+        for key, value in a.items()
+    }
+
+
+def fedavg(
+    spec: PermutationSpec,
+    models: Sequence[Mapping[str, torch.Tensor]],
+    weights: Sequence[float] | None = None,
+    **options: Any,
+) -> MergeResult:
+    """FedAvg (McMahan et al. 2017): the weighted average of the weights, with no alignment."""
+    if options:
+        raise TypeError(f"fedavg takes no options, got {sorted(options)}")
+    check_models(spec, models)
+    w = normalise_weights(weights, len(models))
+    perms = [identity_perms(spec) for _ in models]
+    return MergeResult(weighted_average(models, w), perms, {"method": "fedavg"})

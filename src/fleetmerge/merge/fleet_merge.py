@@ -1,0 +1,260 @@
+"""FLEET-MERGE (Wang et al., ICLR 2024): align N recurrent policies to a central anchor, then average.
+
+Each model ``θ_i`` gets soft permutations ``S_i = sinkhorn(L_i)`` of free logits ``L_i`` (started at
+the identity), optimised by AdamW with gradients by implicit differentiation. The objective is either
+
+- data-free: ``||S_i(θ_i) - anchor_i||²`` over the permuted parameters (runs on the server), or
+- on robot ``i``'s own data: ``loss_i((1 - λ) anchor + λ S_i(θ_i))`` with ``λ ~ U(0, 1)`` drawn each
+  step, where ``loss_i`` closes over that robot's local data (runs on the robot; nothing is shared
+  but weights).
+
+The soft permutation is then projected to a hard one by linear assignment (the paper's ablation
+shows this is necessary), the aligned models are averaged into the new anchor, and, optionally,
+the alignment is repeated around the new anchor.
+
+Anchor choice: with the data-free objective and no given anchor, each model is aligned to the mean
+of the *others* (leave-one-out, updated model by model as in MergeMany): an average that contains
+the model being aligned pulls its alignment to the identity (measured in ``SPEC.md`` §6).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+
+from fleetmerge.merge.average import weighted_average
+from fleetmerge.merge.rebasin import _leave_one_out
+from fleetmerge.merge.result import MergeResult, check_models, normalise_weights
+from fleetmerge.merge.sinkhorn import sinkhorn
+from fleetmerge.symmetry.soft import apply_soft_permutation
+from fleetmerge.symmetry.spec import Params, Perms, PermutationSpec, apply_permutation
+
+log = logging.getLogger(__name__)
+
+LossFn = Callable[[Params], torch.Tensor]
+"""A robot's alignment loss: merged-candidate parameters -> scalar (closes over its local data)."""
+
+
+@dataclass(frozen=True)
+class AlignConfig:
+    """Settings of one soft alignment (defaults of Peña et al. 2023 where they have one)."""
+
+    steps: int = 100
+    """AdamW steps on the Sinkhorn logits."""
+    lr: float = 0.1
+    """AdamW learning rate on the logits."""
+    weight_decay: float = 0.0
+    """AdamW weight decay on the logits."""
+    tau: float = 1.0
+    """Sinkhorn temperature."""
+    sinkhorn_iters: int = 20
+    """Row/column normalisation pairs per Sinkhorn call."""
+    init_diag: float = 0.5
+    """Soft permutation at the start: the identity's diagonal carries this mass in every row."""
+    interpolate: bool = True
+    """Data objective: evaluate ``loss_i`` at ``(1-λ)·anchor + λ·S(θ_i)``, λ~U(0,1); else at ``S(θ_i)``."""
+    hard: bool = True
+    """Project the soft permutation to a hard one before averaging (False only for the ablation)."""
+
+    def __post_init__(self) -> None:
+        if self.steps < 0 or self.sinkhorn_iters < 1:
+            raise ValueError("steps must be >= 0 and sinkhorn_iters >= 1")
+        if not 0.0 < self.init_diag < 1.0:
+            raise ValueError(f"init_diag must lie in (0, 1), got {self.init_diag}")
+        if self.tau <= 0 or self.lr <= 0:
+            raise ValueError("tau and lr must be positive")
+
+
+@dataclass
+class Alignment:
+    """One model's alignment: hard permutations, the logits (to warm-start later), diagnostics."""
+
+    perms: Perms
+    logits: dict[str, torch.Tensor]
+    soft: dict[str, torch.Tensor]
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def identity_logits(
+    spec: PermutationSpec, init_diag: float, tau: float, device: torch.device | str = "cpu"
+) -> dict[str, torch.Tensor]:
+    """Logits whose Sinkhorn matrix puts ``init_diag`` on the diagonal, the rest spread evenly."""
+    out = {}
+    for name, n in spec.sizes.items():
+        strength = math.log(init_diag * max(n - 1, 1) / (1.0 - init_diag)) * tau
+        out[name] = torch.eye(n, device=device) * strength
+    return out
+
+
+def hard_projection(soft: torch.Tensor) -> torch.Tensor:
+    """The permutation ``p`` maximising ``sum_j soft[j, p[j]]`` (exact linear assignment)."""
+    rows, cols = linear_sum_assignment(soft.detach().double().cpu().numpy(), maximize=True)
+    perm = np.empty_like(cols)
+    perm[rows] = cols
+    return torch.from_numpy(perm).long().to(soft.device)
+
+
+def _distance(spec: PermutationSpec, anchor: Mapping[str, torch.Tensor]) -> LossFn:
+    permuted = [k for k, entries in spec.axes.items() if any(e is not None for e in entries)]
+
+    def loss(params: Params) -> torch.Tensor:
+        return sum((params[k] - anchor[k]).square().sum() for k in permuted)  # type: ignore[return-value]
+
+    return loss
+
+
+def soft_align(
+    spec: PermutationSpec,
+    anchor: Mapping[str, torch.Tensor],
+    model: Mapping[str, torch.Tensor],
+    *,
+    loss_fn: LossFn | None = None,
+    config: AlignConfig = AlignConfig(),
+    logits: Mapping[str, torch.Tensor] | None = None,
+    generator: torch.Generator | None = None,
+) -> Alignment:
+    """Align ``model`` to ``anchor`` with learned soft permutations, then project them to hard ones.
+
+    Args:
+        spec: the models' permutation spec.
+        anchor: the central policy (not modified).
+        model: the policy to align (not modified).
+        loss_fn: the robot's local loss; ``None`` uses the data-free weight distance to ``anchor``.
+        config: optimiser and Sinkhorn settings.
+        logits: warm start (e.g. the previous round's); identity-like by default.
+        generator: draws the interpolation weights λ (CPU generator).
+
+    Returns:
+        :class:`Alignment` whose ``perms`` satisfy: ``apply_permutation(spec, perms, model)`` is
+        ``model`` aligned to ``anchor``.
+    """
+    start = time.perf_counter()
+    device = next(iter(model.values())).device
+    frozen = {k: v.detach() for k, v in model.items()}
+    centre = {k: v.detach() for k, v in anchor.items()}
+    params = {
+        k: v.detach().clone().requires_grad_(True)
+        for k, v in (logits or identity_logits(spec, config.init_diag, config.tau, device)).items()
+    }
+    objective = loss_fn if loss_fn is not None else _distance(spec, centre)
+    data_objective = loss_fn is not None
+    optimiser = torch.optim.AdamW(list(params.values()), lr=config.lr, weight_decay=config.weight_decay)
+    losses: list[float] = []
+    for _ in range(config.steps):
+        soft = {n: sinkhorn(x, config.tau, config.sinkhorn_iters) for n, x in params.items()}
+        candidate = apply_soft_permutation(spec, soft, frozen)
+        if data_objective and config.interpolate:
+            lam = float(torch.rand((), generator=generator))
+            candidate = {
+                k: torch.lerp(centre[k], v, lam) if v.is_floating_point() else v for k, v in candidate.items()
+            }
+        loss = objective(candidate)
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        losses.append(float(loss.detach()))
+    with torch.no_grad():
+        soft = {n: sinkhorn(x, config.tau, config.sinkhorn_iters) for n, x in params.items()}
+    perms = {n: hard_projection(s) for n, s in soft.items()}
+    info = {
+        "loss_first": losses[0] if losses else None,
+        "loss_last": losses[-1] if losses else None,
+        "steps": config.steps,
+        "seconds": time.perf_counter() - start,
+    }
+    return Alignment(perms, {n: x.detach() for n, x in params.items()}, soft, info)
+
+
+def aligned_model(
+    spec: PermutationSpec, alignment: Alignment, model: Mapping[str, torch.Tensor], hard: bool = True
+) -> Params:
+    """The model after its alignment: hard-permuted (function-preserving) or, for ablations, soft."""
+    if hard:
+        return apply_permutation(spec, alignment.perms, model)
+    with torch.no_grad():
+        return apply_soft_permutation(spec, alignment.soft, model)
+
+
+def fleet_merge(
+    spec: PermutationSpec,
+    models: Sequence[Mapping[str, torch.Tensor]],
+    weights: Sequence[float] | None = None,
+    *,
+    anchor: Mapping[str, torch.Tensor] | None = None,
+    loss_fns: Sequence[LossFn] | None = None,
+    anchor_mode: Literal["auto", "anchor", "leave_one_out"] = "auto",
+    iterations: int = 1,
+    config: AlignConfig = AlignConfig(),
+    seed: int = 0,
+) -> MergeResult:
+    """Merge N models at once around a central anchor (FLEET-MERGE).
+
+    Args:
+        spec: the models' permutation spec.
+        models: state dicts of the same architecture.
+        weights: merge weights (e.g. sample counts); uniform by default.
+        anchor: the central policy (e.g. last round's global model); the weighted naive average
+            of ``models`` by default.
+        loss_fns: one local loss per model (the data objective); ``None`` = data-free.
+        anchor_mode: ``"anchor"`` aligns every model to the same anchor (what robots do in parallel);
+            ``"leave_one_out"`` aligns each model to the mean of the others; ``"auto"`` picks
+            leave-one-out when the objective is data-free and no anchor is given, else ``"anchor"``.
+        iterations: re-anchoring rounds: after each, the merged model becomes the anchor and every
+            model is aligned again (warm-started from its logits).
+        config: soft-alignment settings.
+        seed: draws of the interpolation weights and visiting order.
+    """
+    check_models(spec, models)
+    if anchor is not None:
+        check_models(spec, [models[0], anchor])
+    if loss_fns is not None and len(loss_fns) != len(models):
+        raise ValueError(f"{len(loss_fns)} loss functions for {len(models)} models")
+    w = normalise_weights(weights, len(models))
+    mode = anchor_mode
+    if mode == "auto":
+        mode = "leave_one_out" if loss_fns is None and anchor is None and len(models) > 1 else "anchor"
+    start = time.perf_counter()
+    generator = torch.Generator().manual_seed(seed)
+    centre = dict(anchor) if anchor is not None else weighted_average(models, w)
+    alignments: list[Alignment | None] = [None] * len(models)
+    aligned = [dict(m) for m in models]
+    for iteration in range(iterations):
+        total = weighted_average(aligned, w)
+        for i in np.random.default_rng(seed + iteration).permutation(len(models)):
+            target = centre if mode == "anchor" else _leave_one_out(total, aligned[i], w[i])
+            previous = alignments[i]
+            alignments[i] = soft_align(
+                spec,
+                target,
+                models[i],
+                loss_fn=None if loss_fns is None else loss_fns[i],
+                config=config,
+                logits=None if previous is None else previous.logits,
+                generator=generator,
+            )
+            updated = aligned_model(spec, alignments[i], models[i], config.hard)
+            if mode == "leave_one_out":
+                for key, value in total.items():
+                    if value.is_floating_point():
+                        value.add_(updated[key] - aligned[i][key], alpha=w[i])
+            aligned[i] = updated
+        centre = weighted_average(aligned, w)
+        log.debug("fleet_merge iteration %d/%d done", iteration + 1, iterations)
+    done = [a for a in alignments if a is not None]
+    info = {
+        "method": "fleet_merge",
+        "anchor_mode": mode,
+        "objective": "data" if loss_fns is not None else "weights",
+        "iterations": iterations,
+        "seconds": time.perf_counter() - start,
+        "align": [a.info for a in done],
+    }
+    return MergeResult(centre, [a.perms for a in done], info)

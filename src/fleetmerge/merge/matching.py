@@ -1,0 +1,166 @@
+"""Git Re-Basin weight matching with exact linear assignment, made safe for recurrent layers.
+
+The objective is the inner product ``sum_key <reference[key], apply(perms, other)[key]>``. Coordinate
+descent solves one permutation at a time with ``scipy.optimize.linear_sum_assignment`` on its linear
+part, holding every other axis at its current permutation. A recurrent ``weight_hh`` carries the
+same permutation on both axes, which makes the true objective quadratic in that permutation: the
+linear step is only an approximation there, so a new permutation is kept only if the exact
+objective improves. The objective therefore never decreases.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+
+from fleetmerge.symmetry.spec import AxisPerm, Perms, PermutationSpec, identity_perms, permute_tensor
+
+
+def _units_first(tensor: torch.Tensor, axis: int, blocks: int) -> torch.Tensor:
+    """Reshape so that rows are the ``n`` units of ``axis``: ``(n, blocks * rest)``."""
+    moved = tensor.movedim(axis, 0)
+    n = moved.shape[0] // blocks
+    return moved.reshape(blocks, n, -1).transpose(0, 1).reshape(n, -1)
+
+
+def _permute_except(
+    tensor: torch.Tensor, entries: tuple[AxisPerm | None, ...], skip: int, perms: Mapping[str, torch.Tensor]
+) -> torch.Tensor:
+    kept = tuple(None if axis == skip else entry for axis, entry in enumerate(entries))
+    return permute_tensor(tensor, kept, perms)
+
+
+def assignment_matrix(
+    spec: PermutationSpec,
+    name: str,
+    reference: Mapping[str, torch.Tensor],
+    other: Mapping[str, torch.Tensor],
+    perms: Mapping[str, torch.Tensor],
+    known: set[str] | None = None,
+) -> torch.Tensor:
+    """``A[j, k]`` = gain of placing unit ``k`` of ``other`` at position ``j``, shape ``(n, n)``.
+
+    With ``known``, only tensors whose other permuted axes all belong to ``known`` contribute.
+    """
+    n = spec.sizes[name]
+    total = torch.zeros(n, n, dtype=torch.float64)
+    for key, axis in spec.perm_to_axes[name]:
+        entries = spec.axes[key]
+        entry = entries[axis]
+        assert entry is not None
+        others = {e.name for i, e in enumerate(entries) if e is not None and i != axis}
+        if known is not None and not others <= known:
+            continue
+        ref = _units_first(reference[key].double(), axis, entry.blocks)
+        oth = _units_first(_permute_except(other[key].double(), entries, axis, perms), axis, entry.blocks)
+        total += ref @ oth.T
+    return total
+
+
+def local_objective(
+    spec: PermutationSpec,
+    name: str,
+    reference: Mapping[str, torch.Tensor],
+    other: Mapping[str, torch.Tensor],
+    perms: Mapping[str, torch.Tensor],
+) -> float:
+    """The part of the exact objective that depends on permutation ``name``."""
+    keys = {key for key, _ in spec.perm_to_axes[name]}
+    return sum(
+        float((reference[k].double() * permute_tensor(other[k].double(), spec.axes[k], perms)).sum())
+        for k in keys
+    )
+
+
+def matching_objective(
+    spec: PermutationSpec,
+    reference: Mapping[str, torch.Tensor],
+    other: Mapping[str, torch.Tensor],
+    perms: Mapping[str, torch.Tensor],
+) -> float:
+    """The exact weight-matching objective ``sum_key <reference, apply(perms, other)>``."""
+    return sum(
+        float((reference[k].double() * permute_tensor(other[k].double(), spec.axes[k], perms)).sum())
+        for k in spec.axes
+        if reference[k].is_floating_point()
+    )
+
+
+def _solve(matrix: torch.Tensor) -> torch.Tensor:
+    rows, cols = linear_sum_assignment(matrix.numpy(), maximize=True)
+    perm = np.empty_like(cols)
+    perm[rows] = cols
+    return torch.from_numpy(perm).long()
+
+
+def greedy_init(
+    spec: PermutationSpec, reference: Mapping[str, torch.Tensor], other: Mapping[str, torch.Tensor]
+) -> Perms:
+    """Permutations solved one by one in the spec's (input-to-output) order.
+
+    Each uses only the tensors whose other axes are already solved, so the first layer is matched
+    on its raw input weights and every later one on weights whose inputs are already aligned; the
+    recurrent ``weight_hh`` (same permutation on both axes) waits for coordinate descent.
+    """
+    perms = identity_perms(spec)
+    known: set[str] = set()
+    for name in spec.sizes:
+        matrix = assignment_matrix(spec, name, reference, other, perms, known)
+        if bool(matrix.abs().sum() > 0):
+            perms[name] = _solve(matrix)
+        known.add(name)
+    return perms
+
+
+def weight_matching(
+    spec: PermutationSpec,
+    reference: Mapping[str, torch.Tensor],
+    other: Mapping[str, torch.Tensor],
+    *,
+    init_perms: Mapping[str, torch.Tensor] | None = None,
+    max_iter: int = 100,
+    seed: int = 0,
+    tol: float = 1e-9,
+    history: list[float] | None = None,
+) -> Perms:
+    """Permutations ``perms`` such that ``apply_permutation(spec, perms, other)`` is aligned to ``reference``.
+
+    Args:
+        spec: the models' permutation spec.
+        reference, other: state dicts of the same architecture (CPU tensors).
+        init_perms: where coordinate descent starts; by default :func:`greedy_init`.
+        max_iter: sweeps over all permutations at most.
+        seed: order in which permutations are visited in each sweep.
+        tol: a new permutation is kept only if it raises the exact objective by more than
+            ``tol * (1 + |objective|)``.
+        history: if given, the exact objective at the start and after every kept step is appended.
+    """
+    cpu_ref = {k: v.detach().cpu() for k, v in reference.items()}
+    cpu_other = {k: v.detach().cpu() for k, v in other.items()}
+    if init_perms is None:
+        init_perms = greedy_init(spec, cpu_ref, cpu_other)
+    perms = {k: v.clone().cpu() for k, v in init_perms.items()}
+    rng = np.random.default_rng(seed)
+    names = list(spec.sizes)
+    if history is not None:
+        history.append(matching_objective(spec, cpu_ref, cpu_other, perms))
+    for _ in range(max_iter):
+        improved = False
+        for index in rng.permutation(len(names)):
+            name = names[index]
+            candidate = _solve(assignment_matrix(spec, name, cpu_ref, cpu_other, perms))
+            if torch.equal(candidate, perms[name]):
+                continue
+            before = local_objective(spec, name, cpu_ref, cpu_other, perms)
+            after = local_objective(spec, name, cpu_ref, cpu_other, {**perms, name: candidate})
+            if after > before + tol * (1.0 + abs(before)):
+                perms[name] = candidate
+                improved = True
+                if history is not None:
+                    history.append(matching_objective(spec, cpu_ref, cpu_other, perms))
+        if not improved:
+            break
+    return perms

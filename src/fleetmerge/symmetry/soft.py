@@ -1,0 +1,50 @@
+"""Soft (doubly stochastic) permutations acting on state dicts, for differentiable alignment.
+
+A soft permutation of ``n`` units is a matrix ``S`` of shape ``(n, n)``; it acts on an axis as
+``new[j] = sum_k S[j, k] * old[k]`` (block by block). The hard permutation ``p`` of
+:mod:`fleetmerge.symmetry.spec` is the special case ``S[j, p[j]] = 1``, so both agree.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+
+from fleetmerge.symmetry.spec import AxisEntry, Params, PermutationSpec
+
+
+def soft_permute_axis(tensor: torch.Tensor, axis: int, soft: torch.Tensor, blocks: int) -> torch.Tensor:
+    """Apply ``soft`` ``(n, n)`` to ``blocks`` blocks of ``n`` entries along ``axis``."""
+    moved = tensor.movedim(axis, 0)
+    rest = moved.shape[1:]
+    n = soft.shape[0]
+    grouped = moved.reshape(blocks, n, -1)
+    mixed = torch.einsum("jk,bkr->bjr", soft, grouped)
+    return mixed.reshape(blocks * n, *rest).movedim(0, axis)
+
+
+def soft_permute_tensor(
+    tensor: torch.Tensor, entries: tuple[AxisEntry, ...], soft: Mapping[str, torch.Tensor]
+) -> torch.Tensor:
+    """Apply the soft permutations of one tensor's permuted axes."""
+    out = tensor
+    for axis, entry in enumerate(entries):
+        if entry is not None:
+            out = soft_permute_axis(out, axis, soft[entry.name], entry.blocks)
+    return out
+
+
+def apply_soft_permutation(
+    spec: PermutationSpec, soft: Mapping[str, torch.Tensor], params: Mapping[str, torch.Tensor]
+) -> Params:
+    """``params`` with every soft permutation applied; differentiable in ``soft``."""
+    return {key: soft_permute_tensor(value, spec.axes[key], soft) for key, value in params.items()}
+
+
+def perm_to_matrix(perm: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """The ``(n, n)`` 0/1 matrix ``S`` with ``S[j, perm[j]] = 1``."""
+    n = perm.numel()
+    out = torch.zeros(n, n, dtype=dtype, device=perm.device)
+    out[torch.arange(n, device=perm.device), perm] = 1
+    return out
