@@ -20,7 +20,7 @@ def soft_permute_axis(tensor: torch.Tensor, axis: int, soft: torch.Tensor, block
     rest = moved.shape[1:]
     n = soft.shape[0]
     grouped = moved.reshape(blocks, n, -1)
-    mixed = torch.einsum("jk,bkr->bjr", soft, grouped)
+    mixed = torch.matmul(soft, grouped)  # (n, n) @ (blocks, n, rest)
     return mixed.reshape(blocks * n, *rest).movedim(0, axis)
 
 
