@@ -1,1 +1,26 @@
+"""Recurrent behaviour-cloning policies: a pure core that is merged, and a thin wrapper around it."""
 
+from fleetmerge.policies.core import PolicyConfig, RecurrentCore, State
+from fleetmerge.policies.normalizer import Normalizer, pool_normalizers
+from fleetmerge.policies.policy import (
+    NumpyActor,
+    RecurrentPolicy,
+    load_policy,
+    save_policy,
+    save_tensors_atomic,
+    write_json_atomic,
+)
+
+__all__ = [
+    "Normalizer",
+    "NumpyActor",
+    "PolicyConfig",
+    "RecurrentCore",
+    "RecurrentPolicy",
+    "State",
+    "load_policy",
+    "pool_normalizers",
+    "save_policy",
+    "save_tensors_atomic",
+    "write_json_atomic",
+]

@@ -183,7 +183,8 @@ def _walk(
                 "never permuted (e.g. an action log-std), or rules={Type: rule}"
             )
         is_leaf = next(module.children(), None) is None
-        if is_leaf and not isinstance(module, passthrough):
+        containers = (nn.Sequential, nn.ModuleList, nn.ModuleDict)
+        if is_leaf and not isinstance(module, (*passthrough, *containers)):
             raise SpecError(
                 f"module {prefix!r} ({type(module).__name__}) is not known to commute with a "
                 "channel permutation: pass passthrough=(YourType,) if it acts elementwise or per "

@@ -1,0 +1,120 @@
+"""The pure recurrent module that fleets merge: encoder -> LSTM/GRU core -> action head."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import torch
+from torch import nn
+
+from fleetmerge.symmetry import PermutationSpec, spec_for
+
+State = torch.Tensor | tuple[torch.Tensor, torch.Tensor]
+"""GRU: ``h`` ``(layers, B, H)``; LSTM: ``(h, c)``, each ``(layers, B, H)``."""
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "gelu": nn.GELU}
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Architecture of a recurrent behaviour-cloning policy."""
+
+    obs_dim: int
+    """Size of the (flattened, concatenated) observation vector."""
+    action_dim: int
+    """Size of the action (or number of classes for a classification head)."""
+    encoder: tuple[int, ...] = (64,)
+    """Hidden sizes of the MLP observation encoder (empty: the core reads observations directly)."""
+    core: Literal["lstm", "gru"] = "lstm"
+    """Recurrent core type."""
+    hidden: int = 64
+    """Hidden units of every recurrent layer."""
+    layers: int = 1
+    """Recurrent layers."""
+    head: tuple[int, ...] = ()
+    """Hidden sizes of the MLP action head before its output layer."""
+    activation: str = "relu"
+    """Activation of the encoder and head MLPs (relu, tanh, elu, gelu)."""
+    gaussian: bool = False
+    """Gaussian head: a state-independent log-std per action dimension (for RL); else deterministic."""
+    obs_keys: tuple[str, ...] = field(default=("state",))
+    """Observation keys, concatenated in this order, that the policy reads."""
+
+    def __post_init__(self) -> None:
+        if self.obs_dim < 1 or self.action_dim < 1 or self.hidden < 1 or self.layers < 1:
+            raise ValueError(f"obs_dim, action_dim, hidden and layers must be >= 1 in {self}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
+        if self.core not in ("lstm", "gru"):
+            raise ValueError(f"core must be 'lstm' or 'gru', got {self.core!r}")
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @staticmethod
+    def from_json(data: dict[str, Any]) -> PolicyConfig:
+        tuples = {k: tuple(v) for k, v in data.items() if k in ("encoder", "head", "obs_keys")}
+        return PolicyConfig(**{**data, **tuples})
+
+
+@contextmanager
+def _plain_cpu_rnn() -> Iterator[None]:
+    """Run RNNs without oneDNN: its CPU LSTM costs ~18 ms per call against ~0.15 ms natively for
+    one-step acting (measured on this project's 2-core machines), and is no faster for training."""
+    previous = torch.backends.mkldnn.enabled
+    torch.backends.mkldnn.enabled = False  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        torch.backends.mkldnn.enabled = previous
+
+
+def _mlp(sizes: list[int], activation: str, final_activation: bool) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if final_activation or i < len(sizes) - 2:
+            layers.append(ACTIVATIONS[activation]())
+    return nn.Sequential(*layers)
+
+
+class RecurrentCore(nn.Module):
+    """``forward(obs (B, L, obs_dim), state) -> (out (B, L, action_dim), state)``.
+
+    Inputs are already normalised; outputs are normalised actions (or class logits). With
+    ``gaussian``, ``log_std`` ``(action_dim,)`` is the policy's state-independent log-std.
+    """
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = _mlp([config.obs_dim, *config.encoder], config.activation, final_activation=True)
+        rnn = nn.LSTM if config.core == "lstm" else nn.GRU
+        width = config.encoder[-1] if config.encoder else config.obs_dim
+        self.rnn = rnn(width, config.hidden, num_layers=config.layers, batch_first=True)
+        self.head = _mlp([config.hidden, *config.head, config.action_dim], config.activation, False)
+        if config.gaussian:
+            self.log_std = nn.Parameter(torch.full((config.action_dim,), -0.5))
+
+    def initial_state(self, batch_size: int, device: torch.device | str = "cpu") -> State:
+        zeros = torch.zeros(self.config.layers, batch_size, self.config.hidden, device=device)
+        return (zeros, zeros.clone()) if self.config.core == "lstm" else zeros
+
+    def forward(self, obs: torch.Tensor, state: State | None = None) -> tuple[torch.Tensor, State]:
+        if state is None:
+            state = self.initial_state(obs.shape[0], obs.device)
+        with _plain_cpu_rnn():
+            features, next_state = self.rnn(self.encoder(obs), state)
+        out: torch.Tensor = self.head(features)
+        return out, next_state
+
+    def example_inputs(self) -> tuple[torch.Tensor]:
+        return (torch.randn(2, 3, self.config.obs_dim, generator=torch.Generator().manual_seed(0)),)
+
+    def permutation_spec(self) -> PermutationSpec:
+        """The spec of this core, derived and checked numerically on example inputs."""
+        fixed = ["log_std"] if self.config.gaussian else []
+        return spec_for(self, fixed=fixed, example_inputs=self.example_inputs())

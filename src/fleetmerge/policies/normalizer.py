@@ -1,0 +1,79 @@
+"""Observation and action normalisation whose statistics merge as pooled moments."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass(frozen=True)
+class Normalizer:
+    """Per-feature mean and variance of ``count`` samples; ``normalize(x) = (x - mean) / std``.
+
+    Attributes:
+        mean: ``(D,)`` float32.
+        var: ``(D,)`` float32, population variance.
+        count: number of samples the moments were computed from.
+        eps: floor on the standard deviation (constant features stay finite).
+    """
+
+    mean: torch.Tensor
+    var: torch.Tensor
+    count: int
+    eps: float = 1e-6
+
+    @property
+    def std(self) -> torch.Tensor:
+        return self.var.clamp_min(0).sqrt().clamp_min(self.eps)
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        """``(x - mean) / std`` over the last axis of ``x`` ``(..., D)``."""
+        return (x - self.mean.to(x.device)) / self.std.to(x.device)
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
+        """The inverse of :meth:`normalize`."""
+        return x * self.std.to(x.device) + self.mean.to(x.device)
+
+    @staticmethod
+    def identity(dim: int) -> Normalizer:
+        return Normalizer(torch.zeros(dim), torch.ones(dim), 0)
+
+    @staticmethod
+    def fit(samples: np.ndarray | torch.Tensor) -> Normalizer:
+        """Moments of ``samples`` ``(N, D)``."""
+        x = torch.as_tensor(np.asarray(samples), dtype=torch.float64)
+        if x.dim() != 2 or x.shape[0] == 0:
+            raise ValueError(f"Normalizer.fit needs a non-empty (N, D) array, got shape {tuple(x.shape)}")
+        return Normalizer(x.mean(0).float(), x.var(0, unbiased=False).float(), int(x.shape[0]))
+
+    def state(self, prefix: str) -> dict[str, torch.Tensor]:
+        """Tensors for a safetensors file."""
+        return {
+            f"{prefix}.mean": self.mean,
+            f"{prefix}.var": self.var,
+            f"{prefix}.count": torch.tensor([self.count], dtype=torch.int64),
+        }
+
+    @staticmethod
+    def from_state(state: dict[str, torch.Tensor], prefix: str) -> Normalizer:
+        return Normalizer(state[f"{prefix}.mean"], state[f"{prefix}.var"], int(state[f"{prefix}.count"][0]))
+
+
+def pool_normalizers(parts: Sequence[Normalizer]) -> Normalizer:
+    """The moments of the union of the parts' samples (count-weighted pooled mean and variance).
+
+    ``var = sum_i n_i (var_i + mean_i²) / n - mean²`` with ``mean = sum_i n_i mean_i / n``; this is
+    what pooling the raw data would give, so robots only share ``(count, mean, var)``.
+    """
+    total = sum(p.count for p in parts)
+    if not parts or total <= 0:
+        raise ValueError("pool_normalizers needs at least one normalizer with samples")
+    means = torch.stack([p.mean.double() for p in parts])
+    second = torch.stack([p.var.double() + p.mean.double() ** 2 for p in parts])
+    weights = torch.tensor([p.count / total for p in parts], dtype=torch.float64)[:, None]
+    mean = (weights * means).sum(0)
+    var = ((weights * second).sum(0) - mean**2).clamp_min(0)
+    return Normalizer(mean.float(), var.float(), total, parts[0].eps)
