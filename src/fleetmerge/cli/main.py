@@ -1,0 +1,181 @@
+"""``fleetmerge`` command line: ``run`` a fleet, ``report`` a finished run."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+from fleetmerge.fleet.benchmarks.base import Benchmark
+from fleetmerge.fleet.config import METHODS, PRESETS, FleetConfig, resolve_config
+
+
+def make_benchmark(config: FleetConfig) -> Benchmark:
+    """The one registry of fleet benchmarks: name -> constructed benchmark."""
+    from fleetmerge.fleet.benchmarks.digits import DigitsFleet
+    from fleetmerge.fleet.benchmarks.linear import LinearFleet
+
+    registry: dict[str, Any] = {"linear": LinearFleet, "digits": DigitsFleet}
+    if config.benchmark not in registry:
+        raise SystemExit(f"unknown benchmark {config.benchmark!r}; choose one of {sorted(registry)}")
+    cls = registry[config.benchmark]
+    known = {f.name for f in fields(cls)}
+    bad = sorted(set(config.options) - known)
+    if bad:
+        valid = sorted(k for k in known if not k.startswith("_") and k != "robots")
+        raise SystemExit(f"{config.benchmark} has no options {bad}; it knows {valid}")
+    benchmark: Benchmark = cls(robots=config.robots, **dict(config.options))
+    return benchmark
+
+
+def default_cache() -> Path:
+    return Path(os.environ.get("FLEETMERGE_CACHE", Path.home() / ".cache" / "fleetmerge"))
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(x.strip() for x in text.split(",") if x.strip())
+
+
+def _seeds(text: str) -> tuple[int, ...]:
+    if text.isdigit():
+        return tuple(range(int(text)))
+    return tuple(int(x) for x in _csv(text))
+
+
+def _option(text: str) -> tuple[str, Any]:
+    key, _, value = text.partition("=")
+    if not value:
+        raise argparse.ArgumentTypeError(f"--option needs KEY=VALUE, got {text!r}")
+    for cast in (int, float):
+        try:
+            return key, cast(value)
+        except ValueError:
+            pass
+    return key, None if value == "none" else value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fleetmerge", description=__doc__)
+    sub = parser.add_subparsers(dest="command")
+    run = sub.add_parser("run", help="run a fleet end to end and compare methods (default: digits)")
+    run.add_argument("--benchmark", default="digits", help=f"one of {sorted(PRESETS)}")
+    run.add_argument("--preset", default="default", help="smoke, default or paper")
+    run.add_argument("--methods", type=_csv, help=f"comma-separated subset of {', '.join(METHODS)}")
+    run.add_argument("--robots", type=int)
+    run.add_argument("--rounds", type=int)
+    run.add_argument("--local-steps", type=int)
+    run.add_argument("--fraction", type=float)
+    run.add_argument("--seeds", type=_seeds, help="a count (3 = seeds 0,1,2) or a list (0,4,7)")
+    run.add_argument("--finetune-steps", type=int)
+    run.add_argument("--option", type=_option, action="append", default=[], help="benchmark option KEY=VALUE")
+    run.add_argument("--out", type=Path, help="run directory (default: runs/<benchmark>-<preset>-<time>)")
+    run.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        help="dataset cache (default: $FLEETMERGE_CACHE or ~/.cache/fleetmerge)",
+    )
+    run.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    run.add_argument("--device", choices=["auto", "cpu", "cuda"])
+    run.add_argument("-v", "--verbose", action="store_true")
+    report = sub.add_parser("report", help="regenerate the report and plots of a finished run")
+    report.add_argument("run_dir", type=Path)
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> FleetConfig:
+    overrides = {
+        "methods": args.methods,
+        "robots": args.robots,
+        "rounds": args.rounds,
+        "local_steps": args.local_steps,
+        "fraction": args.fraction,
+        "seeds": args.seeds,
+        "finetune_steps": args.finetune_steps,
+        "device": args.device,
+        "options": dict(args.option),
+    }
+    try:
+        return resolve_config(args.benchmark, args.preset, overrides)
+    except ValueError as err:
+        raise SystemExit(f"fleetmerge run: {err}") from None
+
+
+def expected_steps(config: FleetConfig) -> int:
+    """Progress events one run emits (for the bar's total)."""
+    per_seed = 0
+    if "local" in config.methods or any(m.startswith("oneshot_") for m in config.methods):
+        per_seed += config.robots
+    per_seed += sum(m.startswith("oneshot_") for m in config.methods)
+    per_seed += config.rounds * sum(m in ("fedavg", "git_rebasin", "fleet_merge") for m in config.methods)
+    per_seed += "joint" in config.methods
+    return per_seed * len(config.seeds)
+
+
+def command_run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from fleetmerge.eval.report import format_table
+    from fleetmerge.fleet.run import RunDirError, run_fleet
+
+    config = config_from_args(args)
+    out = args.out or Path("runs") / f"{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+    benchmark = make_benchmark(config)
+    bar = tqdm(
+        total=expected_steps(config), desc=f"{config.benchmark}/{config.preset}", unit="step", file=sys.stderr
+    )
+
+    def progress(label: str) -> None:
+        bar.set_postfix_str(label, refresh=False)
+        bar.update(1)
+
+    try:
+        summary = run_fleet(
+            config,
+            benchmark,
+            out,
+            cache_dir=args.cache or default_cache(),
+            resume=args.resume,
+            progress=progress,
+        )
+    except RunDirError as err:
+        raise SystemExit(f"fleetmerge run: {err}") from None
+    finally:
+        bar.close()
+    print(format_table(summary))
+    print(f"\nreport: {out / 'report.md'}   summary: {out / 'summary.json'}")
+    return 0
+
+
+def command_report(args: argparse.Namespace) -> int:
+    from fleetmerge.eval.report import regenerate_report
+
+    try:
+        print(regenerate_report(args.run_dir))
+    except FileNotFoundError as err:
+        raise SystemExit(f"fleetmerge report: {err}") from None
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv if argv is not None else sys.argv[1:] or ["run"])
+    if args.command is None:
+        args = parser.parse_args(["run"])
+    logging.basicConfig(
+        level=logging.INFO if getattr(args, "verbose", False) else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    if args.command == "run":
+        return command_run(args)
+    return command_report(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,130 @@
+"""The terminal table and the Markdown report of a run, both generated from its files."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from fleetmerge.eval.plots import plot_barriers, plot_rounds, plot_scores
+
+
+def format_bytes(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if abs(n) < 1000 or unit == "TB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} TB"
+
+
+def table_rows(summary: Mapping[str, Any]) -> list[list[str]]:
+    """One row per method: name, score mean ± std over seeds, bytes communicated, seconds."""
+    rows = []
+    for name, m in summary["methods"].items():
+        rows.append(
+            [
+                name,
+                f"{m['score_mean']:.3f} ± {m['score_std']:.3f}",
+                format_bytes(m["comm_bytes"]),
+                f"{m['wall_s']:.1f}",
+            ]
+        )
+    return rows
+
+
+HEADER = ["method", "score (mean ± std)", "bytes sent", "wall s"]
+
+
+def format_table(summary: Mapping[str, Any]) -> str:
+    """A plain-text table for the terminal."""
+    rows = [HEADER, *table_rows(summary)]
+    widths = [max(len(r[i]) for r in rows) for i in range(len(HEADER))]
+    lines = ["  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)) for row in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(out)
+
+
+def per_task_table(summary: Mapping[str, Any]) -> str:
+    methods = summary["methods"]
+    tasks = sorted(next(iter(methods.values()))["per_task"])
+    rows = [
+        [t, *(f"{m['per_task'][t]:.2f}±{m['per_task_std'][t]:.2f}" for m in methods.values())] for t in tasks
+    ]
+    return markdown_table(["task", *methods], rows)
+
+
+def barrier_table(summary: Mapping[str, Any]) -> str:
+    seeds = summary.get("barriers", {})
+    names = sorted({n for curves in seeds.values() for n in curves})
+    rows = []
+    for name in names:
+        values = [curves[name]["barrier"] for curves in seeds.values() if name in curves]
+        mean = sum(values) / len(values)
+        rows.append([name, f"{mean:.4f}", ", ".join(f"{v:.4f}" for v in values)])
+    return markdown_table(["path", "barrier (mean)", "per seed"], rows)
+
+
+def write_report(out: Path, summary: Mapping[str, Any], metrics: Sequence[Mapping[str, Any]]) -> Path:
+    """``report.md`` with the tables and ``plots/*.png`` of the run in ``out``."""
+    plots = out / "plots"
+    plot_scores(summary, plots / "scores.png")
+    plot_rounds(metrics, plots / "rounds.png")
+    if summary.get("barriers"):
+        plot_barriers(summary["barriers"], plots / "barriers.png")
+    lines = [
+        f"# fleetmerge run: {summary['benchmark']} ({summary['preset']})",
+        "",
+        f"Seeds {summary['seeds']}, device {summary.get('device')}, "
+        f"total {summary.get('wall_s_total', 0):.0f} s. "
+        f"Pooling the raw data would send {format_bytes(summary.get('pooling_bytes', 0))}; "
+        f"one policy is {format_bytes(summary.get('param_bytes', 0))}.",
+        "",
+        "## Methods",
+        "",
+        markdown_table(HEADER, table_rows(summary)),
+        "",
+        "![scores](plots/scores.png)",
+        "",
+        "## Per task (mean ± std over seeds)",
+        "",
+        per_task_table(summary),
+        "",
+        "## Score of the global policy per round",
+        "",
+        "![rounds](plots/rounds.png)",
+        "",
+    ]
+    if summary.get("barriers"):
+        lines += [
+            "## Barriers along linear paths",
+            "",
+            barrier_table(summary),
+            "",
+            "![barriers](plots/barriers.png)",
+            "",
+        ]
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def regenerate_report(run_dir: Path) -> Path:
+    """Rewrite the report and plots of a finished run from its ``summary.json`` and ``metrics.jsonl``."""
+    summary_path = run_dir / "summary.json"
+    if not summary_path.exists():
+        raise FileNotFoundError(
+            f"{run_dir} has no summary.json: the run is unfinished (resume it with --resume)"
+        )
+    summary = json.loads(summary_path.read_text())
+    metrics_path = run_dir / "metrics.jsonl"
+    metrics = (
+        [json.loads(line) for line in metrics_path.read_text().splitlines()] if metrics_path.exists() else []
+    )
+    return write_report(run_dir, summary, metrics)

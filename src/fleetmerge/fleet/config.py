@@ -1,0 +1,150 @@
+"""The fleet run's configuration: one frozen dataclass, presets per benchmark, validation."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+from fleetmerge.fleet.robot import TrainConfig
+from fleetmerge.merge import AlignConfig
+
+MERGE_METHODS = ("fedavg", "git_rebasin", "fleet_merge")
+METHODS = (
+    "local",
+    *MERGE_METHODS,
+    *(f"oneshot_{m}" for m in MERGE_METHODS),
+    "joint",
+)
+"""Every method a run can compare: local-only, iterative merging, one-shot merging, pooled data."""
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """Everything a fleet run depends on; saved, resolved, beside every result."""
+
+    benchmark: str = "digits"
+    """Benchmark name (linear, digits, ...)."""
+    preset: str = "default"
+    """Budget preset the other fields were resolved from (smoke, default, paper)."""
+    methods: tuple[str, ...] = METHODS
+    """Methods to compare (see ``METHODS``)."""
+    robots: int = 5
+    """Robots in the fleet."""
+    rounds: int = 10
+    """Merging rounds R of iterative methods."""
+    local_steps: int = 50
+    """Local gradient steps K between merges."""
+    fraction: float = 1.0
+    """Fraction C of robots sampled per round (at least one)."""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Seeds; every headline number is a mean and std over them."""
+    oneshot_steps: int = 0
+    """Local training steps of the local / one-shot models (0: ``rounds * local_steps``)."""
+    joint_steps: int = 0
+    """Steps of joint training on the pooled data (0: ``oneshot_steps * robots``)."""
+    finetune_steps: int = 0
+    """After the last round, each robot fine-tunes the merged FLEET-MERGE policy this long (0: off)."""
+    train: TrainConfig = TrainConfig()
+    """Local optimiser settings."""
+    align: AlignConfig = AlignConfig(steps=50)
+    """FLEET-MERGE soft-alignment settings."""
+    align_on_robot: bool = True
+    """FLEET-MERGE aligns on each robot's data (True) or data-free on the server (False)."""
+    eval_every: int = 5
+    """Evaluate the global model of iterative methods every this many rounds (and at the end)."""
+    barrier_points: int = 11
+    """Points on the linear path for loss barriers (score barriers use half as many)."""
+    options: Mapping[str, Any] = field(default_factory=dict)
+    """Benchmark-specific settings (e.g. ``alpha`` for digits, ``spread`` for linear)."""
+    device: str = "auto"
+    """``auto`` (CUDA when available), ``cpu`` or ``cuda``."""
+
+    def __post_init__(self) -> None:
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown:
+            raise ValueError(f"unknown methods {unknown}; choose from {list(METHODS)}")
+        if self.robots < 2:
+            raise ValueError(f"a fleet needs at least 2 robots, got {self.robots}")
+        if not 0.0 < self.fraction <= 1.0:
+            raise ValueError(f"fraction must lie in (0, 1], got {self.fraction}")
+        if self.rounds < 1 or self.local_steps < 1:
+            raise ValueError("rounds and local_steps must be >= 1")
+        if not self.seeds:
+            raise ValueError("at least one seed is needed")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+
+    @property
+    def resolved_oneshot_steps(self) -> int:
+        return self.oneshot_steps or self.rounds * self.local_steps
+
+    @property
+    def resolved_joint_steps(self) -> int:
+        return self.joint_steps or self.resolved_oneshot_steps * self.robots
+
+    def to_json(self) -> dict[str, Any]:
+        data = asdict(self)
+        data["options"] = dict(self.options)
+        return data
+
+    @staticmethod
+    def from_json(data: Mapping[str, Any]) -> FleetConfig:
+        values = dict(data)
+        values["train"] = TrainConfig(**values.get("train", {}))
+        values["align"] = AlignConfig(**values.get("align", {}))
+        for key in ("methods", "seeds"):
+            if key in values:
+                values[key] = tuple(values[key])
+        known = {f.name for f in fields(FleetConfig)}
+        return FleetConfig(**{k: v for k, v in values.items() if k in known})
+
+
+PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
+    "digits": {
+        "smoke": {"robots": 3, "rounds": 3, "local_steps": 20, "seeds": (0,), "align": AlignConfig(steps=20)},
+        "default": {"robots": 5, "rounds": 10, "local_steps": 50, "seeds": (0, 1, 2)},
+        "paper": {
+            "robots": 10,
+            "rounds": 40,
+            "local_steps": 100,
+            "seeds": (0, 1, 2, 3, 4),
+            "align": AlignConfig(steps=100),
+            "finetune_steps": 200,
+        },
+    },
+    "linear": {
+        "smoke": {
+            "robots": 3,
+            "rounds": 3,
+            "local_steps": 20,
+            "seeds": (0,),
+            "align": AlignConfig(steps=20),
+            "options": {"episodes": 32, "eval_episodes": 16},
+        },
+        "default": {"robots": 4, "rounds": 10, "local_steps": 50, "seeds": (0, 1, 2)},
+        "paper": {
+            "robots": 10,
+            "rounds": 40,
+            "local_steps": 100,
+            "seeds": (0, 1, 2, 3, 4),
+            "align": AlignConfig(steps=100),
+            "finetune_steps": 200,
+            "options": {"episodes": 128},
+        },
+    },
+}
+
+
+def resolve_config(benchmark: str, preset: str, overrides: Mapping[str, Any]) -> FleetConfig:
+    """The preset's values for ``benchmark``, then ``overrides`` (``None`` values are ignored)."""
+    if benchmark not in PRESETS:
+        raise ValueError(f"unknown benchmark {benchmark!r}; choose one of {sorted(PRESETS)}")
+    if preset not in PRESETS[benchmark]:
+        raise ValueError(
+            f"unknown preset {preset!r} for {benchmark}; choose one of {sorted(PRESETS[benchmark])}"
+        )
+    base = FleetConfig(benchmark=benchmark, preset=preset)
+    values = {**PRESETS[benchmark][preset], **{k: v for k, v in overrides.items() if v is not None}}
+    options = {**dict(PRESETS[benchmark][preset].get("options", {})), **dict(overrides.get("options") or {})}
+    return replace(base, **{**values, "options": options})

@@ -1,0 +1,332 @@
+"""The phases of one seed of a fleet run: local, one-shot, iterative, joint, fine-tuning.
+
+Every phase checkpoints what it finished into the run's :class:`RunStore` and, when resumed,
+loads it instead of recomputing; every random draw comes from a seed derived from
+``(run seed, phase, robot, round)``, so a resumed run computes exactly what an uninterrupted
+one does.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fleetmerge.data import dataset_info
+from fleetmerge.fleet.benchmarks.base import Benchmark, FleetData
+from fleetmerge.fleet.config import FleetConfig
+from fleetmerge.fleet.robot import (
+    Robot,
+    RoundConfig,
+    Update,
+    derive_seed,
+    local_moments,
+    make_robot,
+    read_normalised,
+    robot_step,
+    train,
+)
+from fleetmerge.fleet.server import merge_updates
+from fleetmerge.fleet.store import RunStore
+from fleetmerge.merge import fedavg, fleet_merge, git_rebasin
+from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy, pool_normalizers
+from fleetmerge.symmetry import PermutationSpec
+from fleetmerge.symmetry.spec import Params
+
+log = logging.getLogger(__name__)
+
+UpdateHook = Callable[[str, int, list[Update]], list[Update]]
+"""Called with (method, round, updates) before the server merges them (tests inject faults here)."""
+Progress = Callable[[str], None]
+
+
+@dataclass
+class Fleet:
+    """What every phase of one seed shares."""
+
+    config: FleetConfig
+    benchmark: Benchmark
+    data: FleetData
+    robots: list[Robot]
+    obs_norm: Normalizer
+    act_norm: Normalizer | None
+    spec: PermutationSpec
+    seed: int
+    device: torch.device
+    store: RunStore
+    progress: Progress = field(default=lambda _: None)
+    update_hook: UpdateHook | None = None
+
+    @property
+    def tasks(self) -> list[str]:
+        return sorted(self.data.task_owner)
+
+    def key(self, *parts: object) -> str:
+        return "/".join([f"seed_{self.seed}", *map(str, parts)])
+
+    def new_core(self, *parts: object) -> RecurrentCore:
+        """A freshly initialised core, its initialisation fixed by ``parts``."""
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(derive_seed(self.seed, "init", *parts))
+            core = RecurrentCore(self.benchmark.policy_config())
+        return core.to(self.device)
+
+    def policy(self, params: Params) -> RecurrentPolicy:
+        core = RecurrentCore(self.benchmark.policy_config()).to(self.device)
+        core.load_state_dict(params)
+        core.eval()
+        return RecurrentPolicy(core, self.obs_norm, self.act_norm)
+
+    def evaluate(self, params: Params, tasks: Sequence[str] | None = None) -> dict[str, float]:
+        return self.benchmark.evaluate(self.policy(params), list(tasks or self.tasks), self.data)
+
+    @property
+    def param_bytes(self) -> int:
+        core = RecurrentCore(self.benchmark.policy_config())
+        return sum(v.numel() * v.element_size() for v in core.state_dict().values())
+
+    @property
+    def pooling_bytes(self) -> int:
+        return sum(dataset_info(d.path).raw_nbytes for d in self.data.robots)
+
+
+def build_fleet(
+    config: FleetConfig,
+    benchmark: Benchmark,
+    seed: int,
+    *,
+    cache_dir: Path,
+    store: RunStore,
+    device: torch.device,
+) -> Fleet:
+    """Prepare the data, pool the normalisation moments fleet-wide, load every robot."""
+    data = benchmark.prepare(cache_dir, seed)
+    moments = [local_moments(d) for d in data.robots]
+    obs_norm = pool_normalizers([m[0] for m in moments])
+    act_norm = pool_normalizers([m[1] for m in moments]) if benchmark.loss_kind == "mse" else None
+    robots = [
+        make_robot(
+            d.robot,
+            read_normalised(d, obs_norm, act_norm),
+            window=benchmark.window,
+            window_starts=benchmark.window_starts,
+            loss_kind=benchmark.loss_kind,
+            device=device,
+        )
+        for d in data.robots
+    ]
+    spec = RecurrentCore(benchmark.policy_config()).permutation_spec()
+    return Fleet(config, benchmark, data, robots, obs_norm, act_norm, spec, seed, device, store)
+
+
+def _record(method: str, per_task: dict[str, float], comm: int, wall: float, **extra: Any) -> dict[str, Any]:
+    return {
+        "method": method,
+        "per_task": per_task,
+        "score_mean": float(np.mean(list(per_task.values()))),
+        "comm_bytes": int(comm),
+        "wall_s": float(wall),
+        **extra,
+    }
+
+
+def run_local(fleet: Fleet) -> list[Params]:
+    """Each robot trains its own, independently initialised policy on its own data."""
+    out = []
+    for robot in fleet.robots:
+        name = fleet.key("local", f"robot_{robot.robot}")
+        if fleet.store.record(name) is None:
+            start = time.perf_counter()
+            core = fleet.new_core("local", robot.robot)
+            generator = torch.Generator().manual_seed(derive_seed(fleet.seed, "local", robot.robot))
+            metrics = train(core, robot, fleet.config.resolved_oneshot_steps, fleet.config.train, generator)
+            wall = time.perf_counter() - start
+            fleet.store.save(name, core.state_dict(), {"metrics": metrics, "wall_s": wall})
+        fleet.progress(f"local robot {robot.robot}")
+        out.append(fleet.store.params(name, fleet.device))
+    return out
+
+
+def local_result(fleet: Fleet, locals_: list[Params]) -> dict[str, Any]:
+    """Each task scored by the local policy of the robot that owns it."""
+    per_task: dict[str, float] = {}
+    for robot in fleet.robots:
+        owned = [t for t in fleet.tasks if fleet.data.task_owner[t] == robot.robot]
+        if owned:
+            per_task.update(fleet.evaluate(locals_[robot.robot], owned))
+    walls = [fleet.store.record(fleet.key("local", f"robot_{r.robot}")) or {} for r in fleet.robots]
+    return _record("local", per_task, 0, sum(w.get("wall_s", 0.0) for w in walls))
+
+
+def robot_loss_fns(fleet: Fleet, phase: str) -> list[Callable[[Params], torch.Tensor]]:
+    """Per-robot alignment losses on fresh local batches (each robot's own data only)."""
+    fns: list[Callable[[Params], torch.Tensor]] = []
+    core = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
+    for robot in fleet.robots:
+        generator = torch.Generator().manual_seed(derive_seed(fleet.seed, phase, "align", robot.robot))
+
+        def loss(
+            params: Params, robot: Robot = robot, generator: torch.Generator = generator
+        ) -> torch.Tensor:
+            return robot.loss(core, params, robot.sample(fleet.config.train.batch_size, generator))
+
+        fns.append(loss)
+    return fns
+
+
+def run_oneshot(fleet: Fleet, method: str, locals_: list[Params]) -> dict[str, Any]:
+    """Merge the independently trained local policies once."""
+    name = fleet.key(f"oneshot_{method}", "result")
+    done = fleet.store.record(name)
+    if done is not None:
+        return done
+    start = time.perf_counter()
+    weights = [float(r.num_samples) for r in fleet.robots]
+    n, size = len(locals_), fleet.param_bytes
+    comm = 2 * n * size  # every robot uploads its policy and downloads the merge
+    if method == "fedavg":
+        result = fedavg(fleet.spec, locals_, weights)
+    elif method == "git_rebasin":
+        result = git_rebasin(fleet.spec, locals_, weights, seed=fleet.seed)
+    elif fleet.config.align_on_robot:
+        losses = robot_loss_fns(fleet, "oneshot")
+        result = fleet_merge(
+            fleet.spec, locals_, weights, loss_fns=losses, config=fleet.config.align, seed=fleet.seed
+        )
+        comm += 2 * n * size  # the anchor goes down, the aligned policies come up
+    else:
+        result = fleet_merge(fleet.spec, locals_, weights, config=fleet.config.align, seed=fleet.seed)
+    per_task = fleet.evaluate(result.params)
+    record = _record(f"oneshot_{method}", per_task, comm, time.perf_counter() - start)
+    fleet.store.save(name, result.params, record)
+    fleet.progress(f"one-shot {method}")
+    return record
+
+
+def run_iterative(fleet: Fleet, method: str) -> tuple[Params, dict[str, Any]]:
+    """R rounds: a fraction of robots trains K steps from the global policy, the server merges."""
+    cfg = fleet.config
+    global_params = {k: v.detach().clone() for k, v in fleet.new_core("global").state_dict().items()}
+    rounds, start_round = [], 0
+    for r in range(cfg.rounds):
+        record = fleet.store.record(fleet.key(method, f"round_{r:04d}"))
+        if record is None:
+            break
+        rounds.append(record)
+        start_round = r + 1
+    if start_round:
+        global_params = fleet.store.params(fleet.key(method, f"round_{start_round - 1:04d}"), fleet.device)
+    work = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
+    round_cfg = RoundConfig(method, cfg.local_steps, cfg.train, cfg.align, cfg.align_on_robot)
+    for r in range(start_round, cfg.rounds):
+        start = time.perf_counter()
+        global_params, record = _one_round(fleet, method, r, work, round_cfg, global_params)
+        record["wall_s"] = time.perf_counter() - start
+        fleet.store.save(fleet.key(method, f"round_{r:04d}"), global_params, record)
+        rounds.append(record)
+        fleet.progress(f"{method} round {r + 1}/{cfg.rounds}")
+    final = fleet.evaluate(global_params)
+    comm = sum(int(x["comm/bytes_up"]) + int(x["comm/bytes_down"]) for x in rounds)
+    wall = sum(float(x["wall_s"]) for x in rounds)
+    return global_params, _record(method, final, comm, wall, rounds=len(rounds))
+
+
+def sample_robots(fleet: Fleet, r: int) -> list[int]:
+    """The robots sampled in round ``r`` (the same for every method: paired comparisons)."""
+    count = max(1, round(fleet.config.fraction * len(fleet.robots)))
+    rng = np.random.default_rng(derive_seed(fleet.seed, "sample", r))
+    return sorted(int(i) for i in rng.choice(len(fleet.robots), size=count, replace=False))
+
+
+def _one_round(
+    fleet: Fleet, method: str, r: int, work: RecurrentCore, round_cfg: RoundConfig, global_params: Params
+) -> tuple[Params, dict[str, Any]]:
+    chosen = sample_robots(fleet, r)
+    updates = [
+        robot_step(
+            fleet.robots[i],
+            work,
+            fleet.spec,
+            global_params,
+            round_cfg,
+            derive_seed(fleet.seed, "round", r, i),
+        )
+        for i in chosen
+    ]
+    if fleet.update_hook is not None:
+        updates = fleet.update_hook(method, r, updates)
+    result = merge_updates(
+        method, fleet.spec, global_params, updates, align=fleet.config.align,
+        align_on_robot=fleet.config.align_on_robot, seed=derive_seed(fleet.seed, "server", r) % 2**31,
+    )  # fmt: skip
+    size = fleet.param_bytes
+    record: dict[str, Any] = {
+        "round": r,
+        "robots": chosen,
+        "accepted": result.accepted,
+        "rejected": [{"robot": x.robot, "reason": x.reason} for x in result.rejected],
+        "comm/bytes_down": len(chosen) * size,
+        "comm/bytes_up": len(updates) * size,
+        "train/loss": float(np.mean([u.metrics.get("train/loss", np.nan) for u in updates])),
+    }
+    moved = [u.metrics["align/moved_fraction"] for u in updates if "align/moved_fraction" in u.metrics]
+    if moved:
+        record["align/moved_fraction"] = float(np.mean(moved))
+    if (r + 1) % fleet.config.eval_every == 0 or r + 1 == fleet.config.rounds:
+        scores = fleet.evaluate(result.params)
+        record["eval/score_mean"] = float(np.mean(list(scores.values())))
+    return result.params, record
+
+
+def run_joint(fleet: Fleet) -> tuple[Params, dict[str, Any]]:
+    """One policy trained on the pooled data of every robot (the upper bound)."""
+    name = fleet.key("joint", "result")
+    done = fleet.store.record(name)
+    if done is not None:
+        return fleet.store.params(name, fleet.device), done
+    start = time.perf_counter()
+    episodes = [ep for d in fleet.data.robots for ep in read_normalised(d, fleet.obs_norm, fleet.act_norm)]
+    pooled = make_robot(
+        -1,
+        episodes,
+        window=fleet.benchmark.window,
+        window_starts=fleet.benchmark.window_starts,
+        loss_kind=fleet.benchmark.loss_kind,
+        device=fleet.device,
+    )
+    core = fleet.new_core("joint")
+    generator = torch.Generator().manual_seed(derive_seed(fleet.seed, "joint"))
+    train(core, pooled, fleet.config.resolved_joint_steps, fleet.config.train, generator)
+    params = core.state_dict()
+    record = _record("joint", fleet.evaluate(params), fleet.pooling_bytes, time.perf_counter() - start)
+    fleet.store.save(name, params, record)
+    fleet.progress("joint")
+    return params, record
+
+
+def run_finetune(fleet: Fleet, method: str, merged: Params, base_comm: int) -> dict[str, Any]:
+    """Every robot fine-tunes the merged policy on its own data; tasks scored by their owner's copy."""
+    name = fleet.key(f"{method}+finetune", "result")
+    done = fleet.store.record(name)
+    if done is not None:
+        return done
+    start = time.perf_counter()
+    per_task: dict[str, float] = {}
+    for robot in fleet.robots:
+        owned = [t for t in fleet.tasks if fleet.data.task_owner[t] == robot.robot]
+        if not owned:
+            continue
+        core = fleet.new_core("finetune", robot.robot)
+        core.load_state_dict(merged)
+        generator = torch.Generator().manual_seed(derive_seed(fleet.seed, "finetune", robot.robot))
+        train(core, robot, fleet.config.finetune_steps, fleet.config.train, generator)
+        per_task.update(fleet.evaluate(core.state_dict(), owned))
+    record = _record(f"{method}+finetune", per_task, base_comm, time.perf_counter() - start)
+    fleet.store.save(name, None, record)
+    return record

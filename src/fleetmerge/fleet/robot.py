@@ -1,0 +1,228 @@
+"""A robot: its own data, local training, and (for FLEET-MERGE) alignment on that same data.
+
+The robot step is a plain function of serialisable inputs (global weights, a round config, a
+seed) and returns a serialisable :class:`Update`, so the in-process fleet and the Flower
+``ClientApp`` run exactly the same code.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch.func import functional_call
+
+from fleetmerge.data import Episode, SequenceWindows, WindowBatch, raw_nbytes, read_episodes
+from fleetmerge.fleet.benchmarks.base import LossKind, RobotDataset, bc_loss
+from fleetmerge.merge import AlignConfig, soft_align
+from fleetmerge.policies import Normalizer, RecurrentCore
+from fleetmerge.symmetry import PermutationSpec, apply_permutation
+from fleetmerge.symmetry.spec import Params
+
+
+def derive_seed(*parts: Any) -> int:
+    """A 63-bit seed from any parts (run seed, phase, robot, round): stable across processes."""
+    digest = hashlib.sha256(repr(parts).encode()).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Local optimisation settings (a fresh AdamW every local phase, as in FedAvg)."""
+
+    batch_size: int = 64
+    """Windows per gradient step."""
+    lr: float = 1e-3
+    """AdamW learning rate."""
+    weight_decay: float = 0.0
+    """AdamW weight decay."""
+    grad_clip: float = 1.0
+    """Gradient norm clip (0 disables)."""
+
+
+@dataclass(frozen=True)
+class RoundConfig:
+    """What the server asks of a robot in one round."""
+
+    method: str
+    """Merger name; ``fleet_merge`` with ``align_on_robot`` aligns here, on local data."""
+    local_steps: int
+    """Gradient steps of local training."""
+    train: TrainConfig = TrainConfig()
+    align: AlignConfig = AlignConfig()
+    align_on_robot: bool = True
+    """FLEET-MERGE only: align to the broadcast anchor on the robot (data objective)."""
+
+
+@dataclass
+class Update:
+    """What a robot sends back: weights (aligned if asked), its sample count, metrics."""
+
+    robot: int
+    params: Params
+    num_samples: int
+    metrics: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class Robot:
+    """One robot's local state: its normalised training windows and sampling rule."""
+
+    robot: int
+    windows: SequenceWindows
+    starts: torch.Tensor
+    loss_kind: LossKind
+    raw_bytes: int
+    num_episodes: int
+
+    @property
+    def num_samples(self) -> int:
+        return self.windows.num_samples
+
+    def sample(self, batch_size: int, generator: torch.Generator) -> WindowBatch:
+        """``batch_size`` windows from allowed starts, reproducible through ``generator``."""
+        pick = torch.randint(len(self.starts), (batch_size,), generator=generator)
+        return self.windows.gather(self.starts[pick.to(self.starts.device)])
+
+    def loss(
+        self, core: RecurrentCore, params: Mapping[str, torch.Tensor], batch: WindowBatch
+    ) -> torch.Tensor:
+        """BC loss of ``core`` evaluated with ``params`` (functional) on ``batch``."""
+        outputs, _ = functional_call(core, dict(params), (batch.obs["state"],))
+        return bc_loss(outputs, batch.actions, batch.mask, self.loss_kind)
+
+
+def local_moments(dataset: RobotDataset) -> tuple[Normalizer, Normalizer]:
+    """A robot's observation and action moments (what it shares for fleet-wide normalisation)."""
+    episodes = read_episodes(dataset.path)
+    obs = np.concatenate([_flat_obs(ep) for ep in episodes])
+    actions = np.concatenate([ep.actions for ep in episodes])
+    return Normalizer.fit(obs), Normalizer.fit(actions)
+
+
+def _flat_obs(ep: Episode) -> np.ndarray:
+    return np.concatenate([ep.obs[k].reshape(ep.num_samples, -1) for k in sorted(ep.obs)], axis=1)
+
+
+def read_normalised(
+    dataset: RobotDataset, obs_norm: Normalizer, act_norm: Normalizer | None
+) -> list[Episode]:
+    """A robot's episodes with observations (and regression actions) normalised fleet-wide."""
+
+    def norm(x: np.ndarray, n: Normalizer) -> np.ndarray:
+        return n.normalize(torch.as_tensor(x, dtype=torch.float32)).numpy()
+
+    return [
+        Episode(
+            obs={"state": norm(_flat_obs(ep), obs_norm)},
+            actions=ep.actions if act_norm is None else norm(ep.actions, act_norm),
+        )
+        for ep in read_episodes(dataset.path)
+    ]
+
+
+def make_robot(
+    robot: int,
+    episodes: list[Episode],
+    *,
+    window: int,
+    window_starts: Literal["all", "episode"],
+    loss_kind: LossKind,
+    device: torch.device | str = "cpu",
+) -> Robot:
+    """A robot over already normalised episodes (one robot's, or all of them for joint training)."""
+    windows = SequenceWindows(episodes, window=window, pad="edge", device=device)
+    if window_starts == "episode":
+        lengths = np.array([ep.num_samples for ep in episodes])
+        starts = torch.as_tensor(np.concatenate([[0], np.cumsum(lengths)[:-1]]), device=device)
+    else:
+        starts = torch.arange(windows.num_samples, device=device)
+    return Robot(robot, windows, starts, loss_kind, raw_nbytes(episodes), len(episodes))
+
+
+def train(
+    core: RecurrentCore,
+    robot: Robot,
+    steps: int,
+    config: TrainConfig,
+    generator: torch.Generator,
+) -> dict[str, float]:
+    """``steps`` AdamW steps of behaviour cloning on the robot's windows; returns loss metrics."""
+    optimiser = torch.optim.AdamW(core.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    core.train()
+    losses = []
+    for _ in range(steps):
+        batch = robot.sample(config.batch_size, generator)
+        outputs, _ = core(batch.obs["state"])
+        loss = bc_loss(outputs, batch.actions, batch.mask, robot.loss_kind)
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        if config.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(core.parameters(), config.grad_clip)
+        optimiser.step()
+        losses.append(loss.detach())
+    core.eval()
+    if not losses:
+        return {}
+    values = torch.stack(losses)
+    tail = values[-max(1, steps // 10) :]
+    return {"train/loss_first": float(values[0]), "train/loss": float(tail.mean())}
+
+
+def robot_step(
+    robot: Robot,
+    core: RecurrentCore,
+    spec: PermutationSpec,
+    global_params: Mapping[str, torch.Tensor],
+    config: RoundConfig,
+    seed: int,
+) -> Update:
+    """One round on a robot: start from the global weights, train locally, align if asked.
+
+    ``core`` is this robot's working module (its weights are overwritten with ``global_params``).
+    """
+    start = time.perf_counter()
+    generator = torch.Generator().manual_seed(seed)
+    core.load_state_dict({k: v.to(next(core.parameters()).device) for k, v in global_params.items()})
+    metrics = train(core, robot, config.local_steps, config.train, generator)
+    params = {k: v.detach().clone() for k, v in core.state_dict().items()}
+    if config.method == "fleet_merge" and config.align_on_robot:
+        params, align_metrics = align_on_robot(robot, core, spec, global_params, params, config.align, seed)
+        metrics.update(align_metrics)
+    metrics["robot/seconds"] = time.perf_counter() - start
+    return Update(robot.robot, params, robot.num_samples, metrics)
+
+
+def align_on_robot(
+    robot: Robot,
+    core: RecurrentCore,
+    spec: PermutationSpec,
+    anchor: Mapping[str, torch.Tensor],
+    params: Params,
+    config: AlignConfig,
+    seed: int,
+) -> tuple[Params, dict[str, float]]:
+    """FLEET-MERGE's robot-side alignment: permutations learned on this robot's own data."""
+    generator = torch.Generator().manual_seed(derive_seed(seed, "align"))
+    batch_size = 64
+
+    def loss_fn(candidate: Params) -> torch.Tensor:
+        return robot.loss(core, candidate, robot.sample(batch_size, generator))
+
+    device_anchor = {k: v.to(params[k].device) for k, v in anchor.items()}
+    alignment = soft_align(spec, device_anchor, params, loss_fn=loss_fn, config=config, generator=generator)
+    moved = sum(int((p != torch.arange(len(p), device=p.device)).sum()) for p in alignment.perms.values())
+    units = sum(len(p) for p in alignment.perms.values())
+    metrics = {
+        "align/moved_fraction": moved / max(units, 1),
+        "align/seconds": float(alignment.info["seconds"]),
+    }
+    if alignment.info["loss_last"] is not None and math.isfinite(alignment.info["loss_last"]):
+        metrics["align/loss"] = float(alignment.info["loss_last"])
+    return apply_permutation(spec, alignment.perms, params), metrics

@@ -1,0 +1,201 @@
+"""A whole fleet run: every seed and method, checkpointed; the summary, metrics and report on disk.
+
+A run directory holds ``config.json`` (resolved configuration and versions, written first),
+``state/`` (checkpoints and per-step records), and — only once every seed has finished —
+``metrics.jsonl``, ``summary.json``, ``report.md`` and ``plots/``. A directory without
+``summary.json`` is an unfinished run: ``--resume`` continues it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+import fleetmerge
+from fleetmerge.fleet.benchmarks.base import Benchmark
+from fleetmerge.fleet.config import MERGE_METHODS, FleetConfig
+from fleetmerge.fleet.phases import (
+    Fleet,
+    UpdateHook,
+    build_fleet,
+    local_result,
+    run_finetune,
+    run_iterative,
+    run_joint,
+    run_local,
+    run_oneshot,
+)
+from fleetmerge.fleet.store import RunStore
+from fleetmerge.policies import write_json_atomic
+from fleetmerge.symmetry.spec import Params
+
+log = logging.getLogger(__name__)
+
+
+class RunDirError(ValueError):
+    """The output directory cannot be used as asked (exists without --resume, or another config)."""
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` picks CUDA when it is available, else the CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError(
+            "--device cuda was asked for but torch sees no CUDA device; use --device cpu or auto"
+        )
+    return torch.device(name)
+
+
+def versions() -> dict[str, str]:
+    import scipy
+
+    return {
+        "fleetmerge": fleetmerge.__version__,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+    }
+
+
+def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
+    """Create ``out`` with ``config.json``, or check that a resumed run has the same configuration."""
+    config_path = out / "config.json"
+    if config_path.exists():
+        if not resume:
+            raise RunDirError(
+                f"{out} already holds a run; pass --resume to continue it or choose another --out"
+            )
+        saved = json.loads(config_path.read_text())["config"]
+        wanted = json.loads(json.dumps(config.to_json()))
+        if saved != wanted:
+            diff = sorted(k for k in saved.keys() | wanted.keys() if saved.get(k) != wanted.get(k))
+            raise RunDirError(f"{out} was started with a different configuration (differs in {diff})")
+        return
+    if out.exists() and any(out.iterdir()):
+        raise RunDirError(f"{out} exists and is not a fleetmerge run directory; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic({"config": config.to_json(), "versions": versions()}, config_path)
+
+
+def run_seed(fleet: Fleet) -> tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, Any]]:
+    """Every method of one seed: results, per-round metrics, barriers."""
+    from fleetmerge.eval.barriers import fleet_barriers
+
+    methods = fleet.config.methods
+    results, metrics = [], []
+    merged: dict[str, Params] = {}
+    locals_ = run_local(fleet) if "local" in methods or any(m.startswith("oneshot_") for m in methods) else []
+    if "local" in methods:
+        results.append(local_result(fleet, locals_))
+    for method in MERGE_METHODS:
+        if f"oneshot_{method}" in methods:
+            results.append(run_oneshot(fleet, method, locals_))
+    for method in MERGE_METHODS:
+        if method not in methods:
+            continue
+        params, record = run_iterative(fleet, method)
+        merged[method] = params
+        results.append(record)
+        metrics += _round_metrics(fleet, method)
+        if method == "fleet_merge" and fleet.config.finetune_steps > 0:
+            results.append(run_finetune(fleet, method, params, record["comm_bytes"]))
+    if "joint" in methods:
+        merged["joint"], record = run_joint(fleet)
+        results.append(record)
+    barriers = fleet_barriers(fleet, locals_, merged) if len(locals_) >= 2 else {}
+    return results, metrics, barriers
+
+
+def _round_metrics(fleet: Fleet, method: str) -> list[dict[str, Any]]:
+    rows = []
+    for r in range(fleet.config.rounds):
+        record = fleet.store.record(fleet.key(method, f"round_{r:04d}"))
+        if record is not None:
+            rows.append({"method": method, "seed": fleet.seed, **record})
+    return rows
+
+
+def summarise(
+    config: FleetConfig, per_seed: dict[int, list[dict[str, Any]]], extra: dict[str, Any]
+) -> dict[str, Any]:
+    """Mean and std over seeds of every method's score, per task, bytes and seconds."""
+    methods: dict[str, Any] = {}
+    names = [r["method"] for r in next(iter(per_seed.values()))]
+    for name in names:
+        rows = [next(r for r in results if r["method"] == name) for results in per_seed.values()]
+        tasks = sorted(rows[0]["per_task"])
+        methods[name] = {
+            "score_mean": float(np.mean([r["score_mean"] for r in rows])),
+            "score_std": float(np.std([r["score_mean"] for r in rows])),
+            "per_task": {t: float(np.mean([r["per_task"][t] for r in rows])) for t in tasks},
+            "per_task_std": {t: float(np.std([r["per_task"][t] for r in rows])) for t in tasks},
+            "comm_bytes": float(np.mean([r["comm_bytes"] for r in rows])),
+            "wall_s": float(np.mean([r["wall_s"] for r in rows])),
+            "per_seed": [r["score_mean"] for r in rows],
+        }
+    return {
+        "benchmark": config.benchmark,
+        "preset": config.preset,
+        "seeds": list(config.seeds),
+        "methods": methods,
+        **extra,
+    }
+
+
+def run_fleet(
+    config: FleetConfig,
+    benchmark: Benchmark,
+    out: Path,
+    *,
+    cache_dir: Path,
+    resume: bool = False,
+    progress: Callable[[str], None] | None = None,
+    update_hook: UpdateHook | None = None,
+) -> dict[str, Any]:
+    """Run every seed and method of ``config``; write the run directory; return the summary."""
+    out = Path(out)
+    prepare_run_dir(out, config, resume)
+    device = resolve_device(config.device)
+    store = RunStore(out)
+    start = time.perf_counter()
+    per_seed, metrics, barriers, data_bytes = {}, [], {}, 0
+    for seed in config.seeds:
+        fleet = build_fleet(config, benchmark, seed, cache_dir=cache_dir, store=store, device=device)
+        fleet.progress = progress or (lambda _: None)
+        fleet.update_hook = update_hook
+        results, rows, barriers[str(seed)] = run_seed(fleet)
+        per_seed[seed] = results
+        metrics += rows
+        data_bytes = fleet.pooling_bytes
+    extra = {
+        "device": str(device),
+        "pooling_bytes": data_bytes,
+        "param_bytes": fleet.param_bytes,
+        "barriers": barriers,
+        "wall_s_total": time.perf_counter() - start,
+    }
+    summary = summarise(config, per_seed, extra)
+    _write_outputs(out, summary, metrics)
+    return summary
+
+
+def _write_outputs(out: Path, summary: dict[str, Any], metrics: list[dict[str, Any]]) -> None:
+    from fleetmerge.eval.report import write_report
+
+    tmp = out / ".metrics.jsonl.tmp"
+    tmp.write_text("".join(json.dumps(row, sort_keys=True) + "\n" for row in metrics))
+    tmp.replace(out / "metrics.jsonl")
+    write_report(out, summary, metrics)
+    write_json_atomic(summary, out / "summary.json")  # last: its presence marks a finished run

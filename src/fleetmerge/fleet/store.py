@@ -1,0 +1,51 @@
+"""A run directory's state: checkpoints (safetensors) and records (JSON), written atomically."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file
+
+from fleetmerge.policies import save_tensors_atomic, write_json_atomic
+from fleetmerge.symmetry.spec import Params
+
+
+class RunStore:
+    """Checkpoints under ``root/state``; a name like ``seed_0/fedavg/round_003`` maps to two files."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root) / "state"
+
+    def _path(self, name: str, suffix: str) -> Path:
+        return self.root / f"{name}{suffix}"
+
+    def save(self, name: str, params: Params | None, record: dict[str, Any]) -> None:
+        """Write the params (if any) first, then the record: a record means the step is complete."""
+        if params is not None:
+            cpu = {k: v.detach().cpu().contiguous() for k, v in params.items()}
+            save_tensors_atomic(cpu, self._path(name, ".safetensors"))
+        write_json_atomic(record, self._path(name, ".json"))
+
+    def record(self, name: str) -> dict[str, Any] | None:
+        """The record of a completed step, or ``None``."""
+        path = self._path(name, ".json")
+        if not path.exists():
+            return None
+        try:
+            data: dict[str, Any] = json.loads(path.read_text())
+        except ValueError as err:
+            raise ValueError(f"{path} is corrupt ({err}); delete it to redo that step") from err
+        return data
+
+    def params(self, name: str, device: torch.device | str = "cpu") -> Params:
+        path = self._path(name, ".safetensors")
+        try:
+            return {k: v.to(device) for k, v in load_file(str(path)).items()}
+        except (OSError, SafetensorError) as err:
+            raise ValueError(
+                f"checkpoint {path} is unreadable ({err}); delete it and its .json to redo"
+            ) from err

@@ -1,0 +1,121 @@
+"""The fleet loop end to end on tiny budgets: schema, resume, rejected updates, bad datasets."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from fleetmerge.cli.main import make_benchmark
+from fleetmerge.data import DatasetError
+from fleetmerge.fleet.config import resolve_config
+from fleetmerge.fleet.robot import TrainConfig, Update
+from fleetmerge.fleet.run import RunDirError, run_fleet
+from fleetmerge.merge import AlignConfig
+
+TINY = {
+    "robots": 3,
+    "rounds": 2,
+    "local_steps": 5,
+    "seeds": (0,),
+    "align": AlignConfig(steps=5),
+    "barrier_points": 3,
+    "train": TrainConfig(batch_size=16),
+}
+
+
+def _config(benchmark: str = "digits", **kw: object):  # type: ignore[no-untyped-def]
+    return resolve_config(benchmark, "smoke", {**TINY, **kw})
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.mark.parametrize("benchmark", ["digits", "linear"])
+def test_run_writes_the_summary_schema_and_report(benchmark: str, cache: Path, tmp_path: Path) -> None:
+    config = _config(benchmark, options={"eval_episodes": 8, "episodes": 16} if benchmark == "linear" else {})
+    summary = run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=cache)
+    on_disk = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert on_disk == json.loads(json.dumps(summary))
+    assert set(on_disk["methods"]) == set(config.methods)
+    for method in on_disk["methods"].values():
+        assert {"score_mean", "score_std", "per_task", "comm_bytes", "wall_s"} <= set(method)
+        assert all(0.0 <= v <= 1.0 for v in method["per_task"].values())
+    assert on_disk["benchmark"] == benchmark and on_disk["preset"] == "smoke" and on_disk["seeds"] == [0]
+    for name in ("config.json", "metrics.jsonl", "report.md", "plots/scores.png", "plots/rounds.png"):
+        assert (tmp_path / "run" / name).exists(), name
+    assert on_disk["methods"]["local"]["comm_bytes"] == 0
+    assert on_disk["methods"]["joint"]["comm_bytes"] == on_disk["pooling_bytes"] > 0
+
+
+class _Interrupt(Exception):
+    pass
+
+
+def test_an_interrupted_run_resumes_to_the_same_numbers(cache: Path, tmp_path: Path) -> None:
+    config = _config(methods=("local", "oneshot_fleet_merge", "fedavg", "fleet_merge"))
+    straight = run_fleet(config, make_benchmark(config), tmp_path / "a", cache_dir=cache)
+
+    def crash(method: str, r: int, updates: list[Update]) -> list[Update]:
+        if method == "fleet_merge" and r == 1:
+            raise _Interrupt
+        return updates
+
+    with pytest.raises(_Interrupt):
+        run_fleet(config, make_benchmark(config), tmp_path / "b", cache_dir=cache, update_hook=crash)
+    assert not (tmp_path / "b" / "summary.json").exists()
+    with pytest.raises(RunDirError, match="--resume"):
+        run_fleet(config, make_benchmark(config), tmp_path / "b", cache_dir=cache)
+    resumed = run_fleet(config, make_benchmark(config), tmp_path / "b", cache_dir=cache, resume=True)
+    for name, method in straight["methods"].items():
+        assert resumed["methods"][name]["per_task"] == method["per_task"], name
+
+
+def test_resume_refuses_a_different_configuration(cache: Path, tmp_path: Path) -> None:
+    config = _config(methods=("fedavg",))
+    run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=cache)
+    other = _config(methods=("fedavg",), rounds=3)
+    with pytest.raises(RunDirError, match="rounds"):
+        run_fleet(other, make_benchmark(other), tmp_path / "run", cache_dir=cache, resume=True)
+
+
+@pytest.mark.parametrize("fault", ["nan", "shape"])
+def test_a_malformed_update_is_rejected_and_the_round_goes_on(
+    fault: str, cache: Path, tmp_path: Path
+) -> None:
+    config = _config(methods=("fedavg",))
+
+    def corrupt(method: str, r: int, updates: list[Update]) -> list[Update]:
+        bad = updates[1]
+        params = dict(bad.params)
+        key = "head.0.weight"
+        params[key] = params[key] * float("nan") if fault == "nan" else torch.zeros(3, 3)
+        updates[1] = Update(bad.robot, params, bad.num_samples, bad.metrics)
+        return updates
+
+    summary = run_fleet(
+        config, make_benchmark(config), tmp_path / "run", cache_dir=cache, update_hook=corrupt
+    )
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert all(row["accepted"] == [0, 2] for row in rows)
+    reason = rows[0]["rejected"][0]["reason"]
+    assert rows[0]["rejected"][0]["robot"] == 1
+    assert "robot 1" in reason and "head.0.weight" in reason
+    assert ("non-finite" in reason) if fault == "nan" else ("shape" in reason)
+    assert summary["methods"]["fedavg"]["score_mean"] > 0.1
+
+
+def test_a_corrupt_dataset_names_the_file_and_leaves_no_finished_run(cache: Path, tmp_path: Path) -> None:
+    config = _config(methods=("fedavg",), options={"alpha": 0.5})
+    private = tmp_path / "cache"
+    benchmark = make_benchmark(config)
+    data = benchmark.prepare(private, 0)
+    victim = data.robots[1].path
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+    with pytest.raises(DatasetError, match=str(victim)):
+        run_fleet(config, benchmark, tmp_path / "run", cache_dir=private)
+    assert not (tmp_path / "run" / "summary.json").exists()
