@@ -14,8 +14,10 @@ import matplotlib.pyplot as plt
 
 def plot_scores(summary: Mapping[str, Any], path: Path) -> Path:
     """Bar chart: mean score per method (error bar = std over seeds), and per task."""
+    from fleetmerge.eval.report import ordered
+
     methods = summary["methods"]
-    names = list(methods)
+    names = ordered(methods)
     tasks = sorted(next(iter(methods.values()))["per_task"])
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.2), gridspec_kw={"width_ratios": [1, 2]})
     means = [methods[m]["score_mean"] for m in names]

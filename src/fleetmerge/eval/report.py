@@ -18,10 +18,30 @@ def format_bytes(n: float) -> str:
     return f"{n:.1f} TB"
 
 
+ORDER = (
+    "local",
+    "oneshot_fedavg",
+    "oneshot_git_rebasin",
+    "oneshot_fleet_merge",
+    "fedavg",
+    "git_rebasin",
+    "fleet_merge",
+    "fleet_merge+finetune",
+    "joint",
+)
+
+
+def ordered(methods: Mapping[str, Any]) -> list[str]:
+    """Method names in reading order (references first, then one-shot, iterative, joint)."""
+    rank = {name: i for i, name in enumerate(ORDER)}
+    return sorted(methods, key=lambda name: (rank.get(name, len(ORDER)), name))
+
+
 def table_rows(summary: Mapping[str, Any]) -> list[list[str]]:
     """One row per method: name, score mean ± std over seeds, bytes communicated, seconds."""
     rows = []
-    for name, m in summary["methods"].items():
+    for name in ordered(summary["methods"]):
+        m = summary["methods"][name]
         rows.append(
             [
                 name,

@@ -12,6 +12,7 @@ import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -86,12 +87,12 @@ class Fleet:
     def evaluate(self, params: Params, tasks: Sequence[str] | None = None) -> dict[str, float]:
         return self.benchmark.evaluate(self.policy(params), list(tasks or self.tasks), self.data)
 
-    @property
+    @cached_property
     def param_bytes(self) -> int:
         core = RecurrentCore(self.benchmark.policy_config())
         return sum(v.numel() * v.element_size() for v in core.state_dict().values())
 
-    @property
+    @cached_property
     def pooling_bytes(self) -> int:
         return sum(dataset_info(d.path).raw_nbytes for d in self.data.robots)
 
@@ -239,9 +240,14 @@ def run_iterative(fleet: Fleet, method: str) -> tuple[Params, dict[str, Any]]:
 
 def sample_robots(fleet: Fleet, r: int) -> list[int]:
     """The robots sampled in round ``r`` (the same for every method: paired comparisons)."""
-    count = max(1, round(fleet.config.fraction * len(fleet.robots)))
-    rng = np.random.default_rng(derive_seed(fleet.seed, "sample", r))
-    return sorted(int(i) for i in rng.choice(len(fleet.robots), size=count, replace=False))
+    return choose_robots(fleet.seed, len(fleet.robots), fleet.config.fraction, r)
+
+
+def choose_robots(seed: int, robots: int, fraction: float, r: int) -> list[int]:
+    """Indices of the ``max(1, round(fraction * robots))`` robots sampled in round ``r`` of ``seed``."""
+    count = max(1, round(fraction * robots))
+    rng = np.random.default_rng(derive_seed(seed, "sample", r))
+    return sorted(int(i) for i in rng.choice(robots, size=count, replace=False))
 
 
 def _one_round(

@@ -12,9 +12,11 @@ The soft permutation is then projected to a hard one by linear assignment (the p
 shows this is necessary), the aligned models are averaged into the new anchor, and, optionally,
 the alignment is repeated around the new anchor.
 
-Anchor choice: with the data-free objective and no given anchor, each model is aligned to the mean
-of the *others* (leave-one-out, updated model by model as in MergeMany): an average that contains
-the model being aligned pulls its alignment to the identity (measured in ``SPEC.md`` §6).
+Anchor choice: with no given anchor, each model is aligned to the mean of the *others*
+(leave-one-out, updated model by model as in MergeMany): an average that contains the model being
+aligned pulls its alignment towards the identity (``SPEC.md`` §6; ``benchmarks/align_calibration.py``
+measured it for the data objective too). With an anchor (the previous round's global policy, which
+does not contain the fresh local models) every robot aligns to it, in parallel.
 """
 
 from __future__ import annotations
@@ -57,8 +59,9 @@ class AlignConfig:
     """Sinkhorn temperature."""
     sinkhorn_iters: int = 20
     """Row/column normalisation pairs per Sinkhorn call."""
-    init_diag: float = 0.5
-    """Soft permutation at the start: the identity's diagonal carries this mass in every row."""
+    init_diag: float = 0.1
+    """Start ``(1 - β)·uniform + β·identity`` with this β: a soft identity (0.1 beat 0.5 and 0.02 in
+    ``benchmarks/align_calibration.py``; a sharp start barely moves in 100 AdamW steps)."""
     interpolate: bool = True
     """Data objective: evaluate ``loss_i`` at ``(1-λ)·anchor + λ·S(θ_i)``, λ~U(0,1); else at ``S(θ_i)``."""
     hard: bool = True
@@ -86,10 +89,11 @@ class Alignment:
 def identity_logits(
     spec: PermutationSpec, init_diag: float, tau: float, device: torch.device | str = "cpu"
 ) -> dict[str, torch.Tensor]:
-    """Logits whose Sinkhorn matrix puts ``init_diag`` on the diagonal, the rest spread evenly."""
+    """Logits of ``(1 - β)·uniform + β·identity`` (``β = init_diag``), a fixed point of Sinkhorn."""
     out = {}
     for name, n in spec.sizes.items():
-        strength = math.log(init_diag * max(n - 1, 1) / (1.0 - init_diag)) * tau
+        off = (1.0 - init_diag) / n
+        strength = math.log((off + init_diag) / off) * tau
         out[name] = torch.eye(n, device=device) * strength
     return out
 
@@ -205,8 +209,10 @@ def fleet_merge(
             of ``models`` by default.
         loss_fns: one local loss per model (the data objective); ``None`` = data-free.
         anchor_mode: ``"anchor"`` aligns every model to the same anchor (what robots do in parallel);
-            ``"leave_one_out"`` aligns each model to the mean of the others; ``"auto"`` picks
-            leave-one-out when the objective is data-free and no anchor is given, else ``"anchor"``.
+            ``"leave_one_out"`` aligns each model in turn to the mean of the others (already
+            aligned); ``"auto"``: leave-one-out when no anchor is given, else ``"anchor"``. The
+            paper's one-shot variant, every model aligned to the naive average, is
+            ``anchor_mode="anchor"`` with no anchor.
         iterations: re-anchoring rounds: after each, the merged model becomes the anchor and every
             model is aligned again (warm-started from its logits).
         config: soft-alignment settings.
@@ -220,7 +226,7 @@ def fleet_merge(
     w = normalise_weights(weights, len(models))
     mode = anchor_mode
     if mode == "auto":
-        mode = "leave_one_out" if loss_fns is None and anchor is None and len(models) > 1 else "anchor"
+        mode = "leave_one_out" if anchor is None and len(models) > 1 else "anchor"
     start = time.perf_counter()
     generator = torch.Generator().manual_seed(seed)
     centre = dict(anchor) if anchor is not None else weighted_average(models, w)
