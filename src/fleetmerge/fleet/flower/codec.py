@@ -1,0 +1,143 @@
+"""Weights, round configurations, normalisers and updates to and from Flower records.
+
+A train instruction carries exactly one ``ArrayRecord`` (``arrays``: the anchor) and one
+``ConfigRecord`` (``config``: the round, the robot's seed, the pooled normalisers), so Flower's
+client-side DP clipping mod can wrap the train handler. A train reply carries one ``ArrayRecord``
+(the robot's weights, aligned to the anchor when asked), one ``MetricRecord`` (``num-examples``
+and the robot's metrics) and one ``ConfigRecord`` (``robot``: its index).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+import torch
+from flwr.app import Array, ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
+
+from fleetmerge.fleet.robot import RoundConfig, TrainConfig, Update
+from fleetmerge.merge import AlignConfig
+from fleetmerge.policies import Normalizer
+from fleetmerge.symmetry.spec import Params
+
+ARRAYS = "arrays"
+CONFIG = "config"
+METRICS = "metrics"
+ROBOT = "robot"
+WEIGHT_KEY = "num-examples"
+
+
+class MalformedReply(ValueError):
+    """A reply that cannot be turned into an :class:`Update`; the message says why."""
+
+
+def as_int(value: object) -> int:
+    """A record's scalar as an ``int`` (``ValueError`` for anything that is not a number)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | str):
+        raise ValueError(f"expected a number, got {value!r}")
+    return int(value)
+
+
+def params_to_record(params: Mapping[str, torch.Tensor]) -> ArrayRecord:
+    """A state dict as an ``ArrayRecord`` (CPU copies; dtypes and shapes kept exactly)."""
+    return ArrayRecord({k: Array(np.ascontiguousarray(v.detach().cpu().numpy())) for k, v in params.items()})
+
+
+def record_to_params(record: ArrayRecord) -> Params:
+    """An ``ArrayRecord`` as a state dict; dtypes are kept so that validation can refuse a wrong one."""
+    return {k: torch.from_numpy(np.array(v.numpy(), copy=True)) for k, v in record.items()}
+
+
+def round_config_to_record(config: RoundConfig) -> dict[str, Any]:
+    """A :class:`RoundConfig` as flat ConfigRecord entries (``train.lr``, ``align.steps``, ...)."""
+    flat: dict[str, Any] = {
+        "method": config.method,
+        "local-steps": config.local_steps,
+        "align-on-robot": config.align_on_robot,
+    }
+    for prefix, section in (("train", config.train), ("align", config.align)):
+        for name, value in asdict(section).items():
+            if value is not None:
+                flat[f"{prefix}.{name}"] = value
+    return flat
+
+
+def record_to_round_config(record: Mapping[str, Any]) -> RoundConfig:
+    """The inverse of :func:`round_config_to_record`."""
+
+    def section(prefix: str) -> dict[str, Any]:
+        return {k.split(".", 1)[1]: v for k, v in record.items() if k.startswith(prefix + ".")}
+
+    return RoundConfig(
+        method=str(record["method"]),
+        local_steps=int(record["local-steps"]),
+        train=TrainConfig(**section("train")),
+        align=AlignConfig(**section("align")),
+        align_on_robot=bool(record["align-on-robot"]),
+    )
+
+
+def normalizer_to_record(prefix: str, norm: Normalizer | None) -> dict[str, Any]:
+    """A normaliser's moments as float lists (float32 -> float64 -> float32 is exact)."""
+    if norm is None:
+        return {}
+    return {
+        f"{prefix}.mean": [float(x) for x in norm.mean.tolist()],
+        f"{prefix}.var": [float(x) for x in norm.var.tolist()],
+        f"{prefix}.count": int(norm.count),
+    }
+
+
+def record_to_normalizer(prefix: str, record: Mapping[str, Any]) -> Normalizer | None:
+    if f"{prefix}.mean" not in record:
+        return None
+    mean = torch.tensor(record[f"{prefix}.mean"], dtype=torch.float32)
+    var = torch.tensor(record[f"{prefix}.var"], dtype=torch.float32)
+    return Normalizer(mean, var, int(record[f"{prefix}.count"]))
+
+
+def update_to_content(update: Update) -> RecordDict:
+    """A robot's :class:`Update` as the content of its train reply."""
+    metrics = {k: float(v) for k, v in update.metrics.items() if math.isfinite(v)}
+    return RecordDict(
+        {
+            ARRAYS: params_to_record(update.params),
+            METRICS: MetricRecord({WEIGHT_KEY: int(update.num_samples), **metrics}),
+            ROBOT: ConfigRecord({"robot": int(update.robot)}),
+        }
+    )
+
+
+def reply_to_update(reply: Message, robot: int | None) -> Update:
+    """The :class:`Update` in a train reply; :class:`MalformedReply` says why it is not one.
+
+    ``robot`` is the index the server expects from the replying node (``None``: take the reply's).
+    Shapes, dtypes and finiteness are checked later, against the anchor, by ``validate_update``.
+    """
+    node = reply.metadata.src_node_id
+    if reply.has_error():
+        raise MalformedReply(f"node {node} replied with an error: {reply.error.reason!s}")
+    content = reply.content
+    if len(content.array_records) != 1 or len(content.metric_records) != 1:
+        raise MalformedReply(
+            f"node {node}: expected one ArrayRecord and one MetricRecord, got "
+            f"{len(content.array_records)} and {len(content.metric_records)}"
+        )
+    metrics = dict(next(iter(content.metric_records.values())))
+    weight = metrics.pop(WEIGHT_KEY, None)
+    if isinstance(weight, bool) or not isinstance(weight, int | float) or weight != int(weight):
+        raise MalformedReply(f"node {node}: '{WEIGHT_KEY}' must be a whole number, got {weight!r}")
+    sender = content.config_records.get(ROBOT, ConfigRecord()).get("robot", robot)
+    if robot is not None and sender != robot:
+        raise MalformedReply(f"node {node}: holds robot {robot} but replied as robot {sender!r}")
+    if not isinstance(sender, int):
+        raise MalformedReply(f"node {node}: the reply names no robot")
+    try:
+        params = record_to_params(next(iter(content.array_records.values())))
+    except (ValueError, TypeError) as err:
+        raise MalformedReply(f"node {node}: unreadable arrays ({err})") from err
+    floats = {k: float(v) for k, v in metrics.items() if isinstance(v, int | float)}
+    return Update(sender, params, int(weight), floats)

@@ -1,0 +1,191 @@
+"""A real deployment on loopback: SuperLink + SuperNodes over TLS with node authentication.
+
+Every process is started here, by its id, in its own session, and stopped in a ``finally``.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("flwr")
+
+from fleetmerge.cli.main import make_benchmark
+from fleetmerge.fleet.config import resolve_config
+from fleetmerge.fleet.flower import deploy
+from fleetmerge.fleet.flower.server_app import PID_FILE
+from fleetmerge.fleet.flower.settings import FlowerSettings
+from fleetmerge.fleet.robot import TrainConfig
+from fleetmerge.fleet.run import run_fleet
+from fleetmerge.fleet.store import RunStore
+from fleetmerge.merge import AlignConfig
+
+pytestmark = [pytest.mark.flower, pytest.mark.slow]
+HOST = "127.0.0.1"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind((HOST, 0))
+        return int(s.getsockname()[1])
+
+
+def _wait_port(port: int, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex((HOST, port)) == 0:
+                return
+        time.sleep(0.3)
+    raise TimeoutError(f"nothing listens on {HOST}:{port}")
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    """Stop ``proc`` and its children (its own session) by its process id."""
+    if proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    except ProcessLookupError:
+        pass
+
+
+@dataclass
+class Deployment:
+    """A SuperLink and one SuperNode per robot, all on loopback, TLS and node auth on."""
+
+    root: Path
+    port: int
+    env: dict[str, str]
+    link: subprocess.Popen[bytes] | None = None
+    nodes: dict[int, subprocess.Popen[bytes]] = field(default_factory=dict)
+
+    @property
+    def address(self) -> str:
+        return f"{HOST}:{self.port}"
+
+    @property
+    def certs(self) -> Path:
+        return self.root / "secrets"
+
+    def _spawn(self, args: list[str], log: str) -> subprocess.Popen[bytes]:
+        out = open(self.root / log, "ab")  # noqa: SIM115 - closed with the process
+        return subprocess.Popen(
+            args, stdout=out, stderr=subprocess.STDOUT, env=self.env, start_new_session=True
+        )
+
+    def start_link(self) -> None:
+        c = self.certs
+        self.link = self._spawn(
+            ["flower-superlink", "--ssl-ca-certfile", str(c / "ca.crt"), "--ssl-certfile", str(c / "server.crt"),
+             "--ssl-keyfile", str(c / "server.key"), "--enable-supernode-auth",
+             "--disable-runtime-dependency-installation", "--host", HOST, "--port", str(self.port)],
+            "superlink.log",
+        )  # fmt: skip
+        _wait_port(self.port)
+
+    def start_node(self, robot: int) -> None:
+        c = self.certs
+        self.nodes[robot] = self._spawn(
+            ["flower-supernode", "--superlink", self.address, "--root-certificates", str(c / "ca.crt"),
+             "--auth-supernode-private-key", str(c / "nodes" / f"robot_{robot}"),
+             "--node-config", f"partition-id={robot}", "--host", HOST, "--port", str(_free_port())],
+            f"supernode_{robot}.log",
+        )  # fmt: skip
+
+    def stop_all(self) -> None:
+        for proc in self.nodes.values():
+            _stop(proc)
+        if self.link is not None:
+            _stop(self.link)
+
+
+@pytest.fixture
+def deployment(tmp_path: Path) -> Iterator[Deployment]:
+    bin_dir = str(Path(sys.executable).parent)
+    env = {**os.environ, "FLWR_HOME": str(tmp_path / "flwr_home"), "PATH": f"{bin_dir}:{os.environ['PATH']}"}
+    os.environ["FLWR_HOME"] = env["FLWR_HOME"]  # the control client in this process too
+    dep = Deployment(tmp_path, _free_port(), env)
+    deploy.write_tls_certificates(dep.certs, hosts=(HOST, "localhost"))
+    keys = deploy.write_node_keys(dep.certs / "nodes", 2)
+    try:
+        dep.start_link()
+        for robot, (_, public) in enumerate(keys):
+            deploy.register_node(dep.address, dep.certs / "ca.crt", public, name=f"robot-{robot}")
+            dep.start_node(robot)
+        yield dep
+    finally:
+        dep.stop_all()
+        os.environ.pop("FLWR_HOME", None)
+
+
+def _settings(tmp_path: Path, **kw: object) -> FlowerSettings:
+    fleet = {"robots": 2, "rounds": 2, "local_steps": 5, "seeds": (0,), "align": AlignConfig(steps=5),
+             "train": TrainConfig(batch_size=16), "methods": ("fleet_merge",), "device": "cpu"}  # fmt: skip
+    fleet |= kw.pop("fleet", {})  # type: ignore[arg-type]
+    config = resolve_config("digits", "smoke", fleet)
+    return FlowerSettings(config, 0, "fleet_merge", str(tmp_path / "run"), str(tmp_path / "cache"), **kw)  # type: ignore[arg-type]
+
+
+def _wait_record(store: RunStore, name: str, timeout: float, dep: Deployment) -> dict[str, object]:
+    deadline = time.monotonic() + timeout
+    while (record := store.record(name)) is None:
+        if time.monotonic() > deadline:
+            logs = (dep.root / "superlink.log").read_text()[-3000:]
+            raise TimeoutError(f"{name} not written within {timeout:.0f} s; SuperLink log tail:\n{logs}")
+        time.sleep(0.5)
+    return record
+
+
+def test_two_rounds_of_fleet_merge_over_tls_match_the_in_process_fleet(
+    deployment: Deployment, tmp_path: Path
+) -> None:
+    settings = _settings(tmp_path)
+    app = deploy.write_app(tmp_path / "app", settings)
+    deploy.submit_run(app.parent, deployment.address, deployment.certs / "ca.crt")
+    store = RunStore(Path(settings.out))
+    result = _wait_record(store, settings.key("fleet_merge", "flower_result"), 300, deployment)
+    assert result["rounds"] == 2
+    for r in range(2):
+        assert store.record(settings.key("fleet_merge", f"round_{r:04d}"))["accepted"] == [0, 1]  # type: ignore[index]
+    config = settings.config
+    run_fleet(config, make_benchmark(config), tmp_path / "inproc", cache_dir=Path(settings.cache))
+    flower = store.params(settings.key("fleet_merge", "round_0001"))
+    local = RunStore(tmp_path / "inproc").params("seed_0/fleet_merge/round_0001")
+    assert max(float((flower[k] - local[k]).abs().max()) for k in local) < 1e-5
+
+
+def test_a_killed_supernode_and_a_restarted_serverapp(deployment: Deployment, tmp_path: Path) -> None:
+    settings = _settings(tmp_path, fleet={"rounds": 4, "local_steps": 40}, round_timeout=60.0)
+    app = deploy.write_app(tmp_path / "app", settings)
+    ca = deployment.certs / "ca.crt"
+    deploy.submit_run(app.parent, deployment.address, ca)
+    store = RunStore(Path(settings.out))
+    key = lambda r: settings.key("fleet_merge", f"round_{r:04d}")  # noqa: E731
+    assert _wait_record(store, key(0), 300, deployment)["accepted"] == [0, 1]
+    _stop(deployment.nodes[1])  # robot 1 dies while round 1 trains
+    assert _wait_record(store, key(1), 120, deployment)["accepted"] == [0]
+    os.kill(int((Path(settings.out) / PID_FILE).read_text()), signal.SIGKILL)  # the ServerApp dies
+    time.sleep(1.0)
+    done = [r for r in range(4) if store.record(key(r)) is not None]
+    assert done[-1] < 3 and store.record(settings.key("fleet_merge", "flower_result")) is None
+    first = (Path(settings.out) / "state" / f"{key(0)}.safetensors").read_bytes()
+    deployment.start_node(1)  # robot 1 comes back
+    deploy.submit_run(app.parent, deployment.address, ca)  # the same run config: resume
+    result = _wait_record(store, settings.key("fleet_merge", "flower_result"), 300, deployment)
+    assert result["rounds"] == 4
+    assert (Path(settings.out) / "state" / f"{key(0)}.safetensors").read_bytes() == first
+    assert store.record(key(3))["accepted"]  # type: ignore[index]

@@ -1,0 +1,82 @@
+"""``fleetmerge flower simulate`` against ``fleetmerge run``: same schema, same merged weights."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("flwr")
+
+from fleetmerge.cli.main import main, make_benchmark
+from fleetmerge.fleet.config import resolve_config
+from fleetmerge.fleet.flower.settings import FlowerSettings
+from fleetmerge.fleet.flower.simulation import check_methods
+from fleetmerge.fleet.robot import TrainConfig
+from fleetmerge.fleet.run import run_fleet
+from fleetmerge.fleet.store import RunStore
+from fleetmerge.merge import AlignConfig
+
+pytestmark = pytest.mark.flower
+
+TINY = {
+    "robots": 3,
+    "rounds": 2,
+    "local_steps": 5,
+    "seeds": (0,),
+    "align": AlignConfig(steps=5),
+    "barrier_points": 3,
+    "train": TrainConfig(batch_size=16),
+    "methods": ("fleet_merge",),
+    "device": "cpu",
+}
+
+
+def test_settings_round_trip_through_flower_user_config(tmp_path: Path) -> None:
+    config = resolve_config("digits", "smoke", TINY)
+    settings = FlowerSettings(config, 0, "fleet_merge", str(tmp_path), str(tmp_path), dp_noise=0.5)
+    user = settings.to_user_config()
+    assert all(isinstance(v, str | int | float | bool) for v in user.values())
+    assert FlowerSettings.from_user_config(user) == settings
+    with pytest.raises(ValueError, match="unknown fleetmerge run config keys"):
+        FlowerSettings.from_user_config({**user, "bogus": 1})
+
+
+def test_non_iterative_methods_are_refused_with_advice() -> None:
+    with pytest.raises(ValueError, match="fleetmerge run"):
+        check_methods(resolve_config("digits", "smoke", {**TINY, "methods": ("local", "fedavg")}))
+
+
+@pytest.mark.slow
+def test_flower_simulate_matches_fleetmerge_run(tmp_path: Path) -> None:
+    cache = tmp_path / "cache"
+    argv = ["flower", "simulate", "--preset", "smoke", "--robots", "3", "--rounds", "2", "--local-steps", "5",
+            "--seeds", "0,", "--methods", "fleet_merge", "--device", "cpu", "--out", str(tmp_path / "flower"),
+            "--cache", str(cache)]  # fmt: skip
+    assert main(argv) == 0
+    overrides = {
+        "robots": 3,
+        "rounds": 2,
+        "local_steps": 5,
+        "seeds": (0,),
+        "methods": ("fleet_merge",),
+        "device": "cpu",
+    }
+    config = resolve_config("digits", "smoke", overrides)
+    inproc = json.loads(
+        json.dumps(run_fleet(config, make_benchmark(config), tmp_path / "inproc", cache_dir=cache))
+    )
+    flower = json.loads((tmp_path / "flower" / "summary.json").read_text())
+    assert set(flower) >= set(inproc) and flower["methods"].keys() == inproc["methods"].keys()
+    assert flower["methods"]["fleet_merge"].keys() == inproc["methods"]["fleet_merge"].keys()
+    for key in ("score_mean", "score_std", "per_task", "comm_bytes", "per_seed"):
+        assert flower["methods"]["fleet_merge"][key] == pytest.approx(
+            inproc["methods"]["fleet_merge"][key]
+        ), key
+    for name in ("config.json", "metrics.jsonl", "report.md", "plots/scores.png", "plots/rounds.png"):
+        assert (tmp_path / "flower" / name).exists(), name
+    merged = RunStore(tmp_path / "flower").params("seed_0/fleet_merge/round_0001")
+    local = RunStore(tmp_path / "inproc").params("seed_0/fleet_merge/round_0001")
+    assert merged.keys() == local.keys()
+    assert max(float((merged[k] - local[k]).abs().max()) for k in local) < 1e-5

@@ -1,0 +1,218 @@
+"""FleetMergeStrategy on hand-built Messages: Prepare / Execute / Assert, expectations by hand."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable
+
+import pytest
+import torch
+
+pytest.importorskip("flwr")
+
+from flwr.app import ArrayRecord, ConfigRecord, Error, Message, MessageType, MetricRecord, RecordDict
+from flwr.serverapp.strategy import (
+    DifferentialPrivacyClientSideFixedClipping,
+    DifferentialPrivacyServerSideFixedClipping,
+)
+
+from fleetmerge.fleet.flower.codec import (
+    ARRAYS,
+    CONFIG,
+    params_to_record,
+    record_to_params,
+    record_to_round_config,
+    update_to_content,
+)
+from fleetmerge.fleet.flower.strategy import FleetMergeStrategy
+from fleetmerge.fleet.robot import RoundConfig, Update, derive_seed
+from fleetmerge.merge import AlignConfig
+from fleetmerge.policies import PolicyConfig, RecurrentCore
+
+pytestmark = pytest.mark.flower
+
+
+@pytest.fixture(autouse=True)
+def task_identity(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Flower stamps instructions with the running task's ids; outside a run, set them by hand."""
+    from flwr.supercore.task_identity import TaskIdentity
+
+    for name, value in (("_run_id", 1), ("_node_id", 0), ("_task_id", 1)):
+        monkeypatch.setattr(TaskIdentity, name, value)
+
+
+class FakeGrid:
+    """Just enough of a Grid for ``configure_train``: the connected node ids."""
+
+    def __init__(self, nodes: Iterable[int]) -> None:
+        self.nodes = list(nodes)
+
+    def get_node_ids(self) -> list[int]:
+        return self.nodes
+
+
+@pytest.fixture
+def core() -> RecurrentCore:
+    torch.manual_seed(0)
+    return RecurrentCore(PolicyConfig(3, 2, encoder=(4,), hidden=5, activation="relu"))
+
+
+def _strategy(core: RecurrentCore, method: str = "fedavg", **kw: object) -> FleetMergeStrategy:
+    nodes = {101: 0, 102: 1, 103: 2}
+    return FleetMergeStrategy(
+        core.permutation_spec(), RoundConfig(method, 3, align=AlignConfig(steps=2)), seed=7, num_robots=3,
+        robot_of_node=nodes, **kw,  # type: ignore[arg-type]
+    )  # fmt: skip
+
+
+def _anchor(core: RecurrentCore) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in core.state_dict().items()}
+
+
+def _reply(instruction: Message, params: dict[str, torch.Tensor], robot: int, n: int) -> Message:
+    return Message(
+        update_to_content(Update(robot, params, n, {"train/loss": float(robot)})), reply_to=instruction
+    )
+
+
+def _round(strategy: FleetMergeStrategy, anchor: dict[str, torch.Tensor]) -> dict[int, Message]:
+    messages = strategy.configure_train(
+        1, params_to_record(anchor), ConfigRecord(), FakeGrid([101, 102, 103])
+    )
+    return {m.metadata.dst_node_id: m for m in messages}
+
+
+def test_configure_train_sends_the_anchor_and_each_robot_its_own_seed(core: RecurrentCore) -> None:
+    strategy, anchor = _strategy(core), _anchor(core)
+    sent = _round(strategy, anchor)
+    assert sorted(sent) == [101, 102, 103]
+    for node, robot in {101: 0, 102: 1, 103: 2}.items():
+        config = sent[node].content.config_records[CONFIG]
+        assert config["robot"] == robot and config["robot-seed"] == derive_seed(7, "round", 0, robot)
+        assert record_to_round_config(config) == strategy.round_config
+        got = record_to_params(sent[node].content.array_records[ARRAYS])
+        assert all(torch.equal(got[k], anchor[k]) for k in anchor)
+
+
+def test_aggregate_train_is_the_sample_weighted_mean(core: RecurrentCore) -> None:
+    strategy, anchor = _strategy(core), _anchor(core)
+    sent = _round(strategy, anchor)
+    ones = {k: torch.ones_like(v) for k, v in anchor.items()}
+    threes = {k: 3 * torch.ones_like(v) for k, v in anchor.items()}
+    replies = [_reply(sent[101], ones, 0, 30), _reply(sent[102], threes, 1, 10)]  # robot 2 never answers
+    arrays, metrics = strategy.aggregate_train(1, replies)
+    assert arrays is not None and metrics is not None
+    merged = record_to_params(arrays)
+    expected = (30 * 1.0 + 10 * 3.0) / 40  # = 1.5
+    assert all(torch.allclose(v, torch.full_like(v, expected)) for v in merged.values())
+    assert metrics["accepted"] == 2 and strategy.current is not None
+    assert strategy.current.record["accepted"] == [0, 1] and strategy.current.record["train/loss"] == 0.5
+
+
+@pytest.mark.parametrize(
+    "spoil, reason",
+    [
+        (lambda p: {k: v for k, v in list(p.items())[1:]}, "missing"),
+        (lambda p: {k: v.double() for k, v in p.items()}, "dtype"),
+        (lambda p: {k: v[..., :1] for k, v in p.items()}, "shape"),
+        (lambda p: {k: v * float("nan") for k, v in p.items()}, "finite"),
+    ],
+)
+def test_malformed_updates_are_dropped_with_a_reason(core: RecurrentCore, spoil, reason: str, caplog) -> None:  # type: ignore[no-untyped-def]
+    strategy, anchor = _strategy(core), _anchor(core)
+    sent = _round(strategy, anchor)
+    good = {k: torch.ones_like(v) for k, v in anchor.items()}
+    bad = spoil({k: 5 * torch.ones_like(v) for k, v in anchor.items()})
+    error = Message(Error(code=1, reason="robot crashed"), reply_to=sent[103])
+    with caplog.at_level(logging.WARNING):
+        arrays, _ = strategy.aggregate_train(
+            1, [_reply(sent[101], good, 0, 4), _reply(sent[102], bad, 1, 4), error]
+        )
+    assert arrays is not None
+    assert all(torch.allclose(v, torch.ones_like(v)) for v in record_to_params(arrays).values())
+    record = strategy.current.record  # type: ignore[union-attr]
+    assert record["accepted"] == [0]
+    reasons = {x["robot"]: x["reason"] for x in record["rejected"]}
+    assert set(reasons) == {1, 2} and "robot crashed" in reasons[2]
+    assert any(word in reasons[1].lower() for word in (reason, "nan", "inf", "key"))
+    assert "robot crashed" in caplog.text
+
+
+def test_too_few_valid_updates_keep_the_anchor(core: RecurrentCore) -> None:
+    strategy, anchor = _strategy(core, min_robots=2), _anchor(core)
+    sent = _round(strategy, anchor)
+    arrays, _ = strategy.aggregate_train(1, [_reply(sent[101], {k: v + 1 for k, v in anchor.items()}, 0, 4)])
+    assert arrays is not None
+    assert all(torch.equal(record_to_params(arrays)[k], anchor[k]) for k in anchor)
+    assert strategy.current.record["accepted"] == []  # type: ignore[union-attr]
+
+
+def test_a_reply_claiming_another_robot_is_dropped(core: RecurrentCore) -> None:
+    strategy, anchor = _strategy(core), _anchor(core)
+    sent = _round(strategy, anchor)
+    arrays, _ = strategy.aggregate_train(
+        1, [_reply(sent[101], anchor, 0, 4), _reply(sent[102], {k: v + 1 for k, v in anchor.items()}, 2, 4)]
+    )
+    assert strategy.current.record["accepted"] == [0]  # type: ignore[union-attr]
+    assert "replied as robot 2" in strategy.current.record["rejected"][0]["reason"]  # type: ignore[union-attr]
+
+
+def test_sampling_skips_a_disconnected_robot_and_resume_offsets_rounds(core: RecurrentCore) -> None:
+    strategy, anchor = _strategy(core, round_offset=4), _anchor(core)
+    messages = list(
+        strategy.configure_train(1, params_to_record(anchor), ConfigRecord(), FakeGrid([101, 103]))
+    )
+    assert sorted(m.metadata.dst_node_id for m in messages) == [101, 103]
+    assert all(m.content.config_records[CONFIG]["server-round"] == 5 for m in messages)
+    assert strategy.current is not None and strategy.current.round == 4
+
+
+def test_server_side_dp_wrapper_composes_with_the_strategy(core: RecurrentCore) -> None:
+    # noise 0 and a huge clip: the wrapper is transparent; a tiny clip bounds the update's norm.
+    anchor = _anchor(core)
+    for clip, noise in ((1e6, 0.0), (0.5, 0.0), (1e6, 1.0)):
+        strategy = _strategy(core)
+        wrapped = DifferentialPrivacyServerSideFixedClipping(strategy, noise, clip, num_sampled_clients=2)
+        sent = {
+            m.metadata.dst_node_id: m
+            for m in wrapped.configure_train(
+                1, params_to_record(anchor), ConfigRecord(), FakeGrid([101, 102])
+            )
+        }
+        assert sorted(sent) == [101, 102]
+        shifted = [{k: v + d for k, v in anchor.items()} for d in (1.0, 3.0)]
+        replies = [_reply(sent[101], shifted[0], 0, 1), _reply(sent[102], shifted[1], 1, 1)]
+        arrays, _ = wrapped.aggregate_train(1, replies)
+        assert arrays is not None
+        merged = record_to_params(arrays)
+        delta = torch.cat([(merged[k] - anchor[k]).flatten() for k in anchor])
+        assert strategy.current.record["accepted"] == [0, 1]  # type: ignore[union-attr]
+        if clip == 1e6 and noise == 0.0:
+            assert torch.allclose(delta, torch.full_like(delta, 2.0), atol=1e-5)
+        elif noise == 0.0:
+            assert float(delta.norm()) <= clip + 1e-4
+        else:
+            assert torch.isfinite(delta).all() and not torch.allclose(delta, torch.full_like(delta, 2.0))
+
+
+def test_client_side_dp_wrapper_sends_the_clipping_norm(core: RecurrentCore) -> None:
+    strategy, anchor = _strategy(core), _anchor(core)
+    wrapped = DifferentialPrivacyClientSideFixedClipping(strategy, 0.0, 2.0, num_sampled_clients=3)
+    messages = list(
+        wrapped.configure_train(1, params_to_record(anchor), ConfigRecord(), FakeGrid([101, 102, 103]))
+    )
+    assert len(messages) == 3
+    for m in messages:
+        assert len(m.content.array_records) == 1 and len(m.content.config_records) == 1
+        assert 2.0 in m.content.config_records[CONFIG].values()
+
+
+def test_the_reply_codec_round_trips_an_update(core: RecurrentCore) -> None:
+    anchor = _anchor(core)
+    instruction = Message(RecordDict({ARRAYS: ArrayRecord(), CONFIG: ConfigRecord()}), 5, MessageType.TRAIN)
+    reply = _reply(instruction, anchor, 2, 17)
+    assert isinstance(reply.content.metric_records["metrics"], MetricRecord)
+    strategy = FleetMergeStrategy(core.permutation_spec(), RoundConfig("fedavg", 1), seed=0, num_robots=3)
+    updates, rejected = strategy.decode_replies([reply])
+    assert not rejected and updates[0].robot == 2 and updates[0].num_samples == 17
+    assert all(torch.equal(updates[0].params[k], anchor[k]) for k in anchor)
