@@ -15,13 +15,17 @@ from typing import Any
 from fleetmerge.fleet.benchmarks.base import Benchmark
 from fleetmerge.fleet.config import METHODS, PRESETS, FleetConfig, resolve_config
 
+RL_BENCHMARKS = ("cartpole",)
+"""Benchmarks run by the online-RL fleet (``fleetmerge.fleet.rl.loop``) rather than ``make_benchmark``."""
+
 
 def make_benchmark(config: FleetConfig) -> Benchmark:
     """The one registry of fleet benchmarks: name -> constructed benchmark."""
     from fleetmerge.fleet.benchmarks.digits import DigitsFleet
     from fleetmerge.fleet.benchmarks.linear import LinearFleet
+    from fleetmerge.fleet.benchmarks.metaworld import MetaWorldFleet
 
-    registry: dict[str, Any] = {"linear": LinearFleet, "digits": DigitsFleet}
+    registry: dict[str, Any] = {"linear": LinearFleet, "digits": DigitsFleet, "metaworld": MetaWorldFleet}
     if config.benchmark not in registry:
         raise SystemExit(f"unknown benchmark {config.benchmark!r}; choose one of {sorted(registry)}")
     cls = registry[config.benchmark]
@@ -60,32 +64,52 @@ def _option(text: str) -> tuple[str, Any]:
     return key, None if value == "none" else value
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="fleetmerge", description=__doc__)
-    sub = parser.add_subparsers(dest="command")
-    run = sub.add_parser("run", help="run a fleet end to end and compare methods (default: digits)")
-    run.add_argument("--benchmark", default="digits", help=f"one of {sorted(PRESETS)}")
-    run.add_argument("--preset", default="default", help="smoke, default or paper")
-    run.add_argument("--methods", type=_csv, help=f"comma-separated subset of {', '.join(METHODS)}")
-    run.add_argument("--robots", type=int)
-    run.add_argument("--rounds", type=int)
-    run.add_argument("--local-steps", type=int)
-    run.add_argument("--fraction", type=float)
-    run.add_argument("--seeds", type=_seeds, help="a count (3 = seeds 0,1,2) or a list (0,4,7)")
-    run.add_argument("--finetune-steps", type=int)
-    run.add_argument("--option", type=_option, action="append", default=[], help="benchmark option KEY=VALUE")
-    run.add_argument("--out", type=Path, help="run directory (default: runs/<benchmark>-<preset>-<time>)")
-    run.add_argument(
+def _add_fleet_options(parser: argparse.ArgumentParser) -> None:
+    """The options of a fleet run (shared by ``run`` and ``flower simulate``)."""
+    parser.add_argument("--benchmark", default="digits", help=f"one of {sorted(PRESETS)}")
+    parser.add_argument("--preset", default="default", help="smoke, default or paper")
+    parser.add_argument("--methods", type=_csv, help=f"comma-separated subset of {', '.join(METHODS)}")
+    parser.add_argument("--robots", type=int)
+    parser.add_argument("--rounds", type=int)
+    parser.add_argument("--local-steps", type=int)
+    parser.add_argument("--fraction", type=float)
+    parser.add_argument("--seeds", type=_seeds, help="a count (3 = seeds 0,1,2) or a list (0,4,7)")
+    parser.add_argument("--finetune-steps", type=int)
+    parser.add_argument(
+        "--option", type=_option, action="append", default=[], help="benchmark option KEY=VALUE"
+    )
+    parser.add_argument("--out", type=Path, help="run directory (default: runs/<benchmark>-<preset>-<time>)")
+    parser.add_argument(
         "--cache",
         type=Path,
         default=None,
         help="dataset cache (default: $FLEETMERGE_CACHE or ~/.cache/fleetmerge)",
     )
-    run.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
-    run.add_argument("--device", choices=["auto", "cpu", "cuda"])
-    run.add_argument("-v", "--verbose", action="store_true")
+    parser.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    parser.add_argument("--device", choices=["auto", "cpu", "cuda"])
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch CPU threads (default 1: small recurrent policies run fastest so; docs/fleet.md)",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fleetmerge", description=__doc__)
+    sub = parser.add_subparsers(dest="command")
+    run = sub.add_parser("run", help="run a fleet end to end and compare methods (default: digits)")
+    _add_fleet_options(run)
     report = sub.add_parser("report", help="regenerate the report and plots of a finished run")
     report.add_argument("run_dir", type=Path)
+    results = sub.add_parser("results", help="write a docs/results page from finished runs")
+    results.add_argument("run_dirs", type=Path, nargs="+")
+    results.add_argument("--out", type=Path, required=True, help="Markdown file, e.g. docs/results/digits.md")
+    results.add_argument("--title", default="fleetmerge results")
+    from fleetmerge.fleet.flower.cli import add_flower_parser
+
+    add_flower_parser(sub, _add_fleet_options)
     return parser
 
 
@@ -126,6 +150,8 @@ def command_run(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     out = args.out or Path("runs") / f"{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if config.benchmark in RL_BENCHMARKS:
+        return command_run_rl(config, out, args.resume)
     benchmark = make_benchmark(config)
     bar = tqdm(
         total=expected_steps(config), desc=f"{config.benchmark}/{config.preset}", unit="step", file=sys.stderr
@@ -153,6 +179,35 @@ def command_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def command_run_rl(config: FleetConfig, out: Path, resume: bool) -> int:
+    """``fleetmerge run`` for the online-RL benchmarks (``fleetmerge.fleet.rl``)."""
+    import torch
+    from tqdm import tqdm
+
+    from fleetmerge.eval.report import format_table
+    from fleetmerge.fleet.rl.loop import run_rl_fleet
+    from fleetmerge.fleet.run import RunDirError
+
+    torch.set_num_threads(1)  # small recurrent batches: one thread is fastest and leaves cores free
+    bar = tqdm(
+        total=expected_steps(config), desc=f"{config.benchmark}/{config.preset}", unit="step", file=sys.stderr
+    )
+
+    def progress(label: str) -> None:
+        bar.set_postfix_str(label, refresh=False)
+        bar.update(1)
+
+    try:
+        summary = run_rl_fleet(config, out, resume=resume, progress=progress)
+    except (RunDirError, ValueError) as err:
+        raise SystemExit(f"fleetmerge run: {err}") from None
+    finally:
+        bar.close()
+    print(format_table(summary))
+    print(f"\nreport: {out / 'report.md'}   summary: {out / 'summary.json'}")
+    return 0
+
+
 def command_report(args: argparse.Namespace) -> int:
     from fleetmerge.eval.report import regenerate_report
 
@@ -160,6 +215,17 @@ def command_report(args: argparse.Namespace) -> int:
         print(regenerate_report(args.run_dir))
     except FileNotFoundError as err:
         raise SystemExit(f"fleetmerge report: {err}") from None
+    return 0
+
+
+def command_results(args: argparse.Namespace) -> int:
+    from fleetmerge.eval.results import write_results
+
+    command = "fleetmerge results " + " ".join(str(d) for d in args.run_dirs) + f" --out {args.out}"
+    try:
+        print(write_results(args.run_dirs, args.out, args.title, command))
+    except FileNotFoundError as err:
+        raise SystemExit(f"fleetmerge results: {err}") from None
     return 0
 
 
@@ -172,9 +238,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.INFO if getattr(args, "verbose", False) else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
-    if args.command == "run":
-        return command_run(args)
-    return command_report(args)
+    if getattr(args, "threads", None):
+        import torch
+
+        torch.set_num_threads(args.threads)
+    if args.command == "flower":
+        from fleetmerge.fleet.flower.cli import command_flower
+
+        return command_flower(args)
+    commands = {"run": command_run, "report": command_report, "results": command_results}
+    return commands[args.command](args)
 
 
 if __name__ == "__main__":

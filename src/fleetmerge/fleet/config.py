@@ -47,8 +47,11 @@ class FleetConfig:
     """After the last round, each robot fine-tunes the merged FLEET-MERGE policy this long (0: off)."""
     train: TrainConfig = TrainConfig()
     """Local optimiser settings."""
-    align: AlignConfig = AlignConfig(steps=50)
+    align: AlignConfig = AlignConfig()
     """FLEET-MERGE soft-alignment settings."""
+    round_align_steps: int = 25
+    """FLEET-MERGE alignment steps per robot in each round of iterative merging (local policies start
+    at the anchor, so far fewer steps are needed than the one-shot ``align.steps``)."""
     align_on_robot: bool = True
     """FLEET-MERGE aligns on each robot's data (True) or data-free on the server (False)."""
     eval_every: int = 5
@@ -101,6 +104,42 @@ class FleetConfig:
 
 
 PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
+    "metaworld": {
+        "smoke": {
+            "robots": 2,
+            "rounds": 2,
+            "local_steps": 20,
+            "seeds": (0,),
+            "align": AlignConfig(steps=10),
+            "options": {"tasks": "reach,drawer-close", "episodes": 4, "eval_episodes": 2, "hidden": 64},
+        },
+        "default": {
+            "robots": 5,
+            "rounds": 10,
+            "local_steps": 100,
+            "seeds": (0, 1, 2),
+            "options": {
+                "tasks": "reach,push,pick-place,door-open,drawer-open",
+                "episodes": 20,
+                "eval_episodes": 5,
+            },
+        },
+        "mt10": {
+            "robots": 10,
+            "rounds": 20,
+            "local_steps": 200,
+            "seeds": (0, 1, 2),
+            "options": {"tasks": "mt10", "episodes": 50, "eval_episodes": 10, "hidden": 256},
+        },
+        "mt50": {
+            "robots": 50,
+            "rounds": 20,
+            "local_steps": 200,
+            "fraction": 0.2,
+            "seeds": (0, 1, 2),
+            "options": {"tasks": "mt50", "episodes": 50, "eval_episodes": 10, "hidden": 256},
+        },
+    },
     "digits": {
         "smoke": {"robots": 3, "rounds": 3, "local_steps": 20, "seeds": (0,), "align": AlignConfig(steps=20)},
         "default": {"robots": 5, "rounds": 10, "local_steps": 50, "seeds": (0, 1, 2)},
@@ -131,6 +170,47 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
             "align": AlignConfig(steps=100),
             "finetune_steps": 200,
             "options": {"episodes": 128},
+        },
+    },
+    "cartpole": {
+        "smoke": {
+            "methods": ("local", "fedavg", "fleet_merge", "oneshot_fleet_merge"),
+            "robots": 2,
+            "rounds": 2,
+            "local_steps": 2,
+            "seeds": (0,),
+            "eval_every": 1,
+            "align": AlignConfig(steps=5),
+            "round_align_steps": 5,
+            "options": {"num_envs": 4, "rollout_steps": 32, "eval_episodes": 2, "align_episodes": 2},
+        },
+        "default": {
+            "methods": ("local", "fedavg", "fleet_merge", "oneshot_fedavg", "oneshot_fleet_merge"),
+            "robots": 4,
+            "rounds": 8,
+            "local_steps": 5,
+            "seeds": (0, 1, 2),
+            "eval_every": 2,
+            "align": AlignConfig(steps=30),
+            "round_align_steps": 30,
+        },
+        "paper": {
+            "methods": (
+                "local",
+                "fedavg",
+                "git_rebasin",
+                "fleet_merge",
+                "oneshot_fedavg",
+                "oneshot_fleet_merge",
+                "joint",
+            ),
+            "robots": 8,
+            "rounds": 40,
+            "local_steps": 5,
+            "seeds": (0, 1, 2, 3, 4),
+            "eval_every": 5,
+            "align": AlignConfig(steps=50),
+            "round_align_steps": 50,
         },
     },
 }

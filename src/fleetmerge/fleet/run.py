@@ -66,6 +66,7 @@ def versions() -> dict[str, str]:
         "scipy": scipy.__version__,
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
+        "torch_threads": str(torch.get_num_threads()),
     }
 
 
