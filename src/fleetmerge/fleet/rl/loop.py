@@ -1,0 +1,373 @@
+"""The online-RL fleet: every seed and method, checkpointed per round, written as a run directory.
+
+Same robots / server / strategy ideas as the behaviour-cloning fleet: robots run K on-policy updates
+on their own CartPole variant from the global weights, FLEET-MERGE robots align their update on their
+own recent trajectories, and the server step is :func:`fleetmerge.fleet.server.merge_updates`. The run
+directory (``config.json``, ``state/``, ``metrics.jsonl``, ``summary.json``, ``report.md``, ``plots/``)
+and the summary schema are those of :func:`fleetmerge.fleet.run.run_fleet`. A task is a robot's
+variant; its score is the greedy policy's mean return divided by ``max_episode_steps`` (in [0, 1]).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fleetmerge.fleet.config import FleetConfig
+from fleetmerge.fleet.rl.agent import RecurrentActorCritic
+from fleetmerge.fleet.rl.config import RLConfig
+from fleetmerge.fleet.rl.envs import CartPoleVariant, draw_variants, variant_json
+from fleetmerge.fleet.rl.learner import Learner, distillation_loss, evaluate, learner_step, make_learner
+from fleetmerge.fleet.rl.rollout import collect, pad_episodes
+from fleetmerge.fleet.robot import Update, derive_seed
+from fleetmerge.fleet.run import _write_outputs, prepare_run_dir, summarise
+from fleetmerge.fleet.server import merge_updates
+from fleetmerge.fleet.store import RunStore
+from fleetmerge.merge import fedavg, fleet_merge, git_rebasin
+from fleetmerge.symmetry import PermutationSpec
+from fleetmerge.symmetry.spec import Params
+
+RL_BENCHMARKS = ("cartpole",)
+RL_METHODS = (
+    "local",
+    "fedavg",
+    "git_rebasin",
+    "fleet_merge",
+    "oneshot_fedavg",
+    "oneshot_fleet_merge",
+    "joint",
+)
+UpdateHook = Callable[[str, int, list[Update]], list[Update]]
+
+
+@dataclass
+class RLFleet:
+    """What every phase of one seed shares."""
+
+    config: FleetConfig
+    rl: RLConfig
+    variants: list[CartPoleVariant]
+    spec: PermutationSpec
+    seed: int
+    store: RunStore
+    progress: Callable[[str], None] = field(default=lambda _: None)
+    update_hook: UpdateHook | None = None
+
+    @property
+    def tasks(self) -> list[str]:
+        """``robot_i``: the variant of robot ``i`` (its physics differs by seed: ``summary["variants"]``)."""
+        return [f"robot_{i}" for i in range(len(self.variants))]
+
+    def key(self, *parts: object) -> str:
+        return "/".join([f"seed_{self.seed}", *map(str, parts)])
+
+    def new_agent(self, *parts: object) -> RecurrentActorCritic:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(derive_seed(self.seed, "init", *parts))
+            return RecurrentActorCritic(self.rl.agent_config())
+
+    def new_learner(self, robot: int, phase: str, params: Params | None = None) -> Learner:
+        agent = self.new_agent(phase, robot)
+        if params is not None:
+            agent.load_state_dict(params)
+        variants = (self.variants[robot],) * self.rl.num_envs
+        return make_learner(robot, agent, variants, self.rl, derive_seed(self.seed, phase, robot))
+
+    def evaluate(self, params: Params, robots: list[int] | None = None) -> dict[str, float]:
+        agent = self.new_agent("eval")
+        agent.load_state_dict(params)
+        chosen = range(len(self.variants)) if robots is None else robots
+        return {
+            self.tasks[i]: evaluate(
+                agent, self.variants[i], self.rl, derive_seed(self.seed, "eval", i) % 2**31
+            )
+            / self.rl.max_episode_steps
+            for i in chosen
+        }
+
+    @property
+    def param_bytes(self) -> int:
+        return sum(v.numel() * v.element_size() for v in self.new_agent("size").state_dict().values())
+
+
+def _record(method: str, per_task: dict[str, float], comm: int, wall: float, **extra: Any) -> dict[str, Any]:
+    mean = float(np.mean(list(per_task.values())))
+    return {
+        "method": method,
+        "per_task": per_task,
+        "score_mean": mean,
+        "comm_bytes": int(comm),
+        "wall_s": wall,
+        **extra,
+    }
+
+
+def local_updates(fleet: RLFleet) -> int:
+    return fleet.config.resolved_oneshot_steps
+
+
+def run_local(fleet: RLFleet) -> list[Params]:
+    """Each robot learns alone on its own variant for ``rounds × K`` updates (the same env steps)."""
+    out = []
+    for robot in range(len(fleet.variants)):
+        name = fleet.key("local", f"robot_{robot}")
+        if fleet.store.record(name) is None:
+            start = time.perf_counter()
+            learner = fleet.new_learner(robot, "local")
+            metrics = learner.train(local_updates(fleet))
+            fleet.store.save(
+                name, learner.params(), {"metrics": metrics, "wall_s": time.perf_counter() - start}
+            )
+        fleet.progress(f"local robot {robot}")
+        out.append(fleet.store.params(name))
+    return out
+
+
+def local_result(fleet: RLFleet, locals_: list[Params]) -> dict[str, Any]:
+    """Each variant scored by the local policy of the robot that owns it."""
+    per_task: dict[str, float] = {}
+    for robot, params in enumerate(locals_):
+        per_task.update(fleet.evaluate(params, [robot]))
+    walls = [fleet.store.record(fleet.key("local", f"robot_{r}")) or {} for r in range(len(locals_))]
+    return _record("local", per_task, 0, float(sum(w.get("wall_s", 0.0) for w in walls)))
+
+
+def trajectories(fleet: RLFleet, robot: int, params: Params) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fresh episodes of a robot's own policy on its own variant (one-shot alignment data)."""
+    learner = fleet.new_learner(robot, "oneshot_align", params)
+    generator = torch.Generator().manual_seed(derive_seed(fleet.seed, "oneshot_align", robot))
+    while len(learner.runner.recent) < fleet.rl.align_episodes:
+        collect(learner.agent, learner.runner, fleet.rl.align_window, generator)
+    return pad_episodes(list(learner.runner.recent), fleet.rl.align_window)
+
+
+def run_oneshot(fleet: RLFleet, method: str, locals_: list[Params]) -> dict[str, Any]:
+    """Merge the independently learnt local policies once."""
+    name = fleet.key(f"oneshot_{method}", "result")
+    done = fleet.store.record(name)
+    if done is not None:
+        return done
+    start = time.perf_counter()
+    comm = 2 * len(locals_) * fleet.param_bytes
+    if method == "fedavg":
+        result = fedavg(fleet.spec, locals_)
+    elif method == "git_rebasin":
+        result = git_rebasin(fleet.spec, locals_, seed=fleet.seed)
+    elif fleet.config.align_on_robot:
+        agent = fleet.new_agent("align")
+        losses = [distillation_loss(agent, p, *trajectories(fleet, i, p)) for i, p in enumerate(locals_)]
+        result = fleet_merge(fleet.spec, locals_, loss_fns=losses, config=fleet.config.align, seed=fleet.seed)
+        comm *= 2  # the anchor goes down and the aligned policy comes up, robot by robot
+    else:
+        result = fleet_merge(fleet.spec, locals_, config=fleet.config.align, seed=fleet.seed)
+    record = _record(f"oneshot_{method}", fleet.evaluate(result.params), comm, time.perf_counter() - start)
+    fleet.store.save(name, result.params, record)
+    fleet.progress(f"one-shot {method}")
+    return record
+
+
+def sample_robots(fleet: RLFleet, r: int) -> list[int]:
+    count = max(1, round(fleet.config.fraction * len(fleet.variants)))
+    rng = np.random.default_rng(derive_seed(fleet.seed, "sample", r))
+    return sorted(int(i) for i in rng.choice(len(fleet.variants), size=count, replace=False))
+
+
+def _resume_iterative(
+    fleet: RLFleet, method: str, learners: list[Learner], global_params: Params
+) -> tuple[int, Params, list[dict[str, Any]]]:
+    rounds: list[dict[str, Any]] = []
+    for r in range(fleet.config.rounds):
+        record = fleet.store.record(fleet.key(method, f"round_{r:04d}"))
+        if record is None:
+            break
+        rounds.append(record)
+    if not rounds:
+        return 0, global_params, rounds
+    last = len(rounds) - 1
+    for learner in learners:
+        name = fleet.key(method, f"round_{last:04d}", f"robot_{learner.robot}")
+        snapshot = fleet.store.record(name)
+        assert snapshot is not None, f"{name} is missing: delete {fleet.key(method)} to redo the method"
+        learner.restore(snapshot, fleet.store.params(name))
+    return len(rounds), fleet.store.params(fleet.key(method, f"round_{last:04d}")), rounds
+
+
+def run_iterative(fleet: RLFleet, method: str) -> tuple[Params, dict[str, Any]]:
+    """R rounds: the sampled robots run K updates from the global weights, the server merges."""
+    cfg = fleet.config
+    global_params = {k: v.detach().clone() for k, v in fleet.new_agent("global").state_dict().items()}
+    learners = [fleet.new_learner(i, "iterative", global_params) for i in range(len(fleet.variants))]
+    start_round, global_params, rounds = _resume_iterative(fleet, method, learners, global_params)
+    for r in range(start_round, cfg.rounds):
+        start = time.perf_counter()
+        global_params, record = _one_round(fleet, method, r, learners, global_params)
+        record["wall_s"] = time.perf_counter() - start
+        for learner in learners:  # robots' state first: the round's record marks it complete
+            name = fleet.key(method, f"round_{r:04d}", f"robot_{learner.robot}")
+            fleet.store.save(name, learner.state_tensors(), learner.snapshot())
+        fleet.store.save(fleet.key(method, f"round_{r:04d}"), global_params, record)
+        rounds.append(record)
+        fleet.progress(f"{method} round {r + 1}/{cfg.rounds}")
+    comm = sum(int(x["comm/bytes_up"]) + int(x["comm/bytes_down"]) for x in rounds)
+    wall = sum(float(x["wall_s"]) for x in rounds)
+    return global_params, _record(method, fleet.evaluate(global_params), comm, wall, rounds=len(rounds))
+
+
+def _one_round(
+    fleet: RLFleet, method: str, r: int, learners: list[Learner], global_params: Params
+) -> tuple[Params, dict[str, Any]]:
+    cfg = fleet.config
+    align = replace(cfg.align, steps=cfg.round_align_steps)  # as the behaviour-cloning fleet's rounds
+    chosen = sample_robots(fleet, r)
+    updates = [
+        learner_step(
+            learners[i],
+            fleet.spec,
+            global_params,
+            method=method,
+            updates=cfg.local_steps,
+            align=align,
+            align_on_robot=cfg.align_on_robot,
+        )
+        for i in chosen
+    ]
+    if fleet.update_hook is not None:
+        updates = fleet.update_hook(method, r, updates)
+    server_seed = derive_seed(fleet.seed, "server", r) % 2**31
+    result = merge_updates(
+        method,
+        fleet.spec,
+        global_params,
+        updates,
+        align=cfg.align,
+        align_on_robot=cfg.align_on_robot,
+        seed=server_seed,
+    )
+    size = fleet.param_bytes
+    record: dict[str, Any] = {
+        "round": r,
+        "robots": chosen,
+        "accepted": result.accepted,
+        "rejected": [{"robot": x.robot, "reason": x.reason} for x in result.rejected],
+        "comm/bytes_down": len(chosen) * size,
+        "comm/bytes_up": len(updates) * size,
+        "env_steps": int(sum(u.metrics.get("train/env_steps", 0) for u in updates)),
+        "robot/episode_return": {
+            str(u.robot): u.metrics["train/episode_return"]
+            for u in updates
+            if "train/episode_return" in u.metrics
+        },
+    }
+    moved = [u.metrics["align/moved_fraction"] for u in updates if "align/moved_fraction" in u.metrics]
+    if moved:
+        record["align/moved_fraction"] = float(np.mean(moved))
+    if (r + 1) % cfg.eval_every == 0 or r + 1 == cfg.rounds:
+        scores = fleet.evaluate(result.params)
+        record["eval/score_mean"] = float(np.mean(list(scores.values())))
+        record["eval/per_task"] = scores
+    return result.params, record
+
+
+def run_joint(fleet: RLFleet) -> dict[str, Any]:
+    """One learner whose envs cover every variant (``num_envs`` each), for the local update count:
+    the same env steps as all local learners together — the pooled-experience reference."""
+    name = fleet.key("joint", "result")
+    done = fleet.store.record(name)
+    if done is not None:
+        return done
+    start = time.perf_counter()
+    agent = fleet.new_agent("joint")
+    variants = tuple(v for v in fleet.variants for _ in range(fleet.rl.num_envs))
+    learner = make_learner(-1, agent, variants, fleet.rl, derive_seed(fleet.seed, "joint"))
+    learner.train(local_updates(fleet))
+    comm = pooling_bytes(fleet.config, fleet.rl)
+    record = _record("joint", fleet.evaluate(learner.params()), comm, time.perf_counter() - start)
+    fleet.store.save(name, learner.params(), record)
+    fleet.progress("joint")
+    return record
+
+
+def run_rl_seed(fleet: RLFleet) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Every method of one seed: results and per-round metrics."""
+    methods = fleet.config.methods
+    results, metrics = [], []
+    locals_ = run_local(fleet) if "local" in methods or any(m.startswith("oneshot_") for m in methods) else []
+    if "local" in methods:
+        results.append(local_result(fleet, locals_))
+    for method in ("fedavg", "git_rebasin", "fleet_merge"):
+        if f"oneshot_{method}" in methods:
+            results.append(run_oneshot(fleet, method, locals_))
+    for method in ("fedavg", "git_rebasin", "fleet_merge"):
+        if method in methods:
+            _, record = run_iterative(fleet, method)
+            results.append(record)
+            for r in range(fleet.config.rounds):
+                row = fleet.store.record(fleet.key(method, f"round_{r:04d}"))
+                if row is not None:
+                    metrics.append({"method": method, "seed": fleet.seed, **row})
+    if "joint" in methods:
+        results.append(run_joint(fleet))
+    return results, metrics
+
+
+def pooling_bytes(config: FleetConfig, rl: RLConfig) -> int:
+    """Bytes the robots would send to pool their experience (float32 obs, reward; one action byte)."""
+    steps_per_update = rl.num_envs * (rl.rollout_steps if rl.algo == "ppo" else rl.max_episode_steps)
+    return config.robots * config.resolved_oneshot_steps * steps_per_update * (4 * 2 + 4 + 1)
+
+
+def check_config(config: FleetConfig) -> RLConfig:
+    """The RL settings of ``config``; raises ``ValueError`` for what the RL fleet cannot run."""
+    bad = sorted(set(config.methods) - set(RL_METHODS))
+    if bad:
+        raise ValueError(f"the RL fleet has no methods {bad}; choose from {list(RL_METHODS)}")
+    if config.finetune_steps:
+        raise ValueError("finetune_steps is not implemented for the RL fleet; leave it at 0")
+    return RLConfig.from_options(config.options)
+
+
+def run_rl_fleet(
+    config: FleetConfig,
+    out: Path,
+    *,
+    resume: bool = False,
+    progress: Callable[[str], None] | None = None,
+    update_hook: UpdateHook | None = None,
+) -> dict[str, Any]:
+    """Run every seed and method of an RL ``config``; write the run directory; return the summary."""
+    rl = check_config(config)
+    out = Path(out)
+    prepare_run_dir(out, config, resume)
+    store = RunStore(out)
+    start = time.perf_counter()
+    spec = RecurrentActorCritic(rl.agent_config()).permutation_spec()
+    per_seed, metrics, variants = {}, [], {}
+    for seed in config.seeds:
+        drawn = draw_variants(
+            config.robots,
+            derive_seed(seed, "variants") % 2**31,
+            (rl.length_min, rl.length_max),
+            (rl.mass_min, rl.mass_max),
+        )
+        fleet = RLFleet(config, rl, drawn, spec, seed, store, progress or (lambda _: None), update_hook)
+        per_seed[seed], rows = run_rl_seed(fleet)
+        metrics += rows
+        variants[str(seed)] = variant_json(drawn)
+    extra = {
+        "device": "cpu",
+        "score": f"greedy return / {rl.max_episode_steps}",
+        "rl": rl.to_json(),
+        "variants": variants,
+        "param_bytes": fleet.param_bytes,
+        "pooling_bytes": pooling_bytes(config, rl),
+        "wall_s_total": time.perf_counter() - start,
+    }
+    summary = summarise(config, per_seed, extra)
+    _write_outputs(out, summary, metrics)
+    return summary

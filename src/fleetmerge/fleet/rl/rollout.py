@@ -1,0 +1,260 @@
+"""Collecting experience with a recurrent agent: rollouts that carry episodes across their boundaries.
+
+A robot's :class:`EnvRunner` owns its vector env and, per env, the observations of the episode it is
+in. A PPO rollout starts from the hidden state obtained by re-reading those observations with the
+*current* weights (:meth:`RecurrentActorCritic.burn_in`), so the state is exact after a gradient
+update or a merge, not stale; within the rollout the state is carried step by step and zeroed where
+an episode ends. Training re-runs the rollout as *segments* — runs of steps of one env within one
+episode — each from its stored initial state (carried or zero), in one batched RNN call.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from fleetmerge.fleet.rl.agent import AgentState, RecurrentActorCritic, reset_done, select_rows
+from fleetmerge.fleet.rl.envs import CartPoleVariant, make_vector_env, sub_envs
+
+
+@dataclass
+class EnvRunner:
+    """A robot's envs, the current observation and, per env, the current episode's observations."""
+
+    variants: tuple[CartPoleVariant, ...]
+    max_episode_steps: int
+    seed: int
+    recent_size: int = 8
+    envs: Any = field(init=False, repr=False)
+    obs: np.ndarray = field(init=False)
+    history: list[list[np.ndarray]] = field(init=False)
+    running: np.ndarray = field(init=False)
+    recent: deque[np.ndarray] = field(init=False)
+    """Observations of the most recent finished episodes (the robot's own recent trajectories)."""
+    finished: list[float] = field(init=False, default_factory=list)
+    """Returns of the episodes finished since :meth:`pop_returns` was last called."""
+    env_steps: int = field(init=False, default=0)
+    """Sub-env steps taken by this runner (diagnostic, for throughput)."""
+
+    def __post_init__(self) -> None:
+        self.envs = make_vector_env(self.variants, self.max_episode_steps)
+        obs, _ = self.envs.reset(seed=self.seed)
+        self.obs = np.asarray(obs, dtype=np.float32)
+        self.history = [[] for _ in self.variants]
+        self.running = np.zeros(len(self.variants))
+        self.recent = deque(maxlen=self.recent_size)
+
+    @property
+    def num_envs(self) -> int:
+        return len(self.variants)
+
+    def histories(self) -> list[np.ndarray]:
+        """Per env ``(L_e, obs_dim)``: what the agent has read of the current episode."""
+        dim = self.obs.shape[-1]
+        return [np.asarray(h, dtype=np.float32).reshape(len(h), dim) for h in self.history]
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Act in every env; returns rewards ``(E,)`` and done flags ``(E,)`` (terminated or truncated)."""
+        next_obs, rewards, terminated, truncated, _ = self.envs.step(actions)
+        done = np.logical_or(terminated, truncated)
+        self.env_steps += self.num_envs
+        self.running += rewards
+        for e in range(self.num_envs):
+            self.history[e].append(self.obs[e].copy())
+            if done[e]:
+                self.recent.append(np.stack(self.history[e]))
+                self.finished.append(float(self.running[e]))
+                self.history[e], self.running[e] = [], 0.0
+        self.obs = np.asarray(next_obs, dtype=np.float32)
+        return np.asarray(rewards, dtype=np.float32), done
+
+    def pop_returns(self) -> list[float]:
+        out, self.finished = self.finished, []
+        return out
+
+    def snapshot(self) -> dict[str, Any]:
+        """JSON-serialisable state: env physics and RNGs, observations, episode histories."""
+        return {
+            "envs": [env.snapshot() for env in sub_envs(self.envs)],
+            "obs": self.obs.tolist(),
+            "history": [np.asarray(h).tolist() for h in self.history],
+            "running": self.running.tolist(),
+            "recent": [ep.tolist() for ep in self.recent],
+        }
+
+    def restore(self, snapshot: dict[str, Any]) -> None:
+        for env, state in zip(sub_envs(self.envs), snapshot["envs"], strict=True):
+            env.restore(state)
+        self.obs = np.asarray(snapshot["obs"], dtype=np.float32)
+        self.history = [[np.asarray(o, dtype=np.float32) for o in h] for h in snapshot["history"]]
+        self.running = np.asarray(snapshot["running"], dtype=np.float64)
+        self.recent = deque(
+            (np.asarray(ep, dtype=np.float32) for ep in snapshot["recent"]), maxlen=self.recent_size
+        )
+        self.finished = []
+
+
+@dataclass
+class Rollout:
+    """``T`` steps of ``E`` envs. ``starts[t, e]``: step ``t`` opens an episode; ``dones[t, e]``: the
+    episode ends after step ``t``. ``initial_state`` is the agent state before step 0 (per env)."""
+
+    obs: torch.Tensor
+    """``(T, E, obs_dim)``"""
+    actions: torch.Tensor
+    """``(T, E)`` long"""
+    logprobs: torch.Tensor
+    """``(T, E)``"""
+    values: torch.Tensor
+    """``(T, E)``"""
+    rewards: torch.Tensor
+    """``(T, E)``"""
+    dones: torch.Tensor
+    """``(T, E)`` bool"""
+    starts: torch.Tensor
+    """``(T, E)`` bool"""
+    initial_state: AgentState
+    last_value: torch.Tensor
+    """``(E,)``: the critic's value of the observation after the last step."""
+
+
+def sample_actions(logits: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """One action per row of ``logits`` ``(B, A)``, reproducible through ``generator``."""
+    return torch.multinomial(torch.softmax(logits, dim=-1), 1, generator=generator)[:, 0]
+
+
+@torch.no_grad()
+def collect(
+    agent: RecurrentActorCritic, runner: EnvRunner, steps: int, generator: torch.Generator
+) -> Rollout:
+    """``steps`` steps in every env of ``runner``, starting from the burnt-in hidden state."""
+    state = agent.burn_in(runner.histories())
+    initial = state
+    buffers: dict[str, list[torch.Tensor]] = {
+        k: [] for k in ("obs", "act", "logp", "val", "rew", "done", "st")
+    }
+    for _ in range(steps):
+        obs = torch.as_tensor(runner.obs)
+        buffers["st"].append(torch.tensor([not h for h in runner.history]))
+        logits, values, state = agent(obs[:, None], state)
+        action = sample_actions(logits[:, 0], generator)
+        rewards, done = runner.step(action.numpy())
+        done_t = torch.as_tensor(done)
+        state = reset_done(state, done_t)
+        buffers["obs"].append(obs)
+        buffers["act"].append(action)
+        buffers["logp"].append(torch.log_softmax(logits[:, 0], -1).gather(1, action[:, None])[:, 0])
+        buffers["val"].append(values[:, 0] if values is not None else torch.zeros(len(action)))
+        buffers["rew"].append(torch.as_tensor(rewards))
+        buffers["done"].append(done_t)
+    _, last, _ = agent(torch.as_tensor(runner.obs)[:, None], state)
+    return Rollout(
+        obs=torch.stack(buffers["obs"]),
+        actions=torch.stack(buffers["act"]),
+        logprobs=torch.stack(buffers["logp"]),
+        values=torch.stack(buffers["val"]),
+        rewards=torch.stack(buffers["rew"]),
+        dones=torch.stack(buffers["done"]),
+        starts=torch.stack(buffers["st"]),
+        initial_state=initial,
+        last_value=last[:, 0] if last is not None else torch.zeros(runner.num_envs),
+    )
+
+
+@dataclass(frozen=True)
+class Segments:
+    """Runs of consecutive steps of one env inside one episode, padded to ``(S, L)``.
+
+    ``time``/``env`` index the rollout (padding points at step 0); ``valid`` marks real steps;
+    ``carry[s]``: segment ``s`` continues an episode from before the rollout (starts from the stored
+    initial state), else it starts from a zero state.
+    """
+
+    time: torch.Tensor
+    env: torch.Tensor
+    valid: torch.Tensor
+    carry: torch.Tensor
+    owner: torch.Tensor
+    """``(S,)``: the env of each segment."""
+
+
+def segments(starts: torch.Tensor) -> Segments:
+    """Split a ``(T, E)`` rollout at its episode starts."""
+    steps, envs = starts.shape
+    spans: list[tuple[int, int, int]] = []
+    for e in range(envs):
+        cuts = [0, *[t for t in range(1, steps) if bool(starts[t, e])], steps]
+        spans += [(e, a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+    longest = max(b - a for _, a, b in spans)
+    time = torch.zeros(len(spans), longest, dtype=torch.long)
+    valid = torch.zeros(len(spans), longest, dtype=torch.bool)
+    for s, (_, a, b) in enumerate(spans):
+        time[s, : b - a] = torch.arange(a, b)
+        valid[s, : b - a] = True
+    owner = torch.tensor([e for e, _, _ in spans])
+    carry = torch.tensor([a == 0 and not bool(starts[0, e]) for e, a, _ in spans])
+    return Segments(time, owner[:, None].expand_as(time).clone(), valid, carry, owner)
+
+
+def segment_forward(
+    agent: RecurrentActorCritic, rollout: Rollout, seg: Segments, rows: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Logits ``(S', L, A)`` and values ``(S', L)`` of segments ``rows`` (all by default)."""
+    rows = torch.arange(len(seg.owner)) if rows is None else rows
+    obs = rollout.obs[seg.time[rows], seg.env[rows]]
+    state = select_rows(rollout.initial_state, seg.owner[rows])
+    state = reset_done(state, ~seg.carry[rows])
+    logits, values, _ = agent(obs, state)
+    return logits, values
+
+
+@dataclass
+class EpisodeBatch:
+    """Whole episodes from a reset, padded: ``obs (E, L, D)``, ``actions``/``rewards``/``mask (E, L)``."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    mask: torch.Tensor
+
+
+@torch.no_grad()
+def collect_episodes(
+    agent: RecurrentActorCritic, runner: EnvRunner, seed: int, generator: torch.Generator
+) -> EpisodeBatch:
+    """One whole episode per env from ``reset(seed=seed)`` (REINFORCE); steps after an env's end are
+    masked out."""
+    obs_np, _ = runner.envs.reset(seed=seed)
+    runner.obs = np.asarray(obs_np, dtype=np.float32)
+    runner.history = [[] for _ in runner.variants]
+    runner.running[:] = 0.0
+    alive = torch.ones(runner.num_envs, dtype=torch.bool)
+    state = agent.initial_state(runner.num_envs)
+    rows: dict[str, list[torch.Tensor]] = {"obs": [], "act": [], "rew": [], "mask": []}
+    while bool(alive.any()) and len(rows["obs"]) < runner.max_episode_steps:
+        obs = torch.as_tensor(runner.obs)
+        logits, _, state = agent(obs[:, None], state)
+        action = sample_actions(logits[:, 0], generator)
+        rewards, done = runner.step(action.numpy())
+        rows["obs"].append(obs)
+        rows["act"].append(action)
+        rows["rew"].append(torch.as_tensor(rewards) * alive)
+        rows["mask"].append(alive.clone())
+        alive &= ~torch.as_tensor(done)
+    return EpisodeBatch(*(torch.stack(rows[k], dim=1) for k in ("obs", "act", "rew", "mask")))
+
+
+def pad_episodes(episodes: Sequence[np.ndarray], window: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Episodes ``(L_i, D)`` cut to ``window`` steps and padded: ``obs (B, L, D)``, ``mask (B, L)``."""
+    cut = [torch.as_tensor(ep[:window], dtype=torch.float32) for ep in episodes if len(ep)]
+    longest = max(len(c) for c in cut)
+    obs = torch.zeros(len(cut), longest, cut[0].shape[-1])
+    mask = torch.zeros(len(cut), longest, dtype=torch.bool)
+    for i, c in enumerate(cut):
+        obs[i, : len(c)], mask[i, : len(c)] = c, True
+    return obs, mask
