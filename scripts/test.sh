@@ -9,7 +9,7 @@ PY=${PYTHON:-python3}
 # shellcheck disable=SC1091
 . .venv/bin/activate
 python -m pip install --quiet --upgrade pip
-python -m pip install --quiet -e ".[test,tools]"
+python -m pip install --quiet -e ".[test,tools,metaworld,flower,rl]"
 
 ruff check src tests benchmarks examples
 ruff format --check src tests benchmarks examples
