@@ -19,7 +19,7 @@ def plot_scores(summary: Mapping[str, Any], path: Path) -> Path:
     methods = summary["methods"]
     names = ordered(methods)
     tasks = sorted(next(iter(methods.values()))["per_task"])
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2), gridspec_kw={"width_ratios": [1, 2]})
+    fig, axes = plt.subplots(1, 2, figsize=(14, 4.2), gridspec_kw={"width_ratios": [1, 2]})
     means = [methods[m]["score_mean"] for m in names]
     stds = [methods[m]["score_std"] for m in names]
     axes[0].bar(range(len(names)), means, yerr=stds, color="tab:blue", capsize=3)
@@ -32,7 +32,7 @@ def plot_scores(summary: Mapping[str, Any], path: Path) -> Path:
         axes[1].bar(xs, [methods[m]["per_task"][t] for t in tasks], width=width, label=m)
     axes[1].set_xticks([j + 0.4 - width / 2 for j in range(len(tasks))], tasks, rotation=45, ha="right")
     axes[1].set_ylim(0, 1.05)
-    axes[1].legend(fontsize=7, ncol=2)
+    axes[1].legend(fontsize=7, ncol=1, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # outside the bars
     axes[1].set_title("per task")
     fig.suptitle(f"{summary['benchmark']} ({summary['preset']}), seeds {summary['seeds']}")
     return _save(fig, path)

@@ -138,8 +138,10 @@ def weight_matching(
             ``tol * (1 + |objective|)``.
         history: if given, the exact objective at the start and after every kept step is appended.
     """
-    cpu_ref = {k: v.detach().cpu() for k, v in reference.items()}
-    cpu_other = {k: v.detach().cpu() for k, v in other.items()}
+    cpu_ref = {
+        k: v.detach().cpu().double() if v.is_floating_point() else v.cpu() for k, v in reference.items()
+    }
+    cpu_other = {k: v.detach().cpu().double() if v.is_floating_point() else v.cpu() for k, v in other.items()}
     if init_perms is None:
         init_perms = greedy_init(spec, cpu_ref, cpu_other)
     perms = {k: v.clone().cpu() for k, v in init_perms.items()}
