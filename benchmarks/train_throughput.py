@@ -4,7 +4,7 @@ Both train the same recurrent core (MLP encoder + LSTM + head) with AdamW on the
 the plain loop indexes pre-made ``(B, L, D)`` tensors directly, fleetmerge samples windows from a
 robot's dataset (``SequenceWindows``), computes the masked BC loss and clips gradients.
 
-    python benchmarks/train_throughput.py [--hidden 64,256] [--steps 200] [--window 10]
+    python benchmarks/train_throughput.py [--hidden 64,256] [--steps 100] [--window 10] [--threads 1]
 
 Prints steps per second of each and the ratio (target: fleetmerge >= 0.9 of plain).
 """
@@ -84,7 +84,9 @@ def main() -> None:
     parser.add_argument("--window", type=int, default=10)
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (fleetmerge run's default is 1)")
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
     cpu = platform.processor() or platform.machine()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {cpu}")
     print(f"{'hidden':>6}  {'plain steps/s':>13}  {'fleetmerge steps/s':>18}  ratio  (target >= 0.9)")
