@@ -84,7 +84,7 @@ def main() -> None:
     parser.add_argument("--window", type=int, default=10)
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (fleetmerge run's default is 1)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (as fleetmerge run: 1)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cpu = platform.processor() or platform.machine()
