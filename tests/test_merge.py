@@ -103,7 +103,7 @@ def test_fleet_merge_with_a_loss_callable_merges_a_permuted_copy_exactly() -> No
     target = _first_output(c.model, theta, c.inputs)
     torch.testing.assert_close(_first_output(c.model, result.params, c.inputs), target, atol=1e-5, rtol=1e-4)
     assert result.info["objective"] == "data"
-    assert len(calls) == 120
+    assert len(calls) == 2 * (60 + 2 * 4)  # per robot: 60 steps, then the guard judges P and identity 4x each
 
 
 @settings(max_examples=30, deadline=None)

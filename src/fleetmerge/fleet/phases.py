@@ -27,6 +27,7 @@ from fleetmerge.fleet.robot import (
     RoundConfig,
     Update,
     derive_seed,
+    fixed_batch_loss,
     local_moments,
     make_robot,
     read_normalised,
@@ -197,8 +198,19 @@ def run_oneshot(fleet: Fleet, method: str, locals_: list[Params]) -> dict[str, A
         result = git_rebasin(fleet.spec, locals_, weights, seed=fleet.seed)
     elif fleet.config.align_on_robot:
         losses = robot_loss_fns(fleet, "oneshot")
+        core = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
+        judges = [
+            fixed_batch_loss(r, core, derive_seed(fleet.seed, "oneshot", "guard", r.robot))
+            for r in fleet.robots
+        ]
         result = fleet_merge(
-            fleet.spec, locals_, weights, loss_fns=losses, config=fleet.config.align, seed=fleet.seed
+            fleet.spec,
+            locals_,
+            weights,
+            loss_fns=losses,
+            guard_fns=judges,
+            config=fleet.config.align,
+            seed=fleet.seed,
         )
         comm += 2 * n * size  # the anchor goes down, the aligned policies come up
     else:

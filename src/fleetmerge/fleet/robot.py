@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -199,6 +199,20 @@ def robot_step(
     return Update(robot.robot, params, robot.num_samples, metrics)
 
 
+def fixed_batch_loss(
+    robot: Robot, core: RecurrentCore, seed: int, batches: int = 4
+) -> Callable[[Params], float]:
+    """The robot's BC loss on ``batches`` fixed batches: a deterministic judge for alignments."""
+    generator = torch.Generator().manual_seed(seed)
+    fixed = [robot.sample(64, generator) for _ in range(batches)]
+
+    @torch.no_grad()
+    def judge(params: Params) -> float:
+        return float(np.mean([float(robot.loss(core, params, batch)) for batch in fixed]))
+
+    return judge
+
+
 def align_on_robot(
     robot: Robot,
     core: RecurrentCore,
@@ -216,12 +230,21 @@ def align_on_robot(
         return robot.loss(core, candidate, robot.sample(batch_size, generator))
 
     device_anchor = {k: v.to(params[k].device) for k, v in anchor.items()}
-    alignment = soft_align(spec, device_anchor, params, loss_fn=loss_fn, config=config, generator=generator)
+    alignment = soft_align(
+        spec,
+        device_anchor,
+        params,
+        loss_fn=loss_fn,
+        config=config,
+        generator=generator,
+        guard_fn=fixed_batch_loss(robot, core, derive_seed(seed, "guard")),
+    )
     moved = sum(int((p != torch.arange(len(p), device=p.device)).sum()) for p in alignment.perms.values())
     units = sum(len(p) for p in alignment.perms.values())
     metrics = {
         "align/moved_fraction": moved / max(units, 1),
         "align/seconds": float(alignment.info["seconds"]),
+        "align/guard_rejected": float(alignment.info["guard_rejected"]),
     }
     if alignment.info["loss_last"] is not None and math.isfinite(alignment.info["loss_last"]):
         metrics["align/loss"] = float(alignment.info["loss_last"])

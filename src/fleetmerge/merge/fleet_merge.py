@@ -66,6 +66,9 @@ class AlignConfig:
     """Data objective: evaluate ``loss_i`` at ``(1-λ)·anchor + λ·S(θ_i)``, λ~U(0,1); else at ``S(θ_i)``."""
     hard: bool = True
     """Project the soft permutation to a hard one before averaging (False only for the ablation)."""
+    guard: bool = True
+    """Keep the hard permutation only if it beats the identity on the objective at the midpoint
+    ``(anchor + P·θ) / 2`` (the soft optimum, once projected, can be worse than not permuting)."""
 
     def __post_init__(self) -> None:
         if self.steps < 0 or self.sinkhorn_iters < 1:
@@ -124,6 +127,7 @@ def soft_align(
     config: AlignConfig = AlignConfig(),
     logits: Mapping[str, torch.Tensor] | None = None,
     generator: torch.Generator | None = None,
+    guard_fn: Callable[[Params], float] | None = None,
 ) -> Alignment:
     """Align ``model`` to ``anchor`` with learned soft permutations, then project them to hard ones.
 
@@ -135,6 +139,8 @@ def soft_align(
         config: optimiser and Sinkhorn settings.
         logits: warm start (e.g. the previous round's); identity-like by default.
         generator: draws the interpolation weights λ (CPU generator).
+        guard_fn: deterministic objective for the guard (e.g. the robot's loss on fixed batches);
+            by default the weight distance (data-free) or the mean of 4 ``loss_fn`` calls.
 
     Returns:
         :class:`Alignment` whose ``perms`` satisfy: ``apply_permutation(spec, perms, model)`` is
@@ -168,13 +174,45 @@ def soft_align(
     with torch.no_grad():
         soft = {n: sinkhorn(x, config.tau, config.sinkhorn_iters) for n, x in params.items()}
     perms = {n: hard_projection(s) for n, s in soft.items()}
+    rejected = False
+    if config.guard and config.hard:
+        judge = guard_fn or _default_guard(spec, centre, objective, data_objective)
+        rejected = not _beats_identity(spec, centre, frozen, perms, judge)
+        if rejected:
+            perms = {n: torch.arange(len(p), device=p.device) for n, p in perms.items()}
     info = {
+        "guard_rejected": rejected,
         "loss_first": losses[0] if losses else None,
         "loss_last": losses[-1] if losses else None,
         "steps": config.steps,
         "seconds": time.perf_counter() - start,
     }
     return Alignment(perms, {n: x.detach() for n, x in params.items()}, soft, info)
+
+
+def _default_guard(
+    spec: PermutationSpec, centre: Params, objective: LossFn, data_objective: bool
+) -> Callable[[Params], float]:
+    if not data_objective:
+        return lambda candidate: float(objective(candidate))
+    return lambda candidate: float(np.mean([float(objective(candidate)) for _ in range(4)]))
+
+
+@torch.no_grad()
+def _beats_identity(
+    spec: PermutationSpec,
+    centre: Params,
+    model: Params,
+    perms: Perms,
+    judge: Callable[[Params], float],
+) -> bool:
+    """True when the midpoint with the permuted model scores lower than with the model as it is."""
+    permuted = apply_permutation(spec, perms, model)
+
+    def midpoint(params: Params) -> Params:
+        return {k: torch.lerp(centre[k], v, 0.5) if v.is_floating_point() else v for k, v in params.items()}
+
+    return judge(midpoint(permuted)) < judge(midpoint(model))
 
 
 def aligned_model(
@@ -194,6 +232,7 @@ def fleet_merge(
     *,
     anchor: Mapping[str, torch.Tensor] | None = None,
     loss_fns: Sequence[LossFn] | None = None,
+    guard_fns: Sequence[Callable[[Params], float]] | None = None,
     anchor_mode: Literal["auto", "anchor", "leave_one_out"] = "auto",
     iterations: int = 1,
     config: AlignConfig = AlignConfig(),
@@ -208,6 +247,7 @@ def fleet_merge(
         anchor: the central policy (e.g. last round's global model); the weighted naive average
             of ``models`` by default.
         loss_fns: one local loss per model (the data objective); ``None`` = data-free.
+        guard_fns: one deterministic judge per model for ``config.guard`` (see :func:`soft_align`).
         anchor_mode: ``"anchor"`` aligns every model to the same anchor (what robots do in parallel);
             ``"leave_one_out"`` aligns each model in turn to the mean of the others (already
             aligned); ``"auto"``: leave-one-out when no anchor is given, else ``"anchor"``. The
@@ -245,6 +285,7 @@ def fleet_merge(
                 config=config,
                 logits=None if previous is None else previous.logits,
                 generator=generator,
+                guard_fn=None if guard_fns is None else guard_fns[i],
             )
             updated = aligned_model(spec, alignments[i], models[i], config.hard)
             if mode == "leave_one_out":
