@@ -53,7 +53,8 @@ def plot_rounds(metrics: Sequence[Mapping[str, Any]], path: Path) -> Path:
     ax.set_xlabel("round")
     ax.set_ylabel("score of the global policy")
     ax.set_ylim(0, 1.05)
-    ax.legend()
+    if by_method:
+        ax.legend()
     return _save(fig, path)
 
 
@@ -73,7 +74,8 @@ def plot_barriers(barriers: Mapping[str, Any], path: Path) -> Path:
     axes[1].set_title("score along the linear path (barrier)")
     for ax in axes:
         ax.set_xlabel("λ")
-        ax.legend(fontsize=7)
+        if ax.get_lines():
+            ax.legend(fontsize=7)
     return _save(fig, path)
 
 
