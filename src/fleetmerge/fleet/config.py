@@ -142,7 +142,7 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
     },
     "digits": {
         "smoke": {"robots": 3, "rounds": 3, "local_steps": 20, "seeds": (0,), "align": AlignConfig(steps=20)},
-        "default": {"robots": 5, "rounds": 10, "local_steps": 50, "seeds": (0, 1, 2)},
+        "default": {"robots": 5, "rounds": 10, "local_steps": 40, "seeds": (0, 1, 2)},
         "paper": {
             "robots": 10,
             "rounds": 40,
