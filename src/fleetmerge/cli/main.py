@@ -7,7 +7,7 @@ import logging
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -142,8 +142,22 @@ def expected_steps(config: FleetConfig) -> int:
     return per_seed * len(config.seeds)
 
 
-def command_run(args: argparse.Namespace) -> int:
+def progress_bar(config: FleetConfig) -> tuple[Any, Callable[[str], None]]:
+    """A tqdm bar over the run's progress events, and the callback that advances it."""
     from tqdm import tqdm
+
+    bar = tqdm(
+        total=expected_steps(config), desc=f"{config.benchmark}/{config.preset}", unit="step", file=sys.stderr
+    )
+
+    def progress(label: str) -> None:
+        bar.set_postfix_str(label, refresh=False)
+        bar.update(1)
+
+    return bar, progress
+
+
+def command_run(args: argparse.Namespace) -> int:
 
     from fleetmerge.eval.report import format_table
     from fleetmerge.fleet.run import RunDirError, run_fleet
@@ -153,13 +167,7 @@ def command_run(args: argparse.Namespace) -> int:
     if config.benchmark in RL_BENCHMARKS:
         return command_run_rl(config, out, args.resume)
     benchmark = make_benchmark(config)
-    bar = tqdm(
-        total=expected_steps(config), desc=f"{config.benchmark}/{config.preset}", unit="step", file=sys.stderr
-    )
-
-    def progress(label: str) -> None:
-        bar.set_postfix_str(label, refresh=False)
-        bar.update(1)
+    bar, progress = progress_bar(config)
 
     try:
         summary = run_fleet(
@@ -182,20 +190,13 @@ def command_run(args: argparse.Namespace) -> int:
 def command_run_rl(config: FleetConfig, out: Path, resume: bool) -> int:
     """``fleetmerge run`` for the online-RL benchmarks (``fleetmerge.fleet.rl``)."""
     import torch
-    from tqdm import tqdm
 
     from fleetmerge.eval.report import format_table
     from fleetmerge.fleet.rl.loop import run_rl_fleet
     from fleetmerge.fleet.run import RunDirError
 
     torch.set_num_threads(1)  # small recurrent batches: one thread is fastest and leaves cores free
-    bar = tqdm(
-        total=expected_steps(config), desc=f"{config.benchmark}/{config.preset}", unit="step", file=sys.stderr
-    )
-
-    def progress(label: str) -> None:
-        bar.set_postfix_str(label, refresh=False)
-        bar.update(1)
+    bar, progress = progress_bar(config)
 
     try:
         summary = run_rl_fleet(config, out, resume=resume, progress=progress)

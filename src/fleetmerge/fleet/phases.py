@@ -34,7 +34,7 @@ from fleetmerge.fleet.robot import (
     robot_step,
     train,
 )
-from fleetmerge.fleet.server import merge_updates
+from fleetmerge.fleet.server import merge_updates, round_record
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.merge import fedavg, fleet_merge, git_rebasin
 from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy, pool_normalizers
@@ -284,19 +284,8 @@ def _one_round(
         method, fleet.spec, global_params, updates, align=fleet.config.align,
         align_on_robot=fleet.config.align_on_robot, seed=derive_seed(fleet.seed, "server", r) % 2**31,
     )  # fmt: skip
-    size = fleet.param_bytes
-    record: dict[str, Any] = {
-        "round": r,
-        "robots": chosen,
-        "accepted": result.accepted,
-        "rejected": [{"robot": x.robot, "reason": x.reason} for x in result.rejected],
-        "comm/bytes_down": len(chosen) * size,
-        "comm/bytes_up": len(updates) * size,
-        "train/loss": float(np.mean([u.metrics.get("train/loss", np.nan) for u in updates])),
-    }
-    moved = [u.metrics["align/moved_fraction"] for u in updates if "align/moved_fraction" in u.metrics]
-    if moved:
-        record["align/moved_fraction"] = float(np.mean(moved))
+    record = round_record(r, chosen, updates, result, fleet.param_bytes)
+    record["train/loss"] = float(np.mean([u.metrics.get("train/loss", np.nan) for u in updates]))
     if (r + 1) % fleet.config.eval_every == 0 or r + 1 == fleet.config.rounds:
         scores = fleet.evaluate(result.params)
         record["eval/score_mean"] = float(np.mean(list(scores.values())))

@@ -37,6 +37,25 @@ class ServerResult:
     info: dict[str, Any] = field(default_factory=dict)
 
 
+def round_record(
+    r: int, chosen: Sequence[int], updates: Sequence[Update], result: ServerResult, size: int
+) -> dict[str, Any]:
+    """The per-round metrics every fleet loop records: who took part, rejections, bytes, losses."""
+    record: dict[str, Any] = {
+        "round": r,
+        "robots": list(chosen),
+        "accepted": result.accepted,
+        "rejected": [{"robot": x.robot, "reason": x.reason} for x in result.rejected],
+        "comm/bytes_down": len(chosen) * size,
+        "comm/bytes_up": len(updates) * size,
+    }
+    for key in ("align/moved_fraction", "align/guard_rejected"):
+        values = [u.metrics[key] for u in updates if key in u.metrics]
+        if values:
+            record[key] = sum(values) / len(values)
+    return record
+
+
 def validate_update(spec: PermutationSpec, anchor: Mapping[str, torch.Tensor], update: Update) -> str | None:
     """``None`` if ``update`` can be merged with ``anchor``, else the reason (keys, shapes, dtypes, NaN)."""
     if not isinstance(update.num_samples, int) or update.num_samples <= 0:

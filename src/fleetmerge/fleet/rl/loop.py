@@ -27,7 +27,7 @@ from fleetmerge.fleet.rl.learner import Learner, distillation_loss, evaluate, le
 from fleetmerge.fleet.rl.rollout import collect, pad_episodes
 from fleetmerge.fleet.robot import Update, derive_seed
 from fleetmerge.fleet.run import _write_outputs, prepare_run_dir, summarise
-from fleetmerge.fleet.server import merge_updates
+from fleetmerge.fleet.server import merge_updates, round_record
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.merge import fedavg, fleet_merge, git_rebasin
 from fleetmerge.symmetry import PermutationSpec
@@ -249,24 +249,10 @@ def _one_round(
         align_on_robot=cfg.align_on_robot,
         seed=server_seed,
     )
-    size = fleet.param_bytes
-    record: dict[str, Any] = {
-        "round": r,
-        "robots": chosen,
-        "accepted": result.accepted,
-        "rejected": [{"robot": x.robot, "reason": x.reason} for x in result.rejected],
-        "comm/bytes_down": len(chosen) * size,
-        "comm/bytes_up": len(updates) * size,
-        "env_steps": int(sum(u.metrics.get("train/env_steps", 0) for u in updates)),
-        "robot/episode_return": {
-            str(u.robot): u.metrics["train/episode_return"]
-            for u in updates
-            if "train/episode_return" in u.metrics
-        },
-    }
-    moved = [u.metrics["align/moved_fraction"] for u in updates if "align/moved_fraction" in u.metrics]
-    if moved:
-        record["align/moved_fraction"] = float(np.mean(moved))
+    record = round_record(r, chosen, updates, result, fleet.param_bytes)
+    record["env_steps"] = int(sum(u.metrics.get("train/env_steps", 0) for u in updates))
+    returns = {str(u.robot): u.metrics.get("train/episode_return") for u in updates}
+    record["robot/episode_return"] = {k: v for k, v in returns.items() if v is not None}
     if (r + 1) % cfg.eval_every == 0 or r + 1 == cfg.rounds:
         scores = fleet.evaluate(result.params)
         record["eval/score_mean"] = float(np.mean(list(scores.values())))
