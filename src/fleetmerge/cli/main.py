@@ -13,10 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from fleetmerge.fleet.benchmarks.base import Benchmark
-from fleetmerge.fleet.config import METHODS, PRESETS, FleetConfig, resolve_config
-
-RL_BENCHMARKS = ("cartpole",)
-"""Benchmarks run by the online-RL fleet (``fleetmerge.fleet.rl.loop``) rather than ``make_benchmark``."""
+from fleetmerge.fleet.config import METHODS, PRESETS, RL_BENCHMARKS, FleetConfig, resolve_config
 
 
 def make_benchmark(config: FleetConfig) -> Benchmark:
@@ -158,48 +155,22 @@ def progress_bar(config: FleetConfig) -> tuple[Any, Callable[[str], None]]:
 
 
 def command_run(args: argparse.Namespace) -> int:
-
     from fleetmerge.eval.report import format_table
     from fleetmerge.fleet.run import RunDirError, run_fleet
 
     config = config_from_args(args)
     out = args.out or Path("runs") / f"{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
-    if config.benchmark in RL_BENCHMARKS:
-        return command_run_rl(config, out, args.resume)
-    benchmark = make_benchmark(config)
     bar, progress = progress_bar(config)
-
     try:
-        summary = run_fleet(
-            config,
-            benchmark,
-            out,
-            cache_dir=args.cache or default_cache(),
-            resume=args.resume,
-            progress=progress,
-        )
-    except RunDirError as err:
-        raise SystemExit(f"fleetmerge run: {err}") from None
-    finally:
-        bar.close()
-    print(format_table(summary))
-    print(f"\nreport: {out / 'report.md'}   summary: {out / 'summary.json'}")
-    return 0
+        if config.benchmark in RL_BENCHMARKS:  # online RL: robots learn from their own environments
+            from fleetmerge.fleet.rl.loop import run_rl_fleet
 
-
-def command_run_rl(config: FleetConfig, out: Path, resume: bool) -> int:
-    """``fleetmerge run`` for the online-RL benchmarks (``fleetmerge.fleet.rl``)."""
-    import torch
-
-    from fleetmerge.eval.report import format_table
-    from fleetmerge.fleet.rl.loop import run_rl_fleet
-    from fleetmerge.fleet.run import RunDirError
-
-    torch.set_num_threads(1)  # small recurrent batches: one thread is fastest and leaves cores free
-    bar, progress = progress_bar(config)
-
-    try:
-        summary = run_rl_fleet(config, out, resume=resume, progress=progress)
+            summary = run_rl_fleet(config, out, resume=args.resume, progress=progress)
+        else:
+            cache = args.cache or default_cache()
+            benchmark = make_benchmark(config)
+            resume = args.resume
+            summary = run_fleet(config, benchmark, out, cache_dir=cache, resume=resume, progress=progress)
     except (RunDirError, ValueError) as err:
         raise SystemExit(f"fleetmerge run: {err}") from None
     finally:

@@ -18,6 +18,9 @@ METHODS = (
 )
 """Every method a run can compare: local-only, iterative merging, one-shot merging, pooled data."""
 
+RL_BENCHMARKS = ("cartpole",)
+"""Benchmarks run by the online-RL fleet (``fleetmerge.fleet.rl``) instead of behaviour cloning."""
+
 
 @dataclass(frozen=True)
 class FleetConfig:

@@ -33,7 +33,6 @@ from fleetmerge.merge import fedavg, fleet_merge, git_rebasin
 from fleetmerge.symmetry import PermutationSpec
 from fleetmerge.symmetry.spec import Params
 
-RL_BENCHMARKS = ("cartpole",)
 RL_METHODS = (
     "local",
     "fedavg",
