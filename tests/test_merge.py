@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -20,6 +21,7 @@ from fleetmerge.merge import (
     git_rebasin,
     interpolate,
     matching_objective,
+    soft_align,
     weight_matching,
 )
 from fleetmerge.symmetry import apply_permutation, identity_perms, random_perms, spec_for
@@ -103,7 +105,27 @@ def test_fleet_merge_with_a_loss_callable_merges_a_permuted_copy_exactly() -> No
     target = _first_output(c.model, theta, c.inputs)
     torch.testing.assert_close(_first_output(c.model, result.params, c.inputs), target, atol=1e-5, rtol=1e-4)
     assert result.info["objective"] == "data"
-    assert len(calls) == 2 * (60 + 2 * 4)  # per robot: 60 steps, then the guard judges P and identity 4x each
+    # per robot: 60 steps, then (if P is closer to the anchor than the identity) the guard judges P
+    # and the identity 4 times each
+    assert len(calls) in (2 * 60 + 8, 2 * 60 + 16)
+
+
+def test_the_guard_refuses_a_permutation_that_moves_the_weights_away_from_the_anchor() -> None:
+    """The loss pulls towards Q·θ, far from the anchor θ: alignment learns Q, the guard keeps the
+    identity (its weight check fails although the loss prefers Q); without the guard Q is kept."""
+    c, spec, theta, perms, far = _planted(("lstm", [5, 8, 4], 1, 3))
+
+    def loss(params: dict) -> torch.Tensor:
+        return sum((params[k] - far[k]).square().sum() for k in far if far[k].is_floating_point())  # type: ignore[return-value]
+
+    def moved(alignment) -> int:  # type: ignore[no-untyped-def]
+        return sum(int((p != torch.arange(len(p))).sum()) for p in alignment.perms.values())
+
+    config = AlignConfig(steps=80, interpolate=False)
+    unguarded = soft_align(spec, theta, theta, loss_fn=loss, config=replace(config, guard=False))
+    guarded = soft_align(spec, theta, theta, loss_fn=loss, config=config)
+    assert moved(unguarded) > 0 and not unguarded.info["guard_rejected"]
+    assert moved(guarded) == 0 and guarded.info["guard_rejected"]
 
 
 @settings(max_examples=30, deadline=None)

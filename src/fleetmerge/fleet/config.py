@@ -89,6 +89,11 @@ class FleetConfig:
     def resolved_joint_steps(self) -> int:
         return self.joint_steps or self.resolved_oneshot_steps * self.robots
 
+    @property
+    def round_align(self) -> AlignConfig:
+        """The robots' alignment settings in each round: ``align`` with ``round_align_steps`` steps."""
+        return replace(self.align, steps=self.round_align_steps)
+
     def to_json(self) -> dict[str, Any]:
         data = asdict(self)
         data["options"] = dict(self.options)

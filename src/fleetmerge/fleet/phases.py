@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -236,8 +236,7 @@ def run_iterative(fleet: Fleet, method: str) -> tuple[Params, dict[str, Any]]:
     if start_round:
         global_params = fleet.store.params(fleet.key(method, f"round_{start_round - 1:04d}"), fleet.device)
     work = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
-    round_align = replace(cfg.align, steps=cfg.round_align_steps)
-    round_cfg = RoundConfig(method, cfg.local_steps, cfg.train, round_align, cfg.align_on_robot)
+    round_cfg = RoundConfig(method, cfg.local_steps, cfg.train, cfg.round_align, cfg.align_on_robot)
     for r in range(start_round, cfg.rounds):
         start = time.perf_counter()
         global_params, record = _one_round(fleet, method, r, work, round_cfg, global_params)

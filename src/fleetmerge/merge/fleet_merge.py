@@ -67,8 +67,13 @@ class AlignConfig:
     hard: bool = True
     """Project the soft permutation to a hard one before averaging (False only for the ablation)."""
     guard: bool = True
-    """Keep the hard permutation only if it beats the identity on the objective at the midpoint
-    ``(anchor + P·θ) / 2`` (the soft optimum, once projected, can be worse than not permuting)."""
+    """Keep the hard permutation only if it beats the identity at the point ``(1 - g)·anchor + g·P·θ``
+    (``g = guard_at``) on the objective **and** brings ``θ`` closer to the anchor in weight space
+    (the soft optimum, once projected, can be worse than not permuting; a permutation that helps
+    the robot's own loss but moves its weights away from the anchor mixes units that the other
+    robots did not swap — docs/merging.md)."""
+    guard_at: float = 0.5
+    """The guard's interpolation weight ``g`` (0.5: the midpoint of the path)."""
 
     def __post_init__(self) -> None:
         if self.steps < 0 or self.sinkhorn_iters < 1:
@@ -77,6 +82,8 @@ class AlignConfig:
             raise ValueError(f"init_diag must lie in (0, 1), got {self.init_diag}")
         if self.tau <= 0 or self.lr <= 0:
             raise ValueError("tau and lr must be positive")
+        if not 0.0 < self.guard_at <= 1.0:
+            raise ValueError(f"guard_at must lie in (0, 1], got {self.guard_at}")
 
 
 @dataclass
@@ -177,7 +184,7 @@ def soft_align(
     rejected = False
     if config.guard and config.hard:
         judge = guard_fn or _default_guard(spec, centre, objective, data_objective)
-        rejected = not _beats_identity(spec, centre, frozen, perms, judge)
+        rejected = not _beats_identity(spec, centre, frozen, perms, judge, config.guard_at)
         if rejected:
             perms = {n: torch.arange(len(p), device=p.device) for n, p in perms.items()}
     info = {
@@ -205,14 +212,19 @@ def _beats_identity(
     model: Params,
     perms: Perms,
     judge: Callable[[Params], float],
+    at: float,
 ) -> bool:
-    """True when the midpoint with the permuted model scores lower than with the model as it is."""
+    """True when ``lerp(centre, P·θ, at)`` scores lower than ``lerp(centre, θ, at)`` under ``judge``
+    and ``P·θ`` lies closer to ``centre`` than ``θ`` does (squared distance of the permuted tensors)."""
     permuted = apply_permutation(spec, perms, model)
+    distance = _distance(spec, centre)
+    if float(distance(permuted)) >= float(distance(model)):
+        return False
 
-    def midpoint(params: Params) -> Params:
-        return {k: torch.lerp(centre[k], v, 0.5) if v.is_floating_point() else v for k, v in params.items()}
+    def point(params: Params) -> Params:
+        return {k: torch.lerp(centre[k], v, at) if v.is_floating_point() else v for k, v in params.items()}
 
-    return judge(midpoint(permuted)) < judge(midpoint(model))
+    return judge(point(permuted)) < judge(point(model))
 
 
 def aligned_model(

@@ -11,7 +11,6 @@ from __future__ import annotations
 import logging
 import os
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -199,8 +198,7 @@ def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
         log.info("resuming %s after round %d", settings.method, len(done) - 1)
     else:
         params = initial_global(benchmark, settings.seed)
-    round_align = replace(cfg.align, steps=cfg.round_align_steps)  # as the in-process fleet's rounds
-    round_cfg = RoundConfig(settings.method, cfg.local_steps, cfg.train, round_align, cfg.align_on_robot)
+    round_cfg = RoundConfig(settings.method, cfg.local_steps, cfg.train, cfg.round_align, cfg.align_on_robot)
     base = FleetMergeStrategy(
         RecurrentCore(benchmark.policy_config()).permutation_spec(), round_cfg, seed=settings.seed,
         num_robots=cfg.robots, fraction=cfg.fraction, robot_of_node=robot_of_node, normalizers=norms,
