@@ -75,6 +75,84 @@ def local_objective(
     )
 
 
+def _blocks(tensor: torch.Tensor, axis: int, blocks: int) -> torch.Tensor:
+    """A view ``(blocks, n, rest)`` of ``tensor`` with the units of ``axis`` in the middle."""
+    moved = tensor.movedim(axis, 0)
+    return moved.reshape(blocks, moved.shape[0] // blocks, -1)
+
+
+class _Matcher:
+    """Coordinate-descent state for one ``(reference, other)`` pair (float64 tensors).
+
+    Keeps ``other`` permuted by the current permutations, so that an assignment matrix is one
+    product per tensor (``B = ref · permuted^T``, then ``A = B[:, π^-1]``), computed in float32:
+    it only proposes a candidate. Whether the candidate is kept is decided in float64 and exactly:
+    terms linear in the permutation contribute ``sum_j A[j, cand_j] - A[j, π_j]`` (only the rows
+    that change, each a dot product), and tensors on which the permutation acts twice
+    (``weight_hh``) are evaluated with the candidate applied.
+    """
+
+    def __init__(
+        self,
+        spec: PermutationSpec,
+        reference: Mapping[str, torch.Tensor],
+        other: Mapping[str, torch.Tensor],
+        perms: dict[str, torch.Tensor],
+    ) -> None:
+        self.spec, self.reference, self.other, self.perms = spec, reference, other, perms
+        self.permuted = {k: permute_tensor(other[k], spec.axes[k], perms) for k in spec.axes}
+        self.permuted32 = {k: v.float() for k, v in self.permuted.items()}
+        self.reference32 = {k: reference[k].float() for k in spec.axes}
+        self.linear: dict[str, list[tuple[str, int]]] = {}
+        self.quadratic: dict[str, list[tuple[str, int]]] = {}
+        for name, where in spec.perm_to_axes.items():
+            twice = {key for key, _ in where if sum(key == k for k, _ in where) > 1}
+            self.linear[name] = [(k, a) for k, a in where if k not in twice]
+            self.quadratic[name] = [(k, a) for k, a in where if k in twice]
+
+    def _blocks_of(self, tensors: Mapping[str, torch.Tensor], key: str, axis: int) -> torch.Tensor:
+        entry = self.spec.axes[key][axis]
+        assert entry is not None
+        return _blocks(tensors[key], axis, entry.blocks)
+
+    def matrix(self, name: str) -> torch.Tensor:
+        """The float32 assignment matrix of ``name`` at the current permutations (columns = units of
+        ``other``; the quadratic terms linearised at the current permutation)."""
+        n = self.spec.sizes[name]
+        total = torch.zeros(n, n)
+        for key, axis in (*self.linear[name], *self.quadratic[name]):
+            ref = self._blocks_of(self.reference32, key, axis)
+            total += torch.einsum("bjr,bkr->jk", ref, self._blocks_of(self.permuted32, key, axis))
+        return total[:, torch.argsort(self.perms[name])]
+
+    def objectives(self, name: str, candidate: torch.Tensor) -> tuple[float, float]:
+        """The exact (float64) part of the objective that depends on ``name``: now, and with
+        ``name = candidate``."""
+        current = self.perms[name]
+        before = after = 0.0
+        rows = torch.nonzero(candidate != current).squeeze(1)
+        source = torch.argsort(current)[candidate[rows]]  # where unit candidate[j] sits now
+        for key, axis in self.linear[name]:
+            ref = self._blocks_of(self.reference, key, axis)
+            now = self._blocks_of(self.permuted, key, axis)
+            base = float((self.reference[key] * self.permuted[key]).sum())
+            gain = float((ref[:, rows] * (now[:, source] - now[:, rows])).sum())
+            before, after = before + base, after + base + gain
+        keys = {key for key, _ in self.quadratic[name]}
+        trial = {**self.perms, name: candidate}
+        for key in keys:
+            before += float((self.reference[key] * self.permuted[key]).sum())
+            moved = permute_tensor(self.other[key], self.spec.axes[key], trial)
+            after += float((self.reference[key] * moved).sum())
+        return before, after
+
+    def accept(self, name: str, perm: torch.Tensor) -> None:
+        self.perms[name] = perm
+        for key in {key for key, _ in self.spec.perm_to_axes[name]}:
+            self.permuted[key] = permute_tensor(self.other[key], self.spec.axes[key], self.perms)
+            self.permuted32[key] = self.permuted[key].float()
+
+
 def matching_objective(
     spec: PermutationSpec,
     reference: Mapping[str, torch.Tensor],
@@ -149,17 +227,17 @@ def weight_matching(
     names = list(spec.sizes)
     if history is not None:
         history.append(matching_objective(spec, cpu_ref, cpu_other, perms))
+    matcher = _Matcher(spec, cpu_ref, cpu_other, perms)
     for _ in range(max_iter):
         improved = False
         for index in rng.permutation(len(names)):
             name = names[index]
-            candidate = _solve(assignment_matrix(spec, name, cpu_ref, cpu_other, perms))
+            candidate = _solve(matcher.matrix(name))
             if torch.equal(candidate, perms[name]):
                 continue
-            before = local_objective(spec, name, cpu_ref, cpu_other, perms)
-            after = local_objective(spec, name, cpu_ref, cpu_other, {**perms, name: candidate})
+            before, after = matcher.objectives(name, candidate)
             if after > before + tol * (1.0 + abs(before)):
-                perms[name] = candidate
+                matcher.accept(name, candidate)
                 improved = True
                 if history is not None:
                     history.append(matching_objective(spec, cpu_ref, cpu_other, perms))
