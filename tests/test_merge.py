@@ -24,6 +24,7 @@ from fleetmerge.merge import (
     soft_align,
     weight_matching,
 )
+from fleetmerge.merge.matching import _Matcher
 from fleetmerge.symmetry import apply_permutation, identity_perms, random_perms, spec_for
 
 from zoo import make_case
@@ -126,6 +127,28 @@ def test_the_guard_refuses_a_permutation_that_moves_the_weights_away_from_the_an
     guarded = soft_align(spec, theta, theta, loss_fn=loss, config=config)
     assert moved(unguarded) > 0 and not unguarded.info["guard_rejected"]
     assert moved(guarded) == 0 and guarded.info["guard_rejected"]
+
+
+@settings(max_examples=30, deadline=None)
+@given(cases, st.integers(0, 1000))
+def test_the_matchers_incremental_objective_equals_the_exact_one(
+    case: tuple[str, list[int], int, int], seed: int
+) -> None:
+    """The coordinate descent judges candidates from cached products and changed slices only: its
+    before/after must equal the exact objective (float64) with the permutation changed."""
+    kind, sizes, layers, s = case
+    a, b = make_case(kind, sizes, layers, s), make_case(kind, sizes, layers, s + 7)
+    spec = spec_for(a.model)
+    ref, other = a.model.state_dict(), b.model.state_dict()
+    generator = torch.Generator().manual_seed(seed)
+    perms = random_perms(spec, generator)
+    matcher = _Matcher(spec, ref, apply_permutation(spec, perms, other), dict(perms))
+    for name, n in spec.sizes.items():
+        candidate = torch.randperm(n, generator=generator)
+        before, after = matcher.objectives(name, candidate)
+        exact_before = matching_objective(spec, ref, other, perms)
+        exact_after = matching_objective(spec, ref, other, {**perms, name: candidate})
+        assert after - before == pytest.approx(exact_after - exact_before, rel=1e-9, abs=1e-9)
 
 
 @settings(max_examples=30, deadline=None)

@@ -16,7 +16,14 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from fleetmerge.symmetry.spec import AxisPerm, Perms, PermutationSpec, identity_perms, permute_tensor
+from fleetmerge.symmetry.spec import (
+    AxisPerm,
+    Perms,
+    PermutationSpec,
+    block_index,
+    identity_perms,
+    permute_tensor,
+)
 
 
 def _units_first(tensor: torch.Tensor, axis: int, blocks: int) -> torch.Tensor:
@@ -96,34 +103,70 @@ class _Matcher:
         self,
         spec: PermutationSpec,
         reference: Mapping[str, torch.Tensor],
-        other: Mapping[str, torch.Tensor],
+        permuted: Mapping[str, torch.Tensor],
         perms: dict[str, torch.Tensor],
     ) -> None:
-        self.spec, self.reference, self.other, self.perms = spec, reference, other, perms
-        self.permuted = {k: permute_tensor(other[k], spec.axes[k], perms) for k in spec.axes}
-        self.permuted32 = {k: v.float() for k, v in self.permuted.items()}
-        self.reference32 = {k: reference[k].float() for k in spec.axes}
+        """``permuted``: the other model with ``perms`` already applied (any float dtype)."""
+        self.spec, self.perms = spec, perms
+        keys = list(spec.axes)
+        self.reference = {k: reference[k].double() for k in keys}
+        self.reference32 = {k: reference[k].float() for k in keys}
+        self.permuted = {k: permuted[k].double() for k in keys}
+        self.permuted32 = {k: permuted[k].float() for k in keys}
+        self.inner = {k: float((self.reference[k] * self.permuted[k]).sum()) for k in keys}
         self.linear: dict[str, list[tuple[str, int]]] = {}
         self.quadratic: dict[str, list[tuple[str, int]]] = {}
+        self.related: dict[str, tuple[str, ...]] = {}
         for name, where in spec.perm_to_axes.items():
             twice = {key for key, _ in where if sum(key == k for k, _ in where) > 1}
             self.linear[name] = [(k, a) for k, a in where if k not in twice]
             self.quadratic[name] = [(k, a) for k, a in where if k in twice]
+            names = {e.name for key, _ in where for e in spec.axes[key] if e is not None}
+            self.related[name] = tuple(sorted(names))
+        # Versions of the permutations (bumped when one is kept): a term of an assignment matrix
+        # depends only on the permutations of the tensor's other axes, so it is recomputed only
+        # when one of them changed, and a permutation whose matrix cannot have changed since its
+        # last proposal is not proposed again.
+        self.version = dict.fromkeys(spec.sizes, 0)
+        self.terms: dict[tuple[str, int], tuple[tuple[int, ...], torch.Tensor]] = {}
+        self.proposed: dict[str, tuple[int, ...]] = {}
+
+    def _repermute(self, tensor: torch.Tensor, key: str, name: str, candidate: torch.Tensor) -> torch.Tensor:
+        """``tensor`` (permuted by the current permutations) with ``name`` changed to ``candidate``."""
+        relative = torch.argsort(self.perms[name])[candidate]
+        for axis, entry in enumerate(self.spec.axes[key]):
+            if entry is not None and entry.name == name:
+                tensor = tensor.index_select(axis, block_index(relative, entry.blocks))
+        return tensor
 
     def _blocks_of(self, tensors: Mapping[str, torch.Tensor], key: str, axis: int) -> torch.Tensor:
         entry = self.spec.axes[key][axis]
         assert entry is not None
         return _blocks(tensors[key], axis, entry.blocks)
 
+    def stale(self, name: str) -> bool:
+        """False when ``name``'s matrix is the one it was last proposed from (nothing to gain)."""
+        return self.proposed.get(name) != tuple(self.version[m] for m in self.related[name])
+
     def matrix(self, name: str) -> torch.Tensor:
         """The float32 assignment matrix of ``name`` at the current permutations (columns = units of
         ``other``; the quadratic terms linearised at the current permutation)."""
         n = self.spec.sizes[name]
         total = torch.zeros(n, n)
+        inverse: torch.Tensor | None = None
         for key, axis in (*self.linear[name], *self.quadratic[name]):
-            ref = self._blocks_of(self.reference32, key, axis)
-            total += torch.einsum("bjr,bkr->jk", ref, self._blocks_of(self.permuted32, key, axis))
-        return total[:, torch.argsort(self.perms[name])]
+            entries = self.spec.axes[key]
+            deps = tuple(self.version[e.name] for i, e in enumerate(entries) if e is not None and i != axis)
+            cached = self.terms.get((key, axis))
+            if cached is None or cached[0] != deps:
+                if inverse is None:
+                    inverse = torch.argsort(self.perms[name])
+                ref = self._blocks_of(self.reference32, key, axis)
+                term = torch.einsum("bjr,bkr->jk", ref, self._blocks_of(self.permuted32, key, axis))
+                cached = self.terms[(key, axis)] = (deps, term[:, inverse])
+            total += cached[1]
+        self.proposed[name] = tuple(self.version[m] for m in self.related[name])
+        return total
 
     def objectives(self, name: str, candidate: torch.Tensor) -> tuple[float, float]:
         """The exact (float64) part of the objective that depends on ``name``: now, and with
@@ -135,22 +178,22 @@ class _Matcher:
         for key, axis in self.linear[name]:
             ref = self._blocks_of(self.reference, key, axis)
             now = self._blocks_of(self.permuted, key, axis)
-            base = float((self.reference[key] * self.permuted[key]).sum())
+            base = self.inner[key]
             gain = float((ref[:, rows] * (now[:, source] - now[:, rows])).sum())
             before, after = before + base, after + base + gain
-        keys = {key for key, _ in self.quadratic[name]}
-        trial = {**self.perms, name: candidate}
-        for key in keys:
-            before += float((self.reference[key] * self.permuted[key]).sum())
-            moved = permute_tensor(self.other[key], self.spec.axes[key], trial)
+        for key in {key for key, _ in self.quadratic[name]}:
+            before += self.inner[key]
+            moved = self._repermute(self.permuted[key], key, name, candidate)
             after += float((self.reference[key] * moved).sum())
         return before, after
 
     def accept(self, name: str, perm: torch.Tensor) -> None:
-        self.perms[name] = perm
         for key in {key for key, _ in self.spec.perm_to_axes[name]}:
-            self.permuted[key] = permute_tensor(self.other[key], self.spec.axes[key], self.perms)
-            self.permuted32[key] = self.permuted[key].float()
+            self.permuted[key] = self._repermute(self.permuted[key], key, name, perm)
+            self.permuted32[key] = self._repermute(self.permuted32[key], key, name, perm)
+            self.inner[key] = float((self.reference[key] * self.permuted[key]).sum())
+        self.perms[name] = perm
+        self.version[name] += 1
 
 
 def matching_objective(
@@ -203,6 +246,7 @@ def weight_matching(
     seed: int = 0,
     tol: float = 1e-9,
     history: list[float] | None = None,
+    permuted: Mapping[str, torch.Tensor] | None = None,
 ) -> Perms:
     """Permutations ``perms`` such that ``apply_permutation(spec, perms, other)`` is aligned to ``reference``.
 
@@ -215,23 +259,26 @@ def weight_matching(
         tol: a new permutation is kept only if it raises the exact objective by more than
             ``tol * (1 + |objective|)``.
         history: if given, the exact objective at the start and after every kept step is appended.
+        permuted: ``apply_permutation(spec, init_perms, other)`` if the caller has it (saves a copy).
     """
-    cpu_ref = {
-        k: v.detach().cpu().double() if v.is_floating_point() else v.cpu() for k, v in reference.items()
-    }
-    cpu_other = {k: v.detach().cpu().double() if v.is_floating_point() else v.cpu() for k, v in other.items()}
+    ref32 = {k: v.detach().cpu() for k, v in reference.items()}
+    other32 = {k: v.detach().cpu() for k, v in other.items()}
     if init_perms is None:
-        init_perms = greedy_init(spec, cpu_ref, cpu_other)
+        init_perms, permuted = greedy_init(spec, ref32, other32), None
     perms = {k: v.clone().cpu() for k, v in init_perms.items()}
     rng = np.random.default_rng(seed)
     names = list(spec.sizes)
     if history is not None:
-        history.append(matching_objective(spec, cpu_ref, cpu_other, perms))
-    matcher = _Matcher(spec, cpu_ref, cpu_other, perms)
+        history.append(matching_objective(spec, ref32, other32, perms))
+    if permuted is None or init_perms is None:
+        permuted = {k: permute_tensor(other32[k], spec.axes[k], perms) for k in spec.axes}
+    matcher = _Matcher(spec, ref32, permuted, perms)
     for _ in range(max_iter):
         improved = False
         for index in rng.permutation(len(names)):
             name = names[index]
+            if not matcher.stale(name):
+                continue
             candidate = _solve(matcher.matrix(name))
             if torch.equal(candidate, perms[name]):
                 continue
@@ -240,7 +287,7 @@ def weight_matching(
                 matcher.accept(name, candidate)
                 improved = True
                 if history is not None:
-                    history.append(matching_objective(spec, cpu_ref, cpu_other, perms))
+                    history.append(matching_objective(spec, ref32, other32, perms))
         if not improved:
             break
     return perms

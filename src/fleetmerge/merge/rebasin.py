@@ -104,7 +104,10 @@ def _merge_many(
         for i in rng.permutation(len(models)):
             target = _leave_one_out(total, aligned[i], weights[i])
             start = perms[i] if sweeps > 1 else None  # first visit: greedy layer-by-layer start
-            new = weight_matching(spec, target, models[i], init_perms=start, max_iter=max_iter, seed=seed)
+            new = weight_matching(
+                spec, target, models[i], init_perms=start, max_iter=max_iter, seed=seed,
+                permuted=aligned[i] if start is not None else None,
+            )  # fmt: skip
             moved = sum(int((new[n] != perms[i][n]).sum()) for n in new)
             if moved == 0:
                 continue
