@@ -68,12 +68,16 @@ def test_weight_matching_recovers_a_planted_permutation(case: tuple[str, list[in
 
 
 @settings(max_examples=25, deadline=None)
-@given(cases, st.sampled_from(["git_rebasin", "fleet_merge"]))
+@given(cases, st.sampled_from(["git_rebasin", "fleet_merge", "fleet_merge_bf16"]))
 def test_merging_a_model_with_its_permuted_copy_returns_the_model(
     case: tuple[str, list[int], int, int], method: str
 ) -> None:
+    """(``fleet_merge_bf16``: soft-permutation products in bfloat16, as ``matmul="auto"`` picks on
+    CPUs with matrix units; the merge itself must stay exact.)"""
     c, spec, theta, _, other = _planted(case)
     options = {"config": FAST_ALIGN} if method == "fleet_merge" else {}
+    if method == "fleet_merge_bf16":
+        method, options = "fleet_merge", {"config": replace(FAST_ALIGN, matmul="bfloat16")}
     merged = get_merger(method)(spec, [theta, other], **options).params
     torch.testing.assert_close(
         _first_output(c.model, merged, c.inputs),

@@ -7,7 +7,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fleetmerge.merge import sinkhorn, sinkhorn_unrolled
+from fleetmerge.merge import SinkhornWarmStart, sinkhorn, sinkhorn_unrolled
 
 
 @settings(max_examples=30, deadline=None)
@@ -49,3 +49,24 @@ def test_bad_input_is_rejected() -> None:
         sinkhorn(torch.zeros(2, 3))
     with pytest.raises(ValueError, match="tau"):
         sinkhorn(torch.zeros(2, 2), tau=0)
+
+
+def test_a_warm_start_converges_in_fewer_iterations_to_the_same_matrix() -> None:
+    logits = torch.randn(40, 40, generator=torch.Generator().manual_seed(3), dtype=torch.float64) * 2
+    cold = sinkhorn(logits, iters=500)
+    warm = SinkhornWarmStart()
+    first = sinkhorn(logits, iters=500, warm=warm, tol=1e-10)
+    nudged = logits + 1e-3 * torch.randn(
+        40, 40, generator=torch.Generator().manual_seed(4), dtype=torch.float64
+    )
+    second = sinkhorn(nudged, iters=500, warm=warm, tol=1e-10)
+    torch.testing.assert_close(first, cold, atol=1e-9, rtol=0)
+    torch.testing.assert_close(second, sinkhorn(nudged, iters=500), atol=1e-9, rtol=0)
+    assert warm.iterations[1] < warm.iterations[0]  # the nudged logits start near their fixed point
+
+
+def test_bad_iteration_settings_are_rejected() -> None:
+    with pytest.raises(ValueError, match="iters"):
+        sinkhorn(torch.zeros(3, 3), iters=0)
+    with pytest.raises(ValueError, match="tol"):
+        sinkhorn(torch.zeros(3, 3), tol=-1.0)

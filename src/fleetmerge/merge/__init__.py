@@ -11,7 +11,7 @@ from fleetmerge.merge.fleet_merge import AlignConfig, Alignment, LossFn, fleet_m
 from fleetmerge.merge.matching import matching_objective, weight_matching
 from fleetmerge.merge.rebasin import git_rebasin
 from fleetmerge.merge.result import MergeInputError, MergeResult, check_models
-from fleetmerge.merge.sinkhorn import sinkhorn, sinkhorn_unrolled
+from fleetmerge.merge.sinkhorn import SinkhornWarmStart, sinkhorn, sinkhorn_unrolled
 
 Merger = Callable[..., MergeResult]
 
@@ -40,6 +40,7 @@ __all__ = [
     "MergeInputError",
     "MergeResult",
     "Merger",
+    "SinkhornWarmStart",
     "barrier",
     "check_models",
     "fedavg",

@@ -35,7 +35,7 @@ from scipy.optimize import linear_sum_assignment
 from fleetmerge.merge.average import weighted_average
 from fleetmerge.merge.rebasin import _leave_one_out
 from fleetmerge.merge.result import MergeResult, check_models, normalise_weights
-from fleetmerge.merge.sinkhorn import sinkhorn
+from fleetmerge.merge.sinkhorn import SinkhornWarmStart, sinkhorn
 from fleetmerge.symmetry.soft import apply_soft_permutation
 from fleetmerge.symmetry.spec import Params, Perms, PermutationSpec, apply_permutation
 
@@ -58,7 +58,14 @@ class AlignConfig:
     tau: float = 1.0
     """Sinkhorn temperature."""
     sinkhorn_iters: int = 20
-    """Row/column normalisation pairs per Sinkhorn call."""
+    """Row/column normalisation pairs per Sinkhorn call at most."""
+    sinkhorn_tol: float = 1e-5
+    """Each Sinkhorn call starts from the previous step's potentials and stops once the row potential
+    moves by less than this (0: always ``sinkhorn_iters`` pairs from scratch)."""
+    matmul: Literal["auto", "float32", "bfloat16"] = "auto"
+    """Dtype of the soft-permutation products. ``auto``: bfloat16 on a CPU where it is at least twice
+    as fast as float32 (matrix units, e.g. AMX) and the permutation has at least 128 units, else
+    float32. The hard projection, the guard and every result stay float32."""
     init_diag: float = 0.1
     """Start ``(1 - β)·uniform + β·identity`` with this β: a soft identity (0.1 beat 0.5 and 0.02 in
     ``benchmarks/align_calibration.py``; a sharp start barely moves in 100 AdamW steps)."""
@@ -82,6 +89,10 @@ class AlignConfig:
             raise ValueError(f"init_diag must lie in (0, 1), got {self.init_diag}")
         if self.tau <= 0 or self.lr <= 0:
             raise ValueError("tau and lr must be positive")
+        if self.matmul not in ("auto", "float32", "bfloat16"):
+            raise ValueError(f"matmul must be auto, float32 or bfloat16, got {self.matmul!r}")
+        if self.sinkhorn_tol < 0:
+            raise ValueError(f"sinkhorn_tol must be >= 0, got {self.sinkhorn_tol}")
         if not 0.0 < self.guard_at <= 1.0:
             raise ValueError(f"guard_at must lie in (0, 1], got {self.guard_at}")
 
@@ -106,6 +117,34 @@ def identity_logits(
         strength = math.log((off + init_diag) / off) * tau
         out[name] = torch.eye(n, device=device) * strength
     return out
+
+
+_BF16_FAST: dict[str, bool] = {}
+
+
+def _bf16_is_fast() -> bool:
+    """Whether a bfloat16 CPU matmul beats float32 by 2x here (timed once per process, ~20 ms)."""
+    if "cpu" not in _BF16_FAST:
+        a, b = torch.randn(1024, 256), torch.randn(256, 256)
+        timings = {}
+        for dtype in (torch.float32, torch.bfloat16):
+            x, y = a.to(dtype), b.to(dtype)
+            x @ y  # warm up
+            start = time.perf_counter()
+            for _ in range(5):
+                x @ y
+            timings[dtype] = time.perf_counter() - start
+        _BF16_FAST["cpu"] = timings[torch.bfloat16] * 2 <= timings[torch.float32]
+    return _BF16_FAST["cpu"]
+
+
+def matmul_dtype(config: AlignConfig, spec: PermutationSpec, device: torch.device) -> torch.dtype:
+    """The dtype of the soft-permutation products that ``config.matmul`` resolves to."""
+    if config.matmul == "bfloat16":
+        return torch.bfloat16
+    if config.matmul == "float32" or device.type != "cpu" or max(spec.sizes.values(), default=0) < 128:
+        return torch.float32
+    return torch.bfloat16 if _bf16_is_fast() else torch.float32
 
 
 def hard_projection(soft: torch.Tensor) -> torch.Tensor:
@@ -165,9 +204,19 @@ def soft_align(
     data_objective = loss_fn is not None
     optimiser = torch.optim.AdamW(list(params.values()), lr=config.lr, weight_decay=config.weight_decay)
     losses: list[float] = []
+    warm = {n: SinkhornWarmStart() for n in params}
+    dtype = matmul_dtype(config, spec, device)
+    permuted_keys = {k for k, entries in spec.axes.items() if any(e is not None for e in entries)}
+    frozen_lp = {
+        k: v.to(dtype) if v.is_floating_point() and k in permuted_keys else v for k, v in frozen.items()
+    }
+
+    def normalise(name: str, x: torch.Tensor) -> torch.Tensor:
+        return sinkhorn(x, config.tau, config.sinkhorn_iters, warm=warm[name], tol=config.sinkhorn_tol)
+
     for _ in range(config.steps):
-        soft = {n: sinkhorn(x, config.tau, config.sinkhorn_iters) for n, x in params.items()}
-        candidate = apply_soft_permutation(spec, soft, frozen)
+        soft = {n: normalise(n, x) for n, x in params.items()}
+        candidate = apply_soft_permutation(spec, soft, frozen_lp, dtype)
         if data_objective and config.interpolate:
             lam = float(torch.rand((), generator=generator))
             candidate = {
@@ -179,7 +228,7 @@ def soft_align(
         optimiser.step()
         losses.append(float(loss.detach()))
     with torch.no_grad():
-        soft = {n: sinkhorn(x, config.tau, config.sinkhorn_iters) for n, x in params.items()}
+        soft = {n: normalise(n, x) for n, x in params.items()}
     perms = {n: hard_projection(s) for n, s in soft.items()}
     rejected = False
     if config.guard and config.hard:
@@ -192,6 +241,8 @@ def soft_align(
         "loss_first": losses[0] if losses else None,
         "loss_last": losses[-1] if losses else None,
         "steps": config.steps,
+        "sinkhorn_iterations": float(np.mean([i for w in warm.values() for i in w.iterations] or [0])),
+        "matmul": str(dtype).removeprefix("torch."),
         "seconds": time.perf_counter() - start,
     }
     return Alignment(perms, {n: x.detach() for n, x in params.items()}, soft, info)
