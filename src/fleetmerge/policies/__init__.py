@@ -1,7 +1,9 @@
-"""Recurrent behaviour-cloning policies: a pure core that is merged, and a thin wrapper around it."""
+"""Recurrent behaviour-cloning policies (MLP or PointNet encoder): a pure core that is merged, and a thin
+wrapper around it."""
 
 from fleetmerge.policies.core import PolicyConfig, RecurrentCore, State
 from fleetmerge.policies.normalizer import Normalizer, pool_normalizers
+from fleetmerge.policies.pointnet import PointNetEncoder
 from fleetmerge.policies.policy import (
     NumpyActor,
     RecurrentPolicy,
@@ -14,6 +16,7 @@ from fleetmerge.policies.policy import (
 __all__ = [
     "Normalizer",
     "NumpyActor",
+    "PointNetEncoder",
     "PolicyConfig",
     "RecurrentCore",
     "RecurrentPolicy",

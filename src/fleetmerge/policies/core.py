@@ -1,4 +1,4 @@
-"""The pure recurrent module that fleets merge: encoder -> LSTM/GRU core -> action head."""
+"""The pure recurrent module that fleets merge: encoder (MLP or PointNet) -> LSTM/GRU core -> action head."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
+from fleetmerge.policies.pointnet import PointNetEncoder
 from fleetmerge.symmetry import PermutationSpec, spec_for
 
 State = torch.Tensor | tuple[torch.Tensor, torch.Tensor]
@@ -42,6 +43,15 @@ class PolicyConfig:
     """Gaussian head: a state-independent log-std per action dimension (for RL); else deterministic."""
     obs_keys: tuple[str, ...] = field(default=("state",))
     """Observation keys, concatenated in this order, that the policy reads."""
+    encoder_type: Literal["mlp", "pointnet"] = "mlp"
+    """``mlp``: an MLP of widths ``encoder`` reads the flat observation. ``pointnet``: the first
+    ``points * point_channels`` observation features are a point cloud (row-major), the rest a
+    context broadcast onto every point; a shared point MLP of widths ``encoder`` and a max over the
+    points encode each step (:class:`fleetmerge.policies.pointnet.PointNetEncoder`)."""
+    points: int = 0
+    """Points per step of a ``pointnet`` observation (unused by ``mlp``)."""
+    point_channels: int = 4
+    """Features per point of a ``pointnet`` observation (xyz and a mask: 4)."""
 
     def __post_init__(self) -> None:
         if self.obs_dim < 1 or self.action_dim < 1 or self.hidden < 1 or self.layers < 1:
@@ -50,6 +60,15 @@ class PolicyConfig:
             raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
         if self.core not in ("lstm", "gru"):
             raise ValueError(f"core must be 'lstm' or 'gru', got {self.core!r}")
+        if self.encoder_type not in ("mlp", "pointnet"):
+            raise ValueError(f"encoder_type must be 'mlp' or 'pointnet', got {self.encoder_type!r}")
+        if self.encoder_type == "pointnet":
+            cloud = self.points * self.point_channels
+            if self.points < 1 or self.point_channels < 1 or not self.encoder or self.obs_dim < cloud:
+                raise ValueError(
+                    "a pointnet encoder needs points >= 1, point_channels >= 1, at least one encoder "
+                    f"width and obs_dim >= points * point_channels ({cloud}); got {self}"
+                )
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -91,7 +110,13 @@ class RecurrentCore(nn.Module):
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
         self.config = config
-        self.encoder = _mlp([config.obs_dim, *config.encoder], config.activation, final_activation=True)
+        self.encoder: nn.Module
+        if config.encoder_type == "pointnet":
+            context = config.obs_dim - config.points * config.point_channels
+            act = ACTIVATIONS[config.activation]
+            self.encoder = PointNetEncoder(config.points, config.point_channels, context, config.encoder, act)
+        else:
+            self.encoder = _mlp([config.obs_dim, *config.encoder], config.activation, final_activation=True)
         rnn = nn.LSTM if config.core == "lstm" else nn.GRU
         width = config.encoder[-1] if config.encoder else config.obs_dim
         self.rnn = rnn(width, config.hidden, num_layers=config.layers, batch_first=True)
