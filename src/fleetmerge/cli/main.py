@@ -1,4 +1,4 @@
-"""``fleetmerge`` command line: ``run`` a fleet, ``report`` a finished run."""
+"""``fleetmerge`` command line: ``run`` a fleet, ``report`` a finished run, ``collect`` demonstrations."""
 
 from __future__ import annotations
 
@@ -21,8 +21,14 @@ def make_benchmark(config: FleetConfig) -> Benchmark:
     from fleetmerge.fleet.benchmarks.digits import DigitsFleet
     from fleetmerge.fleet.benchmarks.linear import LinearFleet
     from fleetmerge.fleet.benchmarks.metaworld import MetaWorldFleet
+    from fleetmerge.fleet.benchmarks.tools import ToolsFleet
 
-    registry: dict[str, Any] = {"linear": LinearFleet, "digits": DigitsFleet, "metaworld": MetaWorldFleet}
+    registry: dict[str, Any] = {
+        "linear": LinearFleet,
+        "digits": DigitsFleet,
+        "metaworld": MetaWorldFleet,
+        "tools": ToolsFleet,
+    }
     if config.benchmark not in registry:
         raise SystemExit(f"unknown benchmark {config.benchmark!r}; choose one of {sorted(registry)}")
     cls = registry[config.benchmark]
@@ -33,6 +39,10 @@ def make_benchmark(config: FleetConfig) -> Benchmark:
         raise SystemExit(f"{config.benchmark} has no options {bad}; it knows {valid}")
     benchmark: Benchmark = cls(robots=config.robots, **dict(config.options))
     return benchmark
+
+
+DEFAULT_BENCHMARK = "metaworld"
+"""What ``fleetmerge run`` runs with no arguments (a small Meta-World fleet; needs the metaworld extra)."""
 
 
 def default_cache() -> Path:
@@ -66,6 +76,11 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--benchmark", default="digits", help=f"one of {sorted(PRESETS)}")
     parser.add_argument("--preset", default="default", help="smoke, default or paper")
     parser.add_argument("--methods", type=_csv, help=f"comma-separated subset of {', '.join(METHODS)}")
+    parser.add_argument(
+        "--tasks",
+        help="the benchmark's tasks: metaworld mt10, mt50 or names a,b,... (one robot per task unless "
+        "--robots says otherwise); the same as --option tasks=...",
+    )
     parser.add_argument("--robots", type=int)
     parser.add_argument("--rounds", type=int)
     parser.add_argument("--local-steps", type=int)
@@ -96,16 +111,28 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fleetmerge", description=__doc__)
     sub = parser.add_subparsers(dest="command")
-    run = sub.add_parser("run", help="run a fleet end to end and compare methods (default: digits)")
+    run = sub.add_parser(
+        "run", help=f"run a fleet end to end and compare methods (default: {DEFAULT_BENCHMARK})"
+    )
     _add_fleet_options(run)
+    run.set_defaults(benchmark=DEFAULT_BENCHMARK)
     report = sub.add_parser("report", help="regenerate the report and plots of a finished run")
     report.add_argument("run_dir", type=Path)
     results = sub.add_parser("results", help="write a docs/results page from finished runs")
     results.add_argument("run_dirs", type=Path, nargs="+")
     results.add_argument("--out", type=Path, required=True, help="Markdown file, e.g. docs/results/digits.md")
     results.add_argument("--title", default="fleetmerge results")
+    results.add_argument(
+        "--append",
+        type=Path,
+        action="append",
+        default=[],
+        help="Markdown file appended verbatim (repeatable)",
+    )
+    from fleetmerge.cli.collect import add_collect_parser
     from fleetmerge.fleet.flower.cli import add_flower_parser
 
+    add_collect_parser(sub)
     add_flower_parser(sub, _add_fleet_options)
     return parser
 
@@ -123,6 +150,12 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         "options": dict(args.option),
     }
     try:
+        if getattr(args, "tasks", None):
+            overrides["options"]["tasks"] = args.tasks
+            if args.robots is None and args.benchmark == "metaworld":
+                from fleetmerge.envs.metaworld import resolve_tasks
+
+                overrides["robots"] = len(resolve_tasks(args.tasks))
         return resolve_config(args.benchmark, args.preset, overrides)
     except ValueError as err:
         raise SystemExit(f"fleetmerge run: {err}") from None
@@ -171,7 +204,7 @@ def command_run(args: argparse.Namespace) -> int:
             benchmark = make_benchmark(config)
             resume = args.resume
             summary = run_fleet(config, benchmark, out, cache_dir=cache, resume=resume, progress=progress)
-    except (RunDirError, ValueError) as err:
+    except (RunDirError, ValueError, ImportError) as err:
         raise SystemExit(f"fleetmerge run: {err}") from None
     finally:
         bar.close()
@@ -194,8 +227,9 @@ def command_results(args: argparse.Namespace) -> int:
     from fleetmerge.eval.results import write_results
 
     command = "fleetmerge results " + " ".join(str(d) for d in args.run_dirs) + f" --out {args.out}"
+    command += "".join(f" --append {a}" for a in args.append)
     try:
-        print(write_results(args.run_dirs, args.out, args.title, command))
+        print(write_results(args.run_dirs, args.out, args.title, command, args.append))
     except FileNotFoundError as err:
         raise SystemExit(f"fleetmerge results: {err}") from None
     return 0
@@ -218,6 +252,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from fleetmerge.fleet.flower.cli import command_flower
 
         return command_flower(args)
+    if args.command == "collect":
+        from fleetmerge.cli.collect import command_collect
+
+        return command_collect(args, args.cache or default_cache())
     commands = {"run": command_run, "report": command_report, "results": command_results}
     return commands[args.command](args)
 

@@ -18,7 +18,7 @@ METHODS = (
 )
 """Every method a run can compare: local-only, iterative merging, one-shot merging, pooled data."""
 
-RL_BENCHMARKS = ("cartpole",)
+RL_BENCHMARKS = ("cartpole", "metaworld-rl")
 """Benchmarks run by the online-RL fleet (``fleetmerge.fleet.rl``) instead of behaviour cloning."""
 
 
@@ -121,15 +121,19 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
             "align": AlignConfig(steps=10),
             "options": {"tasks": "reach,drawer-close", "episodes": 4, "eval_episodes": 2, "hidden": 64},
         },
+        # what `fleetmerge run` runs with no arguments: five tasks, one robot each, 3 seeds, a few
+        # minutes on 2 CPU cores (docs/benchmarks/metaworld.md has the measured time)
         "default": {
             "robots": 5,
-            "rounds": 10,
+            "rounds": 5,
             "local_steps": 100,
             "seeds": (0, 1, 2),
+            "barrier_points": 5,  # score barriers run the policy in closed loop at every point
             "options": {
                 "tasks": "reach,push,pick-place,door-open,drawer-open",
                 "episodes": 20,
-                "eval_episodes": 5,
+                "eval_episodes": 3,
+                "hidden": 64,
             },
         },
         "mt10": {
@@ -146,6 +150,60 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
             "fraction": 0.2,
             "seeds": (0, 1, 2),
             "options": {"tasks": "mt50", "episodes": 50, "eval_episodes": 10, "hidden": 256},
+        },
+    },
+    "tools": {
+        # one task, two tools, a handful of demonstrations: the whole run (collection included)
+        # takes a few minutes on one CPU core (docs/benchmarks/tools.md)
+        "smoke": {
+            "robots": 2,
+            "rounds": 2,
+            "local_steps": 20,
+            "seeds": (0,),
+            "barrier_points": 3,
+            "align": AlignConfig(steps=10),
+            "round_align_steps": 5,
+            "train": TrainConfig(batch_size=16),
+            "options": {
+                "tasks": "wrench",
+                "tools": "0,1",
+                "episodes": 4,
+                "eval_episodes": 2,
+                "points": 64,
+                "encoder": "32,32",
+                "hidden": 64,
+                "max_steps": 150,
+            },
+        },
+        # wrench over all five tool instances (the paper's headline task)
+        "default": {
+            "robots": 5,
+            "rounds": 5,
+            "local_steps": 60,
+            "seeds": (0, 1, 2),
+            "barrier_points": 3,
+            "eval_every": 5,
+            "align": AlignConfig(steps=50),
+            "round_align_steps": 15,
+            "train": TrainConfig(batch_size=32),
+            "options": {
+                "tasks": "wrench",
+                "tools": "all",
+                "episodes": 20,
+                "eval_episodes": 5,
+                "max_steps": 160,
+            },
+        },
+        # every task over every tool: 20 robots (hours on a CPU; more demonstrations per robot)
+        "tasks": {
+            "robots": 20,
+            "rounds": 10,
+            "local_steps": 100,
+            "fraction": 0.5,
+            "seeds": (0, 1, 2),
+            "barrier_points": 5,
+            "train": TrainConfig(batch_size=32),
+            "options": {"tasks": "all", "tools": "all", "episodes": 30, "eval_episodes": 10, "workers": 2},
         },
     },
     "digits": {
@@ -219,6 +277,56 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
             "eval_every": 5,
             "align": AlignConfig(steps=50),
             "round_align_steps": 50,
+        },
+    },
+    # online RL on Meta-World: one robot per task, recurrent PPO with a Gaussian head (docs/rl.md)
+    "metaworld-rl": {
+        "smoke": {
+            "methods": ("local", "fedavg", "fleet_merge"),
+            "robots": 2,
+            "rounds": 2,
+            "local_steps": 1,
+            "seeds": (0,),
+            "eval_every": 1,
+            "align": AlignConfig(steps=3),
+            "round_align_steps": 3,
+            "options": {
+                "tasks": "reach,button-press",
+                "num_envs": 2,
+                "rollout_steps": 25,
+                "max_episode_steps": 40,
+                "hidden": 16,
+                "eval_episodes": 2,
+                "align_episodes": 2,
+                "align_window": 25,
+                "reward_scale": 0.1,
+                "bootstrap_truncation": True,
+                "ent_coef": 0.0,
+            },
+        },
+        "default": {
+            "methods": ("local", "fedavg", "fleet_merge"),
+            "robots": 4,
+            "rounds": 8,
+            "local_steps": 5,
+            "seeds": (0, 1, 2),
+            "eval_every": 2,
+            "align": AlignConfig(steps=30),
+            "round_align_steps": 30,
+            "options": {
+                "tasks": "reach,button-press,drawer-close,window-open",
+                "num_envs": 8,
+                "rollout_steps": 100,
+                "max_episode_steps": 200,
+                "hidden": 64,
+                "lr": 1e-3,
+                "minibatches": 4,
+                "eval_episodes": 10,
+                "align_window": 100,
+                "reward_scale": 0.1,
+                "bootstrap_truncation": True,
+                "ent_coef": 0.0,
+            },
         },
     },
 }

@@ -18,6 +18,11 @@ from fleetmerge.fleet.benchmarks.base import FleetData, LossKind, RobotDataset, 
 from fleetmerge.policies import PolicyConfig, RecurrentPolicy
 
 
+def demo_dir(cache_dir: Path, onehot: bool, seed: int) -> Path:
+    """Where the benchmark (and ``fleetmerge collect --benchmark metaworld``) keeps demonstrations."""
+    return Path(cache_dir) / "metaworld" / "demos" / f"onehot{int(onehot)}-seed{seed}"
+
+
 @dataclass
 class MetaWorldFleet:
     """Robots hold demonstrations of their task(s); score = success rate per task."""
@@ -66,7 +71,7 @@ class MetaWorldFleet:
 
         per_task = {t: self.robot_tasks().count(t) for t in self.task_list}
         needed = max(per_task.values()) * self.episodes
-        demos = Path(cache_dir) / self.name / "demos" / f"onehot{int(self.onehot)}-seed{seed}"
+        demos = demo_dir(cache_dir, self.onehot, seed)
         stats = collect(self.task_list, episodes=needed, out_dir=demos, seed=seed, task_id_onehot=self.onehot,
                         workers=self.workers, max_steps=self.max_steps)  # fmt: skip
         short = {t: s.episodes for t, s in stats.items() if s.episodes < needed}

@@ -1,0 +1,34 @@
+"""The ``fleetmerge run`` command line: defaults and task selection resolve to the right config."""
+
+from __future__ import annotations
+
+import pytest
+
+from fleetmerge.cli.main import DEFAULT_BENCHMARK, build_parser, config_from_args
+
+
+def _config(*argv: str):  # type: ignore[no-untyped-def]
+    return config_from_args(build_parser().parse_args(["run", *argv]))
+
+
+def test_no_arguments_runs_the_default_meta_world_fleet_with_three_seeds() -> None:
+    config = _config()
+    assert DEFAULT_BENCHMARK == "metaworld"
+    assert (config.benchmark, config.preset, config.seeds) == ("metaworld", "default", (0, 1, 2))
+    assert len(config.options["tasks"].split(",")) == config.robots == 5
+
+
+def test_tasks_pick_one_robot_per_task_unless_robots_is_given() -> None:
+    assert _config("--tasks", "mt10").robots == 10
+    assert _config("--tasks", "reach,push,door-open").robots == 3
+    assert _config("--tasks", "reach,push", "--robots", "4").robots == 4
+
+
+def test_an_unknown_task_lists_the_valid_ones() -> None:
+    with pytest.raises(SystemExit, match="bogus.*reach-v3"):
+        _config("--tasks", "reach,bogus")
+
+
+def test_other_benchmarks_keep_their_own_defaults() -> None:
+    config = _config("--benchmark", "digits")
+    assert (config.benchmark, config.robots, config.rounds) == ("digits", 5, 10)

@@ -1,0 +1,39 @@
+"""docs/results pages: the paper's figures are set beside a run's, labelled as the paper's."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fleetmerge.eval.results import paper_comparison
+
+
+def _method(score: float, std: float = 0.0) -> dict[str, Any]:
+    return {"score_mean": score, "score_std": std, "per_task": {}, "comm_bytes": 0, "wall_s": 0.0}
+
+
+def test_paper_figures_are_set_beside_the_best_matching_methods() -> None:
+    # Prepare: a tools summary with hand-picked scores
+    summary = {
+        "benchmark": "tools",
+        "methods": {
+            "local": _method(0.30),
+            "fedavg": _method(0.40, 0.05),
+            "git_rebasin": _method(0.35),
+            "fleet_merge": _method(0.55, 0.10),
+            "oneshot_fleet_merge": _method(0.20),
+            "joint": _method(0.70, 0.02),
+        },
+    }
+    # Execute
+    text = "\n".join(paper_comparison(summary))
+    # Assert: each paper row meets the best of its methods; a missing method family is a dash
+    assert "| FLEET-MERGE | 0.65 | 0.55 ± 0.10 (fleet_merge); oneshot_fleet_merge 0.20 |" in text
+    assert "| best baseline | 0.44 | 0.40 ± 0.05 (fedavg); local 0.30, git_rebasin 0.35 |" in text
+    assert "| joint training | ≈0.82 | 0.70 ± 0.02 (joint) |" in text
+    assert "paper's numbers" in text
+    del summary["methods"]["joint"]  # type: ignore[attr-defined]
+    assert "| joint training | ≈0.82 | — |" in "\n".join(paper_comparison(summary))
+
+
+def test_benchmarks_without_paper_figures_get_no_comparison() -> None:
+    assert paper_comparison({"benchmark": "digits", "methods": {"local": _method(0.9)}}) == []
