@@ -2,7 +2,10 @@
 
 Both cores are merged; their permutation specs are combined under the ``actor.`` / ``critic.``
 prefixes, so the actor's and critic's hidden units get independent permutations. The hidden state is
-explicit: ``forward(obs, state) -> (logits, values, state)`` with ``state = (actor, critic)``.
+explicit: ``forward(obs, state) -> (out, values, state)`` with ``state = (actor, critic)``; ``out``
+holds the parameters of the action distribution (``agent.head``, :mod:`fleetmerge.fleet.rl.actions`):
+categorical logits, or a Gaussian's mean and state-independent log-std (``actor.log_std``, merged
+like any other weight and never permuted: action dimensions have no symmetry).
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import torch
 from torch import nn
 from torch.nn.utils.rnn import pack_padded_sequence, pad_sequence
 
+from fleetmerge.fleet.rl.actions import ActionHead, Categorical, Gaussian
 from fleetmerge.policies import PolicyConfig, RecurrentCore, State
 from fleetmerge.symmetry import AxisPerm, PermutationSpec
 
@@ -30,7 +34,9 @@ class AgentConfig:
     obs_dim: int = 2
     """Observation size."""
     num_actions: int = 2
-    """Discrete actions (the actor outputs their logits)."""
+    """Discrete actions (the actor outputs their logits), or with ``gaussian`` the action dimensions."""
+    gaussian: bool = False
+    """Continuous actions in [-1, 1]: a Gaussian head (mean from the core, state-independent log-std)."""
     core: Literal["lstm", "gru"] = "gru"
     """Recurrent core of both networks."""
     hidden: int = 32
@@ -43,7 +49,15 @@ class AgentConfig:
     """Fixed observation scale (CartPole's termination thresholds): the cores read ``obs / obs_scale``.
     A constant shared by the whole fleet, so there are no normalisation statistics to merge."""
 
-    def policy_config(self, outputs: int) -> PolicyConfig:
+    def __post_init__(self) -> None:
+        if len(self.obs_scale) != self.obs_dim:
+            raise ValueError(f"obs_scale has {len(self.obs_scale)} entries for obs_dim {self.obs_dim}")
+
+    @property
+    def head(self) -> ActionHead:
+        return Gaussian(self.num_actions) if self.gaussian else Categorical(self.num_actions)
+
+    def policy_config(self, outputs: int, gaussian: bool = False) -> PolicyConfig:
         return PolicyConfig(
             obs_dim=self.obs_dim,
             action_dim=outputs,
@@ -51,6 +65,7 @@ class AgentConfig:
             core=self.core,
             hidden=self.hidden,
             activation="tanh",
+            gaussian=gaussian,
         )
 
 
@@ -90,12 +105,14 @@ def prefixed_spec(specs: dict[str, PermutationSpec]) -> PermutationSpec:
 
 
 class RecurrentActorCritic(nn.Module):
-    """``forward(obs (B, L, obs_dim), state) -> (logits (B, L, A), values (B, L) or None, state)``."""
+    """``forward(obs (B, L, obs_dim), state) -> (out (B, L, W), values (B, L) or None, state)``;
+    ``out`` parametrises ``self.head`` (``W`` = actions, or 2 × action dims for the Gaussian)."""
 
     def __init__(self, config: AgentConfig) -> None:
         super().__init__()
         self.config = config
-        self.actor = RecurrentCore(config.policy_config(config.num_actions))
+        self.head = config.head
+        self.actor = RecurrentCore(config.policy_config(self.head.core_outputs, config.gaussian))
         self.critic = RecurrentCore(config.policy_config(1)) if config.critic else None
         self.obs_scale = torch.tensor(config.obs_scale, dtype=torch.float32)
 
@@ -109,13 +126,19 @@ class RecurrentActorCritic(nn.Module):
     def forward(
         self, obs: torch.Tensor, state: AgentState | None = None
     ) -> tuple[torch.Tensor, torch.Tensor | None, AgentState]:
-        x = obs / self.obs_scale
         actor_state, critic_state = state if state is not None else (None, None)
-        logits, actor_next = self.actor(x, actor_state)
+        logits, actor_next = self.actor_out(obs, actor_state)
         if self.critic is None:
             return logits, None, (actor_next, None)
-        values, critic_next = self.critic(x, critic_state)
+        values, critic_next = self.critic(obs / self.obs_scale, critic_state)
         return logits, values[..., 0], (actor_next, critic_next)
+
+    def actor_out(self, obs: torch.Tensor, state: State | None = None) -> tuple[torch.Tensor, State]:
+        """The actor alone (acting without the critic): ``(out (B, L, W), actor state)``."""
+        out, actor_next = self.actor(obs / self.obs_scale, state)
+        if self.config.gaussian:
+            out = torch.cat([out, self.actor.log_std.expand_as(out)], dim=-1)
+        return out, actor_next
 
     @torch.no_grad()
     def burn_in(self, histories: Sequence[np.ndarray]) -> AgentState:

@@ -1,4 +1,9 @@
-"""Settings of the online-RL fleet, read from ``FleetConfig.options`` (validated, never mutated)."""
+"""Settings of the online-RL fleet's learners, read from ``FleetConfig.options`` (validated, never mutated).
+
+The environment's own settings (CartPole's variant ranges, Meta-World's tasks) belong to its
+family (:mod:`fleetmerge.fleet.rl.family`); :func:`fleetmerge.fleet.rl.family.resolve_rl` splits the
+options between the two.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +16,7 @@ from fleetmerge.fleet.rl.agent import AgentConfig
 
 @dataclass(frozen=True)
 class RLConfig:
-    """One robot's on-policy learner, its env variant range and evaluation; one *update* is one
+    """One robot's on-policy learner and its evaluation budget; one *update* is one
     rollout plus its gradient steps, so ``FleetConfig.local_steps`` is K updates between merges."""
 
     algo: Literal["ppo", "reinforce"] = "ppo"
@@ -43,7 +48,13 @@ class RLConfig:
     hidden: int = 32
     """Recurrent units."""
     max_episode_steps: int = 500
-    """Episode length limit; the score is the return divided by it."""
+    """Episode length limit, in training and evaluation (CartPole's score is the return divided by it)."""
+    reward_scale: float = 1.0
+    """Multiplies the rewards the learner trains on (a fleet-wide constant: nothing to merge);
+    reported returns are unscaled."""
+    bootstrap_truncation: bool = False
+    """PPO: at the time limit add ``γ·V(final observation)`` to the last reward instead of treating
+    the cut as a terminal state (for envs whose episodes only end at the time limit)."""
     eval_episodes: int = 8
     """Evaluation episodes per variant (greedy actions, seeds disjoint from training)."""
     align_episodes: int = 8
@@ -53,12 +64,6 @@ class RLConfig:
     align_guard: bool = False
     """FLEET-MERGE on a robot: keep the hard permutation only if it lowers the distillation loss along
     the path from the anchor (mean over λ = 0.25, 0.5, 0.75) compared with the identity."""
-    length_min: float = 0.3
-    """Pole half-length range of the robots' variants (CartPole-v1: 0.5)."""
-    length_max: float = 1.2
-    mass_min: float = 0.05
-    """Pole mass range of the robots' variants (CartPole-v1: 0.1)."""
-    mass_max: float = 0.5
 
     def __post_init__(self) -> None:
         if self.algo not in ("ppo", "reinforce"):
@@ -66,8 +71,8 @@ class RLConfig:
         counts = (self.num_envs, self.rollout_steps, self.epochs, self.minibatches, self.eval_episodes)
         if min(counts) < 1 or self.max_episode_steps < 1 or self.align_episodes < 1:
             raise ValueError(f"counts in {self} must be >= 1")
-        if not (0 < self.length_min <= self.length_max and 0 < self.mass_min <= self.mass_max):
-            raise ValueError("variant ranges must be positive with min <= max")
+        if self.reward_scale <= 0:
+            raise ValueError(f"reward_scale must be positive, got {self.reward_scale}")
 
     def agent_config(self) -> AgentConfig:
         return AgentConfig(core=self.core, hidden=self.hidden, critic=self.algo == "ppo")
@@ -78,7 +83,7 @@ class RLConfig:
         known = {f.name for f in fields(RLConfig)}
         unknown = sorted(set(options) - known)
         if unknown:
-            raise ValueError(f"cartpole has no options {unknown}; it knows {sorted(known)}")
+            raise ValueError(f"the RL learner has no options {unknown}; it knows {sorted(known)}")
         return RLConfig(**dict(options))
 
     def to_json(self) -> dict[str, Any]:

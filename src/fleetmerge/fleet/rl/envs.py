@@ -18,7 +18,20 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
-from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+from fleetmerge.fleet.rl.robot_env import make_vector_env, sub_envs
+
+__all__ = [
+    "ENV_ID",
+    "OBSERVED",
+    "CartPoleVariant",
+    "MaskedCartPoleEnv",
+    "draw_variants",
+    "make_vector_env",
+    "register_envs",
+    "sub_envs",
+    "variant_json",
+]
 
 ENV_ID = "fleetmerge/MaskedCartPole-v0"
 """Versioned Gymnasium id; registered by :func:`register_envs` (never at import time)."""
@@ -43,6 +56,13 @@ class CartPoleVariant:
     @property
     def name(self) -> str:
         return f"len{self.pole_half_length:.2f}_mass{self.pole_mass:.2f}"
+
+    def make(self, max_episode_steps: int) -> MaskedCartPoleEnv:
+        """This variant's env (a :class:`fleetmerge.fleet.rl.robot_env.RobotEnv` factory)."""
+        return MaskedCartPoleEnv(self.pole_half_length, self.pole_mass, max_episode_steps)
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
 
 
 class MaskedCartPoleEnv(CartPoleEnv):
@@ -124,27 +144,6 @@ def draw_variants(
     return [
         CartPoleVariant(round(float(a), 3), round(float(m), 3)) for a, m in zip(lengths, masses, strict=True)
     ]
-
-
-def make_vector_env(variants: Sequence[CartPoleVariant], max_episode_steps: int = 500) -> SyncVectorEnv:
-    """One sub-env per entry of ``variants`` (repeat a variant for several copies); not yet reset.
-
-    Same-step autoreset: when a sub-env's episode ends, ``step`` already returns the next episode's
-    first observation (the learner resets that env's hidden state before acting on it).
-    """
-    fns = [
-        lambda v=v: MaskedCartPoleEnv(v.pole_half_length, v.pole_mass, max_episode_steps) for v in variants
-    ]
-    return SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
-
-
-def sub_envs(envs: SyncVectorEnv) -> list[MaskedCartPoleEnv]:
-    """The sub-envs of a vector env made by :func:`make_vector_env`."""
-    out = []
-    for env in envs.envs:
-        assert isinstance(env, MaskedCartPoleEnv)
-        out.append(env)
-    return out
 
 
 def variant_json(variants: Sequence[CartPoleVariant]) -> list[dict[str, float]]:

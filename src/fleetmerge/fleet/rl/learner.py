@@ -20,9 +20,9 @@ from torch.func import functional_call
 
 from fleetmerge.fleet.rl.agent import RecurrentActorCritic
 from fleetmerge.fleet.rl.config import RLConfig
-from fleetmerge.fleet.rl.envs import CartPoleVariant, make_vector_env
 from fleetmerge.fleet.rl.ppo import ppo_update
 from fleetmerge.fleet.rl.reinforce import reinforce_update
+from fleetmerge.fleet.rl.robot_env import RobotEnv, make_vector_env
 from fleetmerge.fleet.rl.rollout import EnvRunner, pad_episodes
 from fleetmerge.fleet.robot import Update, derive_seed
 from fleetmerge.merge import AlignConfig, LossFn, interpolate, soft_align
@@ -66,10 +66,12 @@ class Learner:
     def train(self, updates: int) -> dict[str, float]:
         """``updates`` updates; ``train/episode_return`` is the mean return of the episodes finished."""
         rows = [self.update() for _ in range(updates)]
-        finished = self.runner.pop_returns()
+        finished, successes = self.runner.pop_returns(), self.runner.pop_successes()
         metrics = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} if rows else {}
         if self.config.algo == "ppo" and finished:
             metrics["train/episode_return"] = float(np.mean(finished))
+        if successes and self.runner.reports_success:
+            metrics["train/success"] = float(np.mean(successes))
         metrics["train/env_steps"] = float(updates * self.env_steps_per_update)
         return metrics
 
@@ -111,24 +113,32 @@ class Learner:
 
     def restore(self, snapshot: Mapping[str, Any], tensors: Mapping[str, torch.Tensor]) -> None:
         self.updates = int(snapshot["updates"])
-        self.runner.restore(snapshot["runner"])
+        runner = {k.removeprefix("runner."): v for k, v in tensors.items() if k.startswith("runner.")}
+        self.runner.restore(snapshot["runner"], runner)
         self.load({k.removeprefix("params."): v for k, v in tensors.items() if k.startswith("params.")})
         self.load_moments(tensors)
 
     def state_tensors(self) -> dict[str, torch.Tensor]:
-        return {**{f"params.{k}": v for k, v in self.params().items()}, **self.moments()}
+        """Weights, Adam moments and the runner's arrays (``params.*``, ``adam.*``, ``runner.*``)."""
+        runner = {f"runner.{k}": v for k, v in self.runner.tensors().items()}
+        return {**{f"params.{k}": v for k, v in self.params().items()}, **self.moments(), **runner}
 
 
 def make_learner(
     robot: int,
     agent: RecurrentActorCritic,
-    variants: tuple[CartPoleVariant, ...],
+    variants: tuple[RobotEnv, ...],
     config: RLConfig,
     seed: int,
 ) -> Learner:
     """A learner on ``variants`` (one per env); its envs are reset with a seed derived from ``seed``."""
     runner = EnvRunner(
-        variants, config.max_episode_steps, derive_seed(seed, "envs") % 2**31, config.align_episodes
+        variants,
+        config.max_episode_steps,
+        derive_seed(seed, "envs") % 2**31,
+        config.align_episodes,
+        recent_window=config.align_window,
+        reward_scale=config.reward_scale,
     )
     optimiser = torch.optim.Adam(agent.parameters(), lr=config.lr, eps=1e-5)
     return Learner(robot, agent, optimiser, runner, config, seed)
@@ -142,19 +152,19 @@ def distillation_loss(
 ) -> LossFn:
     """A robot's alignment objective on its own trajectories ``obs`` ``(B, L, D)`` (``mask`` ``(B, L)``).
 
-    ``loss(candidate) = KL(π_local || π_candidate)`` averaged over the real steps, plus, with a critic,
-    the squared value error to the local critic divided by the local values' variance.
+    ``loss(candidate) = KL(π_local || π_candidate)`` averaged over the real steps (categorical or
+    Gaussian, ``agent.head.kl``), plus, with a critic, the squared value error to the local critic
+    divided by the local values' variance.
     """
     with torch.no_grad():
-        target_logits, target_values, _ = functional_call(agent, dict(local), (obs,))
-        target = torch.log_softmax(target_logits, -1)[mask]
+        target_out, target_values, _ = functional_call(agent, dict(local), (obs,))
+        target = target_out[mask]
         value_target = None if target_values is None else target_values[mask]
         value_scale = 1.0 if value_target is None else float(value_target.var().clamp_min(1e-6))
 
     def loss(candidate: Params) -> torch.Tensor:
-        logits, values, _ = functional_call(agent, candidate, (obs,))
-        log_probs = torch.log_softmax(logits, -1)[mask]
-        kl = (target.exp() * (target - log_probs)).sum(-1).mean()
+        out, values, _ = functional_call(agent, candidate, (obs,))
+        kl = agent.head.kl(target, out[mask]).mean()
         if values is None or value_target is None:
             return kl
         return kl + (values[mask] - value_target).square().mean() / value_scale
@@ -228,17 +238,24 @@ def learner_step(
 
 
 @torch.no_grad()
-def evaluate(agent: RecurrentActorCritic, variant: CartPoleVariant, config: RLConfig, seed: int) -> float:
-    """Mean return of ``config.eval_episodes`` greedy episodes on ``variant`` (one per env, seeded)."""
-    envs = make_vector_env([variant] * config.eval_episodes, config.max_episode_steps)
+def greedy_episodes(
+    agent: RecurrentActorCritic, variant: RobotEnv, episodes: int, max_episode_steps: int, seed: int
+) -> np.ndarray:
+    """Returns ``(episodes,)`` of greedy (argmax / mean) episodes on ``variant``, one per env, seeded."""
+    envs = make_vector_env([variant] * episodes, max_episode_steps)
     obs, _ = envs.reset(seed=seed)
-    state = agent.initial_state(config.eval_episodes)
-    alive = np.ones(config.eval_episodes, dtype=bool)
-    total = np.zeros(config.eval_episodes)
+    state = agent.actor.initial_state(episodes)
+    alive = np.ones(episodes, dtype=bool)
+    total = np.zeros(episodes)
     while alive.any():
-        logits, _, state = agent(torch.as_tensor(obs, dtype=torch.float32)[:, None], state)
-        obs, reward, terminated, truncated, _ = envs.step(logits[:, 0].argmax(-1).numpy())
+        out, state = agent.actor_out(torch.as_tensor(obs, dtype=torch.float32)[:, None], state)
+        obs, reward, terminated, truncated, _ = envs.step(agent.head.to_env(agent.head.greedy(out[:, 0])))
         total += reward * alive
         alive &= ~np.logical_or(terminated, truncated)
     envs.close()
-    return float(total.mean())
+    return total
+
+
+def evaluate(agent: RecurrentActorCritic, variant: RobotEnv, config: RLConfig, seed: int) -> float:
+    """Mean return of ``config.eval_episodes`` greedy episodes on ``variant`` (one per env, seeded)."""
+    return float(greedy_episodes(agent, variant, config.eval_episodes, config.max_episode_steps, seed).mean())

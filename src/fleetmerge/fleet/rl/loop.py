@@ -1,11 +1,14 @@
 """The online-RL fleet: every seed and method, checkpointed per round, written as a run directory.
 
 Same robots / server / strategy ideas as the behaviour-cloning fleet: robots run K on-policy updates
-on their own CartPole variant from the global weights, FLEET-MERGE robots align their update on their
-own recent trajectories, and the server step is :func:`fleetmerge.fleet.server.merge_updates`. The run
-directory (``config.json``, ``state/``, ``metrics.jsonl``, ``summary.json``, ``report.md``, ``plots/``)
-and the summary schema are those of :func:`fleetmerge.fleet.run.run_fleet`. A task is a robot's
-variant; its score is the greedy policy's mean return divided by ``max_episode_steps`` (in [0, 1]).
+on their own env variant (a CartPole physics, a Meta-World task) from the global weights, FLEET-MERGE
+robots align their update on their own recent trajectories, and the server step is
+:func:`fleetmerge.fleet.server.merge_updates`. The run directory (``config.json``, ``state/``,
+``metrics.jsonl``, ``summary.json``, ``report.md``, ``plots/``) and the summary schema are those of
+:func:`fleetmerge.fleet.run.run_fleet`. A task is a robot's variant; its score (in [0, 1]) is the
+family's (:mod:`fleetmerge.fleet.rl.family`): CartPole's greedy return / ``max_episode_steps``,
+Meta-World's success rate. Every method also reports the mean return (``return_mean``,
+``per_task_return``).
 """
 
 from __future__ import annotations
@@ -20,10 +23,12 @@ import numpy as np
 import torch
 
 from fleetmerge.fleet.config import FleetConfig
-from fleetmerge.fleet.rl.agent import RecurrentActorCritic
+from fleetmerge.fleet.rl.agent import AgentConfig, RecurrentActorCritic
 from fleetmerge.fleet.rl.config import RLConfig
-from fleetmerge.fleet.rl.envs import CartPoleVariant, draw_variants, variant_json
-from fleetmerge.fleet.rl.learner import Learner, distillation_loss, evaluate, learner_step, make_learner
+from fleetmerge.fleet.rl.family import EnvFamily, EvalScore, resolve_rl
+from fleetmerge.fleet.rl.learner import Learner, distillation_loss, learner_step, make_learner
+from fleetmerge.fleet.rl.report import write_rl_report
+from fleetmerge.fleet.rl.robot_env import RobotEnv
 from fleetmerge.fleet.rl.rollout import collect, pad_episodes
 from fleetmerge.fleet.robot import Update, derive_seed
 from fleetmerge.fleet.run import _write_outputs, prepare_run_dir, summarise
@@ -51,7 +56,8 @@ class RLFleet:
 
     config: FleetConfig
     rl: RLConfig
-    variants: list[CartPoleVariant]
+    family: EnvFamily
+    variants: list[RobotEnv]
     spec: PermutationSpec
     seed: int
     store: RunStore
@@ -60,8 +66,13 @@ class RLFleet:
 
     @property
     def tasks(self) -> list[str]:
-        """``robot_i``: the variant of robot ``i`` (its physics differs by seed: ``summary["variants"]``)."""
-        return [f"robot_{i}" for i in range(len(self.variants))]
+        """The ``per_task`` key of each robot's variant (``robot_i`` for CartPole, the task name for
+        Meta-World; the variants of every seed are in ``summary["variants"]``)."""
+        return self.family.task_keys(self.variants)
+
+    @property
+    def agent_config(self) -> AgentConfig:
+        return self.family.agent_config(self.rl)
 
     def key(self, *parts: object) -> str:
         return "/".join([f"seed_{self.seed}", *map(str, parts)])
@@ -69,7 +80,7 @@ class RLFleet:
     def new_agent(self, *parts: object) -> RecurrentActorCritic:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(derive_seed(self.seed, "init", *parts))
-            return RecurrentActorCritic(self.rl.agent_config())
+            return RecurrentActorCritic(self.agent_config)
 
     def new_learner(self, robot: int, phase: str, params: Params | None = None) -> Learner:
         agent = self.new_agent(phase, robot)
@@ -78,15 +89,16 @@ class RLFleet:
         variants = (self.variants[robot],) * self.rl.num_envs
         return make_learner(robot, agent, variants, self.rl, derive_seed(self.seed, phase, robot))
 
-    def evaluate(self, params: Params, robots: list[int] | None = None) -> dict[str, float]:
+    def evaluate(self, params: Params, robots: list[int] | None = None) -> dict[str, EvalScore]:
+        """The policy ``params`` on each robot's variant (all robots by default), keyed by task."""
         agent = self.new_agent("eval")
         agent.load_state_dict(params)
         chosen = range(len(self.variants)) if robots is None else robots
+        tasks = self.tasks
         return {
-            self.tasks[i]: evaluate(
+            tasks[i]: self.family.evaluate(
                 agent, self.variants[i], self.rl, derive_seed(self.seed, "eval", i) % 2**31
             )
-            / self.rl.max_episode_steps
             for i in chosen
         }
 
@@ -95,12 +107,17 @@ class RLFleet:
         return sum(v.numel() * v.element_size() for v in self.new_agent("size").state_dict().values())
 
 
-def _record(method: str, per_task: dict[str, float], comm: int, wall: float, **extra: Any) -> dict[str, Any]:
-    mean = float(np.mean(list(per_task.values())))
+def _record(
+    method: str, scores: dict[str, EvalScore], comm: int, wall: float, **extra: Any
+) -> dict[str, Any]:
+    per_task = {t: s.score for t, s in scores.items()}
+    returns = {t: s.mean_return for t, s in scores.items()}
     return {
         "method": method,
         "per_task": per_task,
-        "score_mean": mean,
+        "score_mean": float(np.mean(list(per_task.values()))),
+        "per_task_return": returns,
+        "return_mean": float(np.mean(list(returns.values()))),
         "comm_bytes": int(comm),
         "wall_s": wall,
         **extra,
@@ -130,11 +147,11 @@ def run_local(fleet: RLFleet) -> list[Params]:
 
 def local_result(fleet: RLFleet, locals_: list[Params]) -> dict[str, Any]:
     """Each variant scored by the local policy of the robot that owns it."""
-    per_task: dict[str, float] = {}
+    scores: dict[str, EvalScore] = {}
     for robot, params in enumerate(locals_):
-        per_task.update(fleet.evaluate(params, [robot]))
+        scores.update(fleet.evaluate(params, [robot]))
     walls = [fleet.store.record(fleet.key("local", f"robot_{r}")) or {} for r in range(len(locals_))]
-    return _record("local", per_task, 0, float(sum(w.get("wall_s", 0.0) for w in walls)))
+    return _record("local", scores, 0, float(sum(w.get("wall_s", 0.0) for w in walls)))
 
 
 def trajectories(fleet: RLFleet, robot: int, params: Params) -> tuple[torch.Tensor, torch.Tensor]:
@@ -252,10 +269,15 @@ def _one_round(
     record["env_steps"] = int(sum(u.metrics.get("train/env_steps", 0) for u in updates))
     returns = {str(u.robot): u.metrics.get("train/episode_return") for u in updates}
     record["robot/episode_return"] = {k: v for k, v in returns.items() if v is not None}
+    successes = {str(u.robot): u.metrics.get("train/success") for u in updates}
+    if any(v is not None for v in successes.values()):
+        record["robot/success"] = {k: v for k, v in successes.items() if v is not None}
     if (r + 1) % cfg.eval_every == 0 or r + 1 == cfg.rounds:
-        scores = fleet.evaluate(result.params)
-        record["eval/score_mean"] = float(np.mean(list(scores.values())))
-        record["eval/per_task"] = scores
+        evaluated = _record("global", fleet.evaluate(result.params), 0, 0.0)
+        record["eval/score_mean"] = evaluated["score_mean"]
+        record["eval/per_task"] = evaluated["per_task"]
+        record["eval/return_mean"] = evaluated["return_mean"]
+        record["eval/per_task_return"] = evaluated["per_task_return"]
     return result.params, record
 
 
@@ -271,7 +293,7 @@ def run_joint(fleet: RLFleet) -> dict[str, Any]:
     variants = tuple(v for v in fleet.variants for _ in range(fleet.rl.num_envs))
     learner = make_learner(-1, agent, variants, fleet.rl, derive_seed(fleet.seed, "joint"))
     learner.train(local_updates(fleet))
-    comm = pooling_bytes(fleet.config, fleet.rl)
+    comm = pooling_bytes(fleet.config, fleet.rl, fleet.family)
     record = _record("joint", fleet.evaluate(learner.params()), comm, time.perf_counter() - start)
     fleet.store.save(name, learner.params(), record)
     fleet.progress("joint")
@@ -301,20 +323,35 @@ def run_rl_seed(fleet: RLFleet) -> tuple[list[dict[str, Any]], list[dict[str, An
     return results, metrics
 
 
-def pooling_bytes(config: FleetConfig, rl: RLConfig) -> int:
-    """Bytes the robots would send to pool their experience (float32 obs, reward; one action byte)."""
+def pooling_bytes(config: FleetConfig, rl: RLConfig, family: EnvFamily) -> int:
+    """Bytes the robots would send to pool their experience (``family.step_bytes()`` per env step)."""
     steps_per_update = rl.num_envs * (rl.rollout_steps if rl.algo == "ppo" else rl.max_episode_steps)
-    return config.robots * config.resolved_oneshot_steps * steps_per_update * (4 * 2 + 4 + 1)
+    return config.robots * config.resolved_oneshot_steps * steps_per_update * family.step_bytes()
 
 
-def check_config(config: FleetConfig) -> RLConfig:
-    """The RL settings of ``config``; raises ``ValueError`` for what the RL fleet cannot run."""
+def check_config(config: FleetConfig) -> tuple[EnvFamily, RLConfig]:
+    """The env family and RL settings of ``config``; raises ``ValueError`` for what it cannot run."""
     bad = sorted(set(config.methods) - set(RL_METHODS))
     if bad:
         raise ValueError(f"the RL fleet has no methods {bad}; choose from {list(RL_METHODS)}")
     if config.finetune_steps:
         raise ValueError("finetune_steps is not implemented for the RL fleet; leave it at 0")
-    return RLConfig.from_options(config.options)
+    return resolve_rl(config.benchmark, config.options)
+
+
+def add_returns(summary: dict[str, Any], per_seed: dict[int, list[dict[str, Any]]]) -> None:
+    """Beside each method's score: ``return_mean``/``return_std`` over seeds and ``per_task_return``."""
+    for name, method in summary["methods"].items():
+        rows = [next(r for r in results if r["method"] == name) for results in per_seed.values()]
+        method["return_mean"] = float(np.mean([r["return_mean"] for r in rows]))
+        method["return_std"] = float(np.std([r["return_mean"] for r in rows]))
+        tasks = sorted(rows[0]["per_task_return"])
+        method["per_task_return"] = {
+            t: float(np.mean([r["per_task_return"][t] for r in rows])) for t in tasks
+        }
+        method["per_task_return_std"] = {
+            t: float(np.std([r["per_task_return"][t] for r in rows])) for t in tasks
+        }
 
 
 def run_rl_fleet(
@@ -326,33 +363,36 @@ def run_rl_fleet(
     update_hook: UpdateHook | None = None,
 ) -> dict[str, Any]:
     """Run every seed and method of an RL ``config``; write the run directory; return the summary."""
-    rl = check_config(config)
+    family, rl = check_config(config)
     out = Path(out)
     prepare_run_dir(out, config, resume)
     store = RunStore(out)
     start = time.perf_counter()
-    spec = RecurrentActorCritic(rl.agent_config()).permutation_spec()
+    spec = RecurrentActorCritic(family.agent_config(rl)).permutation_spec()
     per_seed, metrics, variants = {}, [], {}
-    for seed in config.seeds:
-        drawn = draw_variants(
-            config.robots,
-            derive_seed(seed, "variants") % 2**31,
-            (rl.length_min, rl.length_max),
-            (rl.mass_min, rl.mass_max),
-        )
-        fleet = RLFleet(config, rl, drawn, spec, seed, store, progress or (lambda _: None), update_hook)
-        per_seed[seed], rows = run_rl_seed(fleet)
-        metrics += rows
-        variants[str(seed)] = variant_json(drawn)
+    try:
+        for seed in config.seeds:
+            drawn = family.variants(config.robots, seed)
+            fleet = RLFleet(
+                config, rl, family, drawn, spec, seed, store, progress or (lambda _: None), update_hook
+            )
+            per_seed[seed], rows = run_rl_seed(fleet)
+            metrics += rows
+            variants[str(seed)] = [v.to_json() for v in drawn]
+    finally:
+        family.close()
     extra = {
         "device": "cpu",
-        "score": f"greedy return / {rl.max_episode_steps}",
+        "score": family.score_name,
         "rl": rl.to_json(),
+        "env": family.to_json(),
         "variants": variants,
         "param_bytes": fleet.param_bytes,
-        "pooling_bytes": pooling_bytes(config, rl),
+        "pooling_bytes": pooling_bytes(config, rl, family),
         "wall_s_total": time.perf_counter() - start,
     }
     summary = summarise(config, per_seed, extra)
+    add_returns(summary, per_seed)
+    write_rl_report(out, summary, metrics)
     _write_outputs(out, summary, metrics)
     return summary

@@ -3,7 +3,10 @@
 One update: collect a rollout (hidden state burnt in from the current episodes), compute GAE
 advantages, then ``epochs`` passes over random minibatches of sequence segments, each segment
 re-run from its stored initial state. Truncation at the time limit is treated as termination (as in
-CleanRL's PPO); with the velocities hidden, bootstrapping it would need the critic's state too.
+CleanRL's PPO) unless ``RLConfig.bootstrap_truncation`` is set: then the critic's value of the final
+observation, read from its carried state, is added to the last reward (Meta-World, whose episodes
+only ever end at the time limit). The action distribution is the agent's ``head`` (categorical or
+Gaussian, :mod:`fleetmerge.fleet.rl.actions`).
 """
 
 from __future__ import annotations
@@ -46,18 +49,17 @@ def ppo_loss(
     config: RLConfig,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The clipped PPO loss on the segments ``seg_rows`` of ``rollout``."""
-    logits, values = segment_forward(agent, rollout, seg, seg_rows)
+    out, values = segment_forward(agent, rollout, seg, seg_rows)
     valid = seg.valid[seg_rows]
     t, e = seg.time[seg_rows][valid], seg.env[seg_rows][valid]
-    log_probs = torch.log_softmax(logits[valid], dim=-1)
-    new_logp = log_probs.gather(1, rollout.actions[t, e][:, None])[:, 0]
+    new_logp = agent.head.log_prob(out[valid], rollout.actions[t, e])
     adv = advantages[t, e]
     adv = (adv - adv.mean()) / (adv.std() + 1e-8) if adv.numel() > 1 else adv
     ratio = torch.exp(new_logp - rollout.logprobs[t, e])
     policy = -torch.min(ratio * adv, ratio.clamp(1 - config.clip, 1 + config.clip) * adv).mean()
     assert values is not None, "PPO needs the critic"
     value = 0.5 * (values[valid] - returns[t, e]).square().mean()
-    entropy = -(log_probs.exp() * log_probs).sum(-1).mean()
+    entropy = agent.head.entropy(out[valid]).mean()
     loss = policy + config.vf_coef * value - config.ent_coef * entropy
     return loss, {"policy": policy.detach(), "value": value.detach(), "entropy": entropy.detach()}
 
@@ -70,7 +72,8 @@ def ppo_update(
     generator: torch.Generator,
 ) -> dict[str, float]:
     """Collect one rollout and run the PPO epochs on it; returns ``train/*`` metrics."""
-    rollout = collect(agent, runner, config.rollout_steps, generator)
+    gamma = config.gamma if config.bootstrap_truncation else None
+    rollout = collect(agent, runner, config.rollout_steps, generator, bootstrap_gamma=gamma)
     advantages, returns = gae(rollout, config.gamma, config.gae_lambda)
     seg = segments(rollout.starts)
     count = len(seg.owner)

@@ -29,13 +29,12 @@ def reinforce_loss(
     agent: RecurrentActorCritic, batch: EpisodeBatch, config: RLConfig
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Policy-gradient loss of ``batch`` (re-run from the zero state at every episode start)."""
-    logits, _, _ = agent(batch.obs)
-    log_probs = torch.log_softmax(logits, dim=-1)
-    taken = log_probs.gather(2, batch.actions[..., None])[..., 0]
+    out, _, _ = agent(batch.obs)
+    taken = agent.head.log_prob(out, batch.actions)
     g = returns_to_go(batch.rewards, config.gamma)[batch.mask]
     adv = (g - g.mean()) / (g.std() + 1e-8) if g.numel() > 1 else g
     policy = -(taken[batch.mask] * adv).mean()
-    entropy = -(log_probs.exp() * log_probs).sum(-1)[batch.mask].mean()
+    entropy = agent.head.entropy(out)[batch.mask].mean()
     loss = policy - config.ent_coef * entropy
     return loss, {"policy": policy.detach(), "entropy": entropy.detach()}
 
@@ -56,5 +55,5 @@ def reinforce_update(
     clip_per_network(agent, config.max_grad_norm)
     optimiser.step()
     metrics = {f"train/{k}": float(v) for k, v in parts.items()}
-    metrics["train/episode_return"] = float(batch.rewards.sum(1).mean())
+    metrics["train/episode_return"] = float(batch.rewards.sum(1).mean()) / runner.reward_scale
     return metrics

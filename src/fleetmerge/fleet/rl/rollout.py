@@ -11,7 +11,7 @@ episode — each from its stored initial state (carried or zero), in one batched
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,27 +19,51 @@ import numpy as np
 import torch
 
 from fleetmerge.fleet.rl.agent import AgentState, RecurrentActorCritic, reset_done, select_rows
-from fleetmerge.fleet.rl.envs import CartPoleVariant, make_vector_env, sub_envs
+from fleetmerge.fleet.rl.robot_env import RobotEnv, make_vector_env, sub_envs
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """One step of every env of a runner."""
+
+    rewards: np.ndarray
+    """``(E,)`` float32, multiplied by the runner's ``reward_scale``."""
+    done: np.ndarray
+    """``(E,)`` bool: the episode ended (terminated or truncated); the env already reset."""
+    truncated: np.ndarray
+    """``(E,)`` bool: the episode ended at the time limit without terminating."""
+    final_obs: np.ndarray
+    """``(E, obs_dim)`` float32: the last observation of each ended episode (zeros elsewhere)."""
 
 
 @dataclass
 class EnvRunner:
     """A robot's envs, the current observation and, per env, the current episode's observations."""
 
-    variants: tuple[CartPoleVariant, ...]
+    variants: tuple[RobotEnv, ...]
     max_episode_steps: int
     seed: int
     recent_size: int = 8
+    recent_window: int | None = None
+    """Keep only the first this many steps of each recent episode (all of them: ``None``)."""
+    reward_scale: float = 1.0
+    """Multiplies the rewards the learner sees (returns are reported unscaled)."""
     envs: Any = field(init=False, repr=False)
     obs: np.ndarray = field(init=False)
     history: list[list[np.ndarray]] = field(init=False)
     running: np.ndarray = field(init=False)
+    succeeded: np.ndarray = field(init=False)
+    """Per env: whether ``info["success"]`` was set in the current episode."""
     recent: deque[np.ndarray] = field(init=False)
     """Observations of the most recent finished episodes (the robot's own recent trajectories)."""
     finished: list[float] = field(init=False, default_factory=list)
     """Returns of the episodes finished since :meth:`pop_returns` was last called."""
+    finished_success: list[bool] = field(init=False, default_factory=list)
+    """... and whether each succeeded (envs that report ``info["success"]``)."""
     env_steps: int = field(init=False, default=0)
     """Sub-env steps taken by this runner (diagnostic, for throughput)."""
+    reports_success: bool = field(init=False, default=False)
+    """Whether the envs set ``info["success"]`` (Meta-World does, CartPole does not)."""
 
     def __post_init__(self) -> None:
         self.envs = make_vector_env(self.variants, self.max_episode_steps)
@@ -47,6 +71,7 @@ class EnvRunner:
         self.obs = np.asarray(obs, dtype=np.float32)
         self.history = [[] for _ in self.variants]
         self.running = np.zeros(len(self.variants))
+        self.succeeded = np.zeros(len(self.variants), dtype=bool)
         self.recent = deque(maxlen=self.recent_size)
 
     @property
@@ -58,45 +83,76 @@ class EnvRunner:
         dim = self.obs.shape[-1]
         return [np.asarray(h, dtype=np.float32).reshape(len(h), dim) for h in self.history]
 
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Act in every env; returns rewards ``(E,)`` and done flags ``(E,)`` (terminated or truncated)."""
-        next_obs, rewards, terminated, truncated, _ = self.envs.step(actions)
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Act in every env (actions already in the env's action space)."""
+        next_obs, rewards, terminated, truncated, info = self.envs.step(actions)
         done = np.logical_or(terminated, truncated)
         self.env_steps += self.num_envs
         self.running += rewards
+        self.succeeded |= _step_success(info, done, self.num_envs)
+        self.reports_success |= "success" in info or "success" in info.get("final_info", {})
+        final_obs = np.zeros_like(self.obs)
         for e in range(self.num_envs):
             self.history[e].append(self.obs[e].copy())
             if done[e]:
-                self.recent.append(np.stack(self.history[e]))
+                final_obs[e] = info["final_obs"][e]
+                self.recent.append(np.stack(self.history[e][: self.recent_window]))
                 self.finished.append(float(self.running[e]))
-                self.history[e], self.running[e] = [], 0.0
+                self.finished_success.append(bool(self.succeeded[e]))
+                self.history[e], self.running[e], self.succeeded[e] = [], 0.0, False
         self.obs = np.asarray(next_obs, dtype=np.float32)
-        return np.asarray(rewards, dtype=np.float32), done
+        scaled = np.asarray(rewards, dtype=np.float32) * np.float32(self.reward_scale)
+        return StepResult(scaled, done, np.logical_and(truncated, ~terminated), final_obs)
 
     def pop_returns(self) -> list[float]:
         out, self.finished = self.finished, []
         return out
 
+    def pop_successes(self) -> list[bool]:
+        out, self.finished_success = self.finished_success, []
+        return out
+
     def snapshot(self) -> dict[str, Any]:
-        """JSON-serialisable state: env physics and RNGs, observations, episode histories."""
+        """JSON-serialisable state: the envs' snapshots and the episodes' running sums. The arrays
+        (current observations, episode histories, recent episodes) are in :meth:`tensors`."""
         return {
             "envs": [env.snapshot() for env in sub_envs(self.envs)],
-            "obs": self.obs.tolist(),
-            "history": [np.asarray(h).tolist() for h in self.history],
             "running": self.running.tolist(),
-            "recent": [ep.tolist() for ep in self.recent],
+            "succeeded": self.succeeded.tolist(),
+            "recent": len(self.recent),
         }
 
-    def restore(self, snapshot: dict[str, Any]) -> None:
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """The arrays of the runner's state, named ``obs``, ``history.<env>``, ``recent.<i>``."""
+        out = {"obs": torch.as_tensor(self.obs).clone()}
+        out.update({f"history.{e}": torch.as_tensor(h) for e, h in enumerate(self.histories())})
+        out.update({f"recent.{i}": torch.as_tensor(ep) for i, ep in enumerate(self.recent)})
+        return out
+
+    def restore(self, snapshot: dict[str, Any], tensors: Mapping[str, torch.Tensor]) -> None:
+        """Return to a :meth:`snapshot` with its :meth:`tensors` (the runner must have the same variants)."""
         for env, state in zip(sub_envs(self.envs), snapshot["envs"], strict=True):
             env.restore(state)
-        self.obs = np.asarray(snapshot["obs"], dtype=np.float32)
-        self.history = [[np.asarray(o, dtype=np.float32) for o in h] for h in snapshot["history"]]
+        self.obs = tensors["obs"].numpy().astype(np.float32)
+        self.history = [list(tensors[f"history.{e}"].numpy()) for e in range(self.num_envs)]
         self.running = np.asarray(snapshot["running"], dtype=np.float64)
+        self.succeeded = np.asarray(snapshot["succeeded"], dtype=bool)
         self.recent = deque(
-            (np.asarray(ep, dtype=np.float32) for ep in snapshot["recent"]), maxlen=self.recent_size
+            (tensors[f"recent.{i}"].numpy() for i in range(snapshot["recent"])), maxlen=self.recent_size
         )
-        self.finished = []
+        self.finished, self.finished_success = [], []
+
+
+def _step_success(info: Mapping[str, Any], done: np.ndarray, n: int) -> np.ndarray:
+    """Per env, ``info["success"]`` of the step just taken (``final_info`` where the env reset)."""
+    out = np.zeros(n, dtype=bool)
+    if "success" in info:
+        out |= np.asarray(info["success"], dtype=bool) & np.asarray(info["_success"], dtype=bool)
+    final = info.get("final_info", {})
+    if "success" in final:
+        ended = np.asarray(final["success"], dtype=bool) & np.asarray(final["_success"], dtype=bool)
+        out = np.where(done, ended, out)
+    return out
 
 
 @dataclass
@@ -107,13 +163,13 @@ class Rollout:
     obs: torch.Tensor
     """``(T, E, obs_dim)``"""
     actions: torch.Tensor
-    """``(T, E)`` long"""
+    """``(T, E)`` long (categorical) or ``(T, E, A)`` float (Gaussian; before clipping)"""
     logprobs: torch.Tensor
     """``(T, E)``"""
     values: torch.Tensor
     """``(T, E)``"""
     rewards: torch.Tensor
-    """``(T, E)``"""
+    """``(T, E)``: scaled, plus ``γ·V(final obs)`` at truncations when bootstrapping"""
     dones: torch.Tensor
     """``(T, E)`` bool"""
     starts: torch.Tensor
@@ -123,16 +179,20 @@ class Rollout:
     """``(E,)``: the critic's value of the observation after the last step."""
 
 
-def sample_actions(logits: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-    """One action per row of ``logits`` ``(B, A)``, reproducible through ``generator``."""
-    return torch.multinomial(torch.softmax(logits, dim=-1), 1, generator=generator)[:, 0]
-
-
 @torch.no_grad()
 def collect(
-    agent: RecurrentActorCritic, runner: EnvRunner, steps: int, generator: torch.Generator
+    agent: RecurrentActorCritic,
+    runner: EnvRunner,
+    steps: int,
+    generator: torch.Generator,
+    bootstrap_gamma: float | None = None,
 ) -> Rollout:
-    """``steps`` steps in every env of ``runner``, starting from the burnt-in hidden state."""
+    """``steps`` steps in every env of ``runner``, starting from the burnt-in hidden state.
+
+    With ``bootstrap_gamma`` (and a critic), an episode cut by the time limit gets
+    ``γ·V(final obs)`` added to its last reward, the critic reading the final observation from its
+    carried state: the time limit is then not mistaken for a terminal state (Meta-World has none).
+    """
     state = agent.burn_in(runner.histories())
     initial = state
     buffers: dict[str, list[torch.Tensor]] = {
@@ -141,16 +201,23 @@ def collect(
     for _ in range(steps):
         obs = torch.as_tensor(runner.obs)
         buffers["st"].append(torch.tensor([not h for h in runner.history]))
-        logits, values, state = agent(obs[:, None], state)
-        action = sample_actions(logits[:, 0], generator)
-        rewards, done = runner.step(action.numpy())
-        done_t = torch.as_tensor(done)
+        out, values, state = agent(obs[:, None], state)
+        action = agent.head.sample(out[:, 0], generator)
+        step = runner.step(agent.head.to_env(action))
+        rewards = torch.as_tensor(step.rewards)
+        if bootstrap_gamma is not None and agent.critic is not None and step.truncated.any():
+            rows = torch.as_tensor(np.flatnonzero(step.truncated))
+            final = torch.as_tensor(step.final_obs)[rows][:, None]
+            _, final_values, _ = agent(final, select_rows(state, rows))
+            assert final_values is not None
+            rewards[rows] += bootstrap_gamma * final_values[:, 0]
+        done_t = torch.as_tensor(step.done)
         state = reset_done(state, done_t)
         buffers["obs"].append(obs)
         buffers["act"].append(action)
-        buffers["logp"].append(torch.log_softmax(logits[:, 0], -1).gather(1, action[:, None])[:, 0])
+        buffers["logp"].append(agent.head.log_prob(out[:, 0], action))
         buffers["val"].append(values[:, 0] if values is not None else torch.zeros(len(action)))
-        buffers["rew"].append(torch.as_tensor(rewards))
+        buffers["rew"].append(rewards)
         buffers["done"].append(done_t)
     _, last, _ = agent(torch.as_tensor(runner.obs)[:, None], state)
     return Rollout(
@@ -204,7 +271,7 @@ def segments(starts: torch.Tensor) -> Segments:
 def segment_forward(
     agent: RecurrentActorCritic, rollout: Rollout, seg: Segments, rows: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Logits ``(S', L, A)`` and values ``(S', L)`` of segments ``rows`` (all by default)."""
+    """Distribution outputs ``(S', L, W)`` and values ``(S', L)`` of segments ``rows`` (all by default)."""
     rows = torch.arange(len(seg.owner)) if rows is None else rows
     obs = rollout.obs[seg.time[rows], seg.env[rows]]
     state = select_rows(rollout.initial_state, seg.owner[rows])
@@ -215,7 +282,8 @@ def segment_forward(
 
 @dataclass
 class EpisodeBatch:
-    """Whole episodes from a reset, padded: ``obs (E, L, D)``, ``actions``/``rewards``/``mask (E, L)``."""
+    """Whole episodes from a reset, padded: ``obs (E, L, D)``, ``rewards``/``mask (E, L)``, ``actions``
+    ``(E, L)`` or ``(E, L, A)``."""
 
     obs: torch.Tensor
     actions: torch.Tensor
@@ -233,19 +301,20 @@ def collect_episodes(
     runner.obs = np.asarray(obs_np, dtype=np.float32)
     runner.history = [[] for _ in runner.variants]
     runner.running[:] = 0.0
+    runner.succeeded[:] = False
     alive = torch.ones(runner.num_envs, dtype=torch.bool)
     state = agent.initial_state(runner.num_envs)
     rows: dict[str, list[torch.Tensor]] = {"obs": [], "act": [], "rew": [], "mask": []}
     while bool(alive.any()) and len(rows["obs"]) < runner.max_episode_steps:
         obs = torch.as_tensor(runner.obs)
-        logits, _, state = agent(obs[:, None], state)
-        action = sample_actions(logits[:, 0], generator)
-        rewards, done = runner.step(action.numpy())
+        out, _, state = agent(obs[:, None], state)
+        action = agent.head.sample(out[:, 0], generator)
+        step = runner.step(agent.head.to_env(action))
         rows["obs"].append(obs)
         rows["act"].append(action)
-        rows["rew"].append(torch.as_tensor(rewards) * alive)
+        rows["rew"].append(torch.as_tensor(step.rewards) * alive)
         rows["mask"].append(alive.clone())
-        alive &= ~torch.as_tensor(done)
+        alive &= ~torch.as_tensor(step.done)
     return EpisodeBatch(*(torch.stack(rows[k], dim=1) for k in ("obs", "act", "rew", "mask")))
 
 
