@@ -110,9 +110,10 @@ def test_fleet_merge_with_a_loss_callable_merges_a_permuted_copy_exactly() -> No
     target = _first_output(c.model, theta, c.inputs)
     torch.testing.assert_close(_first_output(c.model, result.params, c.inputs), target, atol=1e-5, rtol=1e-4)
     assert result.info["objective"] == "data"
-    # per robot: 60 steps, then (if P is closer to the anchor than the identity) the guard judges P
-    # and the identity 4 times each
-    assert len(calls) in (2 * 60 + 8, 2 * 60 + 16)
+    # per robot 60 steps; the guard's loss judge (P and the identity, 4 calls each) runs only where
+    # P is closer to the anchor: for the first robot visited (it undoes the planted permutation),
+    # not for the second, already aligned to it (its P is the identity)
+    assert len(calls) == 2 * 60 + 8
 
 
 def test_the_guard_refuses_a_permutation_that_moves_the_weights_away_from_the_anchor() -> None:

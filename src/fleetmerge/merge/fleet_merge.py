@@ -21,6 +21,7 @@ does not contain the fresh local models) every robot aligns to it, in parallel.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -119,23 +120,19 @@ def identity_logits(
     return out
 
 
-_BF16_FAST: dict[str, bool] = {}
-
-
+@functools.cache
 def _bf16_is_fast() -> bool:
     """Whether a bfloat16 CPU matmul beats float32 by 2x here (timed once per process, ~20 ms)."""
-    if "cpu" not in _BF16_FAST:
-        a, b = torch.randn(1024, 256), torch.randn(256, 256)
-        timings = {}
-        for dtype in (torch.float32, torch.bfloat16):
-            x, y = a.to(dtype), b.to(dtype)
-            x @ y  # warm up
-            start = time.perf_counter()
-            for _ in range(5):
-                x @ y
-            timings[dtype] = time.perf_counter() - start
-        _BF16_FAST["cpu"] = timings[torch.bfloat16] * 2 <= timings[torch.float32]
-    return _BF16_FAST["cpu"]
+    a, b = torch.randn(1024, 256), torch.randn(256, 256)
+    timings = {}
+    for dtype in (torch.float32, torch.bfloat16):
+        x, y = a.to(dtype), b.to(dtype)
+        x @ y  # warm up
+        start = time.perf_counter()
+        for _ in range(5):
+            x @ y
+        timings[dtype] = time.perf_counter() - start
+    return timings[torch.bfloat16] * 2 <= timings[torch.float32]
 
 
 def matmul_dtype(config: AlignConfig, spec: PermutationSpec, device: torch.device) -> torch.dtype:
@@ -155,8 +152,12 @@ def hard_projection(soft: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(perm).long().to(soft.device)
 
 
+def _permuted_keys(spec: PermutationSpec) -> list[str]:
+    return [k for k, entries in spec.axes.items() if any(e is not None for e in entries)]
+
+
 def _distance(spec: PermutationSpec, anchor: Mapping[str, torch.Tensor]) -> LossFn:
-    permuted = [k for k, entries in spec.axes.items() if any(e is not None for e in entries)]
+    permuted = _permuted_keys(spec)
 
     def loss(params: Params) -> torch.Tensor:
         return sum((params[k] - anchor[k]).square().sum() for k in permuted)  # type: ignore[return-value]
@@ -186,7 +187,8 @@ def soft_align(
         logits: warm start (e.g. the previous round's); identity-like by default.
         generator: draws the interpolation weights λ (CPU generator).
         guard_fn: deterministic objective for the guard (e.g. the robot's loss on fixed batches);
-            by default the weight distance (data-free) or the mean of 4 ``loss_fn`` calls.
+            by default the mean of 4 ``loss_fn`` calls (data-free: none, the weight condition
+            of the guard already decides).
 
     Returns:
         :class:`Alignment` whose ``perms`` satisfy: ``apply_permutation(spec, perms, model)`` is
@@ -206,7 +208,7 @@ def soft_align(
     losses: list[float] = []
     warm = {n: SinkhornWarmStart() for n in params}
     dtype = matmul_dtype(config, spec, device)
-    permuted_keys = {k for k, entries in spec.axes.items() if any(e is not None for e in entries)}
+    permuted_keys = set(_permuted_keys(spec))
     frozen_lp = {
         k: v.to(dtype) if v.is_floating_point() and k in permuted_keys else v for k, v in frozen.items()
     }
@@ -232,7 +234,7 @@ def soft_align(
     perms = {n: hard_projection(s) for n, s in soft.items()}
     rejected = False
     if config.guard and config.hard:
-        judge = guard_fn or _default_guard(spec, centre, objective, data_objective)
+        judge = guard_fn or (_mean_of_calls(objective) if data_objective else None)
         rejected = not _beats_identity(spec, centre, frozen, perms, judge, config.guard_at)
         if rejected:
             perms = {n: torch.arange(len(p), device=p.device) for n, p in perms.items()}
@@ -248,12 +250,9 @@ def soft_align(
     return Alignment(perms, {n: x.detach() for n, x in params.items()}, soft, info)
 
 
-def _default_guard(
-    spec: PermutationSpec, centre: Params, objective: LossFn, data_objective: bool
-) -> Callable[[Params], float]:
-    if not data_objective:
-        return lambda candidate: float(objective(candidate))
-    return lambda candidate: float(np.mean([float(objective(candidate)) for _ in range(4)]))
+def _mean_of_calls(objective: LossFn, calls: int = 4) -> Callable[[Params], float]:
+    """The default data judge: the mean of a few calls of the (stochastic) robot loss."""
+    return lambda candidate: float(np.mean([float(objective(candidate)) for _ in range(calls)]))
 
 
 @torch.no_grad()
@@ -262,15 +261,19 @@ def _beats_identity(
     centre: Params,
     model: Params,
     perms: Perms,
-    judge: Callable[[Params], float],
+    judge: Callable[[Params], float] | None,
     at: float,
 ) -> bool:
-    """True when ``lerp(centre, P·θ, at)`` scores lower than ``lerp(centre, θ, at)`` under ``judge``
-    and ``P·θ`` lies closer to ``centre`` than ``θ`` does (squared distance of the permuted tensors)."""
+    """True when ``P·θ`` lies closer to ``centre`` than ``θ`` does (squared distance of the permuted
+    tensors) and, given a ``judge``, ``lerp(centre, P·θ, at)`` scores lower than ``lerp(centre, θ, at)``.
+    (Data-free, the judge would be the distance itself, which the first test already decides:
+    ``|lerp(c, x, g) - c|² = g²·|x - c|²``.)"""
     permuted = apply_permutation(spec, perms, model)
     distance = _distance(spec, centre)
     if float(distance(permuted)) >= float(distance(model)):
         return False
+    if judge is None:
+        return True
 
     def point(params: Params) -> Params:
         return {k: torch.lerp(centre[k], v, at) if v.is_floating_point() else v for k, v in params.items()}

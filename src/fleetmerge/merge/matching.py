@@ -67,21 +67,6 @@ def assignment_matrix(
     return total
 
 
-def local_objective(
-    spec: PermutationSpec,
-    name: str,
-    reference: Mapping[str, torch.Tensor],
-    other: Mapping[str, torch.Tensor],
-    perms: Mapping[str, torch.Tensor],
-) -> float:
-    """The part of the exact objective that depends on permutation ``name``."""
-    keys = {key for key, _ in spec.perm_to_axes[name]}
-    return sum(
-        float((reference[k].double() * permute_tensor(other[k].double(), spec.axes[k], perms)).sum())
-        for k in keys
-    )
-
-
 def _blocks(tensor: torch.Tensor, axis: int, blocks: int) -> torch.Tensor:
     """A view ``(blocks, n, rest)`` of ``tensor`` with the units of ``axis`` in the middle."""
     moved = tensor.movedim(axis, 0)
@@ -270,7 +255,7 @@ def weight_matching(
     names = list(spec.sizes)
     if history is not None:
         history.append(matching_objective(spec, ref32, other32, perms))
-    if permuted is None or init_perms is None:
+    if permuted is None:
         permuted = {k: permute_tensor(other32[k], spec.axes[k], perms) for k in spec.axes}
     matcher = _Matcher(spec, ref32, permuted, perms)
     for _ in range(max_iter):

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -239,7 +239,7 @@ def _one_round(
     fleet: RLFleet, method: str, r: int, learners: list[Learner], global_params: Params
 ) -> tuple[Params, dict[str, Any]]:
     cfg = fleet.config
-    align = replace(cfg.align, steps=cfg.round_align_steps)  # as the behaviour-cloning fleet's rounds
+    align = cfg.round_align  # as the behaviour-cloning fleet's rounds
     chosen = sample_robots(fleet, r)
     updates = [
         learner_step(
