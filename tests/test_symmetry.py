@@ -24,6 +24,7 @@ from fleetmerge.symmetry import (
     spec_for,
     validate_spec,
 )
+from fleetmerge.symmetry.soft import SoftDistance
 
 from zoo import MLP, RecurrentNet, make_case
 
@@ -195,3 +196,30 @@ def test_soft_permutation_of_a_hard_matrix_equals_the_hard_permutation(
     for key, value in hard_result.items():
         if value.is_floating_point():
             torch.testing.assert_close(soft_result[key], value)
+
+
+@settings(max_examples=25, deadline=None)
+@given(cases)
+def test_soft_distance_value_and_gradient_equal_autograd(case: tuple[str, list[int], int, int]) -> None:
+    kind, sizes, layers, seed = case
+    c = make_case(kind, sizes, layers, seed)
+    spec = spec_for(c.model)
+    gen = torch.Generator().manual_seed(seed)
+    params = {k: v.double() for k, v in c.model.state_dict().items()}
+    target = {k: torch.randn(v.shape, generator=gen, dtype=v.dtype) for k, v in params.items()}
+    soft = {
+        n: torch.rand(size, size, generator=gen, dtype=torch.float64).requires_grad_(True)
+        for n, size in spec.sizes.items()
+    }
+    permuted = apply_soft_permutation(spec, soft, params)
+    keys = [k for k, entries in spec.axes.items() if any(e is not None for e in entries)]
+    expected = sum((permuted[k] - target[k]).square().sum() for k in keys)
+    grads = torch.autograd.grad(expected, list(soft.values()))
+    value, ours = SoftDistance(spec, params, target)({n: s.detach() for n, s in soft.items()})
+    assert value == pytest.approx(float(expected.detach()), rel=1e-10)
+    for (name, _), grad in zip(soft.items(), grads, strict=True):
+        torch.testing.assert_close(ours[name], grad, rtol=1e-9, atol=1e-9)
+    skipped, again = SoftDistance(spec, params, target)({n: s.detach() for n, s in soft.items()}, value=False)
+    assert skipped is None
+    for name in soft:
+        torch.testing.assert_close(again[name], ours[name], rtol=0, atol=0)

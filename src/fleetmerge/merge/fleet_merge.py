@@ -36,8 +36,8 @@ from scipy.optimize import linear_sum_assignment
 from fleetmerge.merge.average import weighted_average
 from fleetmerge.merge.rebasin import _leave_one_out
 from fleetmerge.merge.result import MergeResult, check_models, normalise_weights
-from fleetmerge.merge.sinkhorn import SinkhornWarmStart, sinkhorn
-from fleetmerge.symmetry.soft import apply_soft_permutation
+from fleetmerge.merge.sinkhorn import SinkhornWarmStart, implicit_grad, sinkhorn
+from fleetmerge.symmetry.soft import SoftDistance, apply_soft_permutation
 from fleetmerge.symmetry.spec import Params, Perms, PermutationSpec, apply_permutation
 
 log = logging.getLogger(__name__)
@@ -209,26 +209,40 @@ def soft_align(
     warm = {n: SinkhornWarmStart() for n in params}
     dtype = matmul_dtype(config, spec, device)
     permuted_keys = set(_permuted_keys(spec))
-    frozen_lp = {
-        k: v.to(dtype) if v.is_floating_point() and k in permuted_keys else v for k, v in frozen.items()
-    }
+    if data_objective:  # the model in the product dtype, cast once
+        frozen_lp = {
+            k: v.to(dtype) if v.is_floating_point() and k in permuted_keys else v for k, v in frozen.items()
+        }
+    else:
+        distance = SoftDistance(spec, frozen, centre, dtype)
 
     def normalise(name: str, x: torch.Tensor) -> torch.Tensor:
         return sinkhorn(x, config.tau, config.sinkhorn_iters, warm=warm[name], tol=config.sinkhorn_tol)
 
-    for _ in range(config.steps):
-        soft = {n: normalise(n, x) for n, x in params.items()}
-        candidate = apply_soft_permutation(spec, soft, frozen_lp, dtype)
-        if data_objective and config.interpolate:
-            lam = float(torch.rand((), generator=generator))
-            candidate = {
-                k: torch.lerp(centre[k], v, lam) if v.is_floating_point() else v for k, v in candidate.items()
-            }
-        loss = objective(candidate)
-        optimiser.zero_grad(set_to_none=True)
-        loss.backward()
+    for step in range(config.steps):
+        if data_objective:
+            soft = {n: normalise(n, x) for n, x in params.items()}
+            candidate = apply_soft_permutation(spec, soft, frozen_lp, dtype)
+            if config.interpolate:
+                lam = float(torch.rand((), generator=generator))
+                candidate = {
+                    k: torch.lerp(centre[k], v, lam) if v.is_floating_point() else v
+                    for k, v in candidate.items()
+                }
+            loss = objective(candidate)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            losses.append(float(loss.detach()))
+        else:  # data-free: the distance's gradient in closed form, no autograd graph
+            with torch.no_grad():
+                soft = {n: normalise(n, x) for n, x in params.items()}
+                # the value is diagnostics only: computed on the first and the last step
+                value, soft_grads = distance(soft, value=step in (0, config.steps - 1))
+                for n, x in params.items():
+                    x.grad = implicit_grad(soft[n], soft_grads[n], config.tau).to(x.dtype)
+            if value is not None:
+                losses.append(value)
         optimiser.step()
-        losses.append(float(loss.detach()))
     with torch.no_grad():
         soft = {n: normalise(n, x) for n, x in params.items()}
     perms = {n: hard_projection(s) for n, s in soft.items()}

@@ -9,8 +9,8 @@ column constraints gives, for an upstream gradient ``G`` and ``M = G ∘ P``,
     [Pᵀ I ] [b] = [Mᵀ1],        dL/dX = (M - P ∘ (a 1ᵀ + 1 bᵀ)) / τ,
 
 solved through the ``n × n`` Schur complement ``(I - PᵀP) b = Mᵀ1 - Pᵀ M 1`` (its one-dimensional
-null space, the gauge ``a + t, b - t``, is removed by adding ``11ᵀ/n``). The forward runs without
-autograd, so memory does not grow with the number of iterations.
+null space, the gauge ``a + t, b - t``, is removed by adding ``11ᵀ/n``) by conjugate gradients.
+The forward runs without autograd, so memory does not grow with the number of iterations.
 """
 
 from __future__ import annotations
@@ -27,6 +27,8 @@ class SinkhornWarmStart:
     little between optimiser steps converge in a few iterations instead of ``iters``)."""
 
     g: torch.Tensor | None = None
+    f: torch.Tensor | None = None
+    """The row potential of the last call (with ``g``, the stabilised kernel of the next call)."""
     iterations: list[int] = field(default_factory=list)
     """Iterations each call took (diagnostics)."""
 
@@ -41,24 +43,69 @@ def _sinkhorn_log(
     """``log P = X/τ - f 1ᵀ - 1 gᵀ`` after ``iters`` row/column normalisation pairs (fewer when the
     row potential ``f`` moves by less than ``tol`` in one pair), in the dual (potential) form."""
     scaled = logits / tau
-    g = warm.g if warm is not None and warm.g is not None and warm.g.shape[0] == logits.shape[0] else None
-    if g is None:
-        g = torch.zeros(logits.shape[1], dtype=logits.dtype, device=logits.device)
-    f: torch.Tensor | None = None
-    done = iters
+    n = logits.shape[0]
+    warm_f = warm.f if warm is not None and warm.f is not None and warm.f.shape[0] == n else None
+    warm_g = warm.g if warm is not None and warm.g is not None and warm.g.shape[0] == n else None
+    if warm_f is not None and warm_g is not None:
+        # every pair, the first included, through the kernel stabilised at the last call's potentials
+        f, g, done = _stabilised_iterations(scaled, warm_f, warm_g, iters, tol, first=True)
+    else:
+        g = warm_g if warm_g is not None else scaled.new_zeros(n)
+        f = torch.logsumexp(scaled - g[None, :], dim=1)
+        g = torch.logsumexp(scaled - f[:, None], dim=0)
+        done = 1
+        if iters > 1:
+            f, g, more = _stabilised_iterations(scaled, f, g, iters - 1, tol)
+            done += more
+    if warm is not None:
+        warm.g = g.detach()
+        warm.f = f.detach()
+        warm.iterations.append(done)
+    return scaled - f[:, None] - g[None, :]
+
+
+def _stabilised_iterations(
+    scaled: torch.Tensor, f: torch.Tensor, g: torch.Tensor, iters: int, tol: float, first: bool = False
+) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Up to ``iters`` more log-domain pairs ``f = lse_j(s - g)``, ``g = lse_i(s - f)``, computed with
+    the kernel stabilised at the current potentials: with ``K = exp(s - f₀ 1ᵀ - 1 g₀ᵀ)`` (entries
+    at most 1: its columns are normalised), ``lse_j(s_ij - g_j) = f₀_i + log (K exp(g₀ - g))_i``
+    exactly, and likewise for ``g``. Each pair is then two matrix-vector products instead of two
+    passes of exp over the matrix. Should a product leave the safe range (potentials that moved
+    far, e.g. a cold start of sharp logits), the plain log-sum-exp pairs take over from there.
+
+    ``first``: the potentials come from an earlier call (no convergence test on the first pair).
+    """
+    f0, g0 = f, g
+    kernel = torch.exp(scaled - f0[:, None] - g0[None, :])
+    tiny = torch.finfo(scaled.dtype).tiny * 1e6
+    for it in range(iters):
+        row = kernel @ torch.exp(g0 - g)
+        if not bool(torch.isfinite(row).all() & (row > tiny).all()):
+            return _plain_iterations(scaled, f, g, iters - it, tol, it)
+        f_new = f0 + torch.log(row)
+        col = kernel.T @ torch.exp(f0 - f_new)
+        if not bool(torch.isfinite(col).all() & (col > tiny).all()):
+            return _plain_iterations(scaled, f, g, iters - it, tol, it)
+        g = g0 + torch.log(col)
+        converged = tol > 0 and not (first and it == 0) and float((f_new - f).abs().max()) < tol
+        f = f_new
+        if converged:
+            return f, g, it + 1
+    return f, g, iters
+
+
+def _plain_iterations(
+    scaled: torch.Tensor, f: torch.Tensor, g: torch.Tensor, iters: int, tol: float, done: int
+) -> tuple[torch.Tensor, torch.Tensor, int]:
     for it in range(iters):
         f_new = torch.logsumexp(scaled - g[None, :], dim=1)
         g = torch.logsumexp(scaled - f_new[:, None], dim=0)
-        converged = f is not None and tol > 0 and float((f_new - f).abs().max()) < tol
+        converged = tol > 0 and float((f_new - f).abs().max()) < tol
         f = f_new
         if converged:
-            done = it + 1
-            break
-    if warm is not None:
-        warm.g = g.detach()
-        warm.iterations.append(done)
-    assert f is not None
-    return scaled - f[:, None] - g[None, :]
+            return f, g, done + it + 1
+    return f, g, done + iters
 
 
 def sinkhorn_unrolled(logits: torch.Tensor, tau: float = 1.0, iters: int = 20) -> torch.Tensor:
@@ -84,16 +131,52 @@ class _ImplicitSinkhorn(torch.autograd.Function):
 
 
 def implicit_grad(p: torch.Tensor, grad: torch.Tensor, tau: float) -> torch.Tensor:
-    """``dL/dX`` at the Sinkhorn fixed point ``p`` for upstream gradient ``grad`` (both ``(n, n)``)."""
+    """``dL/dX`` at the Sinkhorn fixed point ``p`` for upstream gradient ``grad`` (both ``(n, n)``, or
+    a batch ``(k, n, n)`` of independent matrices solved together).
+
+    The Schur system is solved in float64 by conjugate gradients with products by ``p`` (it is
+    symmetric positive definite, its spectrum ``1 - σ_k(p)²`` plus the gauge's 1, so a soft ``p``
+    needs a handful of iterations and no ``n × n`` matrix is formed); a sharp ``p`` whose system is
+    ill-conditioned falls back to a direct solve."""
     p64, g64 = p.double(), grad.double()
-    n = p64.shape[0]
     m = g64 * p64
-    row, col = m.sum(dim=1), m.sum(dim=0)
-    eye = torch.eye(n, dtype=torch.float64, device=p.device)
-    schur = eye - p64.T @ p64 + torch.full_like(eye, 1.0 / n)
-    b = torch.linalg.solve(schur, col - p64.T @ row)
-    a = row - p64 @ b
-    return (m - p64 * (a[:, None] + b[None, :])) / tau
+    row, col = m.sum(dim=-1), m.sum(dim=-2)
+    # solved to the precision the gradient is returned in
+    b = _schur_solve(p64, col - _mv(p64.mT, row), rtol=1e-12 if grad.dtype == torch.float64 else 1e-8)
+    a = row - _mv(p64, b)
+    return (m - p64 * (a[..., :, None] + b[..., None, :])) / tau
+
+
+def _mv(matrix: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
+    return matrix @ vector if matrix.dim() == 2 else (matrix @ vector[..., None])[..., 0]
+
+
+def _schur_solve(p: torch.Tensor, rhs: torch.Tensor, rtol: float = 1e-12, max_iter: int = 60) -> torch.Tensor:
+    """``(I - pᵀp + 11ᵀ/n) x = rhs`` in float64 (``p`` ``(n, n)`` or ``(k, n, n)``, ``rhs`` ``(..., n)``)."""
+    n = p.shape[-1]
+
+    def apply(x: torch.Tensor) -> torch.Tensor:
+        return x - _mv(p.mT, _mv(p, x)) + x.mean(dim=-1, keepdim=True)
+
+    x = torch.zeros_like(rhs)
+    r = rhs.clone()
+    d = r.clone()
+    rr = (r * r).sum(dim=-1, keepdim=True)
+    stop = rtol * rtol * rr.clamp_min(1e-300)
+    for _ in range(max_iter):
+        if bool((rr <= stop).all()):
+            return x
+        q = apply(d)
+        alpha = rr / (d * q).sum(dim=-1, keepdim=True).clamp_min(1e-300)
+        x = x + alpha * d
+        r = r - alpha * q
+        rr_new = (r * r).sum(dim=-1, keepdim=True)
+        d = r + (rr_new / rr.clamp_min(1e-300)) * d
+        rr = rr_new
+    if bool((rr <= stop).all()):
+        return x
+    eye = torch.eye(n, dtype=p.dtype, device=p.device)
+    return torch.linalg.solve(eye - p.mT @ p + 1.0 / n, rhs)
 
 
 def sinkhorn(

@@ -82,3 +82,87 @@ def perm_to_matrix(perm: torch.Tensor, dtype: torch.dtype = torch.float32) -> to
     out = torch.zeros(n, n, dtype=dtype, device=perm.device)
     out[torch.arange(n, device=perm.device), perm] = 1
     return out
+
+
+def _soft_axis_grad(upstream: torch.Tensor, before: torch.Tensor, axis: int, blocks: int) -> torch.Tensor:
+    """``d<upstream, S ×_axis before>/dS`` for ``S`` acting on ``blocks`` blocks along ``axis``."""
+    n = before.shape[axis] // blocks
+    if axis == 0 and blocks == 1:
+        return upstream.reshape(n, -1) @ before.reshape(n, -1).T
+    if axis == before.dim() - 1:  # sum over every leading index and block: one (n, M) @ (M, n)
+        return upstream.reshape(-1, n).T @ before.reshape(-1, n)
+    up = upstream.movedim(axis, 0).reshape(blocks, n, -1)
+    bf = before.movedim(axis, 0).reshape(blocks, n, -1)
+    return (up @ bf.transpose(1, 2)).sum(dim=0)
+
+
+class SoftDistance:
+    """``Σ_k |S(params)_k - target_k|²`` over the permuted tensors, and its gradient in each soft matrix.
+
+    The same value and gradient as autograd through :func:`apply_soft_permutation` (a test checks
+    it), without building a graph: each tensor's chain of axis products is kept and walked back
+    once, every product in ``dtype`` with no casts between the axes. Built once per alignment:
+    ``params`` and ``target`` are cast to ``dtype`` and stored *unit-major* — a leading axis of
+    ``blocks`` gate blocks of ``n`` units, ``(blocks·n, ...)``, is kept as ``(n, blocks, ...)``, the
+    same entries in another order, which the distance does not see — so that every product is
+    one plain matrix multiplication.
+    """
+
+    def __init__(
+        self,
+        spec: PermutationSpec,
+        params: Mapping[str, torch.Tensor],
+        target: Mapping[str, torch.Tensor],
+        dtype: torch.dtype | None = None,
+    ) -> None:
+        self.dtype = dtype
+        self.items: list[tuple[torch.Tensor, torch.Tensor, list[tuple[int, str, int]]]] = []
+        for key, entries in spec.axes.items():
+            if all(e is None for e in entries):
+                continue
+            value, goal = params[key], target[key]
+            if dtype is not None:
+                value, goal = value.to(dtype), goal.to(dtype)
+            steps = [(axis, e.name, e.blocks) for axis, e in enumerate(entries) if e is not None]
+            first = entries[0]
+            if first is not None and first.blocks > 1:
+                value, goal = self._unit_major(value, first.blocks), self._unit_major(goal, first.blocks)
+                steps = [(0, first.name, 1)] + [(axis + 1, name, b) for axis, name, b in steps[1:]]
+            self.items.append((value, goal, steps))
+
+    @staticmethod
+    def _unit_major(x: torch.Tensor, blocks: int) -> torch.Tensor:
+        n = x.shape[0] // blocks
+        return x.reshape(blocks, n, *x.shape[1:]).movedim(0, 1).contiguous()
+
+    def __call__(
+        self, soft: Mapping[str, torch.Tensor], value: bool = True
+    ) -> tuple[float | None, dict[str, torch.Tensor]]:
+        """The distance (``None`` unless ``value``) and its gradient in each of ``soft``'s matrices."""
+        cast = {name: s.to(self.dtype) if self.dtype is not None else s for name, s in soft.items()}
+        grads: dict[str, torch.Tensor] = {}
+        total = 0.0
+        for params, target, steps in self.items:
+            chain = [params]
+            for axis, name, blocks in steps:
+                chain.append(_soft_axis(chain[-1], axis, cast[name], blocks))
+            residual = chain[-1] - target
+            if value:
+                accumulate = torch.float64 if residual.dtype == torch.float64 else torch.float32
+                total += float(torch.linalg.vector_norm(residual, dtype=accumulate)) ** 2
+            upstream = residual
+            for j in range(len(steps) - 1, -1, -1):
+                axis, name, blocks = steps[j]
+                grad = _soft_axis_grad(upstream, chain[j], axis, blocks).to(soft[name].dtype)
+                grads[name] = grad if name not in grads else grads[name] + grad
+                if j > 0:
+                    upstream = _soft_axis(upstream, axis, cast[name].T, blocks)
+        out = {name: 2.0 * grads[name] for name in soft}
+        return (total if value else None), out
+
+
+def _soft_axis(tensor: torch.Tensor, axis: int, soft: torch.Tensor, blocks: int) -> torch.Tensor:
+    """:func:`soft_permute_axis` in the tensor's dtype, a single 2-D product for a leading axis."""
+    if axis == 0 and blocks == 1:
+        return (soft @ tensor.reshape(tensor.shape[0], -1)).reshape(tensor.shape)
+    return soft_permute_axis(tensor, axis, soft, blocks)
