@@ -6,10 +6,20 @@ Measures, on the tasks given (MT10 by default):
   in 500-step episodes, resets included; one process.
 - ``wrapper``: the same through ``MetaWorldEnv`` (float32 cast, action clipping).
 - ``eval`` (and ``eval_2_workers``, half the environments in a worker process): ``Evaluator.run``
-  with a random LSTM actor (``--hidden`` units, torch, one thread) whose
-  actions are uniform noise plus its own output, so the simulator sees the same kind of actions
-  as in ``raw``; ``stop_on_success=False`` so every episode runs 500 steps as in ``raw``.
-  ``eval/raw`` is the issue's target (>= 0.8).
+  with a randomly initialised recurrent actor whose actions are uniform noise plus its own output,
+  so the simulator sees the same kind of actions as in ``raw``; ``stop_on_success=False`` so every
+  episode runs 500 steps as in ``raw``. ``eval/raw`` is the issue's target (>= 0.8). ``--actor``:
+
+  - ``policy`` (default): a ``RecurrentPolicy`` with the Meta-World fleet's architecture
+    (``MetaWorldFleet.policy_config``: MLP encoder 256, LSTM of ``--hidden`` units (default 128),
+    head 256; ``--encoder`` / ``--head`` change the widths) through ``policy.actor()``, which is
+    what evaluation uses: on the CPU the pure-numpy ``NumpyPolicyActor``;
+  - ``policy-torch``: the same policy through the torch adapter (``policy.actor("torch")``, one
+    torch forward per step: what ``policy.actor()`` was before the numpy path);
+  - ``torch-lstm``: a bare torch LSTM (default 64 units) and linear head, one thread (the earlier
+    default, kept for comparison with older numbers);
+  - ``numpy-rnn``: a numpy tanh-RNN (default 64 units), the cheapest recurrent actor, to show the
+    loop's own cost.
 - ``sync`` / ``async``: the same actor through Gymnasium's ``SyncVectorEnv`` (one env per task) and
   ``AsyncVectorEnv`` (2 worker processes, 2 tasks) against our loop on the same envs, to back the
   choice of an in-process loop.
@@ -33,14 +43,16 @@ import os
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, replace
+from typing import Any, Literal
 
 import numpy as np
 import torch
 
 from fleetmerge.envs.metaworld import Evaluator, collect, make_env, obs_dim, resolve_tasks
 from fleetmerge.envs.metaworld.gym_env import MetaWorldEnv
+from fleetmerge.fleet.benchmarks.metaworld import MetaWorldFleet
+from fleetmerge.policies import Normalizer, PolicyConfig, RecurrentCore, RecurrentPolicy
 
 EPISODE_STEPS = 500
 
@@ -116,12 +128,66 @@ class RandomRNNActor:
         return np.clip(noise + 0.1 * np.tanh(state @ self.w_out), -1.0, 1.0), state
 
 
-Actor = RandomLSTMActor | RandomRNNActor
+class RandomPolicyActor:
+    """A randomly initialised ``RecurrentPolicy`` (identity normalisers) behind ``policy.actor(backend)``:
+    its cost is a real policy's; actions are uniform noise plus a tenth of its squashed output."""
+
+    def __init__(self, config: PolicyConfig, seed: int, backend: Literal["auto", "torch"]) -> None:
+        torch.manual_seed(seed)
+        policy = RecurrentPolicy(
+            RecurrentCore(config), Normalizer.identity(config.obs_dim), Normalizer.identity(config.action_dim)
+        )
+        self.actor = policy.actor(backend)
+        self.rng = np.random.default_rng(seed)
+
+    def initial_state(self, batch_size: int) -> Any:
+        return self.actor.initial_state(batch_size)
+
+    def act(self, obs: np.ndarray, state: Any) -> tuple[np.ndarray, Any]:
+        policy, state = self.actor.act(obs, state)
+        noise = self.rng.uniform(-1.0, 1.0, size=policy.shape).astype(np.float32)
+        return np.clip(noise + 0.1 * np.tanh(policy), -1.0, 1.0), state
 
 
-def make_actor(kind: str, hidden: int) -> Actor:
-    cls = RandomLSTMActor if kind == "torch-lstm" else RandomRNNActor
-    return cls(obs_dim(task_id_onehot=True), hidden, seed=0)
+Actor = RandomLSTMActor | RandomRNNActor | RandomPolicyActor
+ACTORS = ("policy", "policy-torch", "torch-lstm", "numpy-rnn")
+
+
+def default_hidden(kind: str) -> int:
+    """The Meta-World fleet's LSTM width for the policy actors; 64 for the bare ones (older numbers)."""
+    return MetaWorldFleet.hidden if kind.startswith("policy") else 64
+
+
+def widths(text: str) -> tuple[int, ...]:
+    """``"256,256"`` -> ``(256, 256)``; ``""`` -> ``()``."""
+    return tuple(int(w) for w in text.split(",") if w.strip())
+
+
+def policy_config(args: argparse.Namespace) -> PolicyConfig:
+    """The Meta-World fleet's policy (one-hot observations) with ``--hidden``, ``--encoder``, ``--head``."""
+    config = MetaWorldFleet(hidden=args.hidden, onehot=True).policy_config()
+    encoder = config.encoder if args.encoder is None else widths(args.encoder)
+    head = config.head if args.head is None else widths(args.head)
+    return replace(config, encoder=encoder, head=head)
+
+
+def make_actor(args: argparse.Namespace) -> Actor:
+    if args.actor in ("policy", "policy-torch"):
+        backend: Literal["auto", "torch"] = "auto" if args.actor == "policy" else "torch"
+        return RandomPolicyActor(policy_config(args), seed=0, backend=backend)
+    cls = RandomLSTMActor if args.actor == "torch-lstm" else RandomRNNActor
+    return cls(obs_dim(task_id_onehot=True), args.hidden, seed=0)
+
+
+def describe_actor(args: argparse.Namespace) -> dict[str, Any]:
+    """The actor's name, the class that computes it (``NumpyPolicyActor`` for ``policy`` on the CPU)
+    and, for the policy actors, the architecture."""
+    actor = make_actor(args)
+    if not isinstance(actor, RandomPolicyActor):
+        return {"actor": f"{args.actor}-{args.hidden}", "actor_class": type(actor).__name__}
+    config = policy_config(args)
+    arch = {"encoder": config.encoder, "core": config.core, "hidden": config.hidden, "head": config.head}
+    return {"actor": f"{args.actor}-{args.hidden}", "actor_class": type(actor.actor).__name__, "policy": arch}
 
 
 def bench_raw(envs: Sequence[MetaWorldEnv], episodes: int, *, wrapped: bool, interleaved: bool) -> Rate:
@@ -159,13 +225,13 @@ def bench_eval(evaluator: Evaluator, actor: Actor, episodes: int, seed: int) -> 
     return timed(lambda: evaluator.run(actor, episodes_per_task=episodes, seed=seed).env_steps)
 
 
-def bench_gym_vector(tasks: list[str], episodes: int, kind: str, hidden: int, mode: str) -> Rate:
+def bench_gym_vector(tasks: list[str], episodes: int, args: argparse.Namespace, mode: str) -> Rate:
     import gymnasium as gym
 
     factories = [lambda t=t: make_env(t, seed=0, task_id_onehot=True) for t in tasks]
     vector_cls = gym.vector.AsyncVectorEnv if mode == "async" else gym.vector.SyncVectorEnv
     envs = vector_cls(factories)
-    actor = make_actor(kind, hidden)
+    actor = make_actor(args)
 
     def run() -> int:
         obs, _ = envs.reset(seed=0)
@@ -232,8 +298,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     )
     parser.add_argument("--tasks", default="mt10", help="mt10, mt50 or a,b,c (default mt10)")
     parser.add_argument("--episodes", type=int, default=1, help="500-step episodes per task for raw/eval")
-    parser.add_argument("--actor", choices=["torch-lstm", "numpy-rnn"], default="torch-lstm")
-    parser.add_argument("--hidden", type=int, default=64, help="recurrent units of the random actor")
+    parser.add_argument("--actor", choices=ACTORS, default="policy", help="see above (default policy)")
+    parser.add_argument(
+        "--hidden", type=int, default=None, help="recurrent units (default 128 for policy*, else 64)"
+    )
+    parser.add_argument(
+        "--encoder", default=None, help="policy* encoder widths, e.g. 256 or '' (default: the fleet's)"
+    )
+    parser.add_argument("--head", default=None, help="policy* head widths (default: the fleet's)")
     parser.add_argument("--num-envs", type=int, default=10, help="evaluation wave size")
     parser.add_argument("--reps", type=int, default=3, help="alternated repetitions of raw / eval")
     parser.add_argument("--collect-tasks", default=None, help="tasks to collect (default: --tasks)")
@@ -243,12 +315,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--mt50-build", action="store_true", help="also time metaworld.MT50() (~30 s)")
     parser.add_argument("--out", default=None, help="write the results as JSON here")
     args = parser.parse_args(argv)
+    if args.hidden is None:
+        args.hidden = default_hidden(args.actor)
     torch.set_num_threads(1)
     tasks = resolve_tasks(args.tasks)
     skip = set(filter(None, args.skip.split(",")))
     results: dict[str, Any] = {
         "tasks": tasks,
-        "actor": f"{args.actor}-{args.hidden}",
+        **describe_actor(args),
         "torch_threads": 1,
         "loadavg_before": os.getloadavg(),
     }
@@ -275,7 +349,7 @@ def measure_eval(tasks: list[str], args: argparse.Namespace) -> dict[str, Any]:
     Reported: the median rate of each variant and the median of the per-repetition ratios.
     """
     envs = [make_env(task, seed=0, task_id_onehot=True) for task in tasks]
-    actor = make_actor(args.actor, args.hidden)
+    actor = make_actor(args)
     settings: dict[str, Any] = {"task_id_onehot": True, "num_envs": args.num_envs, "stop_on_success": False}
     evaluators = {w: Evaluator(tasks, workers=w, **settings) for w in (1, 2)}
     for evaluator in evaluators.values():
@@ -325,17 +399,13 @@ def summarise(runs: dict[str, list[Rate]]) -> dict[str, Any]:
 def measure_vector(tasks: list[str], args: argparse.Namespace) -> dict[str, Any]:
     """Gymnasium's vector envs against our loop with the same actor and tasks."""
     pair = tasks[:2]
-    actor = make_actor(args.actor, args.hidden)
+    actor = make_actor(args)
     settings: dict[str, Any] = {"task_id_onehot": True, "stop_on_success": False}
-    out: dict[str, Any] = {
-        "sync_vector_env": bench_gym_vector(tasks, args.episodes, args.actor, args.hidden, "sync").as_dict()
-    }
+    out: dict[str, Any] = {"sync_vector_env": bench_gym_vector(tasks, args.episodes, args, "sync").as_dict()}
     with Evaluator(tasks, num_envs=len(tasks), **settings) as evaluator:
         evaluator.run(actor, episodes_per_task=1, seed=0)
         out["ours_same_envs"] = bench_eval(evaluator, actor, args.episodes, seed=1).as_dict()
-    out["async_vector_env_2proc"] = bench_gym_vector(
-        pair, args.episodes, args.actor, args.hidden, "async"
-    ).as_dict()
+    out["async_vector_env_2proc"] = bench_gym_vector(pair, args.episodes, args, "async").as_dict()
     with Evaluator(pair, num_envs=2, **settings) as evaluator:
         evaluator.run(actor, episodes_per_task=1, seed=0)
         out["ours_same_2_envs"] = bench_eval(evaluator, actor, args.episodes, seed=1).as_dict()

@@ -3,6 +3,7 @@ wrapper around it."""
 
 from fleetmerge.policies.core import PolicyConfig, RecurrentCore, State
 from fleetmerge.policies.normalizer import Normalizer, pool_normalizers
+from fleetmerge.policies.numpy_actor import NumpyPolicyActor, UnsupportedPolicy, try_numpy_actor
 from fleetmerge.policies.pointnet import PointNetEncoder
 from fleetmerge.policies.policy import (
     NumpyActor,
@@ -16,14 +17,17 @@ from fleetmerge.policies.policy import (
 __all__ = [
     "Normalizer",
     "NumpyActor",
+    "NumpyPolicyActor",
     "PointNetEncoder",
     "PolicyConfig",
     "RecurrentCore",
     "RecurrentPolicy",
     "State",
+    "UnsupportedPolicy",
     "load_policy",
     "pool_normalizers",
     "save_policy",
     "save_tensors_atomic",
+    "try_numpy_actor",
     "write_json_atomic",
 ]

@@ -11,7 +11,7 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -20,6 +20,7 @@ from safetensors.torch import load_file, save_file
 
 from fleetmerge.policies.core import PolicyConfig, RecurrentCore, State
 from fleetmerge.policies.normalizer import Normalizer
+from fleetmerge.policies.numpy_actor import NumpyPolicyActor, try_numpy_actor
 
 FORMAT = "fleetmerge-policy/1"
 
@@ -60,13 +61,32 @@ class RecurrentPolicy:
         action = out[:, 0]
         return (self.act_norm.denormalize(action) if self.act_norm is not None else action), state
 
-    def actor(self) -> NumpyActor:
-        """This policy behind the numpy :class:`fleetmerge.envs.actor.Actor` protocol."""
-        return NumpyActor(self)
+    def actor(self, backend: Literal["auto", "numpy", "torch"] = "auto") -> NumpyPolicyActor | NumpyActor:
+        """This policy behind the numpy :class:`fleetmerge.envs.actor.Actor` protocol.
+
+        ``auto`` (the default): on the CPU, the pure-numpy :class:`NumpyPolicyActor` (weights copied
+        once; 2.5-4x cheaper per call than torch for one step, ``docs/benchmarks/metaworld.md``; a
+        snapshot, so build a new actor after changing the weights), falling back to the torch
+        :class:`NumpyActor` for a configuration the numpy path cannot run; on another device, the
+        torch one. ``numpy`` / ``torch`` force
+        one (``numpy`` raises :class:`~fleetmerge.policies.numpy_actor.UnsupportedPolicy` where it
+        cannot run). Either actor's state is opaque to callers; both have the layout of
+        :data:`State` (numpy float32 arrays for the numpy actor).
+        """
+        if backend == "torch" or (backend == "auto" and self.device.type != "cpu"):
+            return NumpyActor(self)
+        if backend == "numpy":
+            return NumpyPolicyActor(self)
+        if backend != "auto":
+            raise ValueError(f"backend must be 'auto', 'numpy' or 'torch', got {backend!r}")
+        fast = try_numpy_actor(self)
+        return fast if fast is not None else NumpyActor(self)
 
 
 class NumpyActor:
-    """Adapter: numpy ``(E, obs_dim)`` in, numpy ``(E, action_dim)`` out, state kept by the caller."""
+    """Adapter: numpy ``(E, obs_dim)`` in, numpy ``(E, action_dim)`` out, state kept by the caller;
+    each step is a torch call on the policy's device (its live weights). On the CPU
+    :class:`NumpyPolicyActor` computes the same in numpy, with less overhead per call."""
 
     def __init__(self, policy: RecurrentPolicy) -> None:
         self.policy = policy
