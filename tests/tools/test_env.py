@@ -97,3 +97,19 @@ def test_unknown_task_or_tool_raises() -> None:
         ToolsEnv("saw")
     with pytest.raises(ValueError, match="does not exist"):
         ToolsEnv("knife", 99)
+
+
+def test_pressing_the_nut_down_turns_it_but_is_no_wrench_success() -> None:
+    # the screw couples rotation to height: a hand that only moves down turns the nut past the goal
+    # (this seed, measured); the rule counts only the turning done while the wrench turns too
+    from fleetmerge.envs.tools.tasks import TOOL_TURN_GOAL, TURN_GOAL
+
+    env = ToolsEnv("wrench", 1, num_points=64)
+    env.reset(seed=1_001_000_002)
+    down = np.array([0.0, 0.0, ACTION_LIMITS[2], 0.0, 0.0, 0.0], np.float32)
+    for _ in range(160):
+        _, _, terminated, _, info = env.step(down)
+        assert not terminated
+    assert info["metrics"]["turned"] >= TURN_GOAL
+    assert info["metrics"]["turned_by_tool"] < 0.1 * TOOL_TURN_GOAL
+    assert not info["success"]

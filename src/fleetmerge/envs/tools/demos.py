@@ -35,7 +35,7 @@ import numpy as np
 
 from .collect import collect_episode
 from .env import CONTROL_DT, ToolsEnv
-from .tasks import TASKS, make_task
+from .tasks import RULES_VERSION, TASKS, make_task
 from .toolgen import NUM_INSTANCES
 
 log = logging.getLogger(__name__)
@@ -245,6 +245,7 @@ def _env_meta(task: str, tool: int, seed: int, point_cloud: str, num_points: int
         "point_cloud": point_cloud,
         "num_points": int(num_points),
         "control_dt": CONTROL_DT,
+        "success_rules": RULES_VERSION,
         "drake": version("drake"),
     }
 

@@ -12,7 +12,10 @@
   locked until then, is unlocked and a spring pushes the halves apart. Success when broken and
   the halves are ``SPLIT_GOAL`` apart.
 - **wrench**: a square nut on a ``ScrewJoint`` around a bolt; success when it is turned
-  ``TURN_GOAL`` radians clockwise seen from above (tightened).
+  ``TURN_GOAL`` radians clockwise seen from above (tightened), at least ``TOOL_TURN_GOAL`` of it
+  *with the wrench*: while the tool turned clockwise about the vertical too. (The screw couples
+  rotation to height, so pressing down on the nut turns it as well: a hand that only moved
+  straight down scored 0.16 under the nut-only rule.)
 """
 
 from __future__ import annotations
@@ -42,6 +45,10 @@ LIFT_GOAL = 0.04
 CUT_GOAL = 0.6
 SPLIT_GOAL = 0.01
 TURN_GOAL = np.pi / 3
+TOOL_TURN_GOAL = np.pi / 6
+RULES_VERSION = 2
+"""Version of the success rules above (2: the wrench must turn too). Stored with every demonstration
+file; cached demonstrations are kept per version, since they were filtered by the rule."""
 
 
 def _box(size: tuple[float, float, float], xyz: tuple[float, float, float]) -> Piece:
@@ -335,17 +342,34 @@ class WrenchTask(Task):
     def filter_collisions(self, plant: MultibodyPlant, scene_graph: SceneGraph, tool_body: RigidBody) -> None:
         """The nut is threaded on the bolt."""
         self.exclude_collisions(plant, scene_graph, [self.nut], [self.bolt])
+        self.tool_body = tool_body
 
     def reset_mechanism(self, plant: MultibodyPlant, context: Context, rng: np.random.Generator) -> None:
         """A random nut angle in [-π/4, π/4)."""
+        self._tool_yaw: float | None = None  # read on the first metrics call, after the reset
+        self._turned = self._turned_by_tool = 0.0
         self._start = float(rng.uniform(-np.pi / 4, np.pi / 4))
         self.joint.set_translation(context, self._start * self.pitch / (2 * np.pi))
         self.joint.set_angular_velocity(context, 0.0)
 
     def metrics(self, plant: MultibodyPlant, context: Context) -> dict[str, float]:
-        """``turned``: clockwise rotation of the nut since reset (rad)."""
+        """``turned``: clockwise rotation of the nut since reset (rad); ``turned_by_tool``: the part
+        of it during which the tool turned clockwise about the vertical as well, summed step by
+        step as ``min(Δnut, Δtool)`` over the steps where both turned clockwise (rad); ``progress``:
+        the lesser of the two, each over its goal."""
         turned = self._start - self.joint.get_rotation(context)
-        return {"turned": turned, "progress": float(np.clip(turned / TURN_GOAL, 0.0, 1.0))}
+        R = plant.EvalBodyPoseInWorld(context, self.tool_body).rotation().matrix()
+        yaw = float(np.arctan2(R[1, 0], R[0, 0]))  # heading of the tool's x axis (along the handle)
+        if self._tool_yaw is not None:
+            nut_step, tool_step = turned - self._turned, wrap_angle(self._tool_yaw - yaw)
+            self._turned_by_tool += max(0.0, min(nut_step, tool_step))
+        self._tool_yaw, self._turned = yaw, turned
+        progress = min(turned / TURN_GOAL, self._turned_by_tool / TOOL_TURN_GOAL)
+        return {
+            "turned": turned,
+            "turned_by_tool": self._turned_by_tool,
+            "progress": float(np.clip(progress, 0.0, 1.0)),
+        }
 
     def keyframes(self, plant: MultibodyPlant, context: Context, tool: ToolSpec) -> list[Waypoint]:
         """Jaw over the nut (aligned with a face), down around it, an arc about the bolt, up."""

@@ -83,8 +83,13 @@ def task_name(task: str, tool_instance: int) -> str:
 
 
 def demo_dir(cache_dir: Path, point_cloud: str, num_points: int, seed: int) -> Path:
-    """Where the tools benchmark (and ``fleetmerge collect --benchmark tools``) keeps demonstrations."""
-    return Path(cache_dir) / "tools" / "demos" / f"{point_cloud}-p{num_points}-seed{seed}"
+    """Where the tools benchmark (and ``fleetmerge collect --benchmark tools``) keeps demonstrations
+    (per version of the success rules, which filtered them)."""
+    from fleetmerge.envs.tools.tasks import RULES_VERSION
+
+    return (
+        Path(cache_dir) / "tools" / "demos" / f"{point_cloud}-p{num_points}-seed{seed}-rules{RULES_VERSION}"
+    )
 
 
 @dataclass
