@@ -134,17 +134,20 @@ def implicit_grad(p: torch.Tensor, grad: torch.Tensor, tau: float) -> torch.Tens
     """``dL/dX`` at the Sinkhorn fixed point ``p`` for upstream gradient ``grad`` (both ``(n, n)``, or
     a batch ``(k, n, n)`` of independent matrices solved together).
 
-    The Schur system is solved in float64 by conjugate gradients with products by ``p`` (it is
-    symmetric positive definite, its spectrum ``1 - σ_k(p)²`` plus the gauge's 1, so a soft ``p``
-    needs a handful of iterations and no ``n × n`` matrix is formed); a sharp ``p`` whose system is
-    ill-conditioned falls back to a direct solve."""
-    p64, g64 = p.double(), grad.double()
-    m = g64 * p64
+    The Schur system is solved by conjugate gradients with products by ``p`` (it is symmetric
+    positive definite, its spectrum ``1 - σ_k(p)²`` plus the gauge's 1, so a soft ``p`` needs a
+    handful of iterations and no ``n × n`` matrix is formed), in float64 to a relative residual
+    of 1e-12 for float64 input, else in float32 to 1e-6 (the gradient comes back in float32, from
+    an upstream gradient of bfloat16 products at best: 3e-7 relative error against float64 on
+    LSTM(256) alignments); a sharp ``p`` whose system is ill-conditioned, where the iteration
+    does not converge in 60 steps, falls back to a direct float64 solve."""
+    work = torch.float64 if grad.dtype == torch.float64 or p.dtype == torch.float64 else torch.float32
+    pw, gw = p.to(work), grad.to(work)
+    m = gw * pw
     row, col = m.sum(dim=-1), m.sum(dim=-2)
-    # solved to the precision the gradient is returned in
-    b = _schur_solve(p64, col - _mv(p64.mT, row), rtol=1e-12 if grad.dtype == torch.float64 else 1e-8)
-    a = row - _mv(p64, b)
-    return (m - p64 * (a[..., :, None] + b[..., None, :])) / tau
+    b = _schur_solve(pw, col - _mv(pw.mT, row), rtol=1e-12 if work == torch.float64 else 1e-6)
+    a = row - _mv(pw, b)
+    return (m - pw * (a[..., :, None] + b[..., None, :])) / tau
 
 
 def _mv(matrix: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
@@ -152,7 +155,8 @@ def _mv(matrix: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
 
 
 def _schur_solve(p: torch.Tensor, rhs: torch.Tensor, rtol: float = 1e-12, max_iter: int = 60) -> torch.Tensor:
-    """``(I - pᵀp + 11ᵀ/n) x = rhs`` in float64 (``p`` ``(n, n)`` or ``(k, n, n)``, ``rhs`` ``(..., n)``)."""
+    """``(I - pᵀp + 11ᵀ/n) x = rhs`` (``p`` ``(n, n)`` or ``(k, n, n)``, ``rhs`` ``(..., n)``), in
+    ``p``'s dtype; the direct fallback runs in float64."""
     n = p.shape[-1]
 
     def apply(x: torch.Tensor) -> torch.Tensor:
@@ -162,21 +166,23 @@ def _schur_solve(p: torch.Tensor, rhs: torch.Tensor, rtol: float = 1e-12, max_it
     r = rhs.clone()
     d = r.clone()
     rr = (r * r).sum(dim=-1, keepdim=True)
-    stop = rtol * rtol * rr.clamp_min(1e-300)
+    tiny = torch.finfo(rhs.dtype).tiny
+    stop = rtol * rtol * rr.clamp_min(tiny)
     for _ in range(max_iter):
         if bool((rr <= stop).all()):
             return x
         q = apply(d)
-        alpha = rr / (d * q).sum(dim=-1, keepdim=True).clamp_min(1e-300)
+        alpha = rr / (d * q).sum(dim=-1, keepdim=True).clamp_min(tiny)
         x = x + alpha * d
         r = r - alpha * q
         rr_new = (r * r).sum(dim=-1, keepdim=True)
-        d = r + (rr_new / rr.clamp_min(1e-300)) * d
+        d = r + (rr_new / rr.clamp_min(tiny)) * d
         rr = rr_new
     if bool((rr <= stop).all()):
         return x
-    eye = torch.eye(n, dtype=p.dtype, device=p.device)
-    return torch.linalg.solve(eye - p.mT @ p + 1.0 / n, rhs)
+    p64 = p.double()
+    eye = torch.eye(n, dtype=torch.float64, device=p.device)
+    return torch.linalg.solve(eye - p64.mT @ p64 + 1.0 / n, rhs.double()).to(rhs.dtype)
 
 
 def sinkhorn(
