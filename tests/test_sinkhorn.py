@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleetmerge.merge import SinkhornWarmStart, sinkhorn, sinkhorn_unrolled
-from fleetmerge.merge.sinkhorn import _schur_solve, implicit_grad
+from fleetmerge.merge.sinkhorn import _schur_solve
 
 
 @settings(max_examples=30, deadline=None)
@@ -118,14 +118,3 @@ def test_conjugate_gradients_that_stop_short_fall_back_to_the_direct_solve() -> 
     exact = torch.linalg.solve(system, rhs)
     torch.testing.assert_close(_schur_solve(p, rhs, max_iter=2), exact, atol=1e-10, rtol=0)
     torch.testing.assert_close(_schur_solve(p, rhs), exact, atol=1e-9, rtol=0)
-
-
-def test_a_batch_of_implicit_gradients_equals_one_by_one() -> None:
-    g = torch.Generator().manual_seed(1)
-    ps = torch.stack(
-        [sinkhorn(torch.randn(9, 9, generator=g, dtype=torch.float64), iters=300) for _ in range(3)]
-    )
-    upstream = torch.randn(3, 9, 9, generator=g, dtype=torch.float64)
-    batched = implicit_grad(ps, upstream, 1.0)
-    for k in range(3):
-        torch.testing.assert_close(batched[k], implicit_grad(ps[k], upstream[k], 1.0), atol=1e-12, rtol=0)

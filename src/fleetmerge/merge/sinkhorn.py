@@ -131,8 +131,7 @@ class _ImplicitSinkhorn(torch.autograd.Function):
 
 
 def implicit_grad(p: torch.Tensor, grad: torch.Tensor, tau: float) -> torch.Tensor:
-    """``dL/dX`` at the Sinkhorn fixed point ``p`` for upstream gradient ``grad`` (both ``(n, n)``, or
-    a batch ``(k, n, n)`` of independent matrices solved together).
+    """``dL/dX`` at the Sinkhorn fixed point ``p`` for upstream gradient ``grad`` (both ``(n, n)``).
 
     The Schur system is solved by conjugate gradients with products by ``p`` (it is symmetric
     positive definite, its spectrum ``1 - σ_k(p)²`` plus the gauge's 1, so a soft ``p`` needs a
@@ -144,45 +143,35 @@ def implicit_grad(p: torch.Tensor, grad: torch.Tensor, tau: float) -> torch.Tens
     work = torch.float64 if grad.dtype == torch.float64 or p.dtype == torch.float64 else torch.float32
     pw, gw = p.to(work), grad.to(work)
     m = gw * pw
-    row, col = m.sum(dim=-1), m.sum(dim=-2)
-    b = _schur_solve(pw, col - _mv(pw.mT, row), rtol=1e-12 if work == torch.float64 else 1e-6)
-    a = row - _mv(pw, b)
-    return (m - pw * (a[..., :, None] + b[..., None, :])) / tau
-
-
-def _mv(matrix: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
-    return matrix @ vector if matrix.dim() == 2 else (matrix @ vector[..., None])[..., 0]
+    row, col = m.sum(dim=1), m.sum(dim=0)
+    b = _schur_solve(pw, col - pw.T @ row, rtol=1e-12 if work == torch.float64 else 1e-6)
+    a = row - pw @ b
+    return (m - pw * (a[:, None] + b[None, :])) / tau
 
 
 def _schur_solve(p: torch.Tensor, rhs: torch.Tensor, rtol: float = 1e-12, max_iter: int = 60) -> torch.Tensor:
-    """``(I - pᵀp + 11ᵀ/n) x = rhs`` (``p`` ``(n, n)`` or ``(k, n, n)``, ``rhs`` ``(..., n)``), in
-    ``p``'s dtype; the direct fallback runs in float64."""
-    n = p.shape[-1]
-
-    def apply(x: torch.Tensor) -> torch.Tensor:
-        return x - _mv(p.mT, _mv(p, x)) + x.mean(dim=-1, keepdim=True)
-
+    """``(I - pᵀp + 11ᵀ/n) x = rhs`` in ``p``'s dtype; the direct fallback runs in float64."""
+    n = p.shape[0]
     x = torch.zeros_like(rhs)
     r = rhs.clone()
     d = r.clone()
-    rr = (r * r).sum(dim=-1, keepdim=True)
-    tiny = torch.finfo(rhs.dtype).tiny
-    stop = rtol * rtol * rr.clamp_min(tiny)
+    rr = float(r @ r)
+    stop = rtol * rtol * rr
     for _ in range(max_iter):
-        if bool((rr <= stop).all()):
+        if rr <= stop:
             return x
-        q = apply(d)
-        alpha = rr / (d * q).sum(dim=-1, keepdim=True).clamp_min(tiny)
+        q = d - p.T @ (p @ d) + d.mean()
+        alpha = rr / float(d @ q)
         x = x + alpha * d
         r = r - alpha * q
-        rr_new = (r * r).sum(dim=-1, keepdim=True)
-        d = r + (rr_new / rr.clamp_min(tiny)) * d
+        rr_new = float(r @ r)
+        d = r + (rr_new / rr) * d
         rr = rr_new
-    if bool((rr <= stop).all()):
+    if rr <= stop:
         return x
     p64 = p.double()
     eye = torch.eye(n, dtype=torch.float64, device=p.device)
-    return torch.linalg.solve(eye - p64.mT @ p64 + 1.0 / n, rhs.double()).to(rhs.dtype)
+    return torch.linalg.solve(eye - p64.T @ p64 + 1.0 / n, rhs.double()).to(rhs.dtype)
 
 
 def sinkhorn(

@@ -32,8 +32,9 @@ def soft_permute_axis(
         return mixed.reshape(*lead, blocks * n).to(out_dtype)
     moved = tensor.movedim(axis, 0)
     rest = moved.shape[1:]
-    grouped = moved.reshape(blocks, n, -1)
-    mixed = torch.matmul(soft, grouped)  # (n, n) @ (blocks, n, rest)
+    # one plain (n, n) @ (n, rest) product when there is one block, else (n, n) @ (blocks, n, rest)
+    grouped = moved.reshape(n, -1) if blocks == 1 else moved.reshape(blocks, n, -1)
+    mixed = torch.matmul(soft, grouped)
     return mixed.reshape(blocks * n, *rest).movedim(0, axis).to(out_dtype)
 
 
@@ -87,13 +88,12 @@ def perm_to_matrix(perm: torch.Tensor, dtype: torch.dtype = torch.float32) -> to
 def _soft_axis_grad(upstream: torch.Tensor, before: torch.Tensor, axis: int, blocks: int) -> torch.Tensor:
     """``d<upstream, S ×_axis before>/dS`` for ``S`` acting on ``blocks`` blocks along ``axis``."""
     n = before.shape[axis] // blocks
-    if axis == 0 and blocks == 1:
-        return upstream.reshape(n, -1) @ before.reshape(n, -1).T
     if axis == before.dim() - 1:  # sum over every leading index and block: one (n, M) @ (M, n)
         return upstream.reshape(-1, n).T @ before.reshape(-1, n)
-    up = upstream.movedim(axis, 0).reshape(blocks, n, -1)
-    bf = before.movedim(axis, 0).reshape(blocks, n, -1)
-    return (up @ bf.transpose(1, 2)).sum(dim=0)
+    up, bf = upstream.movedim(axis, 0), before.movedim(axis, 0)
+    if blocks == 1:
+        return up.reshape(n, -1) @ bf.reshape(n, -1).T
+    return (up.reshape(blocks, n, -1) @ bf.reshape(blocks, n, -1).transpose(1, 2)).sum(dim=0)
 
 
 class SoftDistance:
@@ -145,7 +145,7 @@ class SoftDistance:
         for params, target, steps in self.items:
             chain = [params]
             for axis, name, blocks in steps:
-                chain.append(_soft_axis(chain[-1], axis, cast[name], blocks))
+                chain.append(soft_permute_axis(chain[-1], axis, cast[name], blocks))
             residual = chain[-1] - target
             if value:
                 accumulate = torch.float64 if residual.dtype == torch.float64 else torch.float32
@@ -156,13 +156,6 @@ class SoftDistance:
                 grad = _soft_axis_grad(upstream, chain[j], axis, blocks).to(soft[name].dtype)
                 grads[name] = grad if name not in grads else grads[name] + grad
                 if j > 0:
-                    upstream = _soft_axis(upstream, axis, cast[name].T, blocks)
+                    upstream = soft_permute_axis(upstream, axis, cast[name].T, blocks)
         out = {name: 2.0 * grads[name] for name in soft}
         return (total if value else None), out
-
-
-def _soft_axis(tensor: torch.Tensor, axis: int, soft: torch.Tensor, blocks: int) -> torch.Tensor:
-    """:func:`soft_permute_axis` in the tensor's dtype, a single 2-D product for a leading axis."""
-    if axis == 0 and blocks == 1:
-        return (soft @ tensor.reshape(tensor.shape[0], -1)).reshape(tensor.shape)
-    return soft_permute_axis(tensor, axis, soft, blocks)
