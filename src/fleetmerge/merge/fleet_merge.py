@@ -202,25 +202,33 @@ def soft_align(
         k: v.detach().clone().requires_grad_(True)
         for k, v in (logits or identity_logits(spec, config.init_diag, config.tau, device)).items()
     }
-    objective = loss_fn if loss_fn is not None else _distance(spec, centre)
-    data_objective = loss_fn is not None
     optimiser = torch.optim.AdamW(list(params.values()), lr=config.lr, weight_decay=config.weight_decay)
     losses: list[float] = []
     warm = {n: SinkhornWarmStart() for n in params}
     dtype = matmul_dtype(config, spec, device)
-    permuted_keys = set(_permuted_keys(spec))
-    if data_objective:  # the model in the product dtype, cast once
-        frozen_lp = {
-            k: v.to(dtype) if v.is_floating_point() and k in permuted_keys else v for k, v in frozen.items()
-        }
-    else:
-        distance = SoftDistance(spec, frozen, centre, dtype)
 
     def normalise(name: str, x: torch.Tensor) -> torch.Tensor:
         return sinkhorn(x, config.tau, config.sinkhorn_iters, warm=warm[name], tol=config.sinkhorn_tol)
 
-    for step in range(config.steps):
-        if data_objective:
+    if loss_fn is None:  # data-free: the distance's gradient in closed form, no autograd graph
+        distance = SoftDistance(spec, frozen, centre, dtype)
+
+        @torch.no_grad()
+        def gradient(step: int) -> float | None:
+            soft = {n: normalise(n, x) for n, x in params.items()}
+            # the value is diagnostics only: computed on the first and the last step
+            value, soft_grads = distance(soft, value=step in (0, config.steps - 1))
+            for n, x in params.items():
+                x.grad = implicit_grad(soft[n], soft_grads[n], config.tau).to(x.dtype)
+            return value
+
+    else:
+        permuted_keys = set(_permuted_keys(spec))
+        frozen_lp = {  # the model in the product dtype, cast once
+            k: v.to(dtype) if v.is_floating_point() and k in permuted_keys else v for k, v in frozen.items()
+        }
+
+        def gradient(step: int) -> float | None:
             soft = {n: normalise(n, x) for n, x in params.items()}
             candidate = apply_soft_permutation(spec, soft, frozen_lp, dtype)
             if config.interpolate:
@@ -229,26 +237,22 @@ def soft_align(
                     k: torch.lerp(centre[k], v, lam) if v.is_floating_point() else v
                     for k, v in candidate.items()
                 }
-            loss = objective(candidate)
+            loss = loss_fn(candidate)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
-            losses.append(float(loss.detach()))
-        else:  # data-free: the distance's gradient in closed form, no autograd graph
-            with torch.no_grad():
-                soft = {n: normalise(n, x) for n, x in params.items()}
-                # the value is diagnostics only: computed on the first and the last step
-                value, soft_grads = distance(soft, value=step in (0, config.steps - 1))
-                for n, x in params.items():
-                    x.grad = implicit_grad(soft[n], soft_grads[n], config.tau).to(x.dtype)
-            if value is not None:
-                losses.append(value)
+            return float(loss.detach())
+
+    for step in range(config.steps):
+        value = gradient(step)
+        if value is not None:
+            losses.append(value)
         optimiser.step()
     with torch.no_grad():
         soft = {n: normalise(n, x) for n, x in params.items()}
     perms = {n: hard_projection(s) for n, s in soft.items()}
     rejected = False
     if config.guard and config.hard:
-        judge = guard_fn or (_mean_of_calls(objective) if data_objective else None)
+        judge = guard_fn or (_mean_of_calls(loss_fn) if loss_fn is not None else None)
         rejected = not _beats_identity(spec, centre, frozen, perms, judge, config.guard_at)
         if rejected:
             perms = {n: torch.arange(len(p), device=p.device) for n, p in perms.items()}
