@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from fleetmerge.cli.main import make_benchmark
+from fleetmerge.cli.main import expected_steps, make_benchmark
 from fleetmerge.data import DatasetError
 from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.robot import TrainConfig, Update
@@ -73,6 +73,41 @@ def test_an_interrupted_run_resumes_to_the_same_numbers(cache: Path, tmp_path: P
     resumed = run_fleet(config, make_benchmark(config), tmp_path / "b", cache_dir=cache, resume=True)
     for name, method in straight["methods"].items():
         assert resumed["methods"][name]["per_task"] == method["per_task"], name
+
+
+def test_seeds_in_parallel_processes_give_the_numbers_of_one_process(cache: Path, tmp_path: Path) -> None:
+    config = _config(
+        methods=("local", "oneshot_git_rebasin", "fedavg", "fleet_merge", "joint"), seeds=(0, 1, 2)
+    )
+    one = run_fleet(config, make_benchmark(config), tmp_path / "one", cache_dir=cache)
+    labels: list[str] = []
+    two = run_fleet(
+        config, make_benchmark(config), tmp_path / "two", cache_dir=cache, jobs=2, progress=labels.append
+    )
+    assert two["jobs"] == 2 and one["jobs"] == 1
+    for name, method in one["methods"].items():
+        assert two["methods"][name]["per_task"] == method["per_task"], name
+        assert two["methods"][name]["per_seed"] == method["per_seed"], name
+    assert two["barriers"] == one["barriers"]
+    rows = [json.loads(line) for line in (tmp_path / "two" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["seed"] for r in rows] == sorted(r["seed"] for r in rows)  # in the configuration's order
+    assert len(labels) == expected_steps(config)  # the progress bar's total holds
+    assert {label.split(":")[0] for label in labels} == {"seed 0", "seed 1", "seed 2"}
+
+
+def test_jobs_refuse_an_update_hook_and_a_count_below_one(cache: Path, tmp_path: Path) -> None:
+    config = _config(methods=("fedavg",), seeds=(0, 1))
+    with pytest.raises(ValueError, match="jobs=1"):
+        run_fleet(
+            config,
+            make_benchmark(config),
+            tmp_path / "a",
+            cache_dir=cache,
+            jobs=2,
+            update_hook=lambda *a: a[2],
+        )
+    with pytest.raises(ValueError, match="at least 1"):
+        run_fleet(config, make_benchmark(config), tmp_path / "b", cache_dir=cache, jobs=0)
 
 
 def test_resume_refuses_a_different_configuration(cache: Path, tmp_path: Path) -> None:

@@ -115,6 +115,13 @@ def build_parser() -> argparse.ArgumentParser:
         "run", help=f"run a fleet end to end and compare methods (default: {DEFAULT_BENCHMARK})"
     )
     _add_fleet_options(run)
+    run.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="seeds run at once, each in its own process with --threads threads (default 1; with "
+        "--jobs 2 on 2 cores a 3-seed run takes about 2/3 of its time; docs/fleet.md)",
+    )
     run.set_defaults(benchmark=DEFAULT_BENCHMARK)
     report = sub.add_parser("report", help="regenerate the report and plots of a finished run")
     report.add_argument("run_dir", type=Path)
@@ -198,12 +205,17 @@ def command_run(args: argparse.Namespace) -> int:
         if config.benchmark in RL_BENCHMARKS:  # online RL: robots learn from their own environments
             from fleetmerge.fleet.rl.loop import run_rl_fleet
 
+            if args.jobs != 1:
+                raise SystemExit(f"fleetmerge run: --jobs is for the data benchmarks, not {config.benchmark}")
+
             summary = run_rl_fleet(config, out, resume=args.resume, progress=progress)
         else:
             cache = args.cache or default_cache()
             benchmark = make_benchmark(config)
             resume = args.resume
-            summary = run_fleet(config, benchmark, out, cache_dir=cache, resume=resume, progress=progress)
+            summary = run_fleet(
+                config, benchmark, out, cache_dir=cache, resume=resume, progress=progress, jobs=args.jobs
+            )
     except (RunDirError, ValueError, ImportError) as err:
         raise SystemExit(f"fleetmerge run: {err}") from None
     finally:

@@ -164,32 +164,133 @@ def run_fleet(
     resume: bool = False,
     progress: Callable[[str], None] | None = None,
     update_hook: UpdateHook | None = None,
+    jobs: int = 1,
 ) -> dict[str, Any]:
-    """Run every seed and method of ``config``; write the run directory; return the summary."""
+    """Run every seed and method of ``config``; write the run directory; return the summary.
+
+    ``jobs > 1`` runs that many seeds at once, each in its own spawned process writing its own
+    ``state/seed_<s>`` (docs/fleet.md, "Seeds in parallel"); the data of every seed is prepared
+    first, one seed after another, in this process, so no two processes fill the cache at once.
+    ``update_hook`` needs ``jobs == 1`` (it is a callable of this process).
+    """
     out = Path(out)
+    if jobs < 1:
+        raise ValueError(f"jobs must be at least 1, got {jobs}")
+    if jobs > 1 and update_hook is not None:
+        raise ValueError("an update_hook runs in this process only: use jobs=1 with it")
     prepare_run_dir(out, config, resume)
     device = resolve_device(config.device)
     store = RunStore(out)
     start = time.perf_counter()
-    per_seed, metrics, barriers, data_bytes = {}, [], {}, 0
-    for seed in config.seeds:
-        fleet = build_fleet(config, benchmark, seed, cache_dir=cache_dir, store=store, device=device)
-        fleet.progress = progress or (lambda _: None)
-        fleet.update_hook = update_hook
-        results, rows, barriers[str(seed)] = run_seed(fleet)
+    emit = progress or (lambda _: None)
+    if jobs > 1 and len(config.seeds) > 1:
+        outcomes = _run_seeds_in_processes(config, benchmark, out, cache_dir, device, jobs, emit)
+    else:
+        outcomes = {}
+        for seed in config.seeds:
+            fleet = build_fleet(config, benchmark, seed, cache_dir=cache_dir, store=store, device=device)
+            fleet.progress = emit
+            fleet.update_hook = update_hook
+            outcomes[seed] = (*run_seed(fleet), fleet.pooling_bytes, fleet.param_bytes)
+    per_seed, metrics, barriers = {}, [], {}
+    for seed in config.seeds:  # in the configuration's order, however the seeds were run
+        results, rows, barriers[str(seed)], data_bytes, param_bytes = outcomes[seed]
         per_seed[seed] = results
         metrics += rows
-        data_bytes = fleet.pooling_bytes
     extra = {
         "device": str(device),
         "pooling_bytes": data_bytes,
-        "param_bytes": fleet.param_bytes,
+        "param_bytes": param_bytes,
         "barriers": barriers,
         "wall_s_total": time.perf_counter() - start,
+        "jobs": min(jobs, len(config.seeds)),
     }
     summary = summarise(config, per_seed, extra)
     _write_outputs(out, summary, metrics)
     return summary
+
+
+SeedOutcome = tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, Any], int, int]
+"""One seed's results, metric rows, barriers, pooled-data bytes and parameter bytes."""
+
+
+def _run_seeds_in_processes(
+    config: FleetConfig,
+    benchmark: Benchmark,
+    out: Path,
+    cache_dir: Path,
+    device: torch.device,
+    jobs: int,
+    progress: Callable[[str], None],
+) -> dict[int, SeedOutcome]:
+    """Every seed in a pool of ``jobs`` spawned processes; their progress relayed to ``progress``."""
+    import multiprocessing as mp
+    import pickle
+    import queue as queue_lib
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    try:
+        pickle.dumps(benchmark)
+    except Exception as err:  # any pickling failure means the same thing here
+        raise ValueError(
+            f"jobs > 1 sends the benchmark to worker processes, but {type(benchmark).__name__} "
+            f"cannot be pickled ({err}); run with jobs=1"
+        ) from err
+    for seed in config.seeds:  # the cache is filled here, one seed after another
+        benchmark.prepare(cache_dir, seed)
+    threads = torch.get_num_threads()
+    context = mp.get_context("spawn")
+    outcomes: dict[int, SeedOutcome] = {}
+    with context.Manager() as manager:
+        events = manager.Queue()
+        with ProcessPoolExecutor(max_workers=min(jobs, len(config.seeds)), mp_context=context) as pool:
+            futures = {
+                pool.submit(
+                    _seed_in_process, config, benchmark, seed, out, cache_dir, str(device), threads, events
+                ): seed
+                for seed in config.seeds
+            }
+            pending = set(futures)
+            try:
+                while pending:
+                    done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                    _drain(events, progress, queue_lib.Empty)
+                    for future in done:
+                        outcomes[futures[future]] = future.result()  # a worker's error surfaces here
+            except BaseException:
+                for future in pending:
+                    future.cancel()
+                raise
+            _drain(events, progress, queue_lib.Empty)
+    return outcomes
+
+
+def _drain(events: Any, progress: Callable[[str], None], empty: type[Exception]) -> None:
+    while True:
+        try:
+            progress(events.get_nowait())
+        except empty:
+            return
+
+
+def _seed_in_process(
+    config: FleetConfig,
+    benchmark: Benchmark,
+    seed: int,
+    out: Path,
+    cache_dir: Path,
+    device: str,
+    threads: int,
+    events: Any,
+) -> SeedOutcome:
+    """One seed of a run, in a worker process (its own ``state/seed_<s>``; nothing else is shared)."""
+    torch.set_num_threads(threads)
+    fleet = build_fleet(
+        config, benchmark, seed, cache_dir=cache_dir, store=RunStore(out), device=torch.device(device)
+    )
+    fleet.progress = lambda label: events.put(f"seed {seed}: {label}")
+    results, rows, barriers = run_seed(fleet)
+    return results, rows, barriers, fleet.pooling_bytes, fleet.param_bytes
 
 
 def _write_outputs(out: Path, summary: dict[str, Any], metrics: list[dict[str, Any]]) -> None:
