@@ -119,8 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--jobs",
         type=int,
         default=1,
-        help="seeds run at once, each in its own process with --threads threads (default 1; with "
-        "--jobs 2 on 2 cores a 3-seed run takes about 2/3 of its time; docs/fleet.md)",
+        help="seeds run at once, each in its own process with --threads threads (default 1; "
+        "--jobs 3 runs a 3-seed run in about half its time on 2 cores; docs/fleet.md)",
     )
     run.set_defaults(benchmark=DEFAULT_BENCHMARK)
     report = sub.add_parser("report", help="regenerate the report and plots of a finished run")

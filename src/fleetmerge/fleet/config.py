@@ -194,6 +194,27 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
                 "max_steps": 160,
             },
         },
+        # the default's fleet with four times the demonstrations and steps per robot: more clean
+        # demonstrations were the one lever that helped closed-loop success (docs/benchmarks/tools.md)
+        "large": {
+            "robots": 5,
+            "rounds": 10,
+            "local_steps": 120,
+            "seeds": (0, 1, 2),
+            "barrier_points": 3,
+            "eval_every": 10,
+            "align": AlignConfig(steps=50),
+            "round_align_steps": 15,
+            "train": TrainConfig(batch_size=32),
+            "options": {
+                "tasks": "wrench",
+                "tools": "all",
+                "episodes": 80,
+                "eval_episodes": 10,
+                "max_steps": 160,
+                "workers": 2,
+            },
+        },
         # every task over every tool: 20 robots (hours on a CPU; more demonstrations per robot)
         "tasks": {
             "robots": 20,
