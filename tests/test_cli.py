@@ -32,3 +32,23 @@ def test_an_unknown_task_lists_the_valid_ones() -> None:
 def test_other_benchmarks_keep_their_own_defaults() -> None:
     config = _config("--benchmark", "digits")
     assert (config.benchmark, config.robots, config.rounds) == ("digits", 5, 10)
+
+
+def test_jobs_is_refused_for_online_rl_before_anything_runs(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from fleetmerge.cli.main import main
+
+    with pytest.raises(SystemExit, match="--jobs is for the data benchmarks, not cartpole"):
+        main(
+            [
+                "run",
+                "--benchmark",
+                "cartpole",
+                "--preset",
+                "smoke",
+                "--jobs",
+                "2",
+                "--out",
+                str(tmp_path / "r"),
+            ]
+        )
+    assert not (tmp_path / "r").exists()
