@@ -85,6 +85,12 @@ def test_matches_an_elman_rnn_core(nonlinearity: str, layers: int) -> None:
     _assert_matches(policy, actor)
 
 
+@pytest.mark.parametrize("act_norm", [True, False])
+def test_matches_a_mixture_head(act_norm: bool) -> None:
+    policy = _policy(act_norm=act_norm, hidden=16, encoder=(12,), head=(10,), mixture=4)
+    _assert_matches(policy, NumpyPolicyActor(policy))
+
+
 @pytest.mark.parametrize("activation", ["relu", "tanh", "elu", "gelu"])
 def test_matches_every_activation(activation: str) -> None:
     policy = _policy(core="gru", hidden=8, encoder=(12, 6), head=(5,), activation=activation)

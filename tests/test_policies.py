@@ -29,7 +29,8 @@ def _policy(**kw: object) -> RecurrentPolicy:
 
 
 @pytest.mark.parametrize(
-    "kw", [{}, {"core": "gru", "layers": 2}, {"gaussian": True, "head": (16,)}, {"encoder": ()}]
+    "kw",
+    [{}, {"core": "gru", "layers": 2}, {"gaussian": True, "head": (16,)}, {"encoder": ()}, {"mixture": 3}],
 )
 def test_core_spec_is_derived_and_permutation_invariant(kw: dict) -> None:
     policy = _policy(**kw)
@@ -202,3 +203,79 @@ def test_pointnet_config_rejects_inconsistent_sizes() -> None:
         PolicyConfig(20, 3, encoder=(), encoder_type="pointnet", points=4)
     with pytest.raises(ValueError, match="encoder_type"):
         PolicyConfig(20, 3, encoder_type="transformer")  # type: ignore[arg-type]
+
+
+# ----------------------------------------------------------------------------- mixture heads
+
+
+def test_mixture_likelihood_equals_torch_distributions() -> None:
+    from torch import distributions as D
+
+    from fleetmerge.policies.core import mixture_nll, mixture_parts
+
+    k, a = 4, 3
+    out = torch.randn(5, 7, k * (1 + 2 * a), dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    target = torch.randn(5, 7, a, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    logits, means, std = mixture_parts(out, k)
+    assert logits.shape == (5, 7, k) and means.shape == std.shape == (5, 7, k, a) and bool((std > 0).all())
+    reference = D.MixtureSameFamily(D.Categorical(logits=logits), D.Independent(D.Normal(means, std), 1))
+    torch.testing.assert_close(mixture_nll(out, target, k), -reference.log_prob(target))
+    with pytest.raises(ValueError, match="K \\(1 \\+ 2A\\)"):
+        mixture_parts(out[..., :-1], k)
+
+
+def test_mixture_mode_is_the_mean_of_the_most_likely_component() -> None:
+    from fleetmerge.policies.core import mixture_mode, mixture_parts
+
+    out = torch.randn(6, 2 * (1 + 2 * 3), generator=torch.Generator().manual_seed(2))
+    logits, means, _ = mixture_parts(out, 2)
+    mode = mixture_mode(out, 2)
+    for i in range(6):
+        torch.testing.assert_close(mode[i], means[i, int(logits[i].argmax())])
+
+
+def test_a_mixture_head_keeps_both_modes_where_squared_error_averages_them() -> None:
+    """One observation, two equally likely expert actions (+1 and -1, as at the wrench's face
+    choice): MSE learns their mean (0); the mixture's mode is one of the two."""
+    from fleetmerge.fleet.benchmarks.base import bc_loss
+
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.zeros(64, 1, 2)
+    actions = torch.where(torch.rand(64, 1, 1, generator=gen) < 0.5, 1.0, -1.0)
+    mask = torch.ones(64, 1, dtype=torch.bool)
+    acted = {}
+    for kind, mixture in (("mse", 0), ("gmm", 2)):
+        torch.manual_seed(0)
+        core = RecurrentCore(PolicyConfig(2, 1, hidden=8, encoder=(8,), mixture=mixture))
+        opt = torch.optim.Adam(core.parameters(), lr=0.02)
+        for _ in range(300):
+            opt.zero_grad()
+            bc_loss(core(obs)[0], actions, mask, kind).backward()  # type: ignore[arg-type]
+            opt.step()
+        with torch.no_grad():
+            acted[kind] = float(core.action(core(obs[:1])[0])[0, 0, 0])
+    assert abs(acted["mse"]) < 0.1
+    assert abs(abs(acted["gmm"]) - 1.0) < 0.1
+
+
+def test_mixture_policy_acts_with_its_mode_and_round_trips(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from fleetmerge.policies.core import mixture_mode
+
+    policy = _policy(mixture=3, head=(16,))
+    assert policy.config.output_dim == 3 * (1 + 2 * 3)
+    obs = torch.randn(4, 5)
+    action, _ = policy.act(obs, policy.initial_state(4))
+    out, _ = policy.forward(obs[:, None])
+    assert policy.act_norm is not None
+    torch.testing.assert_close(action, policy.act_norm.denormalize(mixture_mode(out[:, 0], 3)))
+    save_policy(policy, tmp_path / "p")
+    loaded = load_policy(tmp_path / "p")
+    assert loaded.config == policy.config
+    torch.testing.assert_close(loaded.act(obs, loaded.initial_state(4))[0], action, rtol=0, atol=0)
+
+
+def test_mixture_config_rejects_bad_values() -> None:
+    with pytest.raises(ValueError, match="mixture"):
+        PolicyConfig(5, 3, mixture=-1)
+    with pytest.raises(ValueError, match="mixture"):
+        PolicyConfig(5, 3, mixture=2, gaussian=True)

@@ -111,7 +111,7 @@ def build_fleet(
     data = benchmark.prepare(cache_dir, seed)
     moments = [local_moments(d) for d in data.robots]
     obs_norm = pool_normalizers([m[0] for m in moments])
-    act_norm = pool_normalizers([m[1] for m in moments]) if benchmark.loss_kind == "mse" else None
+    act_norm = pool_normalizers([m[1] for m in moments]) if benchmark.loss_kind != "ce_last" else None
     robots = [
         make_robot(
             d.robot,

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from fleetmerge.policies.pointnet import PointNetEncoder
@@ -52,10 +54,17 @@ class PolicyConfig:
     """Points per step of a ``pointnet`` observation (unused by ``mlp``)."""
     point_channels: int = 4
     """Features per point of a ``pointnet`` observation (xyz and a mask: 4)."""
+    mixture: int = 0
+    """Components of a Gaussian-mixture action head (robomimic's BC-RNN-GMM); 0: a deterministic
+    head. The head then outputs, per step, ``mixture`` logits, ``mixture * action_dim`` means and
+    as many pre-softplus scales (:func:`mixture_parts`); acting takes the mean of the most likely
+    component (:func:`mixture_mode`), training minimises the negative log-likelihood."""
 
     def __post_init__(self) -> None:
         if self.obs_dim < 1 or self.action_dim < 1 or self.hidden < 1 or self.layers < 1:
             raise ValueError(f"obs_dim, action_dim, hidden and layers must be >= 1 in {self}")
+        if self.mixture < 0 or (self.mixture and self.gaussian):
+            raise ValueError(f"mixture must be >= 0, and 0 for a gaussian (RL) head; got {self}")
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
         if self.core not in ("lstm", "gru"):
@@ -70,6 +79,11 @@ class PolicyConfig:
                     f"width and obs_dim >= points * point_channels ({cloud}); got {self}"
                 )
 
+    @property
+    def output_dim(self) -> int:
+        """Width of the head's output: ``action_dim``, or the mixture's parameters."""
+        return self.mixture * (1 + 2 * self.action_dim) if self.mixture else self.action_dim
+
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
@@ -77,6 +91,40 @@ class PolicyConfig:
     def from_json(data: dict[str, Any]) -> PolicyConfig:
         tuples = {k: tuple(v) for k, v in data.items() if k in ("encoder", "head", "obs_keys")}
         return PolicyConfig(**{**data, **tuples})
+
+
+MIXTURE_MIN_STD = 0.01
+"""Floor of every mixture component's standard deviation (in normalised action units): expert
+demonstrations are near-deterministic, and an unbounded likelihood would shrink a component onto
+single samples."""
+
+
+def mixture_parts(out: torch.Tensor, components: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A mixture head's output ``(..., K (1 + 2A))`` -> logits ``(..., K)``, means and standard
+    deviations ``(..., K, A)``."""
+    k = components
+    a = (out.shape[-1] // k - 1) // 2
+    if out.shape[-1] != k * (1 + 2 * a):
+        raise ValueError(f"a {k}-component mixture output has K (1 + 2A) features, got {out.shape[-1]}")
+    logits = out[..., :k]
+    means = out[..., k : k + k * a].unflatten(-1, (k, a))
+    std = F.softplus(out[..., k + k * a :].unflatten(-1, (k, a))) + MIXTURE_MIN_STD
+    return logits, means, std
+
+
+def mixture_nll(out: torch.Tensor, target: torch.Tensor, components: int) -> torch.Tensor:
+    """Negative log-likelihood ``(...)`` of ``target`` ``(..., A)`` under the mixture ``out``."""
+    logits, means, std = mixture_parts(out, components)
+    z = (target[..., None, :] - means) / std
+    log_normal = -0.5 * z.square() - std.log() - 0.5 * math.log(2 * math.pi)
+    return -torch.logsumexp(F.log_softmax(logits, dim=-1) + log_normal.sum(-1), dim=-1)
+
+
+def mixture_mode(out: torch.Tensor, components: int) -> torch.Tensor:
+    """The mean ``(..., A)`` of each step's most likely component (deterministic acting)."""
+    logits, means, _ = mixture_parts(out, components)
+    best = logits.argmax(dim=-1)
+    return torch.gather(means, -2, best[..., None, None].expand(*best.shape, 1, means.shape[-1]))[..., 0, :]
 
 
 @contextmanager
@@ -120,7 +168,7 @@ class RecurrentCore(nn.Module):
         rnn = nn.LSTM if config.core == "lstm" else nn.GRU
         width = config.encoder[-1] if config.encoder else config.obs_dim
         self.rnn = rnn(width, config.hidden, num_layers=config.layers, batch_first=True)
-        self.head = _mlp([config.hidden, *config.head, config.action_dim], config.activation, False)
+        self.head = _mlp([config.hidden, *config.head, config.output_dim], config.activation, False)
         if config.gaussian:
             self.log_std = nn.Parameter(torch.full((config.action_dim,), -0.5))
 
@@ -135,6 +183,11 @@ class RecurrentCore(nn.Module):
             features, next_state = self.rnn(self.encoder(obs), state)
         out: torch.Tensor = self.head(features)
         return out, next_state
+
+    def action(self, out: torch.Tensor) -> torch.Tensor:
+        """The deterministic normalised action of head outputs ``out``: ``out`` itself, or the
+        mixture's mode."""
+        return mixture_mode(out, self.config.mixture) if self.config.mixture else out
 
     def example_inputs(self) -> tuple[torch.Tensor]:
         return (torch.randn(2, 3, self.config.obs_dim, generator=torch.Generator().manual_seed(0)),)

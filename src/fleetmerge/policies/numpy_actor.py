@@ -293,7 +293,9 @@ class NumpyPolicyActor:
         denormalize = None if norm is None else (_array(norm.std), _array(norm.mean))
         self._encoder = _encoder(core.encoder)  # reads the normalised copy: may overwrite it
         self.kind, self._layers, self.hidden = _recurrent(core.rnn)
-        self._head = _chain(core.head, affine=denormalize)
+        self._mixture, self._action_dim = policy.config.mixture, policy.config.action_dim
+        self._denormalize = denormalize
+        self._head = _chain(core.head, affine=None if self._mixture else denormalize)
 
     @property
     def layers(self) -> int:
@@ -337,7 +339,20 @@ class NumpyPolicyActor:
                 layer.step(x, state[k], h_new[k])
                 x = h_new[k]
             next_state = h_new
-        return self._head(x), next_state
+        out = self._head(x)
+        if self._mixture:
+            out = self._mixture_mode(out)
+        return out, next_state
+
+    def _mixture_mode(self, out: Array) -> Array:
+        """The most likely component's mean (``fleetmerge.policies.core.mixture_mode``), denormalised."""
+        k, a = self._mixture, self._action_dim
+        best = out[:, :k].argmax(axis=1)
+        action = out[:, k : k + k * a].reshape(len(out), k, a)[np.arange(len(out)), best]
+        if self._denormalize is not None:
+            scale, shift = self._denormalize
+            action = action * scale + shift
+        return np.ascontiguousarray(action, dtype=np.float32)
 
 
 def try_numpy_actor(policy: RecurrentPolicy) -> NumpyPolicyActor | None:

@@ -56,9 +56,10 @@ class RecurrentPolicy:
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, state: State) -> tuple[torch.Tensor, State]:
-        """One step: raw ``obs`` ``(B, obs_dim)`` -> raw action ``(B, action_dim)`` (mean action)."""
+        """One step: raw ``obs`` ``(B, obs_dim)`` -> raw action ``(B, action_dim)`` (the mean action,
+        or a mixture head's most likely component's mean)."""
         out, state = self.forward(obs[:, None, :], state)
-        action = out[:, 0]
+        action = self.core.action(out[:, 0])
         return (self.act_norm.denormalize(action) if self.act_norm is not None else action), state
 
     def actor(self, backend: Literal["auto", "numpy", "torch"] = "auto") -> NumpyPolicyActor | NumpyActor:

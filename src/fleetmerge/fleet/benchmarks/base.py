@@ -13,8 +13,9 @@ import torch
 import torch.nn.functional as F
 
 from fleetmerge.policies import PolicyConfig, RecurrentPolicy
+from fleetmerge.policies.core import mixture_nll
 
-LossKind = Literal["mse", "ce_last"]
+LossKind = Literal["mse", "gmm", "ce_last"]
 
 
 @dataclass(frozen=True)
@@ -63,12 +64,20 @@ class Benchmark(Protocol):
 def bc_loss(outputs: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor, kind: LossKind) -> torch.Tensor:
     """Behaviour-cloning loss of core ``outputs`` ``(B, L, A)`` against normalised ``actions``.
 
-    ``mse``: masked mean squared error over steps; ``ce_last``: cross-entropy of the class label in
-    ``actions[..., 0]`` at the last unpadded step of every window (sequence classification).
+    ``mse``: masked mean squared error over steps; ``gmm``: masked mean negative log-likelihood
+    under a Gaussian-mixture head (``outputs`` ``(B, L, K (1 + 2A))``), per action dimension;
+    ``ce_last``: cross-entropy of the class label in ``actions[..., 0]`` at the last unpadded step
+    of every window (sequence classification).
     """
     if kind == "mse":
         weights = mask.to(outputs.dtype)[..., None]
         return ((outputs - actions).square() * weights).sum() / (weights.sum() * outputs.shape[-1])
+    if kind == "gmm":
+        dim = actions.shape[-1]
+        components = outputs.shape[-1] // (1 + 2 * dim)
+        weights = mask.to(outputs.dtype)
+        nll = mixture_nll(outputs, actions, components)
+        return (nll * weights).sum() / (weights.sum() * dim)
     last = mask.long().sum(dim=1) - 1
     rows = torch.arange(outputs.shape[0], device=outputs.device)
     return F.cross_entropy(outputs[rows, last], actions[rows, last, 0].long())

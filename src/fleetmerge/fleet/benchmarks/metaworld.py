@@ -46,6 +46,9 @@ class MetaWorldFleet:
     name: str = "metaworld"
     window: int = 10
     window_starts: Literal["all", "episode"] = "all"
+    mixture: int = 0
+    """Components of a Gaussian-mixture action head trained by likelihood (robomimic's BC-RNN-GMM;
+    ``docs/fleet.md``); 0: a deterministic head trained by mean squared error."""
     loss_kind: LossKind = "mse"
     _evaluators: dict[tuple[str, ...], Any] = field(default_factory=dict, repr=False)
 
@@ -54,6 +57,9 @@ class MetaWorldFleet:
 
         require_metaworld()
         self.task_list = resolve_tasks(self.tasks)
+        if self.mixture < 0:
+            raise ValueError(f"mixture is a number of components >= 0 (0: no mixture), got {self.mixture}")
+        self.loss_kind = "gmm" if self.mixture else "mse"
 
     def robot_tasks(self) -> list[str]:
         return [self.task_list[i % len(self.task_list)] for i in range(self.robots)]
@@ -62,7 +68,12 @@ class MetaWorldFleet:
         from fleetmerge.envs.metaworld import obs_dim
 
         return PolicyConfig(
-            obs_dim(task_id_onehot=self.onehot), 4, encoder=(256,), hidden=self.hidden, head=(256,)
+            obs_dim(task_id_onehot=self.onehot),
+            4,
+            encoder=(256,),
+            hidden=self.hidden,
+            head=(256,),
+            mixture=self.mixture,
         )
 
     def prepare(self, cache_dir: Path, seed: int) -> FleetData:

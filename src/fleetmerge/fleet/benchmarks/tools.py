@@ -125,6 +125,9 @@ class ToolsFleet:
     name: str = "tools"
     window: int = 10
     window_starts: Literal["all", "episode"] = "all"
+    mixture: int = 0
+    """Components of a Gaussian-mixture action head trained by likelihood (robomimic's BC-RNN-GMM;
+    ``docs/fleet.md``); 0: a deterministic head trained by mean squared error."""
     loss_kind: LossKind = "mse"
     _envs: dict[tuple[str, int], Any] = field(default_factory=dict, repr=False)
 
@@ -146,6 +149,9 @@ class ToolsFleet:
                 f"{[task_name(*p) for p in self.pairs]} need robots >= {len(self.pairs)}, got {self.robots}"
             )
         self.encoder_widths = parse_ints(self.encoder, range(0), "encoder")
+        if self.mixture < 0:
+            raise ValueError(f"mixture is a number of components >= 0 (0: no mixture), got {self.mixture}")
+        self.loss_kind = "gmm" if self.mixture else "mse"
 
     def robot_pairs(self) -> list[tuple[str, int]]:
         return [self.pairs[i % len(self.pairs)] for i in range(self.robots)]
@@ -160,6 +166,7 @@ class ToolsFleet:
             encoder_type="pointnet",
             points=self.points,
             point_channels=POINT_CHANNELS,
+            mixture=self.mixture,
         )
 
     def prepare(self, cache_dir: Path, seed: int) -> FleetData:

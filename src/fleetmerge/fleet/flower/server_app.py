@@ -93,7 +93,7 @@ def discover_robots(
         return robot_of_node, None
     ordered = [moments[i] for i in range(robots)]
     obs_norm = pool_normalizers([m[0] for m in ordered])
-    act_norm = pool_normalizers([m[1] for m in ordered]) if loss_kind == "mse" else None
+    act_norm = pool_normalizers([m[1] for m in ordered]) if loss_kind != "ce_last" else None
     return robot_of_node, (obs_norm, act_norm)
 
 
