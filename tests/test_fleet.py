@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -10,9 +13,10 @@ import torch
 
 from fleetmerge.cli.main import expected_steps, make_benchmark
 from fleetmerge.data import DatasetError
+from fleetmerge.fleet.benchmarks.digits import DigitsFleet
 from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.robot import TrainConfig, Update
-from fleetmerge.fleet.run import RunDirError, run_fleet
+from fleetmerge.fleet.run import RunDirError, SeedProcessError, run_fleet
 from fleetmerge.merge import AlignConfig
 
 TINY = {
@@ -93,6 +97,28 @@ def test_seeds_in_parallel_processes_give_the_numbers_of_one_process(cache: Path
     assert [r["seed"] for r in rows] == sorted(r["seed"] for r in rows)  # in the configuration's order
     assert len(labels) == expected_steps(config)  # the progress bar's total holds
     assert {label.split(":")[0] for label in labels} == {"seed 0", "seed 1", "seed 2"}
+
+
+@dataclass
+class _DiesInAWorker(DigitsFleet):
+    """Digits whose data step kills the process when it runs in a seed's worker process."""
+
+    def prepare(self, cache_dir: Path, seed: int):  # type: ignore[no-untyped-def]
+        if multiprocessing.parent_process() is not None and seed == 1:
+            os._exit(3)
+        return super().prepare(cache_dir, seed)
+
+
+def test_a_dead_seed_process_names_the_remedy_and_the_run_resumes(cache: Path, tmp_path: Path) -> None:
+    config = _config(methods=("local", "fedavg"), seeds=(0, 1))
+    dying = _DiesInAWorker(robots=config.robots, **dict(config.options))
+    with pytest.raises(SeedProcessError, match="--resume and fewer --jobs"):
+        run_fleet(config, dying, tmp_path / "run", cache_dir=cache, jobs=2)
+    assert not (tmp_path / "run" / "summary.json").exists()
+    resumed = run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=cache, resume=True)
+    straight = run_fleet(config, make_benchmark(config), tmp_path / "straight", cache_dir=cache)
+    for name, method in straight["methods"].items():
+        assert resumed["methods"][name]["per_seed"] == method["per_seed"], name
 
 
 def test_jobs_refuse_an_update_hook_and_a_count_below_one(cache: Path, tmp_path: Path) -> None:

@@ -196,7 +196,7 @@ def progress_bar(config: FleetConfig) -> tuple[Any, Callable[[str], None]]:
 
 def command_run(args: argparse.Namespace) -> int:
     from fleetmerge.eval.report import format_table
-    from fleetmerge.fleet.run import RunDirError, run_fleet
+    from fleetmerge.fleet.run import RunDirError, SeedProcessError, run_fleet
 
     config = config_from_args(args)
     out = args.out or Path("runs") / f"{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -216,7 +216,7 @@ def command_run(args: argparse.Namespace) -> int:
             summary = run_fleet(
                 config, benchmark, out, cache_dir=cache, resume=resume, progress=progress, jobs=args.jobs
             )
-    except (RunDirError, ValueError, ImportError) as err:
+    except (RunDirError, SeedProcessError, ValueError, ImportError) as err:
         raise SystemExit(f"fleetmerge run: {err}") from None
     finally:
         bar.close()

@@ -44,6 +44,10 @@ class RunDirError(ValueError):
     """The output directory cannot be used as asked (exists without --resume, or another config)."""
 
 
+class SeedProcessError(RuntimeError):
+    """A seed's worker process died (``jobs > 1``); the run directory keeps every finished step."""
+
+
 def resolve_device(name: str) -> torch.device:
     """``auto`` picks CUDA when it is available, else the CPU."""
     if name == "auto":
@@ -228,6 +232,7 @@ def _run_seeds_in_processes(
     import pickle
     import queue as queue_lib
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
 
     try:
         pickle.dumps(benchmark)
@@ -257,6 +262,12 @@ def _run_seeds_in_processes(
                     _drain(events, progress, queue_lib.Empty)
                     for future in done:
                         outcomes[futures[future]] = future.result()  # a worker's error surfaces here
+            except BrokenProcessPool as err:
+                raise SeedProcessError(
+                    f"a seed's process died ({err}); on Linux the kernel log (dmesg) says whether it "
+                    f"was killed for memory. Every finished step is kept in {out}: continue with "
+                    f"--resume and fewer --jobs (each seed's process holds its own datasets)"
+                ) from err
             except BaseException:
                 for future in pending:
                     future.cancel()
