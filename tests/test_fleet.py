@@ -88,7 +88,7 @@ def test_seeds_in_parallel_processes_give_the_numbers_of_one_process(cache: Path
     two = run_fleet(
         config, make_benchmark(config), tmp_path / "two", cache_dir=cache, jobs=2, progress=labels.append
     )
-    assert two["jobs"] == 2 and one["jobs"] == 1
+    assert two["jobs"] == 2 and "jobs" not in one  # the summary schema of one process is unchanged
     for name, method in one["methods"].items():
         assert two["methods"][name]["per_task"] == method["per_task"], name
         assert two["methods"][name]["per_seed"] == method["per_seed"], name

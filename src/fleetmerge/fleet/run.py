@@ -207,8 +207,9 @@ def run_fleet(
         "param_bytes": param_bytes,
         "barriers": barriers,
         "wall_s_total": time.perf_counter() - start,
-        "jobs": min(jobs, len(config.seeds)),
     }
+    if jobs > 1 and len(config.seeds) > 1:  # recorded only when seeds shared the machine
+        extra["jobs"] = min(jobs, len(config.seeds))
     summary = summarise(config, per_seed, extra)
     _write_outputs(out, summary, metrics)
     return summary
