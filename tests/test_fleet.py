@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from fleetmerge.data import DatasetError
 from fleetmerge.fleet.benchmarks.digits import DigitsFleet
 from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.robot import TrainConfig, Update
-from fleetmerge.fleet.run import RunDirError, SeedProcessError, run_fleet
+from fleetmerge.fleet.run import RunDirError, SeedProcessError, bound_cpu_heap, run_fleet
 from fleetmerge.merge import AlignConfig
 
 TINY = {
@@ -180,3 +181,8 @@ def test_a_corrupt_dataset_names_the_file_and_leaves_no_finished_run(cache: Path
     with pytest.raises(DatasetError, match=str(victim)):
         run_fleet(config, benchmark, tmp_path / "run", cache_dir=private)
     assert not (tmp_path / "run" / "summary.json").exists()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_the_cpu_heap_bound_is_set_on_linux() -> None:
+    assert bound_cpu_heap() is True

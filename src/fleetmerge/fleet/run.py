@@ -8,9 +8,11 @@ A run directory holds ``config.json`` (resolved configuration and versions, writ
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import platform
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -46,6 +48,25 @@ class RunDirError(ValueError):
 
 class SeedProcessError(RuntimeError):
     """A seed's worker process died (``jobs > 1``); the run directory keeps every finished step."""
+
+
+def bound_cpu_heap(threshold: int = 1 << 20) -> bool:
+    """Have glibc serve every allocation above ``threshold`` bytes by ``mmap``, returned to the
+    system when freed; ``True`` where that was set (Linux with glibc).
+
+    glibc otherwise raises its mmap threshold each time such a block is freed, after which the
+    blocks of a training step (a PointNet step allocates several ~10 MB activations) come from the
+    heap, and the heap can fragment without bound: joint training on the tools ``large`` preset
+    grew one process from 4 to 18 GB in three minutes; with the threshold fixed it stayed under
+    1 GB (``docs/fleet.md``). ``MALLOC_MMAP_THRESHOLD_`` in the environment does the same.
+    """
+    if sys.platform != "linux":
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    return bool(libc.mallopt(-3, threshold))  # M_MMAP_THRESHOLD
 
 
 def resolve_device(name: str) -> torch.device:
@@ -178,6 +199,7 @@ def run_fleet(
     ``update_hook`` needs ``jobs == 1`` (it is a callable of this process).
     """
     out = Path(out)
+    bound_cpu_heap()
     if jobs < 1:
         raise ValueError(f"jobs must be at least 1, got {jobs}")
     if jobs > 1 and update_hook is not None:
@@ -296,6 +318,7 @@ def _seed_in_process(
     events: Any,
 ) -> SeedOutcome:
     """One seed of a run, in a worker process (its own ``state/seed_<s>``; nothing else is shared)."""
+    bound_cpu_heap()
     torch.set_num_threads(threads)
     fleet = build_fleet(
         config, benchmark, seed, cache_dir=cache_dir, store=RunStore(out), device=torch.device(device)
