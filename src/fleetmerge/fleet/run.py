@@ -11,6 +11,7 @@ from __future__ import annotations
 import ctypes
 import json
 import logging
+import os
 import platform
 import sys
 import time
@@ -50,7 +51,7 @@ class SeedProcessError(RuntimeError):
     """A seed's worker process died (``jobs > 1``); the run directory keeps every finished step."""
 
 
-def bound_cpu_heap(threshold: int = 1 << 20) -> bool:
+def bound_cpu_heap(threshold: int | None = None) -> bool:
     """Have glibc serve every allocation above ``threshold`` bytes by ``mmap``, returned to the
     system when freed; ``True`` where that was set (Linux with glibc).
 
@@ -58,9 +59,13 @@ def bound_cpu_heap(threshold: int = 1 << 20) -> bool:
     blocks of a training step (a PointNet step allocates several ~10 MB activations) come from the
     heap, and the heap can fragment without bound: joint training on the tools ``large`` preset
     grew one process from 4 to 18 GB in three minutes; with the threshold fixed it stayed under
-    1 GB (``docs/fleet.md``). ``MALLOC_MMAP_THRESHOLD_`` in the environment does the same.
+    1 GB (``docs/fleet.md``). It costs time: a tools training step took 1.7x the CPU time (page
+    faults of freshly mapped blocks). ``threshold`` defaults to ``$FLEETMERGE_MMAP_THRESHOLD`` or
+    1 MiB; ``FLEETMERGE_MMAP_THRESHOLD=0`` leaves glibc's default behaviour.
     """
-    if sys.platform != "linux":
+    if threshold is None:
+        threshold = int(os.environ.get("FLEETMERGE_MMAP_THRESHOLD", 1 << 20))
+    if sys.platform != "linux" or threshold <= 0:
         return False
     try:
         libc = ctypes.CDLL("libc.so.6")
