@@ -111,6 +111,20 @@ class FleetConfig:
         return FleetConfig(**{k: v for k, v in values.items() if k in known})
 
 
+_TOOLS_DEFAULT: Mapping[str, Any] = {
+    "robots": 5,
+    "rounds": 5,
+    "local_steps": 60,
+    "seeds": (0, 1, 2),
+    "barrier_points": 3,
+    "eval_every": 5,
+    "align": AlignConfig(steps=50),
+    "round_align_steps": 15,
+    "train": TrainConfig(batch_size=32),
+    "options": {"tasks": "wrench", "tools": "all", "episodes": 20, "eval_episodes": 5, "max_steps": 160},
+}
+"""FLEET-TOOLS ``default`` preset, which ``large`` scales up."""
+
 PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
     "metaworld": {
         "smoke": {
@@ -176,44 +190,15 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
             },
         },
         # wrench over all five tool instances (the paper's headline task)
-        "default": {
-            "robots": 5,
-            "rounds": 5,
-            "local_steps": 60,
-            "seeds": (0, 1, 2),
-            "barrier_points": 3,
-            "eval_every": 5,
-            "align": AlignConfig(steps=50),
-            "round_align_steps": 15,
-            "train": TrainConfig(batch_size=32),
-            "options": {
-                "tasks": "wrench",
-                "tools": "all",
-                "episodes": 20,
-                "eval_episodes": 5,
-                "max_steps": 160,
-            },
-        },
+        "default": _TOOLS_DEFAULT,
         # the default's fleet with four times the demonstrations and steps per robot: more clean
         # demonstrations were the one lever that helped closed-loop success (docs/benchmarks/tools.md)
         "large": {
-            "robots": 5,
+            **_TOOLS_DEFAULT,
             "rounds": 10,
             "local_steps": 120,
-            "seeds": (0, 1, 2),
-            "barrier_points": 3,
             "eval_every": 10,
-            "align": AlignConfig(steps=50),
-            "round_align_steps": 15,
-            "train": TrainConfig(batch_size=32),
-            "options": {
-                "tasks": "wrench",
-                "tools": "all",
-                "episodes": 80,
-                "eval_episodes": 10,
-                "max_steps": 160,
-                "workers": 2,
-            },
+            "options": {**_TOOLS_DEFAULT["options"], "episodes": 80, "eval_episodes": 10, "workers": 2},
         },
         # every task over every tool: 20 robots (hours on a CPU; more demonstrations per robot)
         "tasks": {

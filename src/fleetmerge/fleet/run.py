@@ -13,6 +13,7 @@ import json
 import logging
 import os
 import platform
+import queue
 import sys
 import time
 from collections.abc import Callable
@@ -214,7 +215,8 @@ def run_fleet(
     store = RunStore(out)
     start = time.perf_counter()
     emit = progress or (lambda _: None)
-    if jobs > 1 and len(config.seeds) > 1:
+    parallel = jobs > 1 and len(config.seeds) > 1
+    if parallel:
         outcomes = _run_seeds_in_processes(config, benchmark, out, cache_dir, device, jobs, emit)
     else:
         outcomes = {}
@@ -235,7 +237,7 @@ def run_fleet(
         "barriers": barriers,
         "wall_s_total": time.perf_counter() - start,
     }
-    if jobs > 1 and len(config.seeds) > 1:  # recorded only when seeds shared the machine
+    if parallel:  # recorded only when seeds shared the machine
         extra["jobs"] = min(jobs, len(config.seeds))
     summary = summarise(config, per_seed, extra)
     _write_outputs(out, summary, metrics)
@@ -258,7 +260,6 @@ def _run_seeds_in_processes(
     """Every seed in a pool of ``jobs`` spawned processes; their progress relayed to ``progress``."""
     import multiprocessing as mp
     import pickle
-    import queue as queue_lib
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
@@ -287,7 +288,7 @@ def _run_seeds_in_processes(
             try:
                 while pending:
                     done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-                    _drain(events, progress, queue_lib.Empty)
+                    _drain(events, progress)
                     for future in done:
                         outcomes[futures[future]] = future.result()  # a worker's error surfaces here
             except BrokenProcessPool as err:
@@ -300,15 +301,16 @@ def _run_seeds_in_processes(
                 for future in pending:
                     future.cancel()
                 raise
-            _drain(events, progress, queue_lib.Empty)
+            _drain(events, progress)
     return outcomes
 
 
-def _drain(events: Any, progress: Callable[[str], None], empty: type[Exception]) -> None:
+def _drain(events: Any, progress: Callable[[str], None]) -> None:
+    """Relay every progress label the seed processes have queued so far."""
     while True:
         try:
             progress(events.get_nowait())
-        except empty:
+        except queue.Empty:
             return
 
 

@@ -61,6 +61,14 @@ class Benchmark(Protocol):
         ...
 
 
+def regression_loss(mixture: int) -> LossKind:
+    """The loss of a regression benchmark's policy head: ``gmm`` with ``mixture`` components, else
+    ``mse``; a negative count is refused."""
+    if mixture < 0:
+        raise ValueError(f"mixture is a number of components >= 0 (0: no mixture), got {mixture}")
+    return "gmm" if mixture else "mse"
+
+
 def bc_loss(outputs: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor, kind: LossKind) -> torch.Tensor:
     """Behaviour-cloning loss of core ``outputs`` ``(B, L, A)`` against normalised ``actions``.
 

@@ -14,7 +14,7 @@ from typing import Any, Literal
 import numpy as np
 
 from fleetmerge.data import dataset_info, read_episodes, write_episodes
-from fleetmerge.fleet.benchmarks.base import FleetData, LossKind, RobotDataset, dataset_key
+from fleetmerge.fleet.benchmarks.base import FleetData, LossKind, RobotDataset, dataset_key, regression_loss
 from fleetmerge.policies import PolicyConfig, RecurrentPolicy
 
 
@@ -57,9 +57,7 @@ class MetaWorldFleet:
 
         require_metaworld()
         self.task_list = resolve_tasks(self.tasks)
-        if self.mixture < 0:
-            raise ValueError(f"mixture is a number of components >= 0 (0: no mixture), got {self.mixture}")
-        self.loss_kind = "gmm" if self.mixture else "mse"
+        self.loss_kind = regression_loss(self.mixture)
 
     def robot_tasks(self) -> list[str]:
         return [self.task_list[i % len(self.task_list)] for i in range(self.robots)]

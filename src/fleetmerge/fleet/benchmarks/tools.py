@@ -27,7 +27,7 @@ from typing import Any, Literal
 import numpy as np
 
 from fleetmerge.data import Episode, dataset_info, read_episodes, write_episodes
-from fleetmerge.fleet.benchmarks.base import FleetData, LossKind, RobotDataset, dataset_key
+from fleetmerge.fleet.benchmarks.base import FleetData, LossKind, RobotDataset, dataset_key, regression_loss
 from fleetmerge.policies import PolicyConfig, RecurrentPolicy
 
 INSTALL_HINT = "pip install -e '.[tools]'"
@@ -149,9 +149,7 @@ class ToolsFleet:
                 f"{[task_name(*p) for p in self.pairs]} need robots >= {len(self.pairs)}, got {self.robots}"
             )
         self.encoder_widths = parse_ints(self.encoder, range(0), "encoder")
-        if self.mixture < 0:
-            raise ValueError(f"mixture is a number of components >= 0 (0: no mixture), got {self.mixture}")
-        self.loss_kind = "gmm" if self.mixture else "mse"
+        self.loss_kind = regression_loss(self.mixture)
 
     def robot_pairs(self) -> list[tuple[str, int]]:
         return [self.pairs[i % len(self.pairs)] for i in range(self.robots)]
