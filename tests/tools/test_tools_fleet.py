@@ -146,8 +146,20 @@ def test_tools_fleet_runs_end_to_end_on_a_tiny_budget(tmp_path: Path) -> None:
     extra = tmp_path / "scenes.md"
     extra.write_text("## Scenes\n\n![wrench](tools/scene-wrench.png)\n")
     page = tmp_path / "docs" / "tools.md"
-    assert main(["results", str(tmp_path / "run"), "--out", str(page), "--append", str(extra)]) == 0
+    argv = [
+        "results",
+        str(tmp_path / "run"),
+        "--out",
+        str(page),
+        "--title",
+        "Wrench fleet",
+        "--append",
+        str(extra),
+    ]
+    assert main(argv) == 0
     text = page.read_text()
+    # the page names the command that regenerates it, title included
+    assert text.startswith("# Wrench fleet\n") and "--title 'Wrench fleet' --append" in text
     fm = summary["methods"]["fleet_merge"]
     assert f"| FLEET-MERGE | 0.65 | {fm['score_mean']:.2f} ± {fm['score_std']:.2f}" in text
     assert "| joint training | ≈0.82 |" in text and text.rstrip().endswith(

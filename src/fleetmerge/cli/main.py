@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import shlex
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -239,6 +240,8 @@ def command_results(args: argparse.Namespace) -> int:
     from fleetmerge.eval.results import write_results
 
     command = "fleetmerge results " + " ".join(str(d) for d in args.run_dirs) + f" --out {args.out}"
+    if args.title != "fleetmerge results":
+        command += f" --title {shlex.quote(args.title)}"
     command += "".join(f" --append {a}" for a in args.append)
     try:
         print(write_results(args.run_dirs, args.out, args.title, command, args.append))
