@@ -24,6 +24,15 @@ def test_tasks_pick_one_robot_per_task_unless_robots_is_given() -> None:
     assert _config("--tasks", "reach,push", "--robots", "4").robots == 4
 
 
+def test_mt10_and_mt50_presets_give_one_robot_per_task_of_the_whole_suite() -> None:
+    from fleetmerge.envs.metaworld import resolve_tasks
+
+    for preset, count in (("mt10", 10), ("mt50", 50)):
+        config = _config("--preset", preset)
+        assert len(resolve_tasks(config.options["tasks"])) == config.robots == count
+        assert (config.rounds, config.local_steps, config.fraction) == (40, 50, 1.0)
+
+
 def test_an_unknown_task_lists_the_valid_ones() -> None:
     with pytest.raises(SystemExit, match="bogus.*reach-v3"):
         _config("--tasks", "reach,bogus")

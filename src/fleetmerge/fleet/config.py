@@ -150,20 +150,25 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
                 "hidden": 64,
             },
         },
+        # all of MT10 at a budget where merging every 50 local steps pays (docs/benchmarks/metaworld.md:
+        # at 1000 steps per robot, merging every 50 or 25 steps scored 4x merging every 100)
         "mt10": {
             "robots": 10,
-            "rounds": 20,
-            "local_steps": 200,
+            "rounds": 40,
+            "local_steps": 50,
             "seeds": (0, 1, 2),
-            "options": {"tasks": "mt10", "episodes": 50, "eval_episodes": 10, "hidden": 256},
+            "barrier_points": 5,
+            "options": {"tasks": "mt10", "episodes": 20, "eval_episodes": 10, "hidden": 64},
         },
+        # all of MT50, one robot per task, the mt10 budget per robot; evaluated every 10 rounds
         "mt50": {
             "robots": 50,
-            "rounds": 20,
-            "local_steps": 200,
-            "fraction": 0.2,
+            "rounds": 40,
+            "local_steps": 50,
             "seeds": (0, 1, 2),
-            "options": {"tasks": "mt50", "episodes": 50, "eval_episodes": 10, "hidden": 256},
+            "barrier_points": 3,
+            "eval_every": 10,
+            "options": {"tasks": "mt50", "episodes": 20, "eval_episodes": 5, "hidden": 64},
         },
     },
     "tools": {
