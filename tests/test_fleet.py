@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
+import signal
+import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -120,6 +124,81 @@ def test_a_dead_seed_process_names_the_remedy_and_the_run_resumes(cache: Path, t
     straight = run_fleet(config, make_benchmark(config), tmp_path / "straight", cache_dir=cache)
     for name, method in straight["methods"].items():
         assert resumed["methods"][name]["per_seed"] == method["per_seed"], name
+
+
+def _children(pid: int) -> set[int]:
+    """Live child processes of ``pid`` (Linux ``/proc``)."""
+    out = set()
+    for entry in Path("/proc").iterdir():
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if fields[1] == str(pid) and fields[0] != "Z":
+            out.add(int(entry.name))
+    return out
+
+
+def _alive(pids: set[int]) -> set[int]:
+    alive = set()
+    for pid in pids:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z":
+            alive.add(pid)
+    return alive
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process trees from /proc")
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_seed_processes_end_with_the_run_that_started_them(sig: int, cache: Path, tmp_path: Path) -> None:
+    # Prepare: a parallel run long enough to be caught while its seeds train
+    argv = [
+        sys.executable,
+        "-m",
+        "fleetmerge.cli.main",
+        "run",
+        "--benchmark",
+        "digits",
+        "--preset",
+        "smoke",
+        "--rounds",
+        "400",
+        "--seeds",
+        "2",
+        "--jobs",
+        "2",
+        "--cache",
+        str(cache),
+        "--out",
+        str(tmp_path / "run"),
+    ]
+    run = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    workers: set[int] = set()
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not any(
+            (tmp_path / "run" / "state").glob("seed_*/local/*.json")
+        ):
+            time.sleep(0.2)
+        workers = _children(run.pid)
+        assert len(workers) >= 2, "the seeds' processes never started"
+        # Execute: signal the run's own process only, as `kill` or a scheduler would
+        os.kill(run.pid, sig)
+        assert run.wait(timeout=60) != 0
+        deadline = time.monotonic() + 30
+        while _alive(workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        # Assert: no seed process (nor multiprocessing's helper processes) outlives its run
+        assert not _alive(workers)
+        assert not (tmp_path / "run" / "summary.json").exists()
+    finally:
+        for pid in _alive(workers | _children(run.pid)) | {run.pid}:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        run.wait()
 
 
 def test_jobs_refuse_an_update_hook_and_a_count_below_one(cache: Path, tmp_path: Path) -> None:

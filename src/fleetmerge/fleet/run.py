@@ -15,6 +15,7 @@ import os
 import platform
 import queue
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -275,33 +276,41 @@ def _run_seeds_in_processes(
     threads = torch.get_num_threads()
     context = mp.get_context("spawn")
     outcomes: dict[int, SeedOutcome] = {}
-    with context.Manager() as manager:
-        events = manager.Queue()
-        with ProcessPoolExecutor(max_workers=min(jobs, len(config.seeds)), mp_context=context) as pool:
-            futures = {
-                pool.submit(
-                    _seed_in_process, config, benchmark, seed, out, cache_dir, str(device), threads, events
-                ): seed
-                for seed in config.seeds
-            }
-            pending = set(futures)
-            try:
-                while pending:
-                    done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-                    _drain(events, progress)
-                    for future in done:
-                        outcomes[futures[future]] = future.result()  # a worker's error surfaces here
-            except BrokenProcessPool as err:
-                raise SeedProcessError(
-                    f"a seed's process died ({err}); on Linux the kernel log (dmesg) says whether it "
-                    f"was killed for memory. Every finished step is kept in {out}: continue with "
-                    f"--resume and fewer --jobs (each seed's process holds its own datasets)"
-                ) from err
-            except BaseException:
-                for future in pending:
-                    future.cancel()
-                raise
-            _drain(events, progress)
+    # a plain queue handed to each worker at its start, not a Manager: a manager's server process
+    # would outlive a killed run, and keep the resource tracker alive with it
+    events = context.Queue()
+    pool = ProcessPoolExecutor(
+        max_workers=min(jobs, len(config.seeds)), mp_context=context,
+        initializer=_start_seed_process, initargs=(events, os.getpid(), threads),
+    )  # fmt: skip
+    with pool:
+        futures = {
+            pool.submit(_seed_in_process, config, benchmark, seed, out, cache_dir, str(device)): seed
+            for seed in config.seeds
+        }
+        pending = set(futures)
+        try:
+            while pending:
+                done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                _drain(events, progress)
+                for future in done:
+                    outcomes[futures[future]] = future.result()  # a worker's error surfaces here
+        except BrokenProcessPool as err:
+            raise SeedProcessError(
+                f"a seed's process died ({err}); on Linux the kernel log (dmesg) says whether it "
+                f"was killed for memory. Every finished step is kept in {out}: continue with "
+                f"--resume and fewer --jobs (each seed's process holds its own datasets)"
+            ) from err
+        except BaseException:
+            # an error, or an interrupt of this process alone (Ctrl-C in a terminal reaches the
+            # workers too): stop the running seeds now instead of waiting for them to finish
+            for future in pending:
+                future.cancel()
+            for process in list(getattr(pool, "_processes", {}).values()):
+                process.terminate()
+            raise
+    _drain(events, progress)  # the workers have exited, so every label they queued has arrived
+    events.close()
     return outcomes
 
 
@@ -314,25 +323,55 @@ def _drain(events: Any, progress: Callable[[str], None]) -> None:
             return
 
 
-def _seed_in_process(
-    config: FleetConfig,
-    benchmark: Benchmark,
-    seed: int,
-    out: Path,
-    cache_dir: Path,
-    device: str,
-    threads: int,
-    events: Any,
-) -> SeedOutcome:
-    """One seed of a run, in a worker process (its own ``state/seed_<s>``; nothing else is shared)."""
+_EVENTS: Any = None
+"""In a seed process: the queue its progress labels go to (set by ``_start_seed_process``)."""
+
+
+def _start_seed_process(events: Any, parent: int, threads: int) -> None:
+    """Initialise a seed worker: progress queue, watch on the run's process, heap bound, threads."""
+    global _EVENTS
+    _EVENTS = events
+    watch_parent(parent)
     bound_cpu_heap()
     torch.set_num_threads(threads)
+
+
+def _seed_in_process(
+    config: FleetConfig, benchmark: Benchmark, seed: int, out: Path, cache_dir: Path, device: str
+) -> SeedOutcome:
+    """One seed of a run, in a worker process (its own ``state/seed_<s>``; nothing else is shared)."""
     fleet = build_fleet(
         config, benchmark, seed, cache_dir=cache_dir, store=RunStore(out), device=torch.device(device)
     )
+    events = _EVENTS
     fleet.progress = lambda label: events.put(f"seed {seed}: {label}")
     results, rows, barriers = run_seed(fleet)
     return results, rows, barriers, fleet.pooling_bytes, fleet.param_bytes
+
+
+ORPHANED_EXIT = 70
+"""Exit status of a seed process that outlived the run that started it."""
+
+
+def watch_parent(parent: int, interval: float = 1.0) -> threading.Thread:
+    """End this process within ``interval`` seconds of process ``parent`` ending.
+
+    A seed process whose run was killed (``kill``, a scheduler's SIGTERM, an out-of-memory kill of
+    the main process) would otherwise train on as an orphan, holding a core and its memory, and
+    write into a run directory no one is running. Each step it finished is already on disk
+    (checkpoints are atomic), so ``--resume`` loses nothing.
+    """
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent:
+                log.error("the run that started this seed process (pid %d) is gone; exiting", parent)
+                os._exit(ORPHANED_EXIT)
+            time.sleep(interval)
+
+    thread = threading.Thread(target=watch, name="fleetmerge-watch-parent", daemon=True)
+    thread.start()
+    return thread
 
 
 def _write_outputs(out: Path, summary: dict[str, Any], metrics: list[dict[str, Any]]) -> None:
