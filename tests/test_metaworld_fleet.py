@@ -40,6 +40,35 @@ def test_metaworld_fleet_runs_end_to_end(tmp_path: Path) -> None:
         assert all(v in (0.0, 1.0) for v in method["per_task"].values())  # one episode per task
 
 
+def test_evaluation_keeps_the_suite_and_one_subset_of_environments() -> None:
+    import torch
+
+    from fleetmerge.fleet.benchmarks.base import FleetData
+    from fleetmerge.fleet.benchmarks.metaworld import MetaWorldFleet
+    from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy
+
+    fleet = MetaWorldFleet(robots=2, tasks="reach,drawer-close", eval_episodes=3, max_steps=5, hidden=8)
+    config = fleet.policy_config()
+    torch.manual_seed(0)
+    identity = Normalizer(torch.zeros(config.obs_dim), torch.ones(config.obs_dim), 1)
+    policy = RecurrentPolicy(RecurrentCore(config), identity, Normalizer(torch.zeros(4), torch.ones(4), 1))
+    data = FleetData((), {"reach-v3": 0, "drawer-close-v3": 1}, {"seed": 0})
+    suite = ("reach-v3", "drawer-close-v3")
+
+    def envs() -> dict[tuple[str, ...], int]:
+        return {k: sum(map(len, e._groups[0]._pool.values())) for k, e in fleet._evaluators.items()}
+
+    first = fleet.evaluate(policy, ["reach-v3"], data)
+    fleet.evaluate(policy, list(suite), data)
+    assert envs() == {("reach-v3",): 3, suite: 6}  # one wave each: an environment per episode
+    fleet.evaluate(policy, ["drawer-close-v3"], data)
+    assert set(envs()) == {("drawer-close-v3",), suite}  # the earlier subset's environments were closed
+    assert set(fleet.evaluate(policy, ["reach-v3"], data)) == set(first)  # a closed subset is rebuilt
+    assert set(envs()) == {("reach-v3",), suite}
+    for evaluator in fleet._evaluators.values():
+        evaluator.close()
+
+
 def test_unknown_task_lists_the_valid_ones() -> None:
     config = resolve_config("metaworld", "smoke", {"options": {"tasks": "reach,flyy"}})
     with pytest.raises(ValueError, match="reach"):

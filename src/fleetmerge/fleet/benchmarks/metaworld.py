@@ -109,7 +109,15 @@ class MetaWorldFleet:
         from fleetmerge.envs.metaworld import Evaluator
 
         key = tuple(tasks)
-        if key not in self._evaluators:  # environments are built once per task subset and reused
+        if key not in self._evaluators:
+            # The whole suite's environments are built once and reused. Of the subsets (a robot's
+            # own task, scored for its local policy) one is kept at a time: a subset's wave holds
+            # one environment per episode of the same task, ~22 MB each, and keeping every robot's
+            # held 2.4 GB per process on MT10 (100 environments). Results do not depend on it: an
+            # episode starts from its seeded reset on a fresh or a reused environment alike.
+            if key != tuple(self.task_list):
+                for other in [k for k in self._evaluators if k != tuple(self.task_list)]:
+                    self._evaluators.pop(other).close()
             self._evaluators[key] = Evaluator(list(key), task_id_onehot=self.onehot, max_steps=self.max_steps)
         result = self._evaluators[key].run(
             policy.actor(), episodes_per_task=self.eval_episodes, seed=int(data.meta["seed"])
