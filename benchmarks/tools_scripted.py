@@ -76,9 +76,11 @@ def _demo_actions(task: str, tool: int, seed: int) -> list[np.ndarray]:
     return [ep.actions for ep in read_episodes(path)]
 
 
-def measure(task: str, kind: str, episodes: int, seeds: list[int], max_steps: int) -> dict[str, Any]:
+def measure(
+    task: str, kind: str, episodes: int, seeds: list[int], max_steps: int, tools: list[int]
+) -> dict[str, Any]:
     per_tool = {}
-    for tool in range(NUM_INSTANCES):
+    for tool in tools:
         env = ToolsEnv(task, tool, num_points=64)
         demos = {s: _demo_actions(task, tool, s) if kind in ("mean", "open-loop") else None for s in seeds}
         wins = [rollout(env, Scripted(kind, s * 1000 + e, demos[s]), eval_seed(s, e), max_steps)
@@ -104,12 +106,18 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per tool and seed")
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--max-steps", type=int, default=160)
+    parser.add_argument("--tools", default="all", help="tool instances, e.g. 0,1 (default: all)")
     parser.add_argument("--json", type=Path)
     parser.add_argument("--write-md", type=Path, help="write the table as a Markdown section here")
     args = parser.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
-    rows = [measure(t, k, args.episodes, seeds, args.max_steps) for t in args.tasks for k in args.policies]
-    table = ["| task | policy | success (all tools) | per tool 0-4 |", "|---|---|---|---|"]
+    tools = list(range(NUM_INSTANCES)) if args.tools == "all" else [int(t) for t in args.tools.split(",")]
+    rows = [
+        measure(t, k, args.episodes, seeds, args.max_steps, tools) for t in args.tasks for k in args.policies
+    ]
+    names = "every tool" if args.tools == "all" else f"tools {args.tools}"
+    header = f"| task | policy | success ({names}) | per tool {', '.join(map(str, tools))} |"
+    table = [header, "|---|---|---|---|"]
     for r in rows:
         tools = " ".join(f"{v:.2f}" for v in r["per_tool"].values())
         table.append(f"| {r['task']} | {r['policy']} | {r['success']:.2f} | {tools} |")
@@ -120,11 +128,12 @@ def main() -> None:
         command = (
             f"python benchmarks/tools_scripted.py --tasks {' '.join(args.tasks)} --episodes {args.episodes} "
         )
-        command += f"--seeds {args.seeds} --max-steps {args.max_steps} --write-md {args.write_md}"
+        command += f"--seeds {args.seeds} --max-steps {args.max_steps}"
+        command += (f" --tools {args.tools}" if args.tools != "all" else "") + f" --write-md {args.write_md}"
         intro = [
             "## Scripted floor",
             "",
-            f"Success of trivial scripted policies with the same evaluation (every tool, seeds {args.seeds}, "
+            f"Success of trivial scripted policies with the same evaluation ({names}, seeds {args.seeds}, "
             f"{args.episodes} episodes per tool and seed, {args.max_steps} steps), from `{command}`: "
             "`zero` does not move, `random` draws uniform actions within the limits, `down` moves the hand "
             "straight along its approach axis; `mean` repeats the mean action of the tool's cached "
