@@ -35,5 +35,16 @@ def test_paper_figures_are_set_beside_the_best_matching_methods() -> None:
     assert "| joint training | ≈0.82 | — |" in "\n".join(paper_comparison(summary))
 
 
+def test_a_run_beyond_the_papers_task_gets_no_comparison() -> None:
+    method = {**_method(0.5), "per_task": {"wrench/tool0": 0.5, "hammer/tool0": 0.5}}
+    lines = paper_comparison({"benchmark": "tools", "methods": {"fleet_merge": method}})
+    assert "not set beside it" in lines[0] and not any("0.65" in line for line in lines)
+    method["per_task"] = {"wrench/tool0": 0.5, "wrench/tool1": 0.5}
+    assert any(
+        "| FLEET-MERGE | 0.65 |" in line
+        for line in paper_comparison({"benchmark": "tools", "methods": {"fleet_merge": method}})
+    )
+
+
 def test_benchmarks_without_paper_figures_get_no_comparison() -> None:
     assert paper_comparison({"benchmark": "digits", "methods": {"local": _method(0.9)}}) == []

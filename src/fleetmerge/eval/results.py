@@ -27,6 +27,8 @@ PAPER_FIGURES: dict[str, tuple[str, list[tuple[str, str, tuple[str, ...]]]]] = {
 }
 """Per benchmark: the paper's figures (label, the paper's number, our methods it is compared with).
 They are the paper's numbers, printed as such beside ours; nothing here is one of our results."""
+PAPER_TASKS: dict[str, str] = {"tools": "wrench/"}
+"""Per benchmark: the task prefix the paper's figures are for; a run with other tasks gets no table."""
 
 
 def paper_comparison(summary: dict[str, Any]) -> list[str]:
@@ -35,6 +37,14 @@ def paper_comparison(summary: dict[str, Any]) -> list[str]:
         return []
     what, rows = PAPER_FIGURES[summary["benchmark"]]
     methods = summary["methods"]
+    prefix = PAPER_TASKS.get(summary["benchmark"], "")
+    tasks = {t for m in methods.values() for t in m.get("per_task", {})}
+    if any(not t.startswith(prefix) for t in tasks):
+        return [
+            f"The paper's figures ({what}) are for `{prefix.rstrip('/')}` alone; this run has other "
+            "tasks, so they are not set beside it.",
+            "",
+        ]
     table = []
     for label, paper, ours in rows:
         present = [m for m in ours if m in methods]
