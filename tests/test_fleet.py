@@ -175,7 +175,10 @@ def test_seed_processes_end_with_the_run_that_started_them(sig: int, cache: Path
         "--out",
         str(tmp_path / "run"),
     ]
-    run = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    # the run gets default signal handling even where this test inherited SIGINT ignored (a
+    # background job's), as a run started from a terminal has it
+    run = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                           preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
     workers: set[int] = set()
     try:
         deadline = time.monotonic() + 120
