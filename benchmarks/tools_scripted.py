@@ -119,8 +119,8 @@ def main() -> None:
     header = f"| task | policy | success ({names}) | per tool {', '.join(map(str, tools))} |"
     table = [header, "|---|---|---|---|"]
     for r in rows:
-        tools = " ".join(f"{v:.2f}" for v in r["per_tool"].values())
-        table.append(f"| {r['task']} | {r['policy']} | {r['success']:.2f} | {tools} |")
+        cells = " ".join(f"{v:.2f}" for v in r["per_tool"].values())
+        table.append(f"| {r['task']} | {r['policy']} | {r['success']:.2f} | {cells} |")
     print("\n".join(table))
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))

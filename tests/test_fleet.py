@@ -126,55 +126,35 @@ def test_a_dead_seed_process_names_the_remedy_and_the_run_resumes(cache: Path, t
         assert resumed["methods"][name]["per_seed"] == method["per_seed"], name
 
 
-def _children(pid: int) -> set[int]:
-    """Live child processes of ``pid`` (Linux ``/proc``)."""
-    out = set()
-    for entry in Path("/proc").iterdir():
-        try:
-            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-        except (OSError, IndexError):
-            continue
-        if fields[1] == str(pid) and fields[0] != "Z":
-            out.add(int(entry.name))
-    return out
+def _stat(pid: int | str) -> tuple[str, str] | None:
+    """``(state, parent pid)`` of a process from Linux ``/proc``; ``None`` once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return fields[0], fields[1]
 
 
 def _alive(pids: set[int]) -> set[int]:
-    alive = set()
-    for pid in pids:
-        try:
-            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-        except OSError:
-            continue
-        if state != "Z":
-            alive.add(pid)
-    return alive
+    return {pid for pid in pids if (stat := _stat(pid)) is not None and stat[0] != "Z"}
+
+
+def _children(pid: int) -> set[int]:
+    """Live child processes of ``pid``."""
+    found = {
+        int(e.name)
+        for e in Path("/proc").iterdir()
+        if e.name.isdigit() and (_stat(e.name) or ("", ""))[1] == str(pid)
+    }
+    return _alive(found)
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process trees from /proc")
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_seed_processes_end_with_the_run_that_started_them(sig: int, cache: Path, tmp_path: Path) -> None:
     # Prepare: a parallel run long enough to be caught while its seeds train
-    argv = [
-        sys.executable,
-        "-m",
-        "fleetmerge.cli.main",
-        "run",
-        "--benchmark",
-        "digits",
-        "--preset",
-        "smoke",
-        "--rounds",
-        "400",
-        "--seeds",
-        "2",
-        "--jobs",
-        "2",
-        "--cache",
-        str(cache),
-        "--out",
-        str(tmp_path / "run"),
-    ]
+    argv = [sys.executable, "-m", "fleetmerge.cli.main", "run", "--benchmark", "digits", "--preset", "smoke",
+            "--rounds", "400", "--seeds", "2", "--jobs", "2", "--cache", str(cache), "--out", str(tmp_path / "run")]  # fmt: skip
     # the run gets default signal handling even where this test inherited SIGINT ignored (a
     # background job's), as a run started from a terminal has it
     run = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,

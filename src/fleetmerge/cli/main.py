@@ -240,8 +240,7 @@ def command_results(args: argparse.Namespace) -> int:
     from fleetmerge.eval.results import write_results
 
     command = "fleetmerge results " + " ".join(str(d) for d in args.run_dirs) + f" --out {args.out}"
-    if args.title != "fleetmerge results":
-        command += f" --title {shlex.quote(args.title)}"
+    command += f" --title {shlex.quote(args.title)}"
     command += "".join(f" --append {a}" for a in args.append)
     try:
         print(write_results(args.run_dirs, args.out, args.title, command, args.append))

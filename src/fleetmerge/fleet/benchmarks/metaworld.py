@@ -108,15 +108,14 @@ class MetaWorldFleet:
     def evaluate(self, policy: RecurrentPolicy, tasks: Sequence[str], data: FleetData) -> dict[str, float]:
         from fleetmerge.envs.metaworld import Evaluator
 
-        key = tuple(tasks)
+        key, suite = tuple(tasks), tuple(self.task_list)
         if key not in self._evaluators:
-            # The whole suite's environments are built once and reused. Of the subsets (a robot's
-            # own task, scored for its local policy) one is kept at a time: a subset's wave holds
-            # one environment per episode of the same task, ~22 MB each, and keeping every robot's
-            # held 2.4 GB per process on MT10 (100 environments). Results do not depend on it: an
-            # episode starts from its seeded reset on a fresh or a reused environment alike.
-            if key != tuple(self.task_list):
-                for other in [k for k in self._evaluators if k != tuple(self.task_list)]:
+            # The suite's environments are kept; of the subsets (a robot's own task, for its local
+            # policy: one ~22 MB environment per episode) only the latest, as keeping all of them
+            # held 2.4 GB per process on MT10. An episode starts from its seeded reset on a fresh
+            # or a reused environment alike, so results do not depend on it.
+            if key != suite:
+                for other in [k for k in self._evaluators if k != suite]:
                     self._evaluators.pop(other).close()
             self._evaluators[key] = Evaluator(list(key), task_id_onehot=self.onehot, max_steps=self.max_steps)
         result = self._evaluators[key].run(
