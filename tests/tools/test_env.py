@@ -113,3 +113,22 @@ def test_pressing_the_nut_down_turns_it_but_is_no_wrench_success() -> None:
     assert info["metrics"]["turned"] >= TURN_GOAL
     assert info["metrics"]["turned_by_tool"] < 0.1 * TOOL_TURN_GOAL
     assert not info["success"]
+
+
+@pytest.mark.parametrize(("task", "target"), [("hammer", "pin"), ("knife", "tab")])
+def test_only_the_working_head_acts_on_the_hammer_pin_and_the_knife_cut(task: str, target: str) -> None:
+    # rules 3: straight down from this start the handle lies over the pin (the slab) and drove it
+    # to success under rules 2 (measured); the handle now passes through, the head still collides
+    env = ToolsEnv(task, 0, num_points=64)
+    s = env.scene
+    inspector = s.scene_graph.model_inspector()
+    targets = s.plant.GetCollisionGeometriesForBody(getattr(s.task, target))
+    for i, geometry in enumerate(s.plant.GetCollisionGeometriesForBody(s.tool_body)):
+        handle = s.tool.pieces[i].role == "handle"
+        assert all(inspector.CollisionFiltered(geometry, t) == handle for t in targets)
+    env.reset(seed=1_000_000_000)
+    down = np.array([0.0, 0.0, ACTION_LIMITS[2], 0.0, 0.0, 0.0], np.float32)
+    for _ in range(160):
+        _, _, terminated, _, info = env.step(down)
+        assert not terminated
+    assert info["progress"] < 0.05

@@ -19,6 +19,7 @@ from pydrake.geometry import (
     ColorRenderCamera,
     DepthRange,
     DepthRenderCamera,
+    GeometryId,
     MakeRenderEngineVtk,
     RenderCameraCore,
     RenderEngineVtkParams,
@@ -129,6 +130,15 @@ def _add_tool(plant: MultibodyPlant, tool: ToolSpec) -> tuple[RigidBody, FixedOf
     return body, grasp
 
 
+def _handle_geometries(
+    plant: MultibodyPlant, scene_graph: SceneGraph, body: RigidBody, tool: ToolSpec
+) -> list[GeometryId]:
+    """The collision geometries of the tool's handle pieces (named ``<tool>_c<piece index>``)."""
+    inspector = scene_graph.model_inspector()
+    ids = plant.GetCollisionGeometriesForBody(body)
+    return [g for g in ids if tool.pieces[int(inspector.GetName(g).rsplit("_c", 1)[1])].role == "handle"]
+
+
 def _add_cameras(
     builder: DiagramBuilder, scene_graph: SceneGraph, configs: tuple[CameraConfig, ...]
 ) -> tuple[list[RgbdSensor], list[RigidTransform]]:
@@ -166,7 +176,8 @@ def build_scene(config: SceneConfig) -> Scene:
     tool_body, grasp = _add_tool(plant, tool)
     task.add(plant)
     plant.Finalize()
-    task.filter_collisions(plant, scene_graph, tool_body)
+    handle = _handle_geometries(plant, scene_graph, tool_body, tool)
+    task.filter_collisions(plant, scene_graph, tool_body, handle)
     sensors, poses = _add_cameras(builder, scene_graph, config.cameras)
     diagram = builder.Build()
     hand = plant.GetFrameByName(HAND_FRAME)

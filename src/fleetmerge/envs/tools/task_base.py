@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import cast
 
 import numpy as np
-from pydrake.geometry import CollisionFilterDeclaration, GeometrySet, SceneGraph
+from pydrake.geometry import CollisionFilterDeclaration, GeometryId, GeometrySet, SceneGraph
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import FixedOffsetFrame, ModelInstanceIndex, RigidBody
@@ -130,6 +130,14 @@ class Task(ABC):
         declaration = CollisionFilterDeclaration().ExcludeBetween(set_a, set_b)
         scene_graph.collision_filter_manager().Apply(declaration)
 
+    def exclude_geometries(
+        self, plant: MultibodyPlant, scene_graph: SceneGraph, geometries: list[GeometryId], b: list[RigidBody]
+    ) -> None:
+        """Filter contact between the ``geometries`` and every body of ``b``."""
+        set_b = GeometrySet([g for body in b for g in plant.GetCollisionGeometriesForBody(body)])
+        declaration = CollisionFilterDeclaration().ExcludeBetween(GeometrySet(geometries), set_b)
+        scene_graph.collision_filter_manager().Apply(declaration)
+
     def after_step(self, plant: MultibodyPlant, context: Context) -> None:  # noqa: B027
         """Hook run after every control step (the knife breaks its object here)."""
 
@@ -138,8 +146,11 @@ class Task(ABC):
         """Add bodies and joints relative to ``self.base_frame``."""
 
     @abstractmethod
-    def filter_collisions(self, plant: MultibodyPlant, scene_graph: SceneGraph, tool_body: RigidBody) -> None:
-        """Declare the task's collision filters (after ``Finalize``)."""
+    def filter_collisions(
+        self, plant: MultibodyPlant, scene_graph: SceneGraph, tool_body: RigidBody, handle: list[GeometryId]
+    ) -> None:
+        """Declare the task's collision filters (after ``Finalize``); ``handle`` are the collision
+        geometries of the tool's handle, for tasks where only the working head may act."""
 
     @abstractmethod
     def reset_mechanism(self, plant: MultibodyPlant, context: Context, rng: np.random.Generator) -> None:

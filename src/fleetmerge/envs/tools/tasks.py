@@ -3,14 +3,16 @@
 """The four FLEET-TOOLS tasks and their mechanisms.
 
 - **hammer**: a pin on a damped prismatic joint sticks out of a block; success when it is
-  driven ``PIN_GOAL`` metres down.
+  driven ``PIN_GOAL`` metres down. Only the hammer's head drives it: the handle passes through
+  the pin (a hand that only moved straight down pushed the pin with the handle and scored 1.00).
 - **spatula**: a flat object rests on two rails (a gap below it); success when the object is
   lifted ``LIFT_GOAL`` metres above its start.
 - **knife**: an object of two halves; the material at the cut line is a thin slab on a damped
   prismatic joint that the blade pushes down (the tool passes through the halves, it cuts).
   When the cut reaches ``CUT_GOAL`` of the height the bond breaks: half B's prismatic joint,
   locked until then, is unlocked and a spring pushes the halves apart. Success when broken and
-  the halves are ``SPLIT_GOAL`` apart.
+  the halves are ``SPLIT_GOAL`` apart. Only the blade cuts: the handle passes through the slab as
+  the tool passes through the halves (pushing the slab with the handle scored 0.90 straight down).
 - **wrench**: a square nut on a ``ScrewJoint`` around a bolt; success when it is turned
   ``TURN_GOAL`` radians clockwise seen from above (tightened), at least ``TOOL_TURN_GOAL`` of it
   *with the wrench*: while the tool turned clockwise about the vertical too. (The screw couples
@@ -24,7 +26,7 @@ from dataclasses import dataclass, field
 from typing import cast
 
 import numpy as np
-from pydrake.geometry import SceneGraph
+from pydrake.geometry import GeometryId, SceneGraph
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.math import SpatialVelocity
 from pydrake.multibody.plant import MultibodyPlant
@@ -46,8 +48,9 @@ CUT_GOAL = 0.6
 SPLIT_GOAL = 0.01
 TURN_GOAL = np.pi / 3
 TOOL_TURN_GOAL = np.pi / 6
-RULES_VERSION = 2
-"""Version of the success rules above (2: the wrench must turn too). Stored with every demonstration
+RULES_VERSION = 3
+"""Version of the success rules above (2: the wrench must turn too; 3: only the hammer's head and
+the knife's blade act on the pin and the cut). Stored with every demonstration
 file; cached demonstrations are kept per version, since they were filtered by the rule."""
 
 
@@ -118,9 +121,12 @@ class HammerTask(Task):
         )
         self.block, self.pin = block, pin
 
-    def filter_collisions(self, plant: MultibodyPlant, scene_graph: SceneGraph, tool_body: RigidBody) -> None:
-        """The pin slides inside the block."""
+    def filter_collisions(
+        self, plant: MultibodyPlant, scene_graph: SceneGraph, tool_body: RigidBody, handle: list[GeometryId]
+    ) -> None:
+        """The pin slides inside the block; the handle passes through the pin (only the face drives it)."""
         self.exclude_collisions(plant, scene_graph, [self.pin], [self.block])
+        self.exclude_geometries(plant, scene_graph, handle, [self.pin])
 
     def reset_mechanism(self, plant: MultibodyPlant, context: Context, rng: np.random.Generator) -> None:
         """Pin fully out."""
@@ -180,7 +186,9 @@ class SpatulaTask(Task):
             plant, "cookie", (_box(self.object_size, (0, 0, 0)),), 0.08, model=self.free_objects
         )
 
-    def filter_collisions(self, plant: MultibodyPlant, scene_graph: SceneGraph, tool_body: RigidBody) -> None:
+    def filter_collisions(
+        self, plant: MultibodyPlant, scene_graph: SceneGraph, tool_body: RigidBody, handle: list[GeometryId]
+    ) -> None:
         """Nothing to filter."""
 
     def object_rest_z(self) -> float:
@@ -272,10 +280,14 @@ class KnifeTask(Task):
         plant.AddForceElement(PrismaticSpring(self.split, 0.03, 30.0))
         self.board_body = board
 
-    def filter_collisions(self, plant: MultibodyPlant, scene_graph: SceneGraph, tool_body: RigidBody) -> None:
-        """The tool cuts through the halves; the slab and halves slide inside the object."""
+    def filter_collisions(
+        self, plant: MultibodyPlant, scene_graph: SceneGraph, tool_body: RigidBody, handle: list[GeometryId]
+    ) -> None:
+        """The tool cuts through the halves; the slab and halves slide inside the object; the handle
+        passes through the slab (only the blade cuts)."""
         parts = [self.half_a, self.half_b, self.board_body]
         self.exclude_collisions(plant, scene_graph, [tool_body], [self.half_a, self.half_b])
+        self.exclude_geometries(plant, scene_graph, handle, [self.tab])
         self.exclude_collisions(plant, scene_graph, [self.tab], parts)
         self.exclude_collisions(plant, scene_graph, [self.half_b], [self.board_body, self.half_a])
 
@@ -339,7 +351,9 @@ class WrenchTask(Task):
         screw = ScrewJoint("nut_screw", axis, self.nut.body_frame(), self.pitch, 0.02)
         self.joint = cast(ScrewJoint, plant.AddJoint(screw))
 
-    def filter_collisions(self, plant: MultibodyPlant, scene_graph: SceneGraph, tool_body: RigidBody) -> None:
+    def filter_collisions(
+        self, plant: MultibodyPlant, scene_graph: SceneGraph, tool_body: RigidBody, handle: list[GeometryId]
+    ) -> None:
         """The nut is threaded on the bolt."""
         self.exclude_collisions(plant, scene_graph, [self.nut], [self.bolt])
         self.tool_body = tool_body
