@@ -252,3 +252,33 @@ def test_the_cpu_heap_bound_is_set_on_linux_unless_turned_off(monkeypatch: pytes
     assert bound_cpu_heap() is False
     monkeypatch.setenv("FLEETMERGE_MMAP_THRESHOLD", str(1 << 20))
     assert bound_cpu_heap() is True
+
+
+def test_train_reports_the_first_and_the_last_tenth_of_its_losses() -> None:
+    # the losses are written into one preallocated buffer (a list of per-step tensors fragmented
+    # the heap); the reported figures are the first step's loss and the last tenth's mean
+    import numpy as np
+
+    from fleetmerge.data import Episode
+    from fleetmerge.fleet.benchmarks.base import bc_loss
+    from fleetmerge.fleet.robot import make_robot, train
+    from fleetmerge.policies import PolicyConfig, RecurrentCore
+
+    rng = np.random.default_rng(0)
+    episodes = []
+    for _ in range(4):
+        obs = rng.normal(size=(30, 3)).astype(np.float32)
+        episodes.append(Episode(obs={"state": obs}, actions=obs[:, :2] * 2.0))
+    robot = make_robot(0, episodes, window=5, window_starts="all", loss_kind="mse")
+    config = TrainConfig(batch_size=8, lr=1e-2)
+    torch.manual_seed(0)
+    core = RecurrentCore(PolicyConfig(obs_dim=3, action_dim=2, hidden=16))
+    first_batch = robot.sample(8, torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        first = float(
+            bc_loss(core(first_batch.obs["state"])[0], first_batch.actions, first_batch.mask, "mse")
+        )
+    metrics = train(core, robot, 50, config, torch.Generator().manual_seed(5))
+    assert metrics["train/loss_first"] == pytest.approx(first, rel=1e-5)
+    assert metrics["train/loss"] < 0.5 * metrics["train/loss_first"]
+    assert train(core, robot, 0, config, torch.Generator()) == {}

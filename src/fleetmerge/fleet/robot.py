@@ -156,8 +156,12 @@ def train(
     """``steps`` AdamW steps of behaviour cloning on the robot's windows; returns loss metrics."""
     optimiser = torch.optim.AdamW(core.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     core.train()
-    losses = []
-    for _ in range(steps):
+    # One preallocated buffer, written in place: a new tensor kept per step (a list of losses)
+    # interleaves tiny long-lived blocks with each step's freed activations, and the heap
+    # fragments without bound (docs/fleet.md, "Heap fragmentation").
+    device = next(core.parameters()).device
+    losses = torch.empty(steps, device=device)
+    for i in range(steps):
         batch = robot.sample(config.batch_size, generator)
         outputs, _ = core(batch.obs["state"])
         loss = bc_loss(outputs, batch.actions, batch.mask, robot.loss_kind)
@@ -166,13 +170,12 @@ def train(
         if config.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(core.parameters(), config.grad_clip)
         optimiser.step()
-        losses.append(loss.detach())
+        losses[i] = loss.detach()
     core.eval()
-    if not losses:
+    if steps == 0:
         return {}
-    values = torch.stack(losses)
-    tail = values[-max(1, steps // 10) :]
-    return {"train/loss_first": float(values[0]), "train/loss": float(tail.mean())}
+    tail = losses[-max(1, steps // 10) :]
+    return {"train/loss_first": float(losses[0]), "train/loss": float(tail.mean())}
 
 
 def robot_step(
