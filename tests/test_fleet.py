@@ -84,6 +84,27 @@ def test_an_interrupted_run_resumes_to_the_same_numbers(cache: Path, tmp_path: P
         assert resumed["methods"][name]["per_task"] == method["per_task"], name
 
 
+@dataclass
+class _NoEvaluation(DigitsFleet):
+    """Digits that fails on any evaluation: a resumed run must take its evaluations from disk."""
+
+    def evaluate(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        raise AssertionError("evaluated again on resume")
+
+
+def test_a_resumed_run_reuses_every_stored_evaluation(cache: Path, tmp_path: Path) -> None:
+    # stopped after its last step, before the summary was written: nothing is evaluated again
+    # (local, iterative finals, one-shot, joint and the barriers were all stored)
+    config = _config(methods=("local", "oneshot_fleet_merge", "fedavg", "fleet_merge", "joint"))
+    straight = run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=cache)
+    (tmp_path / "run" / "summary.json").unlink()
+    frozen = _NoEvaluation(robots=config.robots, **dict(config.options))
+    resumed = run_fleet(config, frozen, tmp_path / "run", cache_dir=cache, resume=True)
+    for name, method in straight["methods"].items():
+        assert resumed["methods"][name]["per_task"] == method["per_task"], name
+    assert json.loads(json.dumps(resumed["barriers"])) == json.loads(json.dumps(straight["barriers"]))
+
+
 def test_seeds_in_parallel_processes_give_the_numbers_of_one_process(cache: Path, tmp_path: Path) -> None:
     config = _config(
         methods=("local", "oneshot_git_rebasin", "fedavg", "fleet_merge", "joint"), seeds=(0, 1, 2)

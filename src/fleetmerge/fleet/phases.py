@@ -157,13 +157,19 @@ def run_local(fleet: Fleet) -> list[Params]:
 
 def local_result(fleet: Fleet, locals_: list[Params]) -> dict[str, Any]:
     """Each task scored by the local policy of the robot that owns it."""
+    name = fleet.key("local", "result")
+    done = fleet.store.record(name)
+    if done is not None:
+        return done
     per_task: dict[str, float] = {}
     for robot in fleet.robots:
         owned = [t for t in fleet.tasks if fleet.data.task_owner[t] == robot.robot]
         if owned:
             per_task.update(fleet.evaluate(locals_[robot.robot], owned))
     walls = [fleet.store.record(fleet.key("local", f"robot_{r.robot}")) or {} for r in fleet.robots]
-    return _record("local", per_task, 0, sum(w.get("wall_s", 0.0) for w in walls))
+    record = _record("local", per_task, 0, sum(w.get("wall_s", 0.0) for w in walls))
+    fleet.store.save(name, None, record)
+    return record
 
 
 def robot_loss_fns(fleet: Fleet, phase: str) -> list[Callable[[Params], torch.Tensor]]:
@@ -244,10 +250,16 @@ def run_iterative(fleet: Fleet, method: str) -> tuple[Params, dict[str, Any]]:
         fleet.store.save(fleet.key(method, f"round_{r:04d}"), global_params, record)
         rounds.append(record)
         fleet.progress(f"{method} round {r + 1}/{cfg.rounds}")
+    name = fleet.key(method, "result")
+    done = fleet.store.record(name) if start_round == cfg.rounds else None
+    if done is not None:  # a resumed run whose final evaluation was stored
+        return global_params, done
     final = fleet.evaluate(global_params)
     comm = sum(int(x["comm/bytes_up"]) + int(x["comm/bytes_down"]) for x in rounds)
     wall = sum(float(x["wall_s"]) for x in rounds)
-    return global_params, _record(method, final, comm, wall, rounds=len(rounds))
+    record = _record(method, final, comm, wall, rounds=len(rounds))
+    fleet.store.save(name, None, record)  # the params are the last round's
+    return global_params, record
 
 
 def sample_robots(fleet: Fleet, r: int) -> list[int]:

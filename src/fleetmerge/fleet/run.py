@@ -147,7 +147,13 @@ def run_seed(fleet: Fleet) -> tuple[list[dict[str, Any]], list[dict[str, Any]], 
     if "joint" in methods:
         merged["joint"], record = run_joint(fleet)
         results.append(record)
-    barriers = fleet_barriers(fleet, locals_, merged) if len(locals_) >= 2 else {}
+    barriers: dict[str, Any] = {}
+    if len(locals_) >= 2:
+        name = fleet.key("barriers", "result")
+        stored = fleet.store.record(name)
+        barriers = stored if stored is not None else fleet_barriers(fleet, locals_, merged)
+        if stored is None:
+            fleet.store.save(name, None, barriers)
     return results, metrics, barriers
 
 
