@@ -267,8 +267,9 @@ def test_a_corrupt_dataset_names_the_file_and_leaves_no_finished_run(cache: Path
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
-def test_the_cpu_heap_bound_is_set_on_linux_unless_turned_off(monkeypatch: pytest.MonkeyPatch) -> None:
-    assert bound_cpu_heap() is True
+def test_the_cpu_heap_bound_is_set_on_linux_only_when_asked(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("FLEETMERGE_MMAP_THRESHOLD", raising=False)
+    assert bound_cpu_heap() is False
     monkeypatch.setenv("FLEETMERGE_MMAP_THRESHOLD", "0")
     assert bound_cpu_heap() is False
     monkeypatch.setenv("FLEETMERGE_MMAP_THRESHOLD", str(1 << 20))

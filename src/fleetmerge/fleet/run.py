@@ -54,19 +54,20 @@ class SeedProcessError(RuntimeError):
 
 
 def bound_cpu_heap(threshold: int | None = None) -> bool:
-    """Have glibc serve every allocation above ``threshold`` bytes by ``mmap``, returned to the
-    system when freed; ``True`` where that was set (Linux with glibc).
+    """Opt-in: have glibc serve every allocation above ``threshold`` bytes by ``mmap``, returned to
+    the system when freed; ``True`` where that was set (Linux with glibc).
 
-    glibc otherwise raises its mmap threshold each time such a block is freed, after which the
-    blocks of a training step (a PointNet step allocates several ~10 MB activations) come from the
-    heap, and the heap can fragment without bound: joint training on the tools ``large`` preset
-    grew one process from 4 to 18 GB in three minutes; with the threshold fixed it stayed under
-    1 GB (``docs/fleet.md``). It costs time: a tools training step took 1.7x the CPU time (page
-    faults of freshly mapped blocks). ``threshold`` defaults to ``$FLEETMERGE_MMAP_THRESHOLD`` or
-    1 MiB; ``FLEETMERGE_MMAP_THRESHOLD=0`` leaves glibc's default behaviour.
+    ``threshold`` defaults to ``$FLEETMERGE_MMAP_THRESHOLD``, and without it to 0: glibc's own
+    adaptive threshold, nothing set. The bound was the default while the training loop fragmented
+    the heap (every step kept its loss in a new tensor among the step's freed activations): joint
+    training on the tools ``large`` preset grew a process from 1.0 to 7.7 GB in under four minutes.
+    ``train`` now writes its losses into one preallocated buffer, and the same phase stays at
+    0.87-0.96 GB without the bound (``docs/fleet.md``, "Heap fragmentation"). The bound costs time:
+    a tools training step takes 1.6-1.8x the CPU time (page faults of freshly mapped blocks;
+    ``benchmarks/heap_bound.py``). ``FLEETMERGE_MMAP_THRESHOLD=1048576`` turns it back on.
     """
     if threshold is None:
-        threshold = int(os.environ.get("FLEETMERGE_MMAP_THRESHOLD", 1 << 20))
+        threshold = int(os.environ.get("FLEETMERGE_MMAP_THRESHOLD", 0))
     if sys.platform != "linux" or threshold <= 0:
         return False
     try:
