@@ -117,10 +117,14 @@ def test_pressing_the_nut_down_turns_it_but_is_no_wrench_success() -> None:
 
 @pytest.mark.parametrize(("task", "target"), [("hammer", "pin"), ("knife", "tab")])
 def test_only_the_working_head_acts_on_the_hammer_pin_and_the_knife_cut(task: str, target: str) -> None:
-    # rules 3: straight down from this start the handle lies over the pin (the slab) and drove it
-    # to success under rules 2 (measured); the handle now passes through, the head still collides
+    # rules 3: straight down from this start (the base range of rules 2 and 3) the handle lies over
+    # the pin (the slab) and drove it to success under rules 2 (measured); the handle now passes
+    # through, the head still collides
+    from fleetmerge.envs.tools.task_base import BaseRandomization
+
     env = ToolsEnv(task, 0, num_points=64)
     s = env.scene
+    s.task.randomization = BaseRandomization()
     inspector = s.scene_graph.model_inspector()
     targets = s.plant.GetCollisionGeometriesForBody(getattr(s.task, target))
     for i, geometry in enumerate(s.plant.GetCollisionGeometriesForBody(s.tool_body)):
@@ -132,3 +136,16 @@ def test_only_the_working_head_acts_on_the_hammer_pin_and_the_knife_cut(task: st
         _, _, terminated, _, info = env.step(down)
         assert not terminated
     assert info["progress"] < 0.05
+
+
+@pytest.mark.parametrize("task", ["hammer", "knife"])
+def test_the_hammer_and_knife_objects_are_placed_over_the_wide_range(task: str) -> None:
+    # rules 4: over the narrow base range the mean demonstration action, replayed blind,
+    # succeeded 40 % (hammer) and 80 % (knife); the wide range leaves it ~10 % (measured)
+    from fleetmerge.envs.tools.tasks import WIDE, make_task
+
+    rng = np.random.default_rng(0)
+    xy = np.array([make_task(task).sample_base_pose(rng).translation()[:2] for _ in range(400)])
+    assert xy[:, 0].min() < WIDE.x[0] + 0.01 and xy[:, 0].max() > WIDE.x[1] - 0.01
+    assert xy[:, 1].min() < WIDE.y[0] + 0.01 and xy[:, 1].max() > WIDE.y[1] - 0.01
+    assert make_task("wrench").randomization != WIDE  # the other tasks keep their ranges

@@ -51,7 +51,7 @@ def wrap_angle(angle: float) -> float:
     return float((angle + np.pi) % (2 * np.pi) - np.pi)
 
 
-@dataclass
+@dataclass(frozen=True)
 class BaseRandomization:
     """Ranges of the base frame pose on the table (metres, radians about the radial yaw)."""
 

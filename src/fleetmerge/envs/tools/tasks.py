@@ -48,9 +48,13 @@ CUT_GOAL = 0.6
 SPLIT_GOAL = 0.01
 TURN_GOAL = np.pi / 3
 TOOL_TURN_GOAL = np.pi / 6
-RULES_VERSION = 3
-"""Version of the success rules above (2: the wrench must turn too; 3: only the hammer's head and
-the knife's blade act on the pin and the cut). Stored with every demonstration
+WIDE = BaseRandomization(x=(0.45, 0.65), y=(-0.15, 0.15))
+"""Where the hammer's block and the knife's object are placed (rules 4): the base range of the other
+tasks let the mean demonstration action, replayed blind, succeed 40 % (hammer) and 80 % (knife)."""
+RULES_VERSION = 4
+"""Version of the success rules and placements above (2: the wrench must turn too; 3: only the
+hammer's head and the knife's blade act on the pin and the cut; 4: hammer and knife placed over
+``WIDE``). Stored with every demonstration
 file; cached demonstrations are kept per version, since they were filtered by the rule."""
 
 
@@ -86,6 +90,7 @@ class HammerTask(Task):
 
     name: str = "hammer"
     tool_class: str = "hammer"
+    randomization: BaseRandomization = field(default_factory=lambda: WIDE)
     block_top: float = 0.05
     pin_top: float = 0.048  # pin top above the block top at joint position 0
     damping: float = 250.0  # N·s/m
@@ -231,6 +236,7 @@ class KnifeTask(Task):
 
     name: str = "knife"
     tool_class: str = "knife"
+    randomization: BaseRandomization = field(default_factory=lambda: WIDE)
     board: float = 0.02
     height: float = 0.03
     half_x: float = 0.035
