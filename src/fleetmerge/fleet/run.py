@@ -148,14 +148,14 @@ def run_seed(fleet: Fleet) -> tuple[list[dict[str, Any]], list[dict[str, Any]], 
     if "joint" in methods:
         merged["joint"], record = run_joint(fleet)
         results.append(record)
-    barriers: dict[str, Any] = {}
+    barriers: dict[str, Any] | None = {}
     if len(locals_) >= 2:
         name = fleet.key("barriers", "result")
-        stored = fleet.store.record(name)
-        barriers = stored if stored is not None else fleet_barriers(fleet, locals_, merged)
-        if stored is None:
+        barriers = fleet.store.record(name)
+        if barriers is None:
+            barriers = fleet_barriers(fleet, locals_, merged)
             fleet.store.save(name, None, barriers)
-    return results, metrics, barriers
+    return results, metrics, barriers or {}
 
 
 def _round_metrics(fleet: Fleet, method: str) -> list[dict[str, Any]]:
