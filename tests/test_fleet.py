@@ -94,8 +94,10 @@ class _NoEvaluation(DigitsFleet):
 
 def test_a_resumed_run_reuses_every_stored_evaluation(cache: Path, tmp_path: Path) -> None:
     # stopped after its last step, before the summary was written: nothing is evaluated again
-    # (local, iterative finals, one-shot, joint and the barriers were all stored)
-    config = _config(methods=("local", "oneshot_fleet_merge", "fedavg", "fleet_merge", "joint"))
+    # (local, iterative finals, fine-tuning, one-shot, joint and the barriers were all stored)
+    config = _config(
+        methods=("local", "oneshot_fleet_merge", "fedavg", "fleet_merge", "joint"), finetune_steps=3
+    )
     straight = run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=cache)
     (tmp_path / "run" / "summary.json").unlink()
     frozen = _NoEvaluation(robots=config.robots, **dict(config.options))

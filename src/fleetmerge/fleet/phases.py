@@ -156,20 +156,18 @@ def run_local(fleet: Fleet) -> list[Params]:
 
 
 def local_result(fleet: Fleet, locals_: list[Params]) -> dict[str, Any]:
-    """Each task scored by the local policy of the robot that owns it."""
-    name = fleet.key("local", "result")
-    done = fleet.store.record(name)
-    if done is not None:
-        return done
-    per_task: dict[str, float] = {}
-    for robot in fleet.robots:
-        owned = [t for t in fleet.tasks if fleet.data.task_owner[t] == robot.robot]
-        if owned:
-            per_task.update(fleet.evaluate(locals_[robot.robot], owned))
-    walls = [fleet.store.record(fleet.key("local", f"robot_{r.robot}")) or {} for r in fleet.robots]
-    record = _record("local", per_task, 0, sum(w.get("wall_s", 0.0) for w in walls))
-    fleet.store.save(name, None, record)
-    return record
+    """Each task scored by the local policy of the robot that owns it (stored: a resume reuses it)."""
+
+    def evaluate() -> dict[str, Any]:
+        per_task: dict[str, float] = {}
+        for robot in fleet.robots:
+            owned = [t for t in fleet.tasks if fleet.data.task_owner[t] == robot.robot]
+            if owned:
+                per_task.update(fleet.evaluate(locals_[robot.robot], owned))
+        walls = [fleet.store.record(fleet.key("local", f"robot_{r.robot}")) or {} for r in fleet.robots]
+        return _record("local", per_task, 0, sum(w.get("wall_s", 0.0) for w in walls))
+
+    return fleet.store.computed(fleet.key("local", "result"), evaluate)
 
 
 def robot_loss_fns(fleet: Fleet, phase: str) -> list[Callable[[Params], torch.Tensor]]:
@@ -250,15 +248,13 @@ def run_iterative(fleet: Fleet, method: str) -> tuple[Params, dict[str, Any]]:
         fleet.store.save(fleet.key(method, f"round_{r:04d}"), global_params, record)
         rounds.append(record)
         fleet.progress(f"{method} round {r + 1}/{cfg.rounds}")
-    name = fleet.key(method, "result")
-    done = fleet.store.record(name) if start_round == cfg.rounds else None
-    if done is not None:  # a resumed run whose final evaluation was stored
-        return global_params, done
-    final = fleet.evaluate(global_params)
     comm = sum(int(x["comm/bytes_up"]) + int(x["comm/bytes_down"]) for x in rounds)
     wall = sum(float(x["wall_s"]) for x in rounds)
-    record = _record(method, final, comm, wall, rounds=len(rounds))
-    fleet.store.save(name, None, record)  # the params are the last round's
+    record = fleet.store.computed(  # the final evaluation; the params are the last round's
+        fleet.key(method, "result"),
+        lambda: _record(method, fleet.evaluate(global_params), comm, wall, rounds=len(rounds)),
+        redo=start_round < cfg.rounds,
+    )
     return global_params, record
 
 
@@ -331,21 +327,19 @@ def run_joint(fleet: Fleet) -> tuple[Params, dict[str, Any]]:
 
 def run_finetune(fleet: Fleet, method: str, merged: Params, base_comm: int) -> dict[str, Any]:
     """Every robot fine-tunes the merged policy on its own data; tasks scored by their owner's copy."""
-    name = fleet.key(f"{method}+finetune", "result")
-    done = fleet.store.record(name)
-    if done is not None:
-        return done
-    start = time.perf_counter()
-    per_task: dict[str, float] = {}
-    for robot in fleet.robots:
-        owned = [t for t in fleet.tasks if fleet.data.task_owner[t] == robot.robot]
-        if not owned:
-            continue
-        core = fleet.new_core("finetune", robot.robot)
-        core.load_state_dict(merged)
-        generator = torch.Generator().manual_seed(derive_seed(fleet.seed, "finetune", robot.robot))
-        train(core, robot, fleet.config.finetune_steps, fleet.config.train, generator)
-        per_task.update(fleet.evaluate(core.state_dict(), owned))
-    record = _record(f"{method}+finetune", per_task, base_comm, time.perf_counter() - start)
-    fleet.store.save(name, None, record)
-    return record
+
+    def finetune() -> dict[str, Any]:
+        start = time.perf_counter()
+        per_task: dict[str, float] = {}
+        for robot in fleet.robots:
+            owned = [t for t in fleet.tasks if fleet.data.task_owner[t] == robot.robot]
+            if not owned:
+                continue
+            core = fleet.new_core("finetune", robot.robot)
+            core.load_state_dict(merged)
+            generator = torch.Generator().manual_seed(derive_seed(fleet.seed, "finetune", robot.robot))
+            train(core, robot, fleet.config.finetune_steps, fleet.config.train, generator)
+            per_task.update(fleet.evaluate(core.state_dict(), owned))
+        return _record(f"{method}+finetune", per_task, base_comm, time.perf_counter() - start)
+
+    return fleet.store.computed(fleet.key(f"{method}+finetune", "result"), finetune)

@@ -148,14 +148,12 @@ def run_seed(fleet: Fleet) -> tuple[list[dict[str, Any]], list[dict[str, Any]], 
     if "joint" in methods:
         merged["joint"], record = run_joint(fleet)
         results.append(record)
-    barriers: dict[str, Any] | None = {}
+    barriers: dict[str, Any] = {}
     if len(locals_) >= 2:
-        name = fleet.key("barriers", "result")
-        barriers = fleet.store.record(name)
-        if barriers is None:
-            barriers = fleet_barriers(fleet, locals_, merged)
-            fleet.store.save(name, None, barriers)
-    return results, metrics, barriers or {}
+        barriers = fleet.store.computed(
+            fleet.key("barriers", "result"), lambda: fleet_barriers(fleet, locals_, merged)
+        )
+    return results, metrics, barriers
 
 
 def _round_metrics(fleet: Fleet, method: str) -> list[dict[str, Any]]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,17 @@ class RunStore:
             cpu = {k: v.detach().cpu().contiguous() for k, v in params.items()}
             save_tensors_atomic(cpu, self._path(name, ".safetensors"))
         write_json_atomic(record, self._path(name, ".json"))
+
+    def computed(
+        self, name: str, compute: Callable[[], dict[str, Any]], redo: bool = False
+    ) -> dict[str, Any]:
+        """The stored record ``name`` (a step without params, such as an evaluation), or else
+        ``compute()``'s, stored first; ``redo`` ignores a stored one."""
+        done = None if redo else self.record(name)
+        if done is None:
+            done = compute()
+            self.save(name, None, done)
+        return done
 
     def record(self, name: str) -> dict[str, Any] | None:
         """The record of a completed step, or ``None``."""

@@ -125,10 +125,8 @@ class Task(ABC):
         self, plant: MultibodyPlant, scene_graph: SceneGraph, a: list[RigidBody], b: list[RigidBody]
     ) -> None:
         """Filter contact between every body of ``a`` and every body of ``b``."""
-        set_a = GeometrySet([g for body in a for g in plant.GetCollisionGeometriesForBody(body)])
-        set_b = GeometrySet([g for body in b for g in plant.GetCollisionGeometriesForBody(body)])
-        declaration = CollisionFilterDeclaration().ExcludeBetween(set_a, set_b)
-        scene_graph.collision_filter_manager().Apply(declaration)
+        geometries = [g for body in a for g in plant.GetCollisionGeometriesForBody(body)]
+        self.exclude_geometries(plant, scene_graph, geometries, b)
 
     def exclude_geometries(
         self, plant: MultibodyPlant, scene_graph: SceneGraph, geometries: list[GeometryId], b: list[RigidBody]

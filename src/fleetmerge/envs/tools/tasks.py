@@ -90,7 +90,7 @@ class HammerTask(Task):
 
     name: str = "hammer"
     tool_class: str = "hammer"
-    randomization: BaseRandomization = field(default_factory=lambda: WIDE)
+    randomization: BaseRandomization = WIDE
     block_top: float = 0.05
     pin_top: float = 0.048  # pin top above the block top at joint position 0
     damping: float = 250.0  # N·s/m
@@ -236,7 +236,7 @@ class KnifeTask(Task):
 
     name: str = "knife"
     tool_class: str = "knife"
-    randomization: BaseRandomization = field(default_factory=lambda: WIDE)
+    randomization: BaseRandomization = WIDE
     board: float = 0.02
     height: float = 0.03
     half_x: float = 0.035

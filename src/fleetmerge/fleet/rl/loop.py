@@ -146,18 +146,16 @@ def run_local(fleet: RLFleet) -> list[Params]:
 
 
 def local_result(fleet: RLFleet, locals_: list[Params]) -> dict[str, Any]:
-    """Each variant scored by the local policy of the robot that owns it."""
-    name = fleet.key("local", "result")
-    done = fleet.store.record(name)
-    if done is not None:
-        return done
-    scores: dict[str, EvalScore] = {}
-    for robot, params in enumerate(locals_):
-        scores.update(fleet.evaluate(params, [robot]))
-    walls = [fleet.store.record(fleet.key("local", f"robot_{r}")) or {} for r in range(len(locals_))]
-    record = _record("local", scores, 0, float(sum(w.get("wall_s", 0.0) for w in walls)))
-    fleet.store.save(name, None, record)
-    return record
+    """Each variant scored by the local policy of the robot that owns it (stored: a resume reuses it)."""
+
+    def evaluate() -> dict[str, Any]:
+        scores: dict[str, EvalScore] = {}
+        for robot, params in enumerate(locals_):
+            scores.update(fleet.evaluate(params, [robot]))
+        walls = [fleet.store.record(fleet.key("local", f"robot_{r}")) or {} for r in range(len(locals_))]
+        return _record("local", scores, 0, float(sum(w.get("wall_s", 0.0) for w in walls)))
+
+    return fleet.store.computed(fleet.key("local", "result"), evaluate)
 
 
 def trajectories(fleet: RLFleet, robot: int, params: Params) -> tuple[torch.Tensor, torch.Tensor]:
@@ -236,14 +234,13 @@ def run_iterative(fleet: RLFleet, method: str) -> tuple[Params, dict[str, Any]]:
         fleet.store.save(fleet.key(method, f"round_{r:04d}"), global_params, record)
         rounds.append(record)
         fleet.progress(f"{method} round {r + 1}/{cfg.rounds}")
-    name = fleet.key(method, "result")
-    done = fleet.store.record(name) if start_round == cfg.rounds else None
-    if done is not None:  # a resumed run whose final evaluation was stored
-        return global_params, done
     comm = sum(int(x["comm/bytes_up"]) + int(x["comm/bytes_down"]) for x in rounds)
     wall = sum(float(x["wall_s"]) for x in rounds)
-    record = _record(method, fleet.evaluate(global_params), comm, wall, rounds=len(rounds))
-    fleet.store.save(name, None, record)  # the params are the last round's
+    record = fleet.store.computed(  # the final evaluation; the params are the last round's
+        fleet.key(method, "result"),
+        lambda: _record(method, fleet.evaluate(global_params), comm, wall, rounds=len(rounds)),
+        redo=start_round < cfg.rounds,
+    )
     return global_params, record
 
 
