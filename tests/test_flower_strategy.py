@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterable
+from pathlib import Path
 
 import pytest
 import torch
@@ -26,6 +27,8 @@ from fleetmerge.fleet.flower.codec import (
 )
 from fleetmerge.fleet.flower.strategy import FleetMergeStrategy
 from fleetmerge.fleet.robot import RoundConfig, Update, derive_seed
+from fleetmerge.fleet.server import ServerOptConfig, ServerOptimiser
+from fleetmerge.fleet.store import RunStore
 from fleetmerge.merge import AlignConfig
 from fleetmerge.policies import PolicyConfig, RecurrentCore
 
@@ -107,6 +110,25 @@ def test_aggregate_train_is_the_sample_weighted_mean(core: RecurrentCore) -> Non
     assert all(torch.allclose(v, torch.full_like(v, expected)) for v in merged.values())
     assert metrics["accepted"] == 2 and strategy.current is not None
     assert strategy.current.record["accepted"] == [0, 1] and strategy.current.record["train/loss"] == 0.5
+
+
+def test_aggregate_train_applies_the_server_optimiser_and_checkpoints_its_state(
+    core: RecurrentCore, tmp_path: Path
+) -> None:
+    config = ServerOptConfig("momentum", lr=2.0, momentum=0.5)
+    store = RunStore(tmp_path)
+    server = ServerOptimiser(config, store, lambda r: f"server_{r:04d}")
+    strategy, anchor = _strategy(core, server=server), _anchor(core)
+    sent = _round(strategy, anchor)
+    ones = {k: v + 1 for k, v in anchor.items()}
+    arrays, _ = strategy.aggregate_train(1, [_reply(sent[101], ones, 0, 1), _reply(sent[102], ones, 1, 1)])
+    assert arrays is not None
+    moved = record_to_params(arrays)  # the merge moved every weight by 1; the server doubles it
+    assert all(torch.allclose(moved[k], anchor[k] + 2.0) for k in anchor)
+    state = store.params("server_0000")
+    assert int(state["step"]) == 1 and all(
+        torch.allclose(state[f"m/{k}"], torch.ones_like(v)) for k, v in anchor.items()
+    )
 
 
 @pytest.mark.parametrize(

@@ -9,7 +9,7 @@ import shlex
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -89,6 +89,21 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=_seeds, help="a count (3 = seeds 0,1,2) or a list (0,4,7)")
     parser.add_argument("--finetune-steps", type=int)
     parser.add_argument(
+        "--eval-every", type=int, help="evaluate the global policy every N rounds, and at the end"
+    )
+    parser.add_argument(
+        "--server-opt",
+        choices=["none", "momentum", "adam"],
+        help="server optimiser on each merge: none (default), momentum (FedAvgM) or adam (FedAdam); "
+        "docs/fleet.md, 'Server optimisers'",
+    )
+    parser.add_argument("--server-lr", type=float, help="server step size (momentum default 1, adam 1e-3)")
+    parser.add_argument("--server-momentum", type=float, help="FedAvgM momentum / Adam beta1 (default 0.9)")
+    parser.add_argument(
+        "--client-opt", choices=["adamw", "sgd"], help="robots' optimiser in merging rounds (default adamw)"
+    )
+    parser.add_argument("--client-lr", type=float, help="robots' learning rate in merging rounds")
+    parser.add_argument(
         "--option", type=_option, action="append", default=[], help="benchmark option KEY=VALUE"
     )
     parser.add_argument("--out", type=Path, help="run directory (default: runs/<benchmark>-<preset>-<time>)")
@@ -154,6 +169,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         "fraction": args.fraction,
         "seeds": args.seeds,
         "finetune_steps": args.finetune_steps,
+        "eval_every": getattr(args, "eval_every", None),
         "device": args.device,
         "options": dict(args.option),
     }
@@ -164,9 +180,27 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
                 from fleetmerge.envs.metaworld import resolve_tasks
 
                 overrides["robots"] = len(resolve_tasks(args.tasks))
-        return resolve_config(args.benchmark, args.preset, overrides)
+        return with_optimisers(resolve_config(args.benchmark, args.preset, overrides), args)
     except ValueError as err:
         raise SystemExit(f"fleetmerge run: {err}") from None
+
+
+def with_optimisers(config: FleetConfig, args: argparse.Namespace) -> FleetConfig:
+    """``config`` with the ``--server-*`` and ``--client-*`` options applied."""
+    server: dict[str, Any] = {
+        "name": getattr(args, "server_opt", None),
+        "lr": getattr(args, "server_lr", None),
+        "momentum": getattr(args, "server_momentum", None),
+        "client_opt": getattr(args, "client_opt", None),
+        "client_lr": getattr(args, "client_lr", None),
+    }
+    name = server["name"] or config.server.name
+    if server["name"] and server["lr"] is None:
+        server["lr"] = 1e-3 if name == "adam" else 1.0
+    if (server["lr"] is not None or server["momentum"] is not None) and name == "none":
+        raise ValueError("--server-lr and --server-momentum need --server-opt momentum or adam")
+    given = {k: v for k, v in server.items() if v is not None}
+    return replace(config, server=replace(config.server, **given))
 
 
 def expected_steps(config: FleetConfig) -> int:

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from fleetmerge.fleet.robot import TrainConfig
+from fleetmerge.fleet.server import ServerOptConfig
 from fleetmerge.merge import AlignConfig
 
 MERGE_METHODS = ("fedavg", "git_rebasin", "fleet_merge")
@@ -50,6 +51,8 @@ class FleetConfig:
     """After the last round, each robot fine-tunes the merged FLEET-MERGE policy this long (0: off)."""
     train: TrainConfig = TrainConfig()
     """Local optimiser settings."""
+    server: ServerOptConfig = ServerOptConfig()
+    """Server optimiser applied to every round's merge (default none: the merge is the next anchor)."""
     align: AlignConfig = AlignConfig()
     """FLEET-MERGE soft-alignment settings."""
     round_align_steps: int = 25
@@ -76,6 +79,13 @@ class FleetConfig:
             raise ValueError(f"fraction must lie in (0, 1], got {self.fraction}")
         if self.rounds < 1 or self.local_steps < 1:
             raise ValueError("rounds and local_steps must be >= 1")
+        if self.benchmark in RL_BENCHMARKS and (self.server.client_opt or self.server.client_lr):
+            raise ValueError(
+                "RL robots keep their own Adam across rounds (the RL options' lr); "
+                "--client-opt and --client-lr apply to behaviour cloning"
+            )
+        if self.eval_every < 1:
+            raise ValueError(f"eval_every must be >= 1, got {self.eval_every}")
         if not self.seeds:
             raise ValueError("at least one seed is needed")
         if self.device not in ("auto", "cpu", "cuda"):
@@ -88,6 +98,16 @@ class FleetConfig:
     @property
     def resolved_joint_steps(self) -> int:
         return self.joint_steps or self.resolved_oneshot_steps * self.robots
+
+    @property
+    def round_train(self) -> TrainConfig:
+        """The robots' optimiser in rounds of iterative merging: ``train`` with ``server``'s client
+        settings (the other phases use ``train`` itself)."""
+        return replace(
+            self.train,
+            optimizer=self.server.client_opt or self.train.optimizer,
+            lr=self.server.client_lr or self.train.lr,
+        )
 
     @property
     def round_align(self) -> AlignConfig:
@@ -104,6 +124,7 @@ class FleetConfig:
         values = dict(data)
         values["train"] = TrainConfig(**values.get("train", {}))
         values["align"] = AlignConfig(**values.get("align", {}))
+        values["server"] = ServerOptConfig(**values.get("server", {}))
         for key in ("methods", "seeds"):
             if key in values:
                 values[key] = tuple(values[key])

@@ -34,7 +34,7 @@ from fleetmerge.fleet.robot import (
     robot_step,
     train,
 )
-from fleetmerge.fleet.server import merge_updates, round_record
+from fleetmerge.fleet.server import ServerOptimiser, merge_updates, round_record
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.merge import fedavg, fleet_merge, git_rebasin
 from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy, pool_normalizers
@@ -240,10 +240,12 @@ def run_iterative(fleet: Fleet, method: str) -> tuple[Params, dict[str, Any]]:
     if start_round:
         global_params = fleet.store.params(fleet.key(method, f"round_{start_round - 1:04d}"), fleet.device)
     work = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
-    round_cfg = RoundConfig(method, cfg.local_steps, cfg.train, cfg.round_align, cfg.align_on_robot)
+    round_cfg = RoundConfig(method, cfg.local_steps, cfg.round_train, cfg.round_align, cfg.align_on_robot)
+    server = ServerOptimiser(cfg.server, fleet.store, lambda r: fleet.key(method, f"server_{r:04d}"))
+    server.resume(start_round)
     for r in range(start_round, cfg.rounds):
         start = time.perf_counter()
-        global_params, record = _one_round(fleet, method, r, work, round_cfg, global_params)
+        global_params, record = _one_round(fleet, method, r, work, round_cfg, global_params, server)
         record["wall_s"] = time.perf_counter() - start
         fleet.store.save(fleet.key(method, f"round_{r:04d}"), global_params, record)
         rounds.append(record)
@@ -271,7 +273,13 @@ def choose_robots(seed: int, robots: int, fraction: float, r: int) -> list[int]:
 
 
 def _one_round(
-    fleet: Fleet, method: str, r: int, work: RecurrentCore, round_cfg: RoundConfig, global_params: Params
+    fleet: Fleet,
+    method: str,
+    r: int,
+    work: RecurrentCore,
+    round_cfg: RoundConfig,
+    global_params: Params,
+    server: ServerOptimiser,
 ) -> tuple[Params, dict[str, Any]]:
     chosen = sample_robots(fleet, r)
     updates = [
@@ -291,12 +299,13 @@ def _one_round(
         method, fleet.spec, global_params, updates, align=fleet.config.align,
         align_on_robot=fleet.config.align_on_robot, seed=derive_seed(fleet.seed, "server", r) % 2**31,
     )  # fmt: skip
+    params = server.step(r, global_params, result)
     record = round_record(r, chosen, updates, result, fleet.param_bytes)
     record["train/loss"] = float(np.mean([u.metrics.get("train/loss", np.nan) for u in updates]))
     if (r + 1) % fleet.config.eval_every == 0 or r + 1 == fleet.config.rounds:
-        scores = fleet.evaluate(result.params)
+        scores = fleet.evaluate(params)
         record["eval/score_mean"] = float(np.mean(list(scores.values())))
-    return result.params, record
+    return params, record
 
 
 def run_joint(fleet: Fleet) -> tuple[Params, dict[str, Any]]:

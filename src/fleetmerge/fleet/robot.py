@@ -34,16 +34,24 @@ def derive_seed(*parts: Any) -> int:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Local optimisation settings (a fresh AdamW every local phase, as in FedAvg)."""
+    """Local optimisation settings (a fresh optimiser every local phase, as in FedAvg)."""
 
     batch_size: int = 64
     """Windows per gradient step."""
     lr: float = 1e-3
-    """AdamW learning rate."""
+    """Learning rate."""
     weight_decay: float = 0.0
-    """AdamW weight decay."""
+    """Weight decay (decoupled for AdamW, L2 for SGD)."""
     grad_clip: float = 1.0
     """Gradient norm clip (0 disables)."""
+    optimizer: str = "adamw"
+    """``adamw``, or ``sgd`` (plain, the client side of a server optimiser: docs/fleet.md)."""
+
+    def __post_init__(self) -> None:
+        if self.optimizer not in ("adamw", "sgd"):
+            raise ValueError(f"unknown optimizer {self.optimizer!r}; choose adamw or sgd")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr must be a positive number, got {self.lr}")
 
 
 @dataclass(frozen=True)
@@ -153,8 +161,12 @@ def train(
     config: TrainConfig,
     generator: torch.Generator,
 ) -> dict[str, float]:
-    """``steps`` AdamW steps of behaviour cloning on the robot's windows; returns loss metrics."""
-    optimiser = torch.optim.AdamW(core.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    """``steps`` optimiser steps of behaviour cloning on the robot's windows; returns loss metrics."""
+    optimiser: torch.optim.Optimizer
+    if config.optimizer == "sgd":
+        optimiser = torch.optim.SGD(core.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    else:
+        optimiser = torch.optim.AdamW(core.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     core.train()
     # One preallocated buffer, written in place: a new tensor kept per step (a list of losses)
     # interleaves tiny long-lived blocks with each step's freed activations, and the heap

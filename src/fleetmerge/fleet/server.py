@@ -1,19 +1,22 @@
 """The server step: validate robots' updates, merge the accepted ones into the next anchor.
 
 A pure function of serialisable inputs (the anchor, the updates, the method) used by the
-in-process fleet and by the Flower strategy alike.
+in-process fleet and by the Flower strategy alike; then, optionally, a server optimiser that
+treats ``anchor - merged`` as a pseudo-gradient (FedAvgM, FedAdam; :func:`server_step`).
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+import math
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import torch
 
 from fleetmerge.fleet.robot import Update
+from fleetmerge.fleet.store import RunStore
 from fleetmerge.merge import AlignConfig, MergeInputError, check_models, fedavg, fleet_merge, git_rebasin
 from fleetmerge.symmetry import PermutationSpec
 from fleetmerge.symmetry.spec import Params
@@ -105,3 +108,145 @@ def merge_updates(
     else:
         raise ValueError(f"unknown merge method {method!r}; choose fedavg, git_rebasin or fleet_merge")
     return ServerResult(result.params, [u.robot for u in good], rejected, {"merge": result.info})
+
+
+SERVER_OPTIMISERS = ("none", "momentum", "adam")
+
+
+@dataclass(frozen=True)
+class ServerOptConfig:
+    """The server optimiser applied to each round's merge (docs/fleet.md, "Server optimisers").
+
+    The merge's move ``d = merged - anchor`` is a pseudo-gradient step ``-d`` (Reddi et al. 2021,
+    "Adaptive Federated Optimization"):
+
+    - ``none``: the next anchor is the merge (FedAvg, and every merger as published);
+    - ``momentum``: ``m <- momentum * m + d``, ``anchor + lr * m`` (FedAvgM, Hsu et al. 2019;
+      ``lr = 1, momentum = 0`` is ``none``);
+    - ``adam``: Adam on ``-d`` with step ``lr`` and ``(momentum, beta2, eps)`` (FedAdam). With
+      robots that take one plain SGD step per round (``client_opt="sgd"``), this is Adam on the
+      fleet's pooled gradient: joint training without pooling data.
+
+    ``client_opt`` / ``client_lr`` set the robots' optimiser in the rounds of iterative merging
+    only (``None``: the run's ``train`` settings); local, one-shot, joint and fine-tuning training
+    keep ``train``, so the references stay what they were.
+    """
+
+    name: Literal["none", "momentum", "adam"] = "none"
+    lr: float = 1.0
+    """Server step size (``momentum``: a multiple of the merge's move; ``adam``: Adam's lr)."""
+    momentum: float = 0.9
+    """``momentum``'s decay, or Adam's beta1."""
+    beta2: float = 0.99
+    """Adam's second-moment decay."""
+    eps: float = 1e-8
+    """Adam's denominator floor."""
+    client_opt: str | None = None
+    """The robots' optimiser in rounds (``adamw`` or ``sgd``; ``None``: ``train.optimizer``)."""
+    client_lr: float | None = None
+    """The robots' learning rate in rounds (``None``: ``train.lr``)."""
+
+    def __post_init__(self) -> None:
+        if self.name not in SERVER_OPTIMISERS:
+            raise ValueError(
+                f"unknown server optimiser {self.name!r}; choose one of {list(SERVER_OPTIMISERS)}"
+            )
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"server lr must be a positive number, got {self.lr}")
+        if not (0.0 <= self.momentum < 1.0 and 0.0 <= self.beta2 < 1.0):
+            raise ValueError(
+                f"server momentum and beta2 must lie in [0, 1), got {self.momentum}, {self.beta2}"
+            )
+        if not self.eps > 0:
+            raise ValueError(f"server eps must be positive, got {self.eps}")
+        if self.client_opt not in (None, "adamw", "sgd"):
+            raise ValueError(f"unknown client optimiser {self.client_opt!r}; choose adamw or sgd")
+        if self.client_lr is not None and not (math.isfinite(self.client_lr) and self.client_lr > 0):
+            raise ValueError(f"client lr must be a positive number, got {self.client_lr}")
+
+    @property
+    def active(self) -> bool:
+        return self.name != "none"
+
+
+ServerState = dict[str, torch.Tensor]
+"""The server optimiser's state: ``m/<key>``, ``v/<key>`` (Adam) and ``step``; saved as safetensors."""
+
+
+def server_step(
+    config: ServerOptConfig,
+    anchor: Mapping[str, torch.Tensor],
+    merged: Mapping[str, torch.Tensor],
+    state: ServerState | None,
+) -> tuple[Params, ServerState]:
+    """The next anchor from this round's ``merged`` weights, and the optimiser's next state.
+
+    Pure: ``state`` is not modified. Non-float entries (counters, masks) take the merge's value.
+    """
+    if not config.active:
+        return {k: v.clone() for k, v in merged.items()}, {}
+    state = dict(state or {})
+    step = int(state.get("step", torch.zeros(())).item()) + 1
+    out: Params = {}
+    new: ServerState = {"step": torch.tensor(step, dtype=torch.int64)}
+    for key, base in anchor.items():
+        target = merged[key]
+        if not torch.is_floating_point(base):
+            out[key] = target.clone()
+            continue
+        move = (target - base).to(torch.float32)
+        m = state.get(f"m/{key}")
+        if config.name == "momentum":
+            m = move if m is None else config.momentum * m.to(move.device) + move
+            out[key] = (base + config.lr * m).to(base.dtype)
+            new[f"m/{key}"] = m
+            continue
+        grad = -move
+        m = (
+            (1 - config.momentum) * grad
+            if m is None
+            else config.momentum * m.to(grad.device) + (1 - config.momentum) * grad
+        )
+        v = state.get(f"v/{key}")
+        v = (
+            (1 - config.beta2) * grad * grad
+            if v is None
+            else config.beta2 * v.to(grad.device) + (1 - config.beta2) * grad * grad
+        )
+        m_hat = m / (1 - config.momentum**step)
+        v_hat = v / (1 - config.beta2**step)
+        out[key] = (base - config.lr * m_hat / (v_hat.sqrt() + config.eps)).to(base.dtype)
+        new[f"m/{key}"], new[f"v/{key}"] = m, v
+    return out, new
+
+
+@dataclass
+class ServerOptimiser:
+    """:func:`server_step` across rounds, its state checkpointed in ``store`` under ``key(round)``.
+
+    The state is saved before the round's record (the record marks a round complete), so a resumed
+    run continues from exactly the state an uninterrupted one had.
+    """
+
+    config: ServerOptConfig
+    store: RunStore
+    key: Callable[[int], str]
+    state: ServerState | None = None
+
+    def resume(self, rounds_done: int) -> None:
+        """Load the state after round ``rounds_done - 1`` (none before the first round)."""
+        self.state = None
+        if self.config.active and rounds_done and self.store.record(self.key(rounds_done - 1)) is not None:
+            self.state = self.store.params(self.key(rounds_done - 1))
+
+    def step(self, r: int, anchor: Mapping[str, torch.Tensor], result: ServerResult) -> Params:
+        """Round ``r``'s next anchor: the merge, moved by the optimiser (a skipped round moves nothing)."""
+        if not self.config.active:
+            return result.params
+        params = result.params
+        if not result.info.get("skipped"):
+            params, self.state = server_step(self.config, anchor, result.params, self.state)
+            result.info["server"] = self.config.name
+        if self.state:
+            self.store.save(self.key(r), self.state, {"round": r, "server": self.config.name})
+        return params

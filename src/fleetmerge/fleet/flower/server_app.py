@@ -32,6 +32,7 @@ from fleetmerge.fleet.flower.settings import FlowerSettings
 from fleetmerge.fleet.flower.strategy import FleetMergeStrategy
 from fleetmerge.fleet.phases import _record
 from fleetmerge.fleet.robot import RoundConfig, derive_seed
+from fleetmerge.fleet.server import ServerOptimiser
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy, pool_normalizers
 from fleetmerge.symmetry.spec import Params
@@ -198,11 +199,16 @@ def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
         log.info("resuming %s after round %d", settings.method, len(done) - 1)
     else:
         params = initial_global(benchmark, settings.seed)
-    round_cfg = RoundConfig(settings.method, cfg.local_steps, cfg.train, cfg.round_align, cfg.align_on_robot)
+    round_cfg = RoundConfig(
+        settings.method, cfg.local_steps, cfg.round_train, cfg.round_align, cfg.align_on_robot
+    )
+    server = ServerOptimiser(cfg.server, store, lambda r: settings.key(settings.method, f"server_{r:04d}"))
+    server.resume(len(done))
     base = FleetMergeStrategy(
         RecurrentCore(benchmark.policy_config()).permutation_spec(), round_cfg, seed=settings.seed,
         num_robots=cfg.robots, fraction=cfg.fraction, robot_of_node=robot_of_node, normalizers=norms,
         round_offset=len(done), min_robots=settings.min_robots, fraction_evaluate=settings.fraction_evaluate,
+        server=server,
     )  # fmt: skip
     evaluator = Evaluator(benchmark, benchmark.prepare(Path(settings.cache), settings.seed), norms)
     checkpoint = Checkpointer(settings, store, base, evaluator if settings.central_eval else None)

@@ -46,6 +46,11 @@ class FlowerSettings:
             raise ValueError(f"seed {self.seed} is not one of the run's seeds {list(self.config.seeds)}")
         if self.min_robots < 1:
             raise ValueError(f"min_robots must be >= 1, got {self.min_robots}")
+        if self.dp_noise >= 0 and self.config.server.active:
+            raise ValueError(
+                "server-side DP noises the merged weights, and a server optimiser would act on the "
+                "un-noised merge before it: run DP with --server-opt none"
+            )
 
     def key(self, *parts: object) -> str:
         """A :class:`RunStore` name, the same layout as the in-process fleet (``seed_0/fedavg/...``)."""

@@ -33,7 +33,7 @@ from fleetmerge.fleet.flower.codec import (
 )
 from fleetmerge.fleet.phases import choose_robots
 from fleetmerge.fleet.robot import RoundConfig, Update, derive_seed
-from fleetmerge.fleet.server import Rejection, merge_updates
+from fleetmerge.fleet.server import Rejection, ServerOptimiser, merge_updates
 from fleetmerge.policies import Normalizer
 from fleetmerge.symmetry import PermutationSpec
 
@@ -66,6 +66,7 @@ class FleetMergeStrategy(FedAvg):
         round_offset: rounds already done before this ``start`` (resume): Flower's round 1 is
             fleet round ``round_offset``.
         min_robots: fewest valid updates that make a merge; with fewer the anchor is kept.
+        server: the server optimiser applied to each merge (``None``: the merge is the next anchor).
     """
 
     def __init__(
@@ -81,6 +82,7 @@ class FleetMergeStrategy(FedAvg):
         round_offset: int = 0,
         min_robots: int = 1,
         fraction_evaluate: float = 0.0,
+        server: ServerOptimiser | None = None,
     ) -> None:
         super().__init__(
             fraction_train=fraction,
@@ -99,6 +101,7 @@ class FleetMergeStrategy(FedAvg):
         self.normalizers = normalizers
         self.round_offset = round_offset
         self.min_robots = min_robots
+        self.server = server
         self.anchor: ArrayRecord | None = None
         self.current: RoundState | None = None
 
@@ -187,7 +190,10 @@ class FleetMergeStrategy(FedAvg):
             )  # fmt: skip
         self._remember(r, replies, updates, result.accepted if enough else [], rejected)
         metrics = MetricRecord({"accepted": len(result.accepted), "rejected": len(rejected)})
-        return (params_to_record(result.params) if enough else self.anchor), metrics
+        if not enough:
+            return self.anchor, metrics
+        params = result.params if self.server is None else self.server.step(r, anchor, result)
+        return params_to_record(params), metrics
 
     def _remember(
         self,

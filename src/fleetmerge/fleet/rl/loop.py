@@ -32,7 +32,7 @@ from fleetmerge.fleet.rl.robot_env import RobotEnv
 from fleetmerge.fleet.rl.rollout import collect, pad_episodes
 from fleetmerge.fleet.robot import Update, derive_seed
 from fleetmerge.fleet.run import _write_outputs, prepare_run_dir, summarise
-from fleetmerge.fleet.server import merge_updates, round_record
+from fleetmerge.fleet.server import ServerOptimiser, merge_updates, round_record
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.merge import fedavg, fleet_merge, git_rebasin
 from fleetmerge.symmetry import PermutationSpec
@@ -224,9 +224,11 @@ def run_iterative(fleet: RLFleet, method: str) -> tuple[Params, dict[str, Any]]:
     global_params = {k: v.detach().clone() for k, v in fleet.new_agent("global").state_dict().items()}
     learners = [fleet.new_learner(i, "iterative", global_params) for i in range(len(fleet.variants))]
     start_round, global_params, rounds = _resume_iterative(fleet, method, learners, global_params)
+    server = ServerOptimiser(cfg.server, fleet.store, lambda r: fleet.key(method, f"server_{r:04d}"))
+    server.resume(start_round)
     for r in range(start_round, cfg.rounds):
         start = time.perf_counter()
-        global_params, record = _one_round(fleet, method, r, learners, global_params)
+        global_params, record = _one_round(fleet, method, r, learners, global_params, server)
         record["wall_s"] = time.perf_counter() - start
         for learner in learners:  # robots' state first: the round's record marks it complete
             name = fleet.key(method, f"round_{r:04d}", f"robot_{learner.robot}")
@@ -245,7 +247,12 @@ def run_iterative(fleet: RLFleet, method: str) -> tuple[Params, dict[str, Any]]:
 
 
 def _one_round(
-    fleet: RLFleet, method: str, r: int, learners: list[Learner], global_params: Params
+    fleet: RLFleet,
+    method: str,
+    r: int,
+    learners: list[Learner],
+    global_params: Params,
+    server: ServerOptimiser,
 ) -> tuple[Params, dict[str, Any]]:
     cfg = fleet.config
     align = cfg.round_align  # as the behaviour-cloning fleet's rounds
@@ -274,6 +281,7 @@ def _one_round(
         align_on_robot=cfg.align_on_robot,
         seed=server_seed,
     )
+    params = server.step(r, global_params, result)
     record = round_record(r, chosen, updates, result, fleet.param_bytes)
     record["env_steps"] = int(sum(u.metrics.get("train/env_steps", 0) for u in updates))
     returns = {str(u.robot): u.metrics.get("train/episode_return") for u in updates}
@@ -282,12 +290,12 @@ def _one_round(
     if any(v is not None for v in successes.values()):
         record["robot/success"] = {k: v for k, v in successes.items() if v is not None}
     if (r + 1) % cfg.eval_every == 0 or r + 1 == cfg.rounds:
-        evaluated = _record("global", fleet.evaluate(result.params), 0, 0.0)
+        evaluated = _record("global", fleet.evaluate(params), 0, 0.0)
         record["eval/score_mean"] = evaluated["score_mean"]
         record["eval/per_task"] = evaluated["per_task"]
         record["eval/return_mean"] = evaluated["return_mean"]
         record["eval/per_task_return"] = evaluated["per_task_return"]
-    return result.params, record
+    return params, record
 
 
 def run_joint(fleet: RLFleet) -> dict[str, Any]:
