@@ -20,3 +20,17 @@ def test_readme_shows_the_quickstart_code() -> None:
     for line in (ROOT / "examples" / "quickstart.py").read_text().splitlines():
         if line.startswith(("policies =", "spec =", "merged =", "baseline =")):
             assert line.split("#")[0].strip() in readme
+
+
+def test_every_fleetmerge_run_line_of_the_readme_parses_to_a_configuration() -> None:
+    import shlex
+
+    from fleetmerge.cli.main import build_parser, config_from_args
+
+    text = (ROOT / "README.md").read_text().replace("\\\n", " ")
+    lines = [line.split("#")[0] for line in text.splitlines() if line.startswith("fleetmerge run")]
+    assert len(lines) >= 5
+    for line in lines:
+        args = build_parser().parse_args(shlex.split(line)[1:])
+        if not args.resume:
+            config_from_args(args)  # raises SystemExit on a bad combination

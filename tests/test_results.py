@@ -48,3 +48,14 @@ def test_a_run_beyond_the_papers_task_gets_no_comparison() -> None:
 
 def test_benchmarks_without_paper_figures_get_no_comparison() -> None:
     assert paper_comparison({"benchmark": "digits", "methods": {"local": _method(0.9)}}) == []
+
+
+def test_the_settings_line_names_a_server_optimiser_and_the_robots_optimiser() -> None:
+    from fleetmerge.eval.results import _settings
+    from fleetmerge.fleet.config import FleetConfig
+    from fleetmerge.fleet.server import ServerOptConfig
+
+    plain = {"config": FleetConfig().to_json()}
+    assert "server" not in _settings(plain)
+    adam = FleetConfig(server=ServerOptConfig("adam", lr=3e-3, client_opt="sgd", client_lr=0.1))
+    assert "server adam lr=0.003, robots in rounds sgd 0.1" in _settings({"config": adam.to_json()})

@@ -84,6 +84,12 @@ def _settings(config: dict[str, Any]) -> str:
     keys = ("robots", "rounds", "local_steps", "fraction", "oneshot_steps", "joint_steps", "finetune_steps")
     parts = [f"{k}={c[k]}" for k in keys if k in c]
     parts.append(f"align steps={c['align']['steps']} init_diag={c['align']['init_diag']}")
+    server = c.get("server") or {}
+    if server.get("name", "none") != "none":  # runs before server optimisers have no "server"
+        train = c.get("train", {})
+        opt = server.get("client_opt") or train.get("optimizer", "adamw")
+        robots = f"{opt} {server.get('client_lr') or train.get('lr')}"
+        parts.append(f"server {server['name']} lr={server['lr']}, robots in rounds {robots}")
     if c.get("options"):
         parts.append(f"options={c['options']}")
     return ", ".join(parts)
