@@ -80,3 +80,20 @@ def test_flower_simulate_matches_fleetmerge_run(tmp_path: Path) -> None:
     local = RunStore(tmp_path / "inproc").params("seed_0/fleet_merge/round_0001")
     assert merged.keys() == local.keys()
     assert max(float((merged[k] - local[k]).abs().max()) for k in local) < 1e-5
+
+
+@pytest.mark.slow
+def test_flower_simulate_with_fedadam_matches_fleetmerge_run(tmp_path: Path) -> None:
+    cache = tmp_path / "cache"
+    common = ["--benchmark", "digits", "--preset", "smoke", "--robots", "3", "--rounds", "3", "--local-steps", "2", "--seeds", "0,",
+              "--methods", "fedavg", "--device", "cpu", "--cache", str(cache), "--server-opt", "adam",
+              "--server-lr", "1e-2", "--client-opt", "sgd", "--client-lr", "0.5"]  # fmt: skip
+    assert main(["flower", "simulate", *common, "--out", str(tmp_path / "flower")]) == 0
+    assert main(["run", *common, "--out", str(tmp_path / "inproc")]) == 0
+    for name in ("round_0002", "server_0002"):
+        merged = RunStore(tmp_path / "flower").params(f"seed_0/fedavg/{name}")
+        local = RunStore(tmp_path / "inproc").params(f"seed_0/fedavg/{name}")
+        assert merged.keys() == local.keys() and "step" in RunStore(tmp_path / "inproc").params(
+            "seed_0/fedavg/server_0002"
+        )
+        assert max(float((merged[k] - local[k]).abs().max()) for k in local) < 1e-5, name
