@@ -125,7 +125,8 @@ class ServerOptConfig:
       ``lr = 1, momentum = 0`` is ``none``);
     - ``adam``: Adam on ``-d`` with step ``lr`` and ``(momentum, beta2, eps)`` (FedAdam). With
       robots that take one plain SGD step per round (``client_opt="sgd"``), this is Adam on the
-      fleet's pooled gradient: joint training without pooling data.
+      fleet's pooled, sample-weighted gradient (each robot's clipped first): joint training
+      without pooling data.
 
     ``client_opt`` / ``client_lr`` set the robots' optimiser in the rounds of iterative merging
     only (``None``: the run's ``train`` settings); local, one-shot, joint and fine-tuning training
