@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from faults import Interrupt, crash_at
 from fleetmerge.cli.main import expected_steps, make_benchmark
 from fleetmerge.data import DatasetError
 from fleetmerge.fleet.benchmarks.digits import DigitsFleet
@@ -61,21 +62,18 @@ def test_run_writes_the_summary_schema_and_report(benchmark: str, cache: Path, t
     assert on_disk["methods"]["joint"]["comm_bytes"] == on_disk["pooling_bytes"] > 0
 
 
-class _Interrupt(Exception):
-    pass
-
-
 def test_an_interrupted_run_resumes_to_the_same_numbers(cache: Path, tmp_path: Path) -> None:
     config = _config(methods=("local", "oneshot_fleet_merge", "fedavg", "fleet_merge"))
     straight = run_fleet(config, make_benchmark(config), tmp_path / "a", cache_dir=cache)
 
-    def crash(method: str, r: int, updates: list[Update]) -> list[Update]:
-        if method == "fleet_merge" and r == 1:
-            raise _Interrupt
-        return updates
-
-    with pytest.raises(_Interrupt):
-        run_fleet(config, make_benchmark(config), tmp_path / "b", cache_dir=cache, update_hook=crash)
+    with pytest.raises(Interrupt):
+        run_fleet(
+            config,
+            make_benchmark(config),
+            tmp_path / "b",
+            cache_dir=cache,
+            update_hook=crash_at("fleet_merge", 1),
+        )
     assert not (tmp_path / "b" / "summary.json").exists()
     with pytest.raises(RunDirError, match="--resume"):
         run_fleet(config, make_benchmark(config), tmp_path / "b", cache_dir=cache)

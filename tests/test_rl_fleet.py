@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from faults import Interrupt, crash_at
 from fleetmerge.cli.main import main
 from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.rl.loop import run_rl_fleet
@@ -66,21 +67,12 @@ def test_rl_run_writes_the_fleet_summary_schema(tmp_path: Path) -> None:
     assert all("align/moved_fraction" in r for r in rows if r["method"] == "fleet_merge")
 
 
-class _Interrupt(Exception):
-    pass
-
-
 def test_an_interrupted_rl_run_resumes_to_the_same_numbers(tmp_path: Path) -> None:
     config = resolve_config("cartpole", "smoke", TINY)
     whole = run_rl_fleet(config, tmp_path / "whole")
 
-    def crash(method: str, r: int, updates: list[Update]) -> list[Update]:
-        if method == "fleet_merge" and r == 1:
-            raise _Interrupt
-        return updates
-
-    with pytest.raises(_Interrupt):
-        run_rl_fleet(config, tmp_path / "resumed", update_hook=crash)
+    with pytest.raises(Interrupt):
+        run_rl_fleet(config, tmp_path / "resumed", update_hook=crash_at("fleet_merge", 1))
     assert not (tmp_path / "resumed" / "summary.json").exists()
     resumed = run_rl_fleet(config, tmp_path / "resumed", resume=True)
     assert _scores(resumed) == _scores(whole)

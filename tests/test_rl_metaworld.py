@@ -11,6 +11,7 @@ import torch
 
 pytest.importorskip("metaworld")
 
+from faults import Interrupt, crash_at
 from fleetmerge.cli.main import main
 from fleetmerge.envs.metaworld.seeds import EVAL_SEED_OFFSET
 from fleetmerge.fleet.config import resolve_config
@@ -19,7 +20,6 @@ from fleetmerge.fleet.rl.family import resolve_rl
 from fleetmerge.fleet.rl.learner import make_learner
 from fleetmerge.fleet.rl.loop import run_rl_fleet
 from fleetmerge.fleet.rl.metaworld import MetaWorldTask, training_seed
-from fleetmerge.fleet.robot import Update
 
 pytestmark = pytest.mark.metaworld
 
@@ -27,10 +27,6 @@ pytestmark = pytest.mark.metaworld
 @pytest.fixture(autouse=True)
 def _one_thread() -> None:
     torch.set_num_threads(1)
-
-
-class _Interrupt(Exception):
-    pass
 
 
 def _actions(n: int, seed: int) -> np.ndarray:
@@ -88,14 +84,9 @@ def test_metaworld_smoke_preset_runs_and_an_interrupted_run_resumes_to_the_same_
         assert set(method["per_task_return"]) == set(method["per_task"])
         assert method["return_mean"] > 0.0  # dense rewards are positive
 
-    def crash(method: str, r: int, updates: list[Update]) -> list[Update]:
-        if method == "fleet_merge" and r == 1:
-            raise _Interrupt
-        return updates
-
     config = resolve_config("metaworld-rl", "smoke", {})
-    with pytest.raises(_Interrupt):
-        run_rl_fleet(config, tmp_path / "b", update_hook=crash)
+    with pytest.raises(Interrupt):
+        run_rl_fleet(config, tmp_path / "b", update_hook=crash_at("fleet_merge", 1))
     resumed = run_rl_fleet(config, tmp_path / "b", resume=True)
     for name, method in whole["methods"].items():
         for key in ("per_task", "per_task_return", "comm_bytes"):

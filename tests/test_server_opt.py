@@ -9,9 +9,10 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from faults import Interrupt, crash_at
 from fleetmerge.cli.main import build_parser, config_from_args, make_benchmark
 from fleetmerge.fleet.config import FleetConfig, resolve_config
-from fleetmerge.fleet.robot import TrainConfig, Update
+from fleetmerge.fleet.robot import TrainConfig
 from fleetmerge.fleet.run import run_fleet
 from fleetmerge.fleet.server import ServerOptConfig, ServerOptimiser, ServerResult, server_step
 from fleetmerge.fleet.store import RunStore
@@ -133,10 +134,6 @@ TINY = {
 }
 
 
-class _Interrupt(Exception):
-    pass
-
-
 def _final(run: Path, method: str) -> dict[str, torch.Tensor]:
     return load_file(str(run / "state" / "seed_0" / method / "round_0002.safetensors"))
 
@@ -146,13 +143,10 @@ def test_a_run_with_fedadam_resumes_to_the_same_weights(tmp_path: Path) -> None:
     config = resolve_config("digits", "smoke", TINY)
     straight = run_fleet(config, make_benchmark(config), tmp_path / "a", cache_dir=cache)
 
-    def crash(method: str, r: int, updates: list[Update]) -> list[Update]:
-        if method == "fedavg" and r == 2:
-            raise _Interrupt
-        return updates
-
-    with pytest.raises(_Interrupt):
-        run_fleet(config, make_benchmark(config), tmp_path / "b", cache_dir=cache, update_hook=crash)
+    with pytest.raises(Interrupt):
+        run_fleet(
+            config, make_benchmark(config), tmp_path / "b", cache_dir=cache, update_hook=crash_at("fedavg", 2)
+        )
     assert (tmp_path / "b" / "state" / "seed_0" / "fedavg" / "server_0001.safetensors").exists()
     resumed = run_fleet(config, make_benchmark(config), tmp_path / "b", cache_dir=cache, resume=True)
     for method in ("fedavg", "fleet_merge"):
