@@ -82,6 +82,12 @@ def test_a_bad_server_optimiser_is_refused_with_the_choices(kwargs: dict[str, ob
         ServerOptConfig(**kwargs)  # type: ignore[arg-type]
 
 
+def test_each_server_optimiser_defaults_to_its_own_step() -> None:
+    assert ServerOptConfig("adam").lr == 1e-3 and ServerOptConfig("momentum").lr == 1.0
+    assert ServerOptConfig("adam", lr=3e-3).lr == 3e-3
+    assert FleetConfig.from_json(FleetConfig(server=ServerOptConfig("adam")).to_json()).server.lr == 1e-3
+
+
 def test_a_bad_client_optimiser_is_refused() -> None:
     with pytest.raises(ValueError, match="choose adamw or sgd"):
         TrainConfig(optimizer="lion")

@@ -97,7 +97,7 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> None:
         help="server optimiser on each merge: none (default), momentum (FedAvgM) or adam (FedAdam); "
         "docs/fleet.md, 'Server optimisers'",
     )
-    parser.add_argument("--server-lr", type=float, help="server step size (momentum default 1, adam 1e-3)")
+    parser.add_argument("--server-lr", type=float, help="server step size (default: momentum 1, adam 1e-3)")
     parser.add_argument("--server-momentum", type=float, help="FedAvgM momentum / Adam beta1 (default 0.9)")
     parser.add_argument(
         "--client-opt", choices=["adamw", "sgd"], help="robots' optimiser in merging rounds (default adamw)"
@@ -194,12 +194,13 @@ def with_optimisers(config: FleetConfig, args: argparse.Namespace) -> FleetConfi
         "client_opt": getattr(args, "client_opt", None),
         "client_lr": getattr(args, "client_lr", None),
     }
-    name = server["name"] or config.server.name
-    if server["name"] and server["lr"] is None:
-        server["lr"] = 1e-3 if name == "adam" else 1.0
-    if (server["lr"] is not None or server["momentum"] is not None) and name == "none":
+    if (server["lr"] is not None or server["momentum"] is not None) and (
+        server["name"] or config.server.name
+    ) == "none":
         raise ValueError("--server-lr and --server-momentum need --server-opt momentum or adam")
     given = {k: v for k, v in server.items() if v is not None}
+    if server["name"] and server["lr"] is None:
+        given["lr"] = None  # a new optimiser takes its own default step
     return replace(config, server=replace(config.server, **given))
 
 

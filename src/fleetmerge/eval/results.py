@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from fleetmerge.eval.report import HEADER, barrier_table, markdown_table, per_task_table, table_rows
+from fleetmerge.fleet.config import FleetConfig
 
 PAPER = "Wang et al., *Robot Fleet Learning via Policy Merging*, ICLR 2024"
 PAPER_FIGURES: dict[str, tuple[str, list[tuple[str, str, tuple[str, ...]]]]] = {
@@ -84,12 +85,13 @@ def _settings(config: dict[str, Any]) -> str:
     keys = ("robots", "rounds", "local_steps", "fraction", "oneshot_steps", "joint_steps", "finetune_steps")
     parts = [f"{k}={c[k]}" for k in keys if k in c]
     parts.append(f"align steps={c['align']['steps']} init_diag={c['align']['init_diag']}")
-    server = c.get("server") or {}
-    if server.get("name", "none") != "none":  # runs before server optimisers have no "server"
-        train = c.get("train", {})
-        opt = server.get("client_opt") or train.get("optimizer", "adamw")
-        robots = f"{opt} {server.get('client_lr') or train.get('lr')}"
-        parts.append(f"server {server['name']} lr={server['lr']}, robots in rounds {robots}")
+    if (c.get("server") or {}).get("name", "none") != "none":  # older runs have no "server"
+        resolved = FleetConfig.from_json(c)
+        rounds = resolved.round_train
+        parts.append(
+            f"server {resolved.server.name} lr={resolved.server.lr}, "
+            f"robots in rounds {rounds.optimizer} {rounds.lr}"
+        )
     if c.get("options"):
         parts.append(f"options={c['options']}")
     return ", ".join(parts)

@@ -134,8 +134,9 @@ class ServerOptConfig:
     """
 
     name: Literal["none", "momentum", "adam"] = "none"
-    lr: float = 1.0
-    """Server step size (``momentum``: a multiple of the merge's move; ``adam``: Adam's lr)."""
+    lr: float | None = None
+    """Server step size (``momentum``: a multiple of the merge's move, default 1; ``adam``: Adam's
+    lr, default 1e-3). ``None`` resolves to the optimiser's default at construction."""
     momentum: float = 0.9
     """``momentum``'s decay, or Adam's beta1."""
     beta2: float = 0.99
@@ -152,7 +153,9 @@ class ServerOptConfig:
             raise ValueError(
                 f"unknown server optimiser {self.name!r}; choose one of {list(SERVER_OPTIMISERS)}"
             )
-        if not (math.isfinite(self.lr) and self.lr > 0):
+        if self.lr is None:
+            object.__setattr__(self, "lr", 1e-3 if self.name == "adam" else 1.0)
+        if not (math.isfinite(self.step_size) and self.step_size > 0):
             raise ValueError(f"server lr must be a positive number, got {self.lr}")
         if not (0.0 <= self.momentum < 1.0 and 0.0 <= self.beta2 < 1.0):
             raise ValueError(
@@ -168,6 +171,12 @@ class ServerOptConfig:
     @property
     def active(self) -> bool:
         return self.name != "none"
+
+    @property
+    def step_size(self) -> float:
+        """``lr``, resolved (never ``None`` after construction)."""
+        assert self.lr is not None
+        return self.lr
 
 
 ServerState = dict[str, torch.Tensor]
@@ -199,7 +208,7 @@ def server_step(
         m = state.get(f"m/{key}")
         if config.name == "momentum":
             m = move if m is None else config.momentum * m.to(move.device) + move
-            out[key] = (base + config.lr * m).to(base.dtype)
+            out[key] = (base + config.step_size * m).to(base.dtype)
             new[f"m/{key}"] = m
             continue
         grad = -move
@@ -216,7 +225,7 @@ def server_step(
         )
         m_hat = m / (1 - config.momentum**step)
         v_hat = v / (1 - config.beta2**step)
-        out[key] = (base - config.lr * m_hat / (v_hat.sqrt() + config.eps)).to(base.dtype)
+        out[key] = (base - config.step_size * m_hat / (v_hat.sqrt() + config.eps)).to(base.dtype)
         new[f"m/{key}"], new[f"v/{key}"] = m, v
     return out, new
 
