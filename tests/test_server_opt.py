@@ -154,6 +154,8 @@ def test_a_run_with_fedadam_resumes_to_the_same_weights(tmp_path: Path) -> None:
             config, make_benchmark(config), tmp_path / "b", cache_dir=cache, update_hook=crash_at("fedavg", 2)
         )
     assert (tmp_path / "b" / "state" / "seed_0" / "fedavg" / "server_0001.safetensors").exists()
+    kept = sorted(p.name for p in (tmp_path / "a" / "state" / "seed_0" / "fedavg").glob("server_*"))
+    assert kept == [f"server_000{r}.{x}" for r in (1, 2) for x in ("json", "safetensors")]  # the last two
     resumed = run_fleet(config, make_benchmark(config), tmp_path / "b", cache_dir=cache, resume=True)
     for method in ("fedavg", "fleet_merge"):
         a, b = _final(tmp_path / "a", method), _final(tmp_path / "b", method)

@@ -235,7 +235,9 @@ class ServerOptimiser:
     """:func:`server_step` across rounds, its state checkpointed in ``store`` under ``key(round)``.
 
     The state is saved before the round's record (the record marks a round complete), so a resumed
-    run continues from exactly the state an uninterrupted one had.
+    run continues from exactly the state an uninterrupted one had. Only the last two rounds' states
+    are kept (a resume needs the one before the round in flight): at one local step per round a
+    run has thousands of rounds, and each state is twice the policy's size for Adam.
     """
 
     config: ServerOptConfig
@@ -259,4 +261,6 @@ class ServerOptimiser:
             result.info["server"] = self.config.name
         if self.state:
             self.store.save(self.key(r), self.state, {"round": r, "server": self.config.name})
+            if r >= 2:
+                self.store.remove(self.key(r - 2))
         return params

@@ -42,6 +42,11 @@ class RunStore:
             self.save(name, None, done)
         return done
 
+    def remove(self, name: str) -> None:
+        """Delete step ``name`` if stored: its record first, so a half-removed step reads as unfinished."""
+        for suffix in (".json", ".safetensors"):
+            self._path(name, suffix).unlink(missing_ok=True)
+
     def record(self, name: str) -> dict[str, Any] | None:
         """The record of a completed step, or ``None``."""
         path = self._path(name, ".json")
