@@ -43,6 +43,18 @@ def test_other_benchmarks_keep_their_own_defaults() -> None:
     assert (config.benchmark, config.robots, config.rounds) == ("digits", 5, 10)
 
 
+def test_alignment_steps_are_set_per_phase_and_negative_ones_refused() -> None:
+    preset = _config("--benchmark", "digits")
+    config = _config("--benchmark", "digits", "--round-align-steps", "5", "--align-steps", "30")
+    assert (config.round_align.steps, config.align.steps) == (5, 30)
+    assert config.align.lr == preset.align.lr  # the other alignment settings stay the preset's
+    assert _config("--benchmark", "digits", "--round-align-steps", "7").align == preset.align
+    with pytest.raises(SystemExit, match="round_align_steps must be >= 0"):
+        _config("--benchmark", "digits", "--round-align-steps", "-1")
+    with pytest.raises(SystemExit, match="steps must be >= 0"):
+        _config("--benchmark", "digits", "--align-steps", "-1")
+
+
 def test_jobs_is_refused_for_online_rl_before_anything_runs(tmp_path) -> None:  # type: ignore[no-untyped-def]
     from fleetmerge.cli.main import main
 

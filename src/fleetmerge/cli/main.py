@@ -92,6 +92,17 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> None:
         "--eval-every", type=int, help="evaluate the global policy every N rounds, and at the end"
     )
     parser.add_argument(
+        "--align-steps",
+        type=int,
+        help="FLEET-MERGE alignment steps per robot in one-shot merging (the preset's align.steps)",
+    )
+    parser.add_argument(
+        "--round-align-steps",
+        type=int,
+        help="FLEET-MERGE alignment steps per robot in each round of iterative merging "
+        "(default: the preset's, 25 unless it says otherwise)",
+    )
+    parser.add_argument(
         "--server-opt",
         choices=["none", "momentum", "adam"],
         help="server optimiser on each merge: none (default), momentum (FedAvgM) or adam (FedAdam); "
@@ -170,6 +181,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         "seeds": args.seeds,
         "finetune_steps": args.finetune_steps,
         "eval_every": getattr(args, "eval_every", None),
+        "round_align_steps": getattr(args, "round_align_steps", None),
         "device": args.device,
         "options": dict(args.option),
     }
@@ -180,7 +192,10 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
                 from fleetmerge.envs.metaworld import resolve_tasks
 
                 overrides["robots"] = len(resolve_tasks(args.tasks))
-        return with_optimisers(resolve_config(args.benchmark, args.preset, overrides), args)
+        config = resolve_config(args.benchmark, args.preset, overrides)
+        if getattr(args, "align_steps", None) is not None:
+            config = replace(config, align=replace(config.align, steps=args.align_steps))
+        return with_optimisers(config, args)
     except ValueError as err:
         raise SystemExit(f"fleetmerge run: {err}") from None
 

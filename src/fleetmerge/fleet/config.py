@@ -84,6 +84,8 @@ class FleetConfig:
                 "RL robots keep their own Adam across rounds (the RL options' lr); "
                 "--client-opt and --client-lr apply to behaviour cloning"
             )
+        if self.round_align_steps < 0:
+            raise ValueError(f"round_align_steps must be >= 0, got {self.round_align_steps}")
         if self.eval_every < 1:
             raise ValueError(f"eval_every must be >= 1, got {self.eval_every}")
         if not self.seeds:
