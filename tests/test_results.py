@@ -59,3 +59,14 @@ def test_the_settings_line_names_a_server_optimiser_and_the_robots_optimiser() -
     assert "server" not in _settings(plain)
     adam = FleetConfig(server=ServerOptConfig("adam", lr=3e-3, client_opt="sgd", client_lr=0.1))
     assert "server adam lr=0.003, robots in rounds sgd 0.1" in _settings({"config": adam.to_json()})
+
+
+def test_the_settings_line_gives_the_alignment_steps_of_both_phases() -> None:
+    from fleetmerge.eval.results import _settings
+    from fleetmerge.fleet.config import FleetConfig
+    from fleetmerge.merge import AlignConfig
+
+    config = FleetConfig(align=AlignConfig(steps=40), round_align_steps=5).to_json()
+    assert "align steps=40 (per round 5)" in _settings({"config": config})
+    del config["round_align_steps"]  # a run directory from before the field was recorded
+    assert "align steps=40 init_diag" in _settings({"config": config})

@@ -84,7 +84,10 @@ def _settings(config: dict[str, Any]) -> str:
     c = config["config"]
     keys = ("robots", "rounds", "local_steps", "fraction", "oneshot_steps", "joint_steps", "finetune_steps")
     parts = [f"{k}={c[k]}" for k in keys if k in c]
-    parts.append(f"align steps={c['align']['steps']} init_diag={c['align']['init_diag']}")
+    align = f"align steps={c['align']['steps']}"
+    if "round_align_steps" in c:  # older runs did not record it
+        align += f" (per round {c['round_align_steps']})"
+    parts.append(f"{align} init_diag={c['align']['init_diag']}")
     if (c.get("server") or {}).get("name", "none") != "none":  # older runs have no "server"
         resolved = FleetConfig.from_json(c)
         rounds = resolved.round_train
