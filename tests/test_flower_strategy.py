@@ -117,7 +117,7 @@ def test_aggregate_train_applies_the_server_optimiser_and_checkpoints_its_state(
 ) -> None:
     config = ServerOptConfig("momentum", lr=2.0, momentum=0.5)
     store = RunStore(tmp_path)
-    server = ServerOptimiser(config, store, lambda r: f"server_{r:04d}")
+    server = ServerOptimiser(config, store, lambda r: f"server_{r:04d}", rounds=2)
     strategy, anchor = _strategy(core, server=server), _anchor(core)
     sent = _round(strategy, anchor)
     ones = {k: v + 1 for k, v in anchor.items()}

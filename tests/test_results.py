@@ -59,6 +59,8 @@ def test_the_settings_line_names_a_server_optimiser_and_the_robots_optimiser() -
     assert "server" not in _settings(plain)
     adam = FleetConfig(server=ServerOptConfig("adam", lr=3e-3, client_opt="sgd", client_lr=0.1))
     assert "server adam lr=0.003, robots in rounds sgd 0.1" in _settings({"config": adam.to_json()})
+    cosine = FleetConfig(server=ServerOptConfig("adam", lr=3e-3, schedule="cosine"))
+    assert "server adam lr=0.003 cosine, robots in rounds" in _settings({"config": cosine.to_json()})
 
 
 def test_the_settings_line_gives_the_alignment_steps_of_both_phases() -> None:

@@ -42,6 +42,25 @@ def test_momentum_accumulates_the_merges_moves() -> None:
     assert torch.equal(a2["n"], m1["n"])  # an integer entry takes the merge's value
 
 
+def test_cosine_schedule_decays_the_step_from_lr_towards_zero(tmp_path: Path) -> None:
+    cosine = ServerOptConfig("momentum", lr=2.0, momentum=0.0, schedule="cosine")
+    scales = [cosine.lr_scale(r, 4) for r in range(4)]
+    assert scales == pytest.approx([1.0, 0.8535534, 0.5, 0.1464466])
+    assert ServerOptConfig("momentum").lr_scale(3, 4) == 1.0  # constant
+    with pytest.raises(ValueError, match="outside a 4-round schedule"):
+        cosine.lr_scale(4, 4)
+    with pytest.raises(ValueError, match="unknown server lr schedule 'linear'"):
+        ServerOptConfig("adam", schedule="linear")  # type: ignore[arg-type]
+    # the optimiser takes round r's scaled step: momentum 0, lr 2 moves by 2 * scale * d
+    store = RunStore(tmp_path)
+    server = ServerOptimiser(cosine, store, lambda r: f"server_{r}", rounds=4)
+    anchor, merged = _params(0), _params(1)
+    out = server.step(2, anchor, ServerResult(merged, [0], []))
+    torch.testing.assert_close(out["w"], anchor["w"] + 2.0 * 0.5 * (merged["w"] - anchor["w"]))
+    with pytest.raises(ValueError, match="needs the run's rounds"):
+        ServerOptimiser(cosine, store, lambda r: f"server_{r}", rounds=0)
+
+
 def test_adam_is_torch_adam_on_the_pseudo_gradient() -> None:
     config = ServerOptConfig("adam", lr=1e-2, momentum=0.9, beta2=0.99, eps=1e-8)
     anchor, state = _params(0), None
@@ -124,6 +143,11 @@ def test_the_command_line_sets_both_optimisers_with_adam_s_default_step() -> Non
     assert config_from_args(_args("--server-opt", "momentum")).server.lr == 1.0
     with pytest.raises(SystemExit, match="need --server-opt momentum or adam"):
         config_from_args(_args("--server-lr", "0.5"))
+    with pytest.raises(SystemExit, match="need --server-opt momentum or adam"):
+        config_from_args(_args("--server-schedule", "cosine"))
+    cosine = config_from_args(_args("--server-opt", "adam", "--server-schedule", "cosine"))
+    assert cosine.server == ServerOptConfig("adam", schedule="cosine")
+    assert FleetConfig.from_json(cosine.to_json()) == cosine
 
 
 TINY = {
@@ -171,7 +195,7 @@ def test_a_run_with_fedadam_resumes_to_the_same_weights(tmp_path: Path) -> None:
 def test_a_skipped_round_does_not_move_the_anchor_and_keeps_the_state(tmp_path: Path) -> None:
     store = RunStore(tmp_path)
     server = ServerOptimiser(
-        ServerOptConfig("momentum", lr=1.0, momentum=0.9), store, lambda r: f"server_{r}"
+        ServerOptConfig("momentum", lr=1.0, momentum=0.9), store, lambda r: f"server_{r}", rounds=3
     )
     anchor = _params(0)
     server.step(0, anchor, ServerResult(_params(1), [0], []))  # one real step: momentum is non-zero
@@ -181,6 +205,6 @@ def test_a_skipped_round_does_not_move_the_anchor_and_keeps_the_state(tmp_path: 
     assert all(torch.equal(out[k], anchor[k]) for k in anchor)
     saved = store.params("server_1")
     assert set(saved) == set(state) and all(torch.equal(saved[k], state[k]) for k in state)
-    resumed = ServerOptimiser(server.config, store, lambda r: f"server_{r}")
+    resumed = ServerOptimiser(server.config, store, lambda r: f"server_{r}", rounds=3)
     resumed.resume(2)
     assert resumed.state is not None and torch.equal(resumed.state["m/w"], state["m/w"])

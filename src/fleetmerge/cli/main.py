@@ -111,6 +111,11 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--server-lr", type=float, help="server step size (default: momentum 1, adam 1e-3)")
     parser.add_argument("--server-momentum", type=float, help="FedAvgM momentum / Adam beta1 (default 0.9)")
     parser.add_argument(
+        "--server-schedule",
+        choices=["constant", "cosine"],
+        help="server step over the rounds: constant (default) or cosine decay to 0",
+    )
+    parser.add_argument(
         "--client-opt", choices=["adamw", "sgd"], help="robots' optimiser in merging rounds (default adamw)"
     )
     parser.add_argument("--client-lr", type=float, help="robots' learning rate in merging rounds")
@@ -206,13 +211,16 @@ def with_optimisers(config: FleetConfig, args: argparse.Namespace) -> FleetConfi
         "name": getattr(args, "server_opt", None),
         "lr": getattr(args, "server_lr", None),
         "momentum": getattr(args, "server_momentum", None),
+        "schedule": getattr(args, "server_schedule", None),
         "client_opt": getattr(args, "client_opt", None),
         "client_lr": getattr(args, "client_lr", None),
     }
-    if (server["lr"] is not None or server["momentum"] is not None) and (
+    if (server["lr"] is not None or server["momentum"] is not None or server["schedule"] is not None) and (
         server["name"] or config.server.name
     ) == "none":
-        raise ValueError("--server-lr and --server-momentum need --server-opt momentum or adam")
+        raise ValueError(
+            "--server-lr, --server-momentum and --server-schedule need --server-opt momentum or adam"
+        )
     given = {k: v for k, v in server.items() if v is not None}
     if server["name"] and server["lr"] is None:
         given["lr"] = None  # a new optimiser takes its own default step

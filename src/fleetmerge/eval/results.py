@@ -92,7 +92,8 @@ def _settings(config: dict[str, Any]) -> str:
         resolved = FleetConfig.from_json(c)
         rounds = resolved.round_train
         parts.append(
-            f"server {resolved.server.name} lr={resolved.server.lr}, "
+            f"server {resolved.server.name} lr={resolved.server.lr}"
+            f"{'' if resolved.server.schedule == 'constant' else ' ' + resolved.server.schedule}, "
             f"robots in rounds {rounds.optimizer} {rounds.lr}"
         )
     if c.get("options"):

@@ -241,7 +241,9 @@ def run_iterative(fleet: Fleet, method: str) -> tuple[Params, dict[str, Any]]:
         global_params = fleet.store.params(fleet.key(method, f"round_{start_round - 1:04d}"), fleet.device)
     work = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
     round_cfg = RoundConfig(method, cfg.local_steps, cfg.round_train, cfg.round_align, cfg.align_on_robot)
-    server = ServerOptimiser(cfg.server, fleet.store, lambda r: fleet.key(method, f"server_{r:04d}"))
+    server = ServerOptimiser(
+        cfg.server, fleet.store, lambda r: fleet.key(method, f"server_{r:04d}"), cfg.rounds
+    )
     server.resume(start_round)
     for r in range(start_round, cfg.rounds):
         start = time.perf_counter()

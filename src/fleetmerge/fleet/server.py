@@ -111,6 +111,7 @@ def merge_updates(
 
 
 SERVER_OPTIMISERS = ("none", "momentum", "adam")
+SERVER_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
@@ -147,6 +148,9 @@ class ServerOptConfig:
     """The robots' optimiser in rounds (``adamw`` or ``sgd``; ``None``: ``train.optimizer``)."""
     client_lr: float | None = None
     """The robots' learning rate in rounds (``None``: ``train.lr``)."""
+    schedule: Literal["constant", "cosine"] = "constant"
+    """The server step over the run: ``constant``, or ``cosine`` decay from ``lr`` in round 0 towards
+    0 after the last round (``lr * (1 + cos(pi * r / rounds)) / 2`` in round ``r``)."""
 
     def __post_init__(self) -> None:
         if self.name not in SERVER_OPTIMISERS:
@@ -163,6 +167,10 @@ class ServerOptConfig:
             )
         if not self.eps > 0:
             raise ValueError(f"server eps must be positive, got {self.eps}")
+        if self.schedule not in SERVER_SCHEDULES:
+            raise ValueError(
+                f"unknown server lr schedule {self.schedule!r}; choose one of {list(SERVER_SCHEDULES)}"
+            )
         if self.client_opt not in (None, "adamw", "sgd"):
             raise ValueError(f"unknown client optimiser {self.client_opt!r}; choose adamw or sgd")
         if self.client_lr is not None and not (math.isfinite(self.client_lr) and self.client_lr > 0):
@@ -178,6 +186,14 @@ class ServerOptConfig:
         assert self.lr is not None
         return self.lr
 
+    def lr_scale(self, r: int, rounds: int) -> float:
+        """The multiple of ``lr`` that round ``r`` (0-based) of ``rounds`` uses under ``schedule``."""
+        if self.schedule == "constant":
+            return 1.0
+        if not 0 <= r < rounds:
+            raise ValueError(f"round {r} lies outside a {rounds}-round schedule")
+        return 0.5 * (1.0 + math.cos(math.pi * r / rounds))
+
 
 ServerState = dict[str, torch.Tensor]
 """The server optimiser's state: ``m/<key>``, ``v/<key>`` (Adam) and ``step``; saved as safetensors."""
@@ -188,10 +204,12 @@ def server_step(
     anchor: Mapping[str, torch.Tensor],
     merged: Mapping[str, torch.Tensor],
     state: ServerState | None,
+    lr_scale: float = 1.0,
 ) -> tuple[Params, ServerState]:
     """The next anchor from this round's ``merged`` weights, and the optimiser's next state.
 
-    Pure: ``state`` is not modified. Non-float entries (counters, masks) take the merge's value.
+    ``lr_scale`` multiplies the step size (the schedule's value for this round). Pure: ``state`` is
+    not modified. Non-float entries (counters, masks) take the merge's value.
     """
     if not config.active:
         return {k: v.clone() for k, v in merged.items()}, {}
@@ -199,6 +217,7 @@ def server_step(
     step = int(state.get("step", torch.zeros(())).item()) + 1
     out: Params = {}
     new: ServerState = {"step": torch.tensor(step, dtype=torch.int64)}
+    lr = config.step_size * lr_scale
     for key, base in anchor.items():
         target = merged[key]
         if not torch.is_floating_point(base):
@@ -208,7 +227,7 @@ def server_step(
         m = state.get(f"m/{key}")
         if config.name == "momentum":
             m = move if m is None else config.momentum * m.to(move.device) + move
-            out[key] = (base + config.step_size * m).to(base.dtype)
+            out[key] = (base + lr * m).to(base.dtype)
             new[f"m/{key}"] = m
             continue
         grad = -move
@@ -225,7 +244,7 @@ def server_step(
         )
         m_hat = m / (1 - config.momentum**step)
         v_hat = v / (1 - config.beta2**step)
-        out[key] = (base - config.step_size * m_hat / (v_hat.sqrt() + config.eps)).to(base.dtype)
+        out[key] = (base - lr * m_hat / (v_hat.sqrt() + config.eps)).to(base.dtype)
         new[f"m/{key}"], new[f"v/{key}"] = m, v
     return out, new
 
@@ -237,13 +256,19 @@ class ServerOptimiser:
     The state is saved before the round's record (the record marks a round complete), so a resumed
     run continues from exactly the state an uninterrupted one had. Only the last two rounds' states
     are kept (a resume needs the one before the round in flight): at one local step per round a
-    run has thousands of rounds, and each state is twice the policy's size for Adam.
+    run has thousands of rounds, and each state is twice the policy's size for Adam. ``rounds`` is
+    the run's length, which a decaying ``schedule`` needs.
     """
 
     config: ServerOptConfig
     store: RunStore
     key: Callable[[int], str]
+    rounds: int
     state: ServerState | None = None
+
+    def __post_init__(self) -> None:
+        if self.rounds < 1:
+            raise ValueError(f"a server optimiser needs the run's rounds (>= 1), got {self.rounds}")
 
     def resume(self, rounds_done: int) -> None:
         """Load the state after round ``rounds_done - 1`` (none before the first round)."""
@@ -257,7 +282,8 @@ class ServerOptimiser:
             return result.params
         params = result.params
         if not result.info.get("skipped"):
-            params, self.state = server_step(self.config, anchor, result.params, self.state)
+            scale = self.config.lr_scale(r, self.rounds)
+            params, self.state = server_step(self.config, anchor, result.params, self.state, scale)
             result.info["server"] = self.config.name
         if self.state:
             self.store.save(self.key(r), self.state, {"round": r, "server": self.config.name})

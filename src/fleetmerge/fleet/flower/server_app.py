@@ -202,7 +202,9 @@ def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
     round_cfg = RoundConfig(
         settings.method, cfg.local_steps, cfg.round_train, cfg.round_align, cfg.align_on_robot
     )
-    server = ServerOptimiser(cfg.server, store, lambda r: settings.key(settings.method, f"server_{r:04d}"))
+    server = ServerOptimiser(
+        cfg.server, store, lambda r: settings.key(settings.method, f"server_{r:04d}"), cfg.rounds
+    )
     server.resume(len(done))
     base = FleetMergeStrategy(
         RecurrentCore(benchmark.policy_config()).permutation_spec(), round_cfg, seed=settings.seed,

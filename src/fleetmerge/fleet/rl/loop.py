@@ -224,7 +224,9 @@ def run_iterative(fleet: RLFleet, method: str) -> tuple[Params, dict[str, Any]]:
     global_params = {k: v.detach().clone() for k, v in fleet.new_agent("global").state_dict().items()}
     learners = [fleet.new_learner(i, "iterative", global_params) for i in range(len(fleet.variants))]
     start_round, global_params, rounds = _resume_iterative(fleet, method, learners, global_params)
-    server = ServerOptimiser(cfg.server, fleet.store, lambda r: fleet.key(method, f"server_{r:04d}"))
+    server = ServerOptimiser(
+        cfg.server, fleet.store, lambda r: fleet.key(method, f"server_{r:04d}"), cfg.rounds
+    )
     server.resume(start_round)
     for r in range(start_round, cfg.rounds):
         start = time.perf_counter()
