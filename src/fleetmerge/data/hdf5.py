@@ -282,8 +282,8 @@ def _write_demo(data: h5py.Group, name: str, ep: Episode, compression: str | Non
     group = data.create_group(name)
     group.attrs["num_samples"] = ep.num_samples
     group.attrs["attrs_json"] = _attrs_json(ep.attrs, where=f"{name} attrs")
-    for key, value in ep.attrs.items():
-        if key not in _RESERVED_ATTRS and isinstance(value, str | int | float | bool):
+    for key, value in ep.attrs.items():  # scalar copies for HDF5 viewers; attrs_json holds them all
+        if _mirrorable(key) and isinstance(value, str | int | float | bool):
             group.attrs[key] = value
     obs = group.create_group("obs")
     for key, value in ep.obs.items():
@@ -294,6 +294,12 @@ def _write_demo(data: h5py.Group, name: str, ep: Episode, compression: str | Non
     dones = np.zeros(ep.num_samples, dtype=np.uint8)
     dones[-1] = 1
     group.create_dataset("dones", data=dones)
+
+
+def _mirrorable(key: str) -> bool:
+    """Whether an episode attribute can also be an HDF5 attribute of its demo group: not one of
+    ours, and a name HDF5 accepts (non-empty, no NUL; such keys live in ``attrs_json`` only)."""
+    return key not in _RESERVED_ATTRS and bool(key) and "\x00" not in key
 
 
 @contextmanager
