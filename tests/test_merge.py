@@ -132,6 +132,12 @@ def test_the_guard_refuses_a_permutation_that_moves_the_weights_away_from_the_an
     guarded = soft_align(spec, theta, theta, loss_fn=loss, config=config)
     assert moved(unguarded) > 0 and not unguarded.info["guard_rejected"]
     assert moved(guarded) == 0 and guarded.info["guard_rejected"]
+    assert guarded.info["proposed_fraction"] == unguarded.info["proposed_fraction"] > 0
+    # an alignment that proposes the identity is not a rejection (nothing was refused)
+    still = soft_align(
+        spec, theta, theta, loss_fn=lambda p: sum(v.sum() * 0 for v in p.values()), config=config
+    )
+    assert moved(still) == 0 and still.info["proposed_fraction"] == 0 and not still.info["guard_rejected"]
 
 
 @settings(max_examples=30, deadline=None)

@@ -21,6 +21,7 @@ from torch.func import functional_call
 from fleetmerge.data import Episode, SequenceWindows, WindowBatch, raw_nbytes, read_episodes
 from fleetmerge.fleet.benchmarks.base import LossKind, RobotDataset, bc_loss
 from fleetmerge.merge import AlignConfig, soft_align
+from fleetmerge.merge.fleet_merge import moved_fraction
 from fleetmerge.policies import Normalizer, RecurrentCore
 from fleetmerge.symmetry import PermutationSpec, apply_permutation
 from fleetmerge.symmetry.spec import Params
@@ -254,11 +255,10 @@ def align_on_robot(
         generator=generator,
         guard_fn=fixed_batch_loss(robot, core, derive_seed(seed, "guard")),
     )
-    moved = sum(int((p != torch.arange(len(p), device=p.device)).sum()) for p in alignment.perms.values())
-    units = sum(len(p) for p in alignment.perms.values())
     metrics = {
-        "align/moved_fraction": moved / max(units, 1),
+        "align/moved_fraction": moved_fraction(alignment.perms),
         "align/seconds": float(alignment.info["seconds"]),
+        "align/proposed_fraction": float(alignment.info["proposed_fraction"]),
         "align/guard_rejected": float(alignment.info["guard_rejected"]),
     }
     if alignment.info["loss_last"] is not None and math.isfinite(alignment.info["loss_last"]):

@@ -52,7 +52,7 @@ def round_record(
         "comm/bytes_down": len(chosen) * size,
         "comm/bytes_up": len(updates) * size,
     }
-    for key in ("align/moved_fraction", "align/guard_rejected"):
+    for key in ("align/moved_fraction", "align/proposed_fraction", "align/guard_rejected"):
         values = [u.metrics[key] for u in updates if key in u.metrics]
         if values:
             record[key] = sum(values) / len(values)

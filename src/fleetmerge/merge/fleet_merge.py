@@ -250,13 +250,15 @@ def soft_align(
     with torch.no_grad():
         soft = {n: normalise(n, x) for n, x in params.items()}
     perms = {n: hard_projection(s) for n, s in soft.items()}
+    proposed = moved_fraction(perms)
     rejected = False
-    if config.guard and config.hard:
+    if config.guard and config.hard and proposed > 0:  # the identity has nothing to be judged against
         judge = guard_fn or (_mean_of_calls(loss_fn) if loss_fn is not None else None)
         rejected = not _beats_identity(spec, centre, frozen, perms, judge, config.guard_at)
         if rejected:
             perms = {n: torch.arange(len(p), device=p.device) for n, p in perms.items()}
     info = {
+        "proposed_fraction": proposed,
         "guard_rejected": rejected,
         "loss_first": losses[0] if losses else None,
         "loss_last": losses[-1] if losses else None,
@@ -266,6 +268,13 @@ def soft_align(
         "seconds": time.perf_counter() - start,
     }
     return Alignment(perms, {n: x.detach() for n, x in params.items()}, soft, info)
+
+
+def moved_fraction(perms: Perms) -> float:
+    """The fraction of units that ``perms`` move (0 for the identity)."""
+    units = sum(len(p) for p in perms.values())
+    moved = sum(int((p != torch.arange(len(p), device=p.device)).sum()) for p in perms.values())
+    return moved / max(units, 1)
 
 
 def _mean_of_calls(objective: LossFn, calls: int = 4) -> Callable[[Params], float]:
