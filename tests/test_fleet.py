@@ -228,6 +228,21 @@ def test_resume_refuses_a_different_configuration(cache: Path, tmp_path: Path) -
         run_fleet(other, make_benchmark(other), tmp_path / "run", cache_dir=cache, resume=True)
 
 
+def test_resume_reads_a_run_started_before_a_setting_existed(cache: Path, tmp_path: Path) -> None:
+    config = _config(methods=("fedavg",))
+    run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=cache)
+    path = tmp_path / "run" / "config.json"
+    saved = json.loads(path.read_text())
+    del saved["config"]["server"]["schedule"], saved["config"]["round_align_steps"]  # as an older run
+    path.write_text(json.dumps(saved))
+    again = run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=cache, resume=True)
+    assert again["methods"]["fedavg"]["per_seed"]
+    saved["config"]["no_such_setting"] = 1  # written by a newer fleetmerge: refused with the way out
+    path.write_text(json.dumps(saved))
+    with pytest.raises(RunDirError, match="version that started it"):
+        run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=cache, resume=True)
+
+
 @pytest.mark.parametrize("fault", ["nan", "shape"])
 def test_a_malformed_update_is_rejected_and_the_round_goes_on(
     fault: str, cache: Path, tmp_path: Path

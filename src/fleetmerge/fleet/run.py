@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -111,7 +112,20 @@ def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
             raise RunDirError(
                 f"{out} already holds a run; pass --resume to continue it or choose another --out"
             )
-        saved = json.loads(config_path.read_text())["config"]
+        # read through FleetConfig, so a run started before a setting existed resumes with its default;
+        # a setting this version does not know (a newer or an older fleetmerge's) is refused
+        raw = json.loads(config_path.read_text())["config"]
+        unknown = sorted(set(raw) - {f.name for f in fields(FleetConfig)})
+        try:
+            if unknown:
+                raise ValueError(f"unknown settings {unknown}")
+            saved = json.loads(json.dumps(FleetConfig.from_json(raw).to_json()))
+        except (KeyError, TypeError, ValueError) as err:
+            raise RunDirError(
+                f"{config_path} is not a configuration this fleetmerge can resume ({err}); "
+                "resume it with the fleetmerge version that started it (config.json 'versions'), "
+                "or choose another --out"
+            ) from None
         wanted = json.loads(json.dumps(config.to_json()))
         if saved != wanted:
             diff = sorted(k for k in saved.keys() | wanted.keys() if saved.get(k) != wanted.get(k))
