@@ -8,7 +8,9 @@ Measures, on the tasks given (MT10 by default):
 - ``eval`` (and ``eval_2_workers``, half the environments in a worker process): ``Evaluator.run``
   with a randomly initialised recurrent actor whose actions are uniform noise plus its own output,
   so the simulator sees the same kind of actions as in ``raw``; ``stop_on_success=False`` so every
-  episode runs 500 steps as in ``raw``. ``eval/raw`` is the issue's target (>= 0.8). ``--actor``:
+  episode runs 500 steps as in ``raw``. ``eval/raw`` is the issue's target (>= 0.8). With
+  ``--episodes`` > 1 waves run task by task (``Evaluator.jobs``; ``--max-envs 1`` for episode by
+  episode). ``--actor``:
 
   - ``policy`` (default): a ``RecurrentPolicy`` with the Meta-World fleet's architecture
     (``MetaWorldFleet.policy_config``: MLP encoder 256, LSTM of ``--hidden`` units (default 128),
@@ -307,6 +309,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     )
     parser.add_argument("--head", default=None, help="policy* head widths (default: the fleet's)")
     parser.add_argument("--num-envs", type=int, default=10, help="evaluation wave size")
+    parser.add_argument(
+        "--max-envs",
+        type=int,
+        default=128,
+        help="Evaluator.max_envs: waves run task by task while tasks x min(episodes, num-envs) fit "
+        "(1: episode by episode, the order before)",
+    )
     parser.add_argument("--reps", type=int, default=3, help="alternated repetitions of raw / eval")
     parser.add_argument("--collect-tasks", default=None, help="tasks to collect (default: --tasks)")
     parser.add_argument("--collect-episodes", type=int, default=10, help="demos per task (0 skips)")
@@ -350,10 +359,17 @@ def measure_eval(tasks: list[str], args: argparse.Namespace) -> dict[str, Any]:
     """
     envs = [make_env(task, seed=0, task_id_onehot=True) for task in tasks]
     actor = make_actor(args)
-    settings: dict[str, Any] = {"task_id_onehot": True, "num_envs": args.num_envs, "stop_on_success": False}
-    evaluators = {w: Evaluator(tasks, workers=w, **settings) for w in (1, 2)}
+    settings: dict[str, Any] = {
+        "task_id_onehot": True,
+        "num_envs": args.num_envs,
+        "stop_on_success": False,
+        "max_envs": args.max_envs,
+    }
+    evaluators: dict[Any, Evaluator] = {w: Evaluator(tasks, workers=w, **settings) for w in (1, 2)}
+    if args.episodes > 1:  # the same evaluation with waves episode by episode, for the pair
+        evaluators["by_episode"] = Evaluator(tasks, **{**settings, "max_envs": 1})
     for evaluator in evaluators.values():
-        evaluator.run(actor, episodes_per_task=1, seed=0)  # builds every environment
+        evaluator.run(actor, episodes_per_task=args.episodes, seed=0)  # builds every environment
     variants: dict[str, Callable[[int], Rate]] = {
         "raw": lambda _: bench_raw(envs, args.episodes, wrapped=False, interleaved=False),
         "raw_interleaved": lambda _: bench_raw(envs, args.episodes, wrapped=False, interleaved=True),
@@ -361,6 +377,10 @@ def measure_eval(tasks: list[str], args: argparse.Namespace) -> dict[str, Any]:
         "eval": lambda rep: bench_eval(evaluators[1], actor, args.episodes, seed=1 + rep),
         "eval_2_workers": lambda rep: bench_eval(evaluators[2], actor, args.episodes, seed=1 + rep),
     }
+    if "by_episode" in evaluators:
+        variants["eval_by_episode"] = lambda rep: bench_eval(
+            evaluators["by_episode"], actor, args.episodes, seed=1 + rep
+        )
     runs: dict[str, list[Rate]] = {name: [] for name in variants}
     for rep in range(args.reps):
         for name, run in variants.items():
@@ -392,6 +412,11 @@ def summarise(runs: dict[str, list[Rate]]) -> dict[str, Any]:
         "eval/raw_interleaved (wall)": ratio("eval", "raw_interleaved", "wall"),
         "eval_2_workers/raw (wall)": ratio("eval_2_workers", "raw", "wall"),
         "raw_interleaved/raw (cpu)": ratio("raw_interleaved", "raw", "cpu"),
+        **(
+            {"eval_by_episode/raw (cpu)": ratio("eval_by_episode", "raw", "cpu")}
+            if "eval_by_episode" in runs
+            else {}
+        ),
     }
     return out
 

@@ -20,6 +20,7 @@ import pytest
 from fleetmerge.data import DatasetError, dataset_info, read_episodes
 from fleetmerge.envs.actor import Actor
 from fleetmerge.envs.metaworld import (
+    Evaluator,
     ExpertActor,
     all_tasks,
     collect,
@@ -208,6 +209,18 @@ def test_evaluation_is_independent_of_num_envs_and_workers(mw: ModuleType) -> No
     assert one.per_task == three.per_task
     in_worker = evaluate(actor, ["reach-v3"], num_envs=3, workers=2, **kwargs)  # 2 of 3 envs in a worker
     assert in_worker.per_task == one.per_task
+
+
+@metaworld_test
+def test_waves_task_by_task_give_the_results_of_waves_episode_by_episode(mw: ModuleType) -> None:
+    actor = ExpertActor(EASY)
+    settings = {"task_id_onehot": True, "max_steps": 60, "num_envs": 2}
+    with Evaluator(EASY, **settings) as by_task, Evaluator(EASY, max_envs=1, **settings) as by_episode:
+        assert by_task.jobs(2) == [(EASY[0], 0), (EASY[0], 1), (EASY[1], 0), (EASY[1], 1)]
+        assert by_episode.jobs(2) == [(EASY[0], 0), (EASY[1], 0), (EASY[0], 1), (EASY[1], 1)]
+        a = by_task.run(actor, episodes_per_task=2, seed=3)
+        b = by_episode.run(actor, episodes_per_task=2, seed=3)
+    assert a.per_task == b.per_task
 
 
 class _ConstantActor:

@@ -100,7 +100,8 @@ class Evaluator:
     """Holds the environments (and worker processes) of an evaluation, reused across ``run`` calls.
 
     Building a Meta-World environment costs ~0.2–0.3 s and ~25 MB; an evaluator keeps at most
-    about ``max(len(tasks), num_envs)`` of them. With ``workers > 1`` the slots of a wave are split
+    ``max_envs`` of them when it runs waves task by task (see :meth:`jobs`), else about
+    ``max(len(tasks), num_envs)``. With ``workers > 1`` the slots of a wave are split
     between this process and ``workers - 1`` spawned workers (~1.5 s to start, each); this process
     keeps the smallest share because it also runs the actor. Use it as a context manager, or call
     ``close``.
@@ -115,8 +116,14 @@ class Evaluator:
         num_envs: int = 10,
         stop_on_success: bool = True,
         workers: int = 1,
+        max_envs: int = 128,
     ) -> None:
-        for name, value in (("num_envs", num_envs), ("max_steps", max_steps), ("workers", workers)):
+        for name, value in (
+            ("num_envs", num_envs),
+            ("max_steps", max_steps),
+            ("workers", workers),
+            ("max_envs", max_envs),
+        ):
             if value < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
         self.tasks = resolve_tasks(tasks)
@@ -124,6 +131,7 @@ class Evaluator:
         self.max_steps = max_steps
         self.num_envs = num_envs
         self.stop_on_success = stop_on_success
+        self.max_envs = max_envs
         self._groups: list[EnvSlots | RemoteSlots] = [
             EnvSlots(task_id_onehot=task_id_onehot, max_steps=max_steps)
         ]
@@ -135,7 +143,7 @@ class Evaluator:
         """Run ``episodes_per_task`` episodes of every task with ``actor``; see the module doc."""
         if episodes_per_task < 1:
             raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
-        jobs = [(task, k) for k in range(episodes_per_task) for task in self.tasks]
+        jobs = self.jobs(episodes_per_task)
         waves = [jobs[first : first + self.num_envs] for first in range(0, len(jobs), self.num_envs)]
         for wave in waves:  # build every environment before the clock starts
             for group, part in zip(self._groups, self._split(wave), strict=True):
@@ -148,6 +156,19 @@ class Evaluator:
         result = _result(self.tasks, episodes_per_task, outcomes, seconds)
         logger.info("Meta-World evaluation: success %.3f over %d tasks", result.success_rate, len(self.tasks))
         return result
+
+    def jobs(self, episodes_per_task: int) -> list[tuple[str, int]]:
+        """The ``(task, episode)`` pairs in the order waves take them.
+
+        Task by task where the environments that needs (``tasks x min(episodes, num_envs)``) stay
+        within ``max_envs``: a wave then steps copies of one or a few tasks, which loses less to
+        cache misses than stepping ten different ones (MT10, 10 episodes per task: 0.84 of the raw
+        step rate against 0.75, docs/benchmarks/metaworld.md). Otherwise episode by episode, one
+        environment per task. Episode seeds are pinned, so the results are the same either way.
+        """
+        if len(self.tasks) * min(episodes_per_task, self.num_envs) <= self.max_envs:
+            return [(task, k) for task in self.tasks for k in range(episodes_per_task)]
+        return [(task, k) for k in range(episodes_per_task) for task in self.tasks]
 
     def close(self) -> None:
         """Close every environment and stop the workers."""
