@@ -365,22 +365,24 @@ def measure_eval(tasks: list[str], args: argparse.Namespace) -> dict[str, Any]:
         "stop_on_success": False,
         "max_envs": args.max_envs,
     }
-    evaluators: dict[Any, Evaluator] = {w: Evaluator(tasks, workers=w, **settings) for w in (1, 2)}
+    evaluators = {  # variant name -> the evaluator it times
+        "eval": Evaluator(tasks, **settings),
+        "eval_2_workers": Evaluator(tasks, workers=2, **settings),
+    }
     if args.episodes > 1:  # the same evaluation with waves episode by episode, for the pair
-        evaluators["by_episode"] = Evaluator(tasks, **{**settings, "max_envs": 1})
+        evaluators["eval_by_episode"] = Evaluator(tasks, **{**settings, "max_envs": 1})
     for evaluator in evaluators.values():
         evaluator.run(actor, episodes_per_task=args.episodes, seed=0)  # builds every environment
     variants: dict[str, Callable[[int], Rate]] = {
         "raw": lambda _: bench_raw(envs, args.episodes, wrapped=False, interleaved=False),
         "raw_interleaved": lambda _: bench_raw(envs, args.episodes, wrapped=False, interleaved=True),
         "wrapper_interleaved": lambda _: bench_raw(envs, args.episodes, wrapped=True, interleaved=True),
-        "eval": lambda rep: bench_eval(evaluators[1], actor, args.episodes, seed=1 + rep),
-        "eval_2_workers": lambda rep: bench_eval(evaluators[2], actor, args.episodes, seed=1 + rep),
     }
-    if "by_episode" in evaluators:
-        variants["eval_by_episode"] = lambda rep: bench_eval(
-            evaluators["by_episode"], actor, args.episodes, seed=1 + rep
-        )
+
+    def timing(evaluator: Evaluator) -> Callable[[int], Rate]:
+        return lambda rep: bench_eval(evaluator, actor, args.episodes, seed=1 + rep)
+
+    variants.update({name: timing(evaluator) for name, evaluator in evaluators.items()})
     runs: dict[str, list[Rate]] = {name: [] for name in variants}
     for rep in range(args.reps):
         for name, run in variants.items():

@@ -21,9 +21,8 @@ from torch.func import functional_call
 from fleetmerge.data import Episode, SequenceWindows, WindowBatch, raw_nbytes, read_episodes
 from fleetmerge.fleet.benchmarks.base import LossKind, RobotDataset, bc_loss
 from fleetmerge.merge import AlignConfig, soft_align
-from fleetmerge.merge.fleet_merge import moved_fraction
 from fleetmerge.policies import Normalizer, RecurrentCore
-from fleetmerge.symmetry import PermutationSpec, apply_permutation
+from fleetmerge.symmetry import PermutationSpec, apply_permutation, moved_fraction
 from fleetmerge.symmetry.spec import Params
 
 

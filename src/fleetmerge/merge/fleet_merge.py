@@ -38,7 +38,14 @@ from fleetmerge.merge.rebasin import _leave_one_out
 from fleetmerge.merge.result import MergeResult, check_models, normalise_weights
 from fleetmerge.merge.sinkhorn import SinkhornWarmStart, implicit_grad, sinkhorn
 from fleetmerge.symmetry.soft import SoftDistance, apply_soft_permutation
-from fleetmerge.symmetry.spec import Params, Perms, PermutationSpec, apply_permutation
+from fleetmerge.symmetry.spec import (
+    Params,
+    Perms,
+    PermutationSpec,
+    apply_permutation,
+    identity_perms,
+    moved_fraction,
+)
 
 log = logging.getLogger(__name__)
 
@@ -256,7 +263,7 @@ def soft_align(
         judge = guard_fn or (_mean_of_calls(loss_fn) if loss_fn is not None else None)
         rejected = not _beats_identity(spec, centre, frozen, perms, judge, config.guard_at)
         if rejected:
-            perms = {n: torch.arange(len(p), device=p.device) for n, p in perms.items()}
+            perms = identity_perms(spec, device)
     info = {
         "proposed_fraction": proposed,
         "guard_rejected": rejected,
@@ -268,13 +275,6 @@ def soft_align(
         "seconds": time.perf_counter() - start,
     }
     return Alignment(perms, {n: x.detach() for n, x in params.items()}, soft, info)
-
-
-def moved_fraction(perms: Perms) -> float:
-    """The fraction of units that ``perms`` move (0 for the identity)."""
-    units = sum(len(p) for p in perms.values())
-    moved = sum(int((p != torch.arange(len(p), device=p.device)).sum()) for p in perms.values())
-    return moved / max(units, 1)
 
 
 def _mean_of_calls(objective: LossFn, calls: int = 4) -> Callable[[Params], float]:

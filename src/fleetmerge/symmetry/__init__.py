@@ -11,6 +11,7 @@ from fleetmerge.symmetry.spec import (
     identity_perms,
     inverse_perms,
     is_identity,
+    moved_fraction,
     random_perms,
     validate_spec,
 )
@@ -26,6 +27,7 @@ __all__ = [
     "identity_perms",
     "inverse_perms",
     "is_identity",
+    "moved_fraction",
     "perm_to_matrix",
     "random_perms",
     "spec_for",

@@ -149,6 +149,13 @@ def identity_perms(spec: PermutationSpec, device: torch.device | str = "cpu") ->
     return {name: torch.arange(n, device=device) for name, n in spec.sizes.items()}
 
 
+def moved_fraction(perms: Perms) -> float:
+    """The fraction of units that ``perms`` move (0 for the identity)."""
+    units = sum(len(p) for p in perms.values())
+    moved = sum(int((p != torch.arange(len(p), device=p.device)).sum()) for p in perms.values())
+    return moved / max(units, 1)
+
+
 def random_perms(spec: PermutationSpec, generator: torch.Generator | None = None) -> Perms:
     """Uniformly random permutations, reproducible through ``generator``."""
     return {name: torch.randperm(n, generator=generator) for name, n in spec.sizes.items()}

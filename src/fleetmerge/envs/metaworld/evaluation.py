@@ -162,9 +162,10 @@ class Evaluator:
 
         Task by task where the environments that needs (``tasks x min(episodes, num_envs)``) stay
         within ``max_envs``: a wave then steps copies of one or a few tasks, which loses less to
-        cache misses than stepping ten different ones (MT10, 10 episodes per task: 0.84 of the raw
-        step rate against 0.75, docs/benchmarks/metaworld.md). Otherwise episode by episode, one
-        environment per task. Episode seeds are pinned, so the results are the same either way.
+        cache misses than stepping ten different ones (MT10, 10 episodes per task: 0.80 of the raw
+        step rate against 0.71 in one paired run, docs/benchmarks/metaworld.md). Otherwise episode
+        by episode, one environment per task. Episode seeds are pinned, so the results are the
+        same either way.
         """
         if len(self.tasks) * min(episodes_per_task, self.num_envs) <= self.max_envs:
             return [(task, k) for task in self.tasks for k in range(episodes_per_task)]

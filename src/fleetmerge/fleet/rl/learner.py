@@ -26,7 +26,7 @@ from fleetmerge.fleet.rl.robot_env import RobotEnv, make_vector_env
 from fleetmerge.fleet.rl.rollout import EnvRunner, pad_episodes
 from fleetmerge.fleet.robot import Update, derive_seed
 from fleetmerge.merge import AlignConfig, LossFn, interpolate, soft_align
-from fleetmerge.symmetry import PermutationSpec, apply_permutation, identity_perms
+from fleetmerge.symmetry import PermutationSpec, apply_permutation, identity_perms, moved_fraction
 from fleetmerge.symmetry.spec import Params, Perms
 
 MOMENTS = ("exp_avg", "exp_avg_sq")
@@ -196,8 +196,7 @@ def align_learner(
         metrics["align/kept"] = float(kept)
         if not kept:
             perms, aligned = identity_perms(spec), params
-    moved = sum(int((p != torch.arange(len(p))).sum()) for p in perms.values())
-    metrics["align/moved_fraction"] = moved / max(sum(len(p) for p in perms.values()), 1)
+    metrics["align/moved_fraction"] = moved_fraction(perms)
     if alignment.info["loss_last"] is not None and math.isfinite(alignment.info["loss_last"]):
         metrics["align/loss"] = float(alignment.info["loss_last"])
     return aligned, perms, metrics
