@@ -55,6 +55,24 @@ def test_alignment_steps_are_set_per_phase_and_negative_ones_refused() -> None:
         _config("--benchmark", "digits", "--align-steps", "-1")
 
 
+def test_training_settings_override_the_preset_and_bad_ones_are_refused() -> None:
+    preset = _config("--benchmark", "tools", "--preset", "large")
+    config = _config("--benchmark", "tools", "--preset", "large", "--lr", "3e-3", "--batch-size", "16")
+    assert (config.train.lr, config.train.batch_size) == (3e-3, 16)
+    assert config.train.grad_clip == preset.train.grad_clip
+    assert config.round_train.lr == 3e-3  # the rounds follow --lr unless --client-lr is given
+    assert _config("--lr", "3e-3", "--client-opt", "sgd", "--client-lr", "0.1").round_train.lr == 0.1
+    assert _config("--joint-steps", "1200").resolved_joint_steps == 1200
+    assert preset.resolved_joint_steps == preset.robots * preset.rounds * preset.local_steps
+    for argv, message in (
+        (("--lr", "0"), "lr must be a positive number"),
+        (("--batch-size", "0"), "batch_size must be >= 1"),
+        (("--joint-steps", "-5"), "joint_steps must be >= 0"),
+    ):
+        with pytest.raises(SystemExit, match=message):
+            _config(*argv)
+
+
 def test_jobs_is_refused_for_online_rl_before_anything_runs(tmp_path) -> None:  # type: ignore[no-untyped-def]
     from fleetmerge.cli.main import main
 

@@ -72,3 +72,14 @@ def test_the_settings_line_gives_the_alignment_steps_of_both_phases() -> None:
     assert "align steps=40 (per round 5)" in _settings({"config": config})
     del config["round_align_steps"]  # a run directory from before the field was recorded
     assert "align steps=40 init_diag" in _settings({"config": config})
+
+
+def test_the_settings_line_gives_the_training_optimiser() -> None:
+    from dataclasses import replace
+
+    from fleetmerge.eval.results import _settings
+    from fleetmerge.fleet.config import FleetConfig
+
+    config = FleetConfig()
+    config = replace(config, train=replace(config.train, lr=3e-3, batch_size=16))
+    assert "training adamw lr=0.003 batch=16" in _settings({"config": config.to_json()})

@@ -89,6 +89,19 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=_seeds, help="a count (3 = seeds 0,1,2) or a list (0,4,7)")
     parser.add_argument("--finetune-steps", type=int)
     parser.add_argument(
+        "--joint-steps",
+        type=int,
+        help="joint training's steps (default: the fleet's total, robots x rounds x local steps)",
+    )
+    parser.add_argument(
+        "--lr",
+        type=float,
+        help="learning rate of local, one-shot and joint training, and of the rounds unless --client-lr",
+    )
+    parser.add_argument(
+        "--batch-size", type=int, help="windows per gradient step, every phase (the preset's)"
+    )
+    parser.add_argument(
         "--eval-every", type=int, help="evaluate the global policy every N rounds, and at the end"
     )
     parser.add_argument(
@@ -185,6 +198,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         "fraction": args.fraction,
         "seeds": args.seeds,
         "finetune_steps": args.finetune_steps,
+        "joint_steps": getattr(args, "joint_steps", None),
         "eval_every": getattr(args, "eval_every", None),
         "round_align_steps": getattr(args, "round_align_steps", None),
         "device": args.device,
@@ -200,6 +214,11 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         config = resolve_config(args.benchmark, args.preset, overrides)
         if getattr(args, "align_steps", None) is not None:
             config = replace(config, align=replace(config.align, steps=args.align_steps))
+        train = {"lr": getattr(args, "lr", None), "batch_size": getattr(args, "batch_size", None)}
+        if any(v is not None for v in train.values()):
+            config = replace(
+                config, train=replace(config.train, **{k: v for k, v in train.items() if v is not None})
+            )
         return with_optimisers(config, args)
     except ValueError as err:
         raise SystemExit(f"fleetmerge run: {err}") from None

@@ -88,6 +88,10 @@ def _settings(config: dict[str, Any]) -> str:
     if "round_align_steps" in c:  # older runs did not record it
         align += f" (per round {c['round_align_steps']})"
     parts.append(f"{align} init_diag={c['align']['init_diag']}")
+    if "train" in c:
+        train = c["train"]
+        optimizer = train.get("optimizer", "adamw")
+        parts.append(f"training {optimizer} lr={train['lr']} batch={train['batch_size']}")
     if (c.get("server") or {}).get("name", "none") != "none":  # older runs have no "server"
         resolved = FleetConfig.from_json(c)
         rounds = resolved.round_train

@@ -84,6 +84,9 @@ class FleetConfig:
                 "RL robots keep their own Adam across rounds (the RL options' lr); "
                 "--client-opt and --client-lr apply to behaviour cloning"
             )
+        for name in ("oneshot_steps", "joint_steps", "finetune_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 (0: the default), got {getattr(self, name)}")
         if self.round_align_steps < 0:
             raise ValueError(f"round_align_steps must be >= 0, got {self.round_align_steps}")
         if self.eval_every < 1:
