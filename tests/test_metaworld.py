@@ -30,6 +30,7 @@ from fleetmerge.envs.metaworld import (
     make_env,
     mt10_tasks,
     mt50_tasks,
+    obs_dim,
     resolve_tasks,
     task_index,
 )
@@ -134,6 +135,23 @@ def test_spaces_and_step(mw: ModuleType, onehot: bool) -> None:
         assert truncated == (step == 6)
         assert "success" in info
     env.close()
+
+
+@metaworld_test
+@pytest.mark.parametrize("onehot", [False, True])
+def test_step_into_gives_the_numbers_of_step(mw: ModuleType, onehot: bool) -> None:
+    actions = np.random.default_rng(1).uniform(-1.5, 1.5, size=(12, 4)).astype(np.float32)
+    env = make_env("push-v3", seed=0, task_id_onehot=onehot, max_steps=12)
+    other = make_env("push-v3", seed=0, task_id_onehot=onehot, max_steps=12)
+    env.reset(seed=7)
+    other.reset(seed=7)
+    row = np.full(obs_dim(task_id_onehot=onehot), np.nan, dtype=np.float32)
+    for action in actions:
+        obs, reward, terminated, truncated, info = env.step(action)
+        got = other.step_into(np.clip(action, -1.0, 1.0), row)
+        np.testing.assert_array_equal(row, obs)
+        assert got == (reward, terminated or truncated, bool(info["success"]))
+    assert got[1], "the last step truncates"
 
 
 @metaworld_test

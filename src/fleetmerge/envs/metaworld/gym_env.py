@@ -78,6 +78,20 @@ class MetaWorldEnv(gym.Env[np.ndarray, np.ndarray]):
         obs, reward, terminated, truncated, info = self._raw.step(np.clip(action, -1.0, 1.0))
         return self._observe(obs), float(reward), bool(terminated), bool(truncated), info
 
+    def step_into(self, action: np.ndarray, out: np.ndarray) -> tuple[float, bool, bool]:
+        """``step`` for the evaluator's inner loop: the same numbers, less per-step work.
+
+        ``action`` must already be a float32 ``(4,)`` array within [-1, 1] (the evaluator clips a
+        whole wave's actions at once) and is not checked; the observation is written into ``out``,
+        a float32 row of the observation's size. Returns ``(reward, done, success)``, ``done``
+        being ``terminated or truncated``.
+        """
+        obs, reward, terminated, truncated, info = self._raw.step(action)
+        out[:STATE_DIM] = obs  # the same float32 rounding as _observe's astype
+        if self._onehot.size:
+            out[STATE_DIM:] = self._onehot
+        return float(reward), bool(terminated or truncated), bool(info["success"])
+
     def close(self) -> None:
         """Release the MuJoCo model and data."""
         self._raw.close()

@@ -76,9 +76,9 @@ class EnvSlots:
         n = len(self._slots)
         obs = np.zeros((n, self._dim), dtype=np.float32)
         rewards, done, success = np.zeros(n), np.ones(n, dtype=bool), np.zeros(n, dtype=bool)
+        actions = np.clip(np.asarray(actions, dtype=np.float32), -1.0, 1.0)  # once per wave, as step would
         for i in np.flatnonzero(active):
-            obs[i], reward, terminated, truncated, info = self._slots[i].step(actions[i])
-            rewards[i], done[i], success[i] = float(reward), terminated or truncated, bool(info["success"])
+            rewards[i], done[i], success[i] = self._slots[i].step_into(actions[i], obs[i])
         return obs, rewards, done, success
 
     def close(self) -> None:
