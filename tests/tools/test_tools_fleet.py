@@ -65,6 +65,22 @@ def test_prepare_reuses_the_cache(prepared: Any) -> None:
     assert {p: p.stat().st_mtime_ns for p in Path(cache).rglob("*.hdf5")} == before
 
 
+def test_resamples_deal_each_demonstration_with_its_own_draws_of_points(prepared: Any) -> None:
+    _, once, cache = prepared
+    data = _bench(resamples=3).prepare(cache, seed=3)
+    assert data.robots[1].path != once.robots[1].path  # its own cached datasets
+    single, dealt = read_episodes(once.robots[1].path), read_episodes(data.robots[1].path)
+    assert len(dealt) == 3 * len(single)
+    for k, src in enumerate(single):
+        copies = dealt[3 * k : 3 * k + 3]
+        for ep in copies:
+            np.testing.assert_array_equal(ep.actions, src.actions)
+            assert ep.attrs["seed"] == src.attrs["seed"]
+        assert not np.array_equal(copies[0].obs["point_cloud"], copies[1].obs["point_cloud"])
+    with pytest.raises(ValueError, match="resamples must be >= 1"):
+        _bench(resamples=0)
+
+
 def test_evaluation_flattens_observations_as_the_fleet_flattens_datasets(prepared: Any) -> None:
     bench, data, _ = prepared
     ep = read_episodes(data.robots[0].path)[0]

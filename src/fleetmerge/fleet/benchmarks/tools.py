@@ -108,6 +108,10 @@ class ToolsFleet:
     """Evaluation episodes per pair (fixed seeds, disjoint from the demonstrations')."""
     points: int = 128
     """Points per step the policy sees (drawn from the collected cloud; the env's at evaluation)."""
+    resamples: int = 1
+    """Times each demonstration is dealt to its robot, each time with its own random draw of the
+    policy's ``points`` from the collected cloud: an augmentation against over-fitting a few
+    demonstrations (1: dealt once, as collected)."""
     demo_points: int = 512
     """Points per step of the collected demonstrations (the env's default)."""
     point_cloud: Literal["sampled", "rendered"] = "sampled"
@@ -136,10 +140,10 @@ class ToolsFleet:
         for mode in (self.point_cloud, self.eval_point_cloud):
             if mode not in ("sampled", "rendered"):
                 raise ValueError(f"point clouds are 'sampled' or 'rendered', got {mode!r}")
-        if self.episodes < 1 or self.eval_episodes < 1 or self.max_steps < 0 or self.workers < 1:
+        if min(self.episodes, self.eval_episodes, self.workers, self.resamples) < 1 or self.max_steps < 0:
             raise ValueError(
-                "episodes, eval_episodes and workers must be >= 1 and max_steps >= 0; got "
-                f"{self.episodes}, {self.eval_episodes}, {self.workers}, {self.max_steps}"
+                "episodes, eval_episodes, workers and resamples must be >= 1 and max_steps >= 0; got "
+                f"{self.episodes}, {self.eval_episodes}, {self.workers}, {self.resamples}, {self.max_steps}"
             )
         if not 2 <= self.points <= self.demo_points:
             raise ValueError(f"points must lie in [2, demo_points={self.demo_points}], got {self.points}")
@@ -200,6 +204,8 @@ class ToolsFleet:
             "point_cloud": self.point_cloud,
             "seed": seed,
         }
+        if self.resamples > 1:  # only then, so that the datasets cached before the option keep their key
+            params["resamples"] = self.resamples
         root = Path(cache_dir) / self.name / dataset_key(self.name, params)
         seen: dict[tuple[str, int], int] = {}
         robots = []
@@ -209,7 +215,7 @@ class ToolsFleet:
             if not path.exists():
                 episodes = read_episodes(demo_path(demos, *pair))[j * self.episodes : (j + 1) * self.episodes]
                 rng = np.random.default_rng([seed, i, 4242])
-                dealt = [_subsample(ep, self.points, rng) for ep in episodes]
+                dealt = [_subsample(ep, self.points, rng) for ep in episodes for _ in range(self.resamples)]
                 meta = {"benchmark": "tools", "task": pair[0], "tool_instance": pair[1], "robot": i}
                 write_episodes(path, dealt, env_meta=meta)
             dataset_info(path)  # a corrupt cached file fails here, naming the file
