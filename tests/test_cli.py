@@ -68,6 +68,7 @@ def test_training_settings_override_the_preset_and_bad_ones_are_refused() -> Non
         (("--lr", "0"), "lr must be a positive number"),
         (("--batch-size", "0"), "batch_size must be >= 1"),
         (("--joint-steps", "-5"), "joint_steps must be >= 0"),
+        (("--benchmark", "cartpole", "--lr", "1e-3"), "RL robots take the RL options"),
     ):
         with pytest.raises(SystemExit, match=message):
             _config(*argv)

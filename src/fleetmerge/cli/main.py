@@ -216,6 +216,11 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
             config = replace(config, align=replace(config.align, steps=args.align_steps))
         train = {"lr": getattr(args, "lr", None), "batch_size": getattr(args, "batch_size", None)}
         if any(v is not None for v in train.values()):
+            if config.benchmark in RL_BENCHMARKS:
+                raise ValueError(
+                    "--lr and --batch-size set behaviour-cloning training; RL robots take the RL "
+                    "options (--option lr=...)"
+                )
             config = replace(
                 config, train=replace(config.train, **{k: v for k, v in train.items() if v is not None})
             )
