@@ -83,3 +83,20 @@ def test_the_settings_line_gives_the_training_optimiser() -> None:
     config = FleetConfig()
     config = replace(config, train=replace(config.train, lr=3e-3, batch_size=16))
     assert "training adamw lr=0.003 batch=16" in _settings({"config": config.to_json()})
+
+
+def test_a_run_of_joint_training_alone_gets_no_round_or_barrier_plots(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from fleetmerge.eval.report import write_report
+
+    joint = {**_method(0.3), "per_task": {"wrench/tool0": 0.3}, "per_task_std": {"wrench/tool0": 0.0}}
+    summary = {"benchmark": "tools", "preset": "large", "seeds": [3], "methods": {"joint": joint}}
+    plots = tmp_path / "plots"
+    plots.mkdir()
+    (plots / "rounds.png").write_bytes(b"stale")  # from an earlier report of the same directory
+    text = write_report(tmp_path, {**summary, "barriers": {"3": {}}}, [{"method": "joint"}]).read_text()
+    assert sorted(p.name for p in plots.iterdir()) == ["scores.png"]
+    assert "per round" not in text and "Barriers" not in text
+    fedavg = {"method": "fedavg", "round": 0, "seed": 3, "eval/score_mean": 0.4}
+    summary["methods"]["fedavg"] = joint  # type: ignore[index]
+    text = write_report(tmp_path, summary, [fedavg]).read_text()
+    assert (plots / "rounds.png").stat().st_size > 100 and "per round" in text

@@ -91,12 +91,28 @@ def barrier_table(summary: Mapping[str, Any]) -> str:
     return markdown_table(["path", "barrier (mean)", "per seed"], rows)
 
 
+def has_barriers(summary: Mapping[str, Any]) -> bool:
+    """Whether any seed of the run measured a barrier (a run of joint training alone has none)."""
+    return any(summary.get("barriers", {}).values())
+
+
 def write_report(out: Path, summary: Mapping[str, Any], metrics: Sequence[Mapping[str, Any]]) -> Path:
-    """``report.md`` with the tables and ``plots/*.png`` of the run in ``out``."""
+    """``report.md`` with the tables and ``plots/*.png`` of the run in ``out``.
+
+    The per-round and barrier sections and plots are left out when the run has nothing for them
+    (no iterative method evaluated, no barrier measured); a stale plot from an earlier report of
+    the same directory is removed, so ``fleetmerge results`` does not copy it.
+    """
     plots = out / "plots"
     plot_scores(summary, plots / "scores.png")
-    plot_rounds(metrics, plots / "rounds.png")
-    if summary.get("barriers"):
+    rounds = any("eval/score_mean" in row for row in metrics)
+    barriers = has_barriers(summary)
+    for shown, name in ((rounds, "rounds.png"), (barriers, "barriers.png")):
+        if not shown:
+            (plots / name).unlink(missing_ok=True)
+    if rounds:
+        plot_rounds(metrics, plots / "rounds.png")
+    if barriers:
         plot_barriers(summary["barriers"], plots / "barriers.png")
     lines = [
         f"# fleetmerge run: {summary['benchmark']} ({summary['preset']})",
@@ -116,12 +132,10 @@ def write_report(out: Path, summary: Mapping[str, Any], metrics: Sequence[Mappin
         "",
         per_task_table(summary),
         "",
-        "## Score of the global policy per round",
-        "",
-        "![rounds](plots/rounds.png)",
-        "",
     ]
-    if summary.get("barriers"):
+    if rounds:
+        lines += ["## Score of the global policy per round", "", "![rounds](plots/rounds.png)", ""]
+    if barriers:
         lines += [
             "## Barriers along linear paths",
             "",

@@ -8,7 +8,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from fleetmerge.eval.report import HEADER, barrier_table, markdown_table, per_task_table, table_rows
+from fleetmerge.eval.report import (
+    HEADER,
+    barrier_table,
+    has_barriers,
+    markdown_table,
+    per_task_table,
+    table_rows,
+)
 from fleetmerge.fleet.config import FleetConfig
 
 PAPER = "Wang et al., *Robot Fleet Learning via Policy Merging*, ICLR 2024"
@@ -131,7 +138,7 @@ def write_results(
             per_task_table(summary),
             "",
         ]
-        if summary.get("barriers"):
+        if has_barriers(summary):
             lines += ["Barriers along linear paths:", "", barrier_table(summary), ""]
         for plot in sorted((Path(run_dir) / "plots").glob("*.png")):
             target = images / f"{name}-{plot.name}"
