@@ -414,12 +414,9 @@ def summarise(runs: dict[str, list[Rate]]) -> dict[str, Any]:
         "eval/raw_interleaved (wall)": ratio("eval", "raw_interleaved", "wall"),
         "eval_2_workers/raw (wall)": ratio("eval_2_workers", "raw", "wall"),
         "raw_interleaved/raw (cpu)": ratio("raw_interleaved", "raw", "cpu"),
-        **(
-            {"eval_by_episode/raw (cpu)": ratio("eval_by_episode", "raw", "cpu")}
-            if "eval_by_episode" in runs
-            else {}
-        ),
     }
+    if "eval_by_episode" in runs:  # measured only with --episodes > 1
+        out["ratios"]["eval_by_episode/raw (cpu)"] = ratio("eval_by_episode", "raw", "cpu")
     return out
 
 

@@ -258,12 +258,10 @@ def soft_align(
         soft = {n: normalise(n, x) for n, x in params.items()}
     perms = {n: hard_projection(s) for n, s in soft.items()}
     proposed = moved_fraction(perms)
-    rejected = False
-    if config.guard and config.hard and proposed > 0:  # the identity has nothing to be judged against
-        judge = guard_fn or (_mean_of_calls(loss_fn) if loss_fn is not None else None)
-        rejected = not _beats_identity(spec, centre, frozen, perms, judge, config.guard_at)
-        if rejected:
-            perms = identity_perms(spec, device)
+    judge = guard_fn or (_mean_of_calls(loss_fn) if loss_fn is not None else None)
+    rejected = _guard_rejects(spec, centre, frozen, perms, judge, config, proposed)
+    if rejected:
+        perms = identity_perms(spec, device)
     info = {
         "proposed_fraction": proposed,
         "guard_rejected": rejected,
@@ -275,6 +273,25 @@ def soft_align(
         "seconds": time.perf_counter() - start,
     }
     return Alignment(perms, {n: x.detach() for n, x in params.items()}, soft, info)
+
+
+def _guard_rejects(
+    spec: PermutationSpec,
+    centre: Params,
+    frozen: Params,
+    perms: Perms,
+    judge: Callable[[Params], float] | None,
+    config: AlignConfig,
+    proposed: float,
+) -> bool:
+    """Whether the guard refuses the projected ``perms`` (then the robot keeps the identity).
+
+    Only a hard projection that moves some unit is judged: the identity has nothing to be judged
+    against, so it is never counted as refused.
+    """
+    if not (config.guard and config.hard and proposed > 0):
+        return False
+    return not _beats_identity(spec, centre, frozen, perms, judge, config.guard_at)
 
 
 def _mean_of_calls(objective: LossFn, calls: int = 4) -> Callable[[Params], float]:
