@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -118,3 +119,55 @@ def test_parallel_workers_collect_the_same_episodes(tmp_path: Path) -> None:
         "hammer", 3, episodes=3, out_dir=tmp_path / "parallel", num_points=POINTS, workers=2
     )
     assert read_episodes(serial.path) == read_episodes(parallel.path)
+
+
+def test_injected_noise_drives_the_env_while_the_expert_actions_are_recorded(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from fleetmerge.envs.tools import ToolsEnv
+    from fleetmerge.envs.tools.collect import collect_episode
+    from fleetmerge.envs.tools.env import ACTION_LIMITS
+
+    # Prepare: the real env, its step wrapped to see what it is asked to execute
+    env = ToolsEnv("wrench", 1, num_points=POINTS)
+    executed: list[np.ndarray] = []
+    step = env.step
+
+    def seen_step(action: np.ndarray) -> Any:
+        executed.append(np.array(action))
+        return step(action)
+
+    monkeypatch.setattr(env, "step", seen_step)
+
+    def run(noise: float) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        executed.clear()
+        arrays, success, reason = collect_episode("wrench", 1, 77, env=env, action_noise=noise)
+        assert success, reason
+        return arrays, np.array(executed)
+
+    # Execute
+    clean, clean_run = run(0.0)
+    noisy, noisy_run = run(0.3)
+    again, again_run = run(0.3)
+    # Assert: clean runs what it records; noisy records the expert, runs something else, in the limits
+    np.testing.assert_array_equal(clean["action"], clean_run)
+    offsets = (noisy_run - noisy["action"]) / ACTION_LIMITS
+    assert np.abs(offsets).mean() > 0.05 and np.all(np.abs(noisy_run) <= ACTION_LIMITS + 1e-6)
+    assert not np.allclose(noisy["proprio"][:20], clean["proprio"][: len(noisy["proprio"][:20])])
+    for key in noisy:  # the noise comes from the seed: the same episode again
+        np.testing.assert_array_equal(noisy[key], again[key])
+    np.testing.assert_array_equal(noisy_run, again_run)
+    with pytest.raises(ValueError, match="action_noise"):
+        collect_episode("wrench", 1, 77, env=env, action_noise=-0.1)
+
+
+def test_noisy_demonstrations_are_kept_apart_from_clean_ones(tmp_path: Path) -> None:
+    from fleetmerge.data import dataset_info
+
+    stats = collect_demos("wrench", 0, episodes=1, out_dir=tmp_path, num_points=POINTS, action_noise=0.2)
+    meta = dataset_info(stats.path).env_meta
+    assert meta["action_noise"] == 0.2 and 0 < meta["noise_corr"] < 1
+    with pytest.raises(DatasetError, match="action_noise"):  # a clean call does not extend a noisy file
+        collect_demos("wrench", 0, episodes=2, out_dir=tmp_path, num_points=POINTS)
+    with pytest.raises(ValueError, match="action_noise"):
+        collect_demos("wrench", 0, episodes=1, out_dir=tmp_path, num_points=POINTS, action_noise=-1.0)

@@ -128,6 +128,19 @@ def test_bad_options_name_what_is_valid() -> None:
         _bench(tools="0,1,2")
     with pytest.raises(ValueError, match="points"):
         _bench(points=64)
+    with pytest.raises(ValueError, match="action_noise"):
+        _bench(action_noise=-0.1)
+
+
+def test_noisy_demonstrations_get_their_own_directory_and_dataset_key(tmp_path: Path) -> None:
+    assert (
+        demo_dir(tmp_path, "sampled", 32, 3, 0.3).name
+        == demo_dir(tmp_path, "sampled", 32, 3).name + "-noise0.3"
+    )
+    data = _bench(robots=1, tools="0", episodes=1, action_noise=0.3).prepare(tmp_path, seed=3)
+    assert data.meta["action_noise"] == 0.3
+    assert "action_noise" not in _bench().prepare(tmp_path, seed=3).meta  # clean keeps its key
+    assert dataset_info(demo_path(demo_dir(tmp_path, "sampled", 32, 3, 0.3), "wrench", 0)).num_episodes == 1
 
 
 def test_registered_with_presets_and_a_derivable_spec() -> None:

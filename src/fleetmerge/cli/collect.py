@@ -42,6 +42,13 @@ def add_collect_parser(sub: Any) -> None:
     collect.add_argument("--seed", type=_ints, default=(0,), help="base seed(s), e.g. 0 or 0,1,2 (default 0)")
     collect.add_argument("--point-cloud", choices=["sampled", "rendered"], default="sampled", help="tools")
     collect.add_argument("--points", type=int, default=512, help="tools: points per cloud (default 512)")
+    collect.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help="tools: noise on the executed actions, a fraction of the action limits, the expert's "
+        "actions recorded (DART; default 0: clean)",
+    )
     collect.add_argument("--onehot", action="store_true", help="metaworld: append the one-hot task id")
     collect.add_argument("--max-steps", type=int, default=500, help="metaworld: episode horizon")
     collect.add_argument("--out", type=Path, help="directory of the files (default: the benchmark's cache)")
@@ -53,6 +60,10 @@ def add_collect_parser(sub: Any) -> None:
 def command_collect(args: argparse.Namespace, cache: Path) -> int:
     if args.episodes < 1 or args.workers < 1:
         raise SystemExit("fleetmerge collect: --episodes and --workers must be >= 1")
+    if args.action_noise < 0 or (args.action_noise and args.benchmark != "tools"):
+        raise SystemExit(
+            "fleetmerge collect: --action-noise is a fraction >= 0, and only for --benchmark tools"
+        )
     try:
         for seed in args.seed:
             if args.benchmark == "tools":
@@ -71,7 +82,7 @@ def _collect_tools(args: argparse.Namespace, cache: Path, seed: int) -> None:
     from fleetmerge.envs.tools.demos import collect_demos, demo_path
     from fleetmerge.fleet.benchmarks.tools import demo_dir, resolve_pairs, task_name
 
-    out = args.out or demo_dir(cache, args.point_cloud, args.points, seed)
+    out = args.out or demo_dir(cache, args.point_cloud, args.points, seed, args.action_noise)
     for task, k in resolve_pairs(args.tasks, args.tool_instance):  # every pair is checked before any runs
         path = demo_path(out, task, k)
         have = min(dataset_info(path).num_episodes, args.episodes) if path.exists() else 0
@@ -104,6 +115,7 @@ def _collect_tools(args: argparse.Namespace, cache: Path, seed: int) -> None:
                 workers=args.workers,
                 point_cloud=args.point_cloud,
                 num_points=args.points,
+                action_noise=args.action_noise,
                 on_attempt=tick,
             )
         wall = time.perf_counter() - start

@@ -6,10 +6,15 @@ from typing import Literal
 
 import numpy as np
 
-from .env import ToolsEnv
+from .env import ACTION_LIMITS, ToolsEnv
 from .expert import ExpertConfig, ExpertPolicy, InfeasibleIKError
 from .tasks import make_task
 from .toolgen import make_tool
+
+NOISE_CORR = 0.8
+"""Step-to-step correlation of the injected action noise (a ~5-step, 0.25 s drift at 20 Hz)."""
+NOISE_STREAM = 0x0DA7
+"""Second word of the noise generator's seed, ``default_rng([seed, NOISE_STREAM])``."""
 
 
 def _empty() -> dict[str, np.ndarray]:
@@ -30,6 +35,8 @@ def collect_episode(
     num_points: int = 512,
     env: ToolsEnv | None = None,
     config: ExpertConfig | None = None,
+    action_noise: float = 0.0,
+    noise_corr: float = NOISE_CORR,
 ) -> tuple[dict[str, np.ndarray], bool, str]:
     """One expert episode of ``task`` with tool ``tool_instance`` from ``env.reset(seed=seed)``.
 
@@ -41,7 +48,15 @@ def collect_episode(
 
     Pass ``env`` (a :class:`ToolsEnv` of this task and tool) to reuse one across episodes;
     otherwise one is built (about 0.05 s, 0.3 s with cameras).
+
+    ``action_noise`` > 0 injects noise into the *executed* actions while the recorded action
+    stays the expert's (DART, Laskey et al. 2017): the env runs ``clip(a + n_t)`` with
+    ``n_t = noise_corr * n_{t-1} + sqrt(1 - noise_corr**2) * e_t``, ``e_t ~ N(0, (action_noise *
+    ACTION_LIMITS)^2)`` drawn from ``seed``, so the hand drifts off the plan and the expert's next
+    actions, which aim the commanded pose back at its trajectory, label the recovery.
     """
+    if action_noise < 0 or not 0 <= noise_corr < 1:
+        raise ValueError(f"need action_noise >= 0 and 0 <= noise_corr < 1; got {action_noise}, {noise_corr}")
     make_tool(make_task(task).tool_class, tool_instance)  # fail fast, before building an env
     if env is None:
         env = ToolsEnv(task, tool_instance, point_cloud=point_cloud, num_points=num_points)
@@ -57,11 +72,18 @@ def collect_episode(
         return _empty(), False, f"infeasible IK: {err}"
     rows: dict[str, list] = {k: [] for k in _empty()}
     max_steps = env.scene.task.max_steps
+    rng = np.random.default_rng([seed, NOISE_STREAM])
+    noise = np.zeros(6)
     for _ in range(max_steps):
         action = expert(obs)
         rows["point_cloud"].append(obs["point_cloud"])
         rows["proprio"].append(obs["proprio"])
-        obs, reward, terminated, _, info = env.step(action)
+        executed = action
+        if action_noise > 0:
+            step = rng.normal(0.0, action_noise, 6) * ACTION_LIMITS
+            noise = noise_corr * noise + np.sqrt(1 - noise_corr**2) * step
+            executed = np.clip(action + noise, -ACTION_LIMITS, ACTION_LIMITS).astype(np.float32)
+        obs, reward, terminated, _, info = env.step(executed)
         rows["action"].append(action)
         rows["reward"].append(reward)
         rows["progress"].append(info["progress"])

@@ -26,7 +26,7 @@ import multiprocessing
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Literal
@@ -131,6 +131,7 @@ class _Attempt:
     seed: int
     point_cloud: PointCloudMode
     num_points: int
+    action_noise: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -175,6 +176,7 @@ def collect_demos(
     point_cloud: PointCloudMode = "sampled",
     num_points: int = 512,
     workers: int = 1,
+    action_noise: float = 0.0,
     max_attempts_factor: float = 2.0,
     flush_every: int = 10,
     on_attempt: Callable[[bool, str], None] | None = None,
@@ -188,6 +190,10 @@ def collect_demos(
         seed: base seed in ``[0, 1000)`` (see the module docstring).
         point_cloud, num_points: observation settings of :class:`~.env.ToolsEnv`.
         workers: worker processes (spawned); 1 runs the attempts in this process.
+        action_noise: noise injected into the executed actions, as a fraction of the env's
+            action limits, while the expert's actions are recorded (DART; see
+            :func:`~.collect.collect_episode`). 0: clean demonstrations. It is part of the file's
+            settings: a file of another noise level is refused.
         max_attempts_factor: stop after ``ceil(factor * episodes) + 10`` attempts in total, with
             ``complete=False`` (an expert that rarely succeeds is reported, not looped on).
         flush_every: successes gathered before they are appended to the file (an interruption
@@ -199,16 +205,20 @@ def collect_demos(
         fleetmerge.data.DatasetError: the file exists with other settings.
     """
     check_task_tool(task, tool_instance)
-    if episodes < 0 or workers < 1 or flush_every < 1:
-        raise ValueError(f"need episodes >= 0, workers >= 1, flush_every >= 1; got {episodes}, {workers}")
+    if episodes < 0 or workers < 1 or flush_every < 1 or action_noise < 0:
+        raise ValueError(
+            "need episodes >= 0, workers >= 1, flush_every >= 1, action_noise >= 0; got "
+            f"{episodes}, {workers}, {flush_every}, {action_noise}"
+        )
     _check_seed(seed, 0)
     path = demo_path(out_dir, task, tool_instance)
-    env_meta = _env_meta(task, tool_instance, seed, point_cloud, num_points)
+    env_meta = _env_meta(task, tool_instance, seed, point_cloud, num_points, action_noise)
     plan = _resume(path, env_meta, episodes, math.ceil(max_attempts_factor * episodes) + 10)
     first_stored = plan.stored
     if plan.stored < plan.target:
         try:
-            _run(plan, task, tool_instance, seed, point_cloud, num_points, workers, flush_every, on_attempt)
+            job = _Attempt(task, tool_instance, 0, 0, point_cloud, num_points, float(action_noise))
+            _run(plan, job, seed, workers, flush_every, on_attempt)
         finally:
             _flush(plan)
     if plan.stored < plan.target:
@@ -232,10 +242,14 @@ def collect_demos(
     )
 
 
-def _env_meta(task: str, tool: int, seed: int, point_cloud: str, num_points: int) -> dict[str, Any]:
+def _env_meta(
+    task: str, tool: int, seed: int, point_cloud: str, num_points: int, action_noise: float = 0.0
+) -> dict[str, Any]:
     from importlib.metadata import version
 
-    return {
+    from .collect import NOISE_CORR
+
+    meta: dict[str, Any] = {
         "benchmark": "tools",
         "format": FORMAT,
         "task": task,
@@ -248,6 +262,10 @@ def _env_meta(task: str, tool: int, seed: int, point_cloud: str, num_points: int
         "success_rules": RULES_VERSION,
         "drake": version("drake"),
     }
+    if action_noise > 0:  # only then, so that clean files collected before the option keep their settings
+        meta["action_noise"] = float(action_noise)
+        meta["noise_corr"] = NOISE_CORR
+    return meta
 
 
 def _resume(path: Path, env_meta: dict[str, Any], target: int, cap: int) -> _Plan:
@@ -258,7 +276,12 @@ def _resume(path: Path, env_meta: dict[str, Any], target: int, cap: int) -> _Pla
     if path.exists():
         info = dataset_info(path)
         if info.env_meta != env_meta:
-            diff = {k: (info.env_meta.get(k), v) for k, v in env_meta.items() if info.env_meta.get(k) != v}
+            keys = sorted(set(info.env_meta) | set(env_meta))
+            diff = {
+                k: (info.env_meta.get(k), env_meta.get(k))
+                for k in keys
+                if info.env_meta.get(k) != env_meta.get(k)
+            }
             raise DatasetError(
                 f"{path} was collected with other settings (file vs now: {diff}); collect into another "
                 "directory, or delete the file (and its .discarded.json) to collect again"
@@ -283,11 +306,8 @@ def _read_discards(path: Path, env_meta: dict[str, Any]) -> list[dict[str, Any]]
 
 def _run(
     plan: _Plan,
-    task: str,
-    tool: int,
+    template: _Attempt,
     seed: int,
-    point_cloud: PointCloudMode,
-    num_points: int,
     workers: int,
     flush_every: int,
     on_attempt: Callable[[bool, str], None] | None,
@@ -295,7 +315,7 @@ def _run(
     """Submit attempts, settle them in submission order, flush successes every ``flush_every``."""
 
     def job(a: int) -> _Attempt:
-        return _Attempt(task, tool, a, demo_seed(seed, a), point_cloud, num_points)
+        return replace(template, attempt=a, seed=demo_seed(seed, a))
 
     def more() -> bool:  # more attempts are needed even if every one in flight succeeds
         return plan.stored + len(plan.episodes) + len(plan.order) < plan.target
@@ -388,7 +408,9 @@ def run_attempt(job: _Attempt) -> _Result:
     """One expert attempt (in a worker process, or inline)."""
     start = time.perf_counter()
     env = _worker_env(job.task, job.tool_instance, job.point_cloud, job.num_points)
-    arrays, success, reason = collect_episode(job.task, job.tool_instance, job.seed, env=env)
+    arrays, success, reason = collect_episode(
+        job.task, job.tool_instance, job.seed, env=env, action_noise=job.action_noise
+    )
     return _Result(job, arrays, success, reason, time.perf_counter() - start)
 
 

@@ -82,14 +82,17 @@ def task_name(task: str, tool_instance: int) -> str:
     return f"{task}/tool{tool_instance}"
 
 
-def demo_dir(cache_dir: Path, point_cloud: str, num_points: int, seed: int) -> Path:
+def demo_dir(
+    cache_dir: Path, point_cloud: str, num_points: int, seed: int, action_noise: float = 0.0
+) -> Path:
     """Where the tools benchmark (and ``fleetmerge collect --benchmark tools``) keeps demonstrations
-    (per version of the success rules, which filtered them)."""
+    (per version of the success rules, which filtered them, and per injected noise level)."""
     from fleetmerge.envs.tools.tasks import RULES_VERSION
 
-    return (
-        Path(cache_dir) / "tools" / "demos" / f"{point_cloud}-p{num_points}-seed{seed}-rules{RULES_VERSION}"
-    )
+    name = f"{point_cloud}-p{num_points}-seed{seed}-rules{RULES_VERSION}"
+    if action_noise > 0:
+        name += f"-noise{action_noise:g}"
+    return Path(cache_dir) / "tools" / "demos" / name
 
 
 @dataclass
@@ -114,6 +117,10 @@ class ToolsFleet:
     demonstrations (1: dealt once, as collected)."""
     demo_points: int = 512
     """Points per step of the collected demonstrations (the env's default)."""
+    action_noise: float = 0.0
+    """Noise injected into the expert's executed actions during collection, as a fraction of the
+    env's action limits, with the expert's own actions recorded (DART: the demonstrations show
+    recoveries from the drift a learned policy makes; ``docs/benchmarks/tools.md``). 0: clean."""
     point_cloud: Literal["sampled", "rendered"] = "sampled"
     """Point clouds of the demonstrations: ``sampled`` (geometry) or ``rendered`` (depth cameras)."""
     eval_point_cloud: Literal["sampled", "rendered"] = "sampled"
@@ -145,6 +152,10 @@ class ToolsFleet:
                 "episodes, eval_episodes, workers and resamples must be >= 1 and max_steps >= 0; got "
                 f"{self.episodes}, {self.eval_episodes}, {self.workers}, {self.resamples}, {self.max_steps}"
             )
+        if not 0 <= self.action_noise <= 2:
+            raise ValueError(
+                f"action_noise is a fraction of the action limits in [0, 2], got {self.action_noise}"
+            )
         if not 2 <= self.points <= self.demo_points:
             raise ValueError(f"points must lie in [2, demo_points={self.demo_points}], got {self.points}")
         if self.robots < len(self.pairs):
@@ -173,22 +184,42 @@ class ToolsFleet:
 
     def prepare(self, cache_dir: Path, seed: int) -> FleetData:
         """Collect (once, cached) enough demonstrations per pair, then deal them to the robots."""
+        from tqdm.auto import tqdm
+
         from fleetmerge.envs.tools.demos import collect_demos, demo_path
 
         pairs = self.robot_pairs()
-        demos = demo_dir(cache_dir, self.point_cloud, self.demo_points, seed)
+        demos = demo_dir(cache_dir, self.point_cloud, self.demo_points, seed, self.action_noise)
         for task, k in self.pairs:
             needed = pairs.count((task, k)) * self.episodes
-            stats = collect_demos(
-                task,
-                k,
-                episodes=needed,
-                out_dir=demos,
-                seed=seed,
-                workers=self.workers,
-                point_cloud=self.point_cloud,
-                num_points=self.demo_points,
+            path = demo_path(demos, task, k)
+            have = min(dataset_info(path).num_episodes, needed) if path.exists() else 0
+            bar = tqdm(
+                total=needed,
+                initial=have,
+                desc=f"demos {task_name(task, k)} seed {seed}",
+                unit="demo",
+                disable=have >= needed,
+                dynamic_ncols=True,
+                leave=False,
             )
+
+            def tick(ok: bool, reason: str, bar: Any = bar) -> None:
+                bar.update(int(ok))
+
+            with bar:
+                stats = collect_demos(
+                    task,
+                    k,
+                    episodes=needed,
+                    out_dir=demos,
+                    seed=seed,
+                    workers=self.workers,
+                    point_cloud=self.point_cloud,
+                    num_points=self.demo_points,
+                    action_noise=self.action_noise,
+                    on_attempt=tick,
+                )
             if not stats.complete:
                 raise RuntimeError(
                     f"the expert collected {stats.episodes} of {needed} demonstrations of "
@@ -206,6 +237,8 @@ class ToolsFleet:
         }
         if self.resamples > 1:  # only then, so that the datasets cached before the option keep their key
             params["resamples"] = self.resamples
+        if self.action_noise > 0:  # likewise
+            params["action_noise"] = self.action_noise
         root = Path(cache_dir) / self.name / dataset_key(self.name, params)
         seen: dict[tuple[str, int], int] = {}
         robots = []
