@@ -68,3 +68,17 @@ def test_collect_without_drake_names_the_install_command() -> None:
 
     out = subprocess.run([sys.executable, "-c", _NO_DRAKE], capture_output=True, text=True, check=True)
     assert "pip install -e '.[tools]'" in out.stdout
+
+
+def test_noisy_collection_goes_to_its_own_directory_and_a_mixed_one_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    base = ["collect", "--benchmark", "tools", "--task", "wrench", "--tool-instance", "0", "--episodes", "1",
+            "--points", "32"]  # fmt: skip
+    assert main([*base, "--action-noise", "0.3", "--cache", str(tmp_path)]) == 0
+    assert "under action noise 0.3" in capsys.readouterr().out
+    noisy = demo_path(demo_dir(tmp_path, "sampled", 32, 0, 0.3), "wrench", 0)
+    assert len(read_episodes(noisy)) == 1
+    assert not demo_dir(tmp_path, "sampled", 32, 0).exists()  # the clean cache is untouched
+    with pytest.raises(SystemExit, match="other settings.*action_noise"):  # a clean call into the noisy file
+        main([*base, "--out", str(noisy.parent)])

@@ -58,6 +58,8 @@ def add_collect_parser(sub: Any) -> None:
 
 
 def command_collect(args: argparse.Namespace, cache: Path) -> int:
+    from fleetmerge.data import DatasetError
+
     if args.episodes < 1 or args.workers < 1:
         raise SystemExit("fleetmerge collect: --episodes and --workers must be >= 1")
     if args.action_noise < 0 or (args.action_noise and args.benchmark != "tools"):
@@ -70,7 +72,7 @@ def command_collect(args: argparse.Namespace, cache: Path) -> int:
                 _collect_tools(args, cache, seed)
             else:
                 _collect_metaworld(args, cache, seed)
-    except (ImportError, ValueError) as err:
+    except (ImportError, ValueError, DatasetError) as err:
         raise SystemExit(f"fleetmerge collect: {err}") from None
     return 0
 
@@ -122,7 +124,8 @@ def _collect_tools(args: argparse.Namespace, cache: Path, seed: int) -> None:
         rate = f"{stats.new_episodes / wall * 60:.1f} demos/min" if stats.new_episodes else "nothing new"
         print(
             f"{task_name(task, k)} seed {seed}: {stats.episodes} episodes (+{stats.new_episodes}), "
-            f"expert success {stats.expert_success_rate:.2f} over {stats.attempts} attempts, "
+            f"expert success {stats.expert_success_rate:.2f} over {stats.attempts} attempts"
+            f"{f' under action noise {args.action_noise:g}' if args.action_noise else ''}, "
             f"discarded {stats.discarded or '{}'}; {rate} ({args.workers} workers) -> {stats.path}"
         )
         if not stats.complete:
