@@ -50,6 +50,4 @@ def test_action_noise_is_refused_where_it_means_nothing(tmp_path: Path) -> None:
     base = ["collect", "--tasks", "reach", "--episodes", "1", "--out", str(tmp_path)]
     with pytest.raises(SystemExit, match="only for --benchmark tools"):
         main([*base, "--benchmark", "metaworld", "--action-noise", "0.3"])
-    with pytest.raises(SystemExit, match="fraction >= 0"):
-        main([*base, "--benchmark", "tools", "--action-noise", "-1"])
     assert not any(tmp_path.iterdir())  # refused before anything ran

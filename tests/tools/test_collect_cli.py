@@ -82,3 +82,6 @@ def test_noisy_collection_goes_to_its_own_directory_and_a_mixed_one_is_refused(
     assert not demo_dir(tmp_path, "sampled", 32, 0).exists()  # the clean cache is untouched
     with pytest.raises(SystemExit, match="other settings.*action_noise"):  # a clean call into the noisy file
         main([*base, "--out", str(noisy.parent)])
+    with pytest.raises(SystemExit, match="action_noise >= 0"):
+        main([*base, "--action-noise", "-1", "--out", str(tmp_path / "negative")])
+    assert not (tmp_path / "negative").exists()  # refused before anything was written

@@ -11,7 +11,6 @@ collecting; a second ``collect`` resumes an interrupted one.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -62,10 +61,8 @@ def command_collect(args: argparse.Namespace, cache: Path) -> int:
 
     if args.episodes < 1 or args.workers < 1:
         raise SystemExit("fleetmerge collect: --episodes and --workers must be >= 1")
-    if args.action_noise < 0 or (args.action_noise and args.benchmark != "tools"):
-        raise SystemExit(
-            "fleetmerge collect: --action-noise is a fraction >= 0, and only for --benchmark tools"
-        )
+    if args.action_noise and args.benchmark != "tools":
+        raise SystemExit("fleetmerge collect: --action-noise is only for --benchmark tools")
     try:
         for seed in args.seed:
             if args.benchmark == "tools":
@@ -78,36 +75,15 @@ def command_collect(args: argparse.Namespace, cache: Path) -> int:
 
 
 def _collect_tools(args: argparse.Namespace, cache: Path, seed: int) -> None:
-    from tqdm import tqdm
-
-    from fleetmerge.data import dataset_info
-    from fleetmerge.envs.tools.demos import collect_demos, demo_path
+    from fleetmerge.envs.tools.demos import collect_demos, collection_progress, demo_path
     from fleetmerge.fleet.benchmarks.tools import demo_dir, resolve_pairs, task_name
 
     out = args.out or demo_dir(cache, args.point_cloud, args.points, seed, args.action_noise)
     for task, k in resolve_pairs(args.tasks, args.tool_instance):  # every pair is checked before any runs
-        path = demo_path(out, task, k)
-        have = min(dataset_info(path).num_episodes, args.episodes) if path.exists() else 0
-        bar = tqdm(
-            total=args.episodes,
-            initial=have,
-            desc=f"{task_name(task, k)} seed {seed}",
-            unit="demo",
-            file=sys.stderr,
-            dynamic_ncols=True,
-        )
-        discarded = 0
-
-        def tick(ok: bool, reason: str, bar: Any = bar) -> None:
-            nonlocal discarded
-            discarded += not ok
-            bar.set_postfix_str(
-                f"discarded {discarded}" + (f" ({reason[:40]})" if reason else ""), refresh=False
-            )
-            bar.update(int(ok))
-
         start = time.perf_counter()
-        with bar:
+        with collection_progress(
+            demo_path(out, task, k), args.episodes, f"{task_name(task, k)} seed {seed}"
+        ) as tick:
             stats = collect_demos(
                 task,
                 k,

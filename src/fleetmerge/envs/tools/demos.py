@@ -26,6 +26,7 @@ import multiprocessing
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
@@ -33,7 +34,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .collect import collect_episode
+from .collect import NOISE_CORR, collect_episode
 from .env import CONTROL_DT, ToolsEnv
 from .tasks import RULES_VERSION, TASKS, make_task
 from .toolgen import NUM_INSTANCES
@@ -44,6 +45,7 @@ __all__ = [
     "CollectStats",
     "check_task_tool",
     "collect_demos",
+    "collection_progress",
     "demo_path",
     "demo_seed",
     "discard_path",
@@ -89,6 +91,31 @@ def check_task_tool(task: str, tool_instance: int) -> None:
 def demo_path(out_dir: str | Path, task: str, tool_instance: int) -> Path:
     """``out_dir/<task>-tool<k>.hdf5``: where :func:`collect_demos` stores the episodes."""
     return Path(out_dir) / f"{task}-tool{tool_instance}.hdf5"
+
+
+@contextmanager
+def collection_progress(path: Path, episodes: int, desc: str) -> Iterator[Callable[[bool, str], None]]:
+    """A progress bar over the successes still missing from ``path``; yields the ``on_attempt``
+    callback of :func:`collect_demos`, which also shows the discards and the latest reason.
+    The bar stays hidden when the file already holds ``episodes``."""
+    from tqdm.auto import tqdm
+
+    from fleetmerge.data import dataset_info
+
+    have = min(dataset_info(path).num_episodes, episodes) if path.exists() else 0
+    bar = tqdm(
+        total=episodes, initial=have, desc=desc, unit="demo", disable=have >= episodes, dynamic_ncols=True
+    )
+    discarded = 0
+
+    def tick(ok: bool, reason: str) -> None:
+        nonlocal discarded
+        discarded += not ok
+        bar.set_postfix_str(f"discarded {discarded}" + (f" ({reason[:40]})" if reason else ""), refresh=False)
+        bar.update(int(ok))
+
+    with bar:
+        yield tick
 
 
 def discard_path(path: Path) -> Path:
@@ -246,8 +273,6 @@ def _env_meta(
     task: str, tool: int, seed: int, point_cloud: str, num_points: int, action_noise: float = 0.0
 ) -> dict[str, Any]:
     from importlib.metadata import version
-
-    from .collect import NOISE_CORR
 
     meta: dict[str, Any] = {
         "benchmark": "tools",

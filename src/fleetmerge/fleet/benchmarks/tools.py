@@ -184,30 +184,14 @@ class ToolsFleet:
 
     def prepare(self, cache_dir: Path, seed: int) -> FleetData:
         """Collect (once, cached) enough demonstrations per pair, then deal them to the robots."""
-        from tqdm.auto import tqdm
-
-        from fleetmerge.envs.tools.demos import collect_demos, demo_path
+        from fleetmerge.envs.tools.demos import collect_demos, collection_progress, demo_path
 
         pairs = self.robot_pairs()
         demos = demo_dir(cache_dir, self.point_cloud, self.demo_points, seed, self.action_noise)
         for task, k in self.pairs:
             needed = pairs.count((task, k)) * self.episodes
-            path = demo_path(demos, task, k)
-            have = min(dataset_info(path).num_episodes, needed) if path.exists() else 0
-            bar = tqdm(
-                total=needed,
-                initial=have,
-                desc=f"demos {task_name(task, k)} seed {seed}",
-                unit="demo",
-                disable=have >= needed,
-                dynamic_ncols=True,
-                leave=False,
-            )
-
-            def tick(ok: bool, reason: str, bar: Any = bar) -> None:
-                bar.update(int(ok))
-
-            with bar:
+            desc = f"demos {task_name(task, k)} seed {seed}"
+            with collection_progress(demo_path(demos, task, k), needed, desc) as tick:
                 stats = collect_demos(
                     task,
                     k,
