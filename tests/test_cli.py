@@ -55,6 +55,29 @@ def test_alignment_steps_are_set_per_phase_and_negative_ones_refused() -> None:
         _config("--benchmark", "digits", "--align-steps", "-1")
 
 
+def test_the_dart_preset_is_the_large_preset_with_noisy_demonstrations_and_256_points() -> None:
+    """``--preset dart`` is what docs/benchmarks/tools.md measured as ``--preset large --option
+    action_noise=0.3 --option points=256``; its options give the clean large preset back."""
+    from dataclasses import replace
+
+    from fleetmerge.fleet.benchmarks.tools import ToolsFleet
+
+    dart = _config("--benchmark", "tools", "--preset", "dart")
+    spelled = _config(
+        "--benchmark", "tools", "--preset", "large", "--option", "action_noise=0.3", "--option", "points=256"
+    )
+    assert dart == replace(spelled, preset="dart")
+    assert (dart.options["action_noise"], dart.options["points"], dart.options["episodes"]) == (0.3, 256, 80)
+    clean = _config(
+        "--benchmark", "tools", "--preset", "dart", "--option", "action_noise=0", "--option", "points=128"
+    )
+    large = _config("--benchmark", "tools", "--preset", "large")
+    fleet = ToolsFleet()  # the large preset leaves both options at the fleet's defaults
+    assert (clean.options["action_noise"], clean.options["points"]) == (fleet.action_noise, fleet.points)
+    rest = {k: v for k, v in clean.options.items() if k not in ("action_noise", "points")}
+    assert replace(clean, preset="large", options=rest) == large
+
+
 def test_training_settings_override_the_preset_and_bad_ones_are_refused() -> None:
     preset = _config("--benchmark", "tools", "--preset", "large")
     config = _config("--benchmark", "tools", "--preset", "large", "--lr", "3e-3", "--batch-size", "16")

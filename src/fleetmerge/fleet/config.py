@@ -151,6 +151,15 @@ _TOOLS_DEFAULT: Mapping[str, Any] = {
 }
 """FLEET-TOOLS ``default`` preset, which ``large`` scales up."""
 
+_TOOLS_LARGE: Mapping[str, Any] = {
+    **_TOOLS_DEFAULT,
+    "rounds": 10,
+    "local_steps": 120,
+    "eval_every": 10,
+    "options": {**_TOOLS_DEFAULT["options"], "episodes": 80, "eval_episodes": 10, "workers": 2},
+}
+"""FLEET-TOOLS ``large`` preset: the default's fleet with four times the demonstrations and steps."""
+
 PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
     "metaworld": {
         "smoke": {
@@ -223,14 +232,13 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
         # wrench over all five tool instances (the paper's headline task)
         "default": _TOOLS_DEFAULT,
         # the default's fleet with four times the demonstrations and steps per robot: more clean
-        # demonstrations were the one lever that helped closed-loop success (docs/benchmarks/tools.md)
-        "large": {
-            **_TOOLS_DEFAULT,
-            "rounds": 10,
-            "local_steps": 120,
-            "eval_every": 10,
-            "options": {**_TOOLS_DEFAULT["options"], "episodes": 80, "eval_episodes": 10, "workers": 2},
-        },
+        # demonstrations were the first lever that helped closed-loop success (docs/benchmarks/tools.md)
+        "large": _TOOLS_LARGE,
+        # the large preset on DART demonstrations (the env executes the expert's actions plus a
+        # correlated noise of 0.3 action limits) with 256 points per cloud: the best wrench recipe
+        # measured, at about 1.6x the large preset's time (docs/benchmarks/tools.md, "Demonstrations
+        # with injected noise")
+        "dart": {**_TOOLS_LARGE, "options": {**_TOOLS_LARGE["options"], "action_noise": 0.3, "points": 256}},
         # every task over every tool: 20 robots (hours on a CPU; more demonstrations per robot)
         "tasks": {
             "robots": 20,
