@@ -231,13 +231,12 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
         },
         # wrench over all five tool instances (the paper's headline task)
         "default": _TOOLS_DEFAULT,
-        # the default's fleet with four times the demonstrations and steps per robot: more clean
-        # demonstrations were the first lever that helped closed-loop success (docs/benchmarks/tools.md)
+        # more clean demonstrations were the first lever that helped closed-loop success
+        # (docs/benchmarks/tools.md)
         "large": _TOOLS_LARGE,
         # the large preset on DART demonstrations (the env executes the expert's actions plus a
-        # correlated noise of 0.3 action limits) with 256 points per cloud: the best wrench recipe
-        # measured, at about 1.6x the large preset's time (docs/benchmarks/tools.md, "Demonstrations
-        # with injected noise")
+        # correlated noise of 0.3 action limits) with 256 points per cloud, at 1.5-2x the large
+        # preset's time per method (docs/benchmarks/tools.md, "Demonstrations with injected noise")
         "dart": {**_TOOLS_LARGE, "options": {**_TOOLS_LARGE["options"], "action_noise": 0.3, "points": 256}},
         # every task over every tool: 20 robots (hours on a CPU; more demonstrations per robot)
         "tasks": {
