@@ -86,6 +86,12 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", type=int)
     parser.add_argument("--local-steps", type=int)
     parser.add_argument("--fraction", type=float)
+    parser.add_argument(
+        "--start",
+        choices=["shared", "independent"],
+        help="iterative merging starts every robot from one global initialisation (shared, default) or "
+        "each from its own, as robots that trained apart joining a fleet (independent; docs/fleet.md)",
+    )
     parser.add_argument("--seeds", type=_seeds, help="a count (3 = seeds 0,1,2) or a list (0,4,7)")
     parser.add_argument("--finetune-steps", type=int)
     parser.add_argument(
@@ -196,6 +202,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         "rounds": args.rounds,
         "local_steps": args.local_steps,
         "fraction": args.fraction,
+        "start": getattr(args, "start", None),
         "seeds": args.seeds,
         "finetune_steps": args.finetune_steps,
         "joint_steps": getattr(args, "joint_steps", None),

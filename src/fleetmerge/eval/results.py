@@ -91,6 +91,8 @@ def _settings(config: dict[str, Any]) -> str:
     c = config["config"]
     keys = ("robots", "rounds", "local_steps", "fraction", "oneshot_steps", "joint_steps", "finetune_steps")
     parts = [f"{k}={c[k]}" for k in keys if k in c]
+    if c.get("start", "shared") != "shared":  # older runs did not record it: they started shared
+        parts.append(f"start={c['start']}")
     align = f"align steps={c['align']['steps']}"
     if "round_align_steps" in c:  # older runs did not record it
         align += f" (per round {c['round_align_steps']})"

@@ -19,6 +19,9 @@ METHODS = (
 )
 """Every method a run can compare: local-only, iterative merging, one-shot merging, pooled data."""
 
+STARTS = ("shared", "independent")
+"""Where the robots start iterative merging (``FleetConfig.start``)."""
+
 RL_BENCHMARKS = ("cartpole", "metaworld-rl")
 """Benchmarks run by the online-RL fleet (``fleetmerge.fleet.rl``) instead of behaviour cloning."""
 
@@ -41,6 +44,11 @@ class FleetConfig:
     """Local gradient steps K between merges."""
     fraction: float = 1.0
     """Fraction C of robots sampled per round (at least one)."""
+    start: str = "shared"
+    """Where iterative merging starts: ``shared``, every robot's first round from one global
+    initialisation (federated learning's convention); ``independent``, each robot's first round from
+    its own initialisation (that of its local policy), so round 0's merge is a merge of models
+    trained apart, done as the one-shot merge does it (docs/fleet.md, "Independent starts")."""
     seeds: tuple[int, ...] = (0, 1, 2)
     """Seeds; every headline number is a mean and std over them."""
     oneshot_steps: int = 0
@@ -79,6 +87,10 @@ class FleetConfig:
             raise ValueError(f"fraction must lie in (0, 1], got {self.fraction}")
         if self.rounds < 1 or self.local_steps < 1:
             raise ValueError("rounds and local_steps must be >= 1")
+        if self.start not in STARTS:
+            raise ValueError(f"unknown start {self.start!r}; choose one of {list(STARTS)}")
+        if self.start != "shared" and self.benchmark in RL_BENCHMARKS:
+            raise ValueError("--start independent applies to behaviour cloning; RL robots start shared")
         if self.benchmark in RL_BENCHMARKS and (self.server.client_opt or self.server.client_lr):
             raise ValueError(
                 "RL robots keep their own Adam across rounds (the RL options' lr); "

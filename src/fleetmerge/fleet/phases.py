@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -34,11 +34,11 @@ from fleetmerge.fleet.robot import (
     robot_step,
     train,
 )
-from fleetmerge.fleet.server import ServerOptimiser, merge_updates, round_record
+from fleetmerge.fleet.server import ServerOptimiser, ServerResult, merge_updates, round_record, screen_updates
 from fleetmerge.fleet.store import RunStore
-from fleetmerge.merge import fedavg, fleet_merge, git_rebasin
+from fleetmerge.merge import MergeResult, fedavg, fleet_merge, git_rebasin
 from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy, pool_normalizers
-from fleetmerge.symmetry import PermutationSpec
+from fleetmerge.symmetry import PermutationSpec, moved_fraction
 from fleetmerge.symmetry.spec import Params
 
 log = logging.getLogger(__name__)
@@ -170,11 +170,13 @@ def local_result(fleet: Fleet, locals_: list[Params]) -> dict[str, Any]:
     return fleet.store.computed(fleet.key("local", "result"), evaluate)
 
 
-def robot_loss_fns(fleet: Fleet, phase: str) -> list[Callable[[Params], torch.Tensor]]:
+def robot_loss_fns(
+    fleet: Fleet, phase: str, robots: Sequence[Robot] | None = None
+) -> list[Callable[[Params], torch.Tensor]]:
     """Per-robot alignment losses on fresh local batches (each robot's own data only)."""
     fns: list[Callable[[Params], torch.Tensor]] = []
     core = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
-    for robot in fleet.robots:
+    for robot in fleet.robots if robots is None else robots:
         generator = torch.Generator().manual_seed(derive_seed(fleet.seed, phase, "align", robot.robot))
 
         def loss(
@@ -186,6 +188,36 @@ def robot_loss_fns(fleet: Fleet, phase: str) -> list[Callable[[Params], torch.Te
     return fns
 
 
+def merge_apart(
+    fleet: Fleet, method: str, models: list[Params], robots: Sequence[Robot], phase: str, seed: int
+) -> tuple[MergeResult, int]:
+    """Merge models trained apart (no anchor): the one-shot merge, and an independent start's round 0.
+
+    ``robots`` are the robots the models came from (their data drives FLEET-MERGE's alignment).
+    Returns the merge and the bytes it moved beyond one upload and one download per robot
+    (FLEET-MERGE on the robots: the anchor goes down, the aligned policies come up).
+    """
+    weights = [float(r.num_samples) for r in robots]
+    if method == "fedavg":
+        return fedavg(fleet.spec, models, weights), 0
+    if method == "git_rebasin":
+        return git_rebasin(fleet.spec, models, weights, seed=seed), 0
+    if not fleet.config.align_on_robot:
+        return fleet_merge(fleet.spec, models, weights, config=fleet.config.align, seed=seed), 0
+    core = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
+    judges = [fixed_batch_loss(r, core, derive_seed(fleet.seed, phase, "guard", r.robot)) for r in robots]
+    result = fleet_merge(
+        fleet.spec,
+        models,
+        weights,
+        loss_fns=robot_loss_fns(fleet, phase, robots),
+        guard_fns=judges,
+        config=fleet.config.align,
+        seed=seed,
+    )
+    return result, 2 * len(models) * fleet.param_bytes
+
+
 def run_oneshot(fleet: Fleet, method: str, locals_: list[Params]) -> dict[str, Any]:
     """Merge the independently trained local policies once."""
     name = fleet.key(f"oneshot_{method}", "result")
@@ -193,32 +225,8 @@ def run_oneshot(fleet: Fleet, method: str, locals_: list[Params]) -> dict[str, A
     if done is not None:
         return done
     start = time.perf_counter()
-    weights = [float(r.num_samples) for r in fleet.robots]
-    n, size = len(locals_), fleet.param_bytes
-    comm = 2 * n * size  # every robot uploads its policy and downloads the merge
-    if method == "fedavg":
-        result = fedavg(fleet.spec, locals_, weights)
-    elif method == "git_rebasin":
-        result = git_rebasin(fleet.spec, locals_, weights, seed=fleet.seed)
-    elif fleet.config.align_on_robot:
-        losses = robot_loss_fns(fleet, "oneshot")
-        core = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
-        judges = [
-            fixed_batch_loss(r, core, derive_seed(fleet.seed, "oneshot", "guard", r.robot))
-            for r in fleet.robots
-        ]
-        result = fleet_merge(
-            fleet.spec,
-            locals_,
-            weights,
-            loss_fns=losses,
-            guard_fns=judges,
-            config=fleet.config.align,
-            seed=fleet.seed,
-        )
-        comm += 2 * n * size  # the anchor goes down, the aligned policies come up
-    else:
-        result = fleet_merge(fleet.spec, locals_, weights, config=fleet.config.align, seed=fleet.seed)
+    result, extra = merge_apart(fleet, method, locals_, fleet.robots, "oneshot", fleet.seed)
+    comm = 2 * len(locals_) * fleet.param_bytes + extra  # every robot uploads its policy, downloads the merge
     per_task = fleet.evaluate(result.params)
     record = _record(f"oneshot_{method}", per_task, comm, time.perf_counter() - start)
     fleet.store.save(name, result.params, record)
@@ -284,12 +292,15 @@ def _one_round(
     server: ServerOptimiser,
 ) -> tuple[Params, dict[str, Any]]:
     chosen = sample_robots(fleet, r)
+    apart = r == 0 and fleet.config.start == "independent"
+    if apart:  # each robot trains from its own initialisation; nothing to align to yet
+        round_cfg = replace(round_cfg, align_on_robot=False)
     updates = [
         robot_step(
             fleet.robots[i],
             work,
             fleet.spec,
-            global_params,
+            fleet.new_core("local", fleet.robots[i].robot).state_dict() if apart else global_params,
             round_cfg,
             derive_seed(fleet.seed, "round", r, i),
         )
@@ -297,17 +308,44 @@ def _one_round(
     ]
     if fleet.update_hook is not None:
         updates = fleet.update_hook(method, r, updates)
-    result = merge_updates(
-        method, fleet.spec, global_params, updates, align=fleet.config.align,
-        align_on_robot=fleet.config.align_on_robot, seed=derive_seed(fleet.seed, "server", r) % 2**31,
-    )  # fmt: skip
-    params = server.step(r, global_params, result)
+    server_seed = derive_seed(fleet.seed, "server", r) % 2**31
+    extra = 0
+    if apart:
+        result, extra = _merge_first_round(fleet, method, global_params, updates, server_seed)
+        params = result.params  # the server optimiser's first move is in round 1
+    else:
+        result = merge_updates(
+            method, fleet.spec, global_params, updates, align=fleet.config.align,
+            align_on_robot=fleet.config.align_on_robot, seed=server_seed,
+        )  # fmt: skip
+        params = server.step(r, global_params, result)
     record = round_record(r, chosen, updates, result, fleet.param_bytes)
+    record["comm/bytes_up"] += extra // 2
+    record["comm/bytes_down"] += extra - extra // 2
+    if "moved_fraction" in result.info:
+        record["align/moved_fraction"] = result.info["moved_fraction"]
     record["train/loss"] = float(np.mean([u.metrics.get("train/loss", np.nan) for u in updates]))
     if (r + 1) % fleet.config.eval_every == 0 or r + 1 == fleet.config.rounds:
         scores = fleet.evaluate(params)
         record["eval/score_mean"] = float(np.mean(list(scores.values())))
     return params, record
+
+
+def _merge_first_round(
+    fleet: Fleet, method: str, global_params: Params, updates: list[Update], seed: int
+) -> tuple[ServerResult, int]:
+    """Round 0 of an independent start: the valid updates merged as the one-shot merge does it."""
+    good, rejected = screen_updates(fleet.spec, global_params, updates)
+    if not good:
+        kept = {k: v.clone() for k, v in global_params.items()}
+        return ServerResult(kept, [], rejected, {"skipped": True}), 0
+    by_id = {r.robot: r for r in fleet.robots}
+    robots = [by_id[u.robot] for u in good]
+    merged, extra = merge_apart(fleet, method, [u.params for u in good], robots, "round0", seed)
+    info: dict[str, Any] = {"merge": merged.info}
+    if merged.perms:  # Git Re-Basin and FLEET-MERGE: how far the alignment moved the robots' units
+        info["moved_fraction"] = float(np.mean([moved_fraction(p) for p in merged.perms]))
+    return ServerResult(merged.params, [u.robot for u in good], rejected, info), extra
 
 
 def run_joint(fleet: Fleet) -> tuple[Params, dict[str, Any]]:

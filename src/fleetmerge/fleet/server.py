@@ -70,6 +70,21 @@ def validate_update(spec: PermutationSpec, anchor: Mapping[str, torch.Tensor], u
     return None
 
 
+def screen_updates(
+    spec: PermutationSpec, anchor: Mapping[str, torch.Tensor], updates: Sequence[Update]
+) -> tuple[list[Update], list[Rejection]]:
+    """The updates that can be merged with ``anchor``, and the others refused (each reason logged)."""
+    good, rejected = [], []
+    for update in updates:
+        reason = validate_update(spec, anchor, update)
+        if reason is None:
+            good.append(update)
+        else:
+            log.warning("rejected update: %s", reason)
+            rejected.append(Rejection(update.robot, reason))
+    return good, rejected
+
+
 def merge_updates(
     method: str,
     spec: PermutationSpec,
@@ -87,14 +102,7 @@ def merge_updates(
     server runs data-free FLEET-MERGE around the anchor. ``git_rebasin`` merges the updates by
     MergeMany weight matching; ``fedavg`` averages.
     """
-    good, rejected = [], []
-    for update in updates:
-        reason = validate_update(spec, anchor, update)
-        if reason is None:
-            good.append(update)
-        else:
-            log.warning("rejected update: %s", reason)
-            rejected.append(Rejection(update.robot, reason))
+    good, rejected = screen_updates(spec, anchor, updates)
     if not good:
         return ServerResult({k: v.clone() for k, v in anchor.items()}, [], rejected, {"skipped": True})
     models = [u.params for u in good]

@@ -44,6 +44,11 @@ class FlowerSettings:
             raise ValueError(f"Flower runs iterative methods {list(MERGE_METHODS)}, got {self.method!r}")
         if self.seed not in self.config.seeds:
             raise ValueError(f"seed {self.seed} is not one of the run's seeds {list(self.config.seeds)}")
+        if self.config.start != "shared":
+            raise ValueError(
+                "Flower rounds start every robot from the server's global policy; --start independent "
+                "runs in-process (fleetmerge run)"
+            )
         if self.min_robots < 1:
             raise ValueError(f"min_robots must be >= 1, got {self.min_robots}")
         if self.dp_noise >= 0 and self.config.server.active:
