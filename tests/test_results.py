@@ -100,3 +100,34 @@ def test_a_run_of_joint_training_alone_gets_no_round_or_barrier_plots(tmp_path) 
     summary["methods"]["fedavg"] = joint  # type: ignore[index]
     text = write_report(tmp_path, summary, [fedavg]).read_text()
     assert (plots / "rounds.png").stat().st_size > 100 and "per round" in text
+
+
+def test_runs_of_ten_or_more_tasks_count_the_tasks_solved_overall_and_per_seed(tmp_path: Any) -> None:
+    import json
+
+    from fleetmerge.eval.results import solved_table
+
+    tasks = [f"task{i}" for i in range(10)]
+    per_seed = {0: [0.6] * 9 + [0.0], 1: [0.4] * 2 + [1.0] * 8}  # seed 0: 9 solved, seed 1: 8
+    for seed, scores in per_seed.items():
+        record = tmp_path / "state" / f"seed_{seed}" / "fedavg" / "result.json"
+        record.parent.mkdir(parents=True)
+        record.write_text(json.dumps({"per_task": dict(zip(tasks, scores, strict=True))}))
+    mean = {t: (a + b) / 2 for t, a, b in zip(tasks, per_seed[0], per_seed[1], strict=True)}
+    summary = {
+        "benchmark": "metaworld",
+        "seeds": [0, 1],
+        "methods": {"fedavg": {**_method(0.6), "per_task": mean}},
+    }
+    text = "\n".join(solved_table(tmp_path, summary))
+    # task0/1 average 0.5 (solved on the mean), task9 0.5 too: 10 of 10 on the mean, 9 and 8 per seed
+    assert "| fedavg | 10 / 10 | 9, 8 |" in text
+    summary["seeds"] = [0, 1, 2]  # a seed without a record shows a dash, not a made-up count
+    assert "| fedavg | 10 / 10 | 9, 8, – |" in "\n".join(solved_table(tmp_path, summary))
+    few = {
+        "benchmark": "metaworld",
+        "seeds": [0],
+        "methods": {"fedavg": {**_method(0.6), "per_task": {"a": 1.0}}},
+    }
+    assert solved_table(tmp_path, few) == []
+    assert solved_table(tmp_path, {**summary, "benchmark": "digits"}) == []  # accuracies, not successes

@@ -114,6 +114,32 @@ def _settings(config: dict[str, Any]) -> str:
     return ", ".join(parts)
 
 
+SOLVED = 0.5
+SUCCESS_BENCHMARKS = ("metaworld", "tools")
+"""The success a task needs to count as solved in :func:`solved_table` (the MT50 target's 0.5)."""
+
+
+def solved_table(run_dir: Path, summary: dict[str, Any], threshold: float = SOLVED) -> list[str]:
+    """Lines counting, per method, the tasks at success >= ``threshold``: on the mean over seeds and
+    on each seed (read from the run's per-seed records). Only for benchmarks scored by success
+    rates (Meta-World, FLEET-TOOLS) and runs of 10 tasks or more."""
+    methods = summary["methods"]
+    tasks = max((len(m.get("per_task", {})) for m in methods.values()), default=0)
+    if tasks < 10 or summary.get("benchmark") not in SUCCESS_BENCHMARKS:
+        return []
+    rows = []
+    for method, result in methods.items():
+        per_seed = []
+        for seed in summary["seeds"]:
+            record = Path(run_dir) / "state" / f"seed_{seed}" / method / "result.json"
+            scores = json.loads(record.read_text())["per_task"] if record.exists() else None
+            per_seed.append("–" if scores is None else str(sum(v >= threshold for v in scores.values())))
+        on_mean = sum(v >= threshold for v in result["per_task"].values())
+        rows.append([method, f"{on_mean} / {tasks}", ", ".join(per_seed)])
+    header = ["method", f"tasks at >= {threshold} (mean over seeds)", f"per seed {summary['seeds']}"]
+    return [f"Tasks solved (success >= {threshold}):", "", markdown_table(header, rows), ""]
+
+
 def write_results(
     run_dirs: Sequence[Path], out: Path, title: str, command: str, append: Sequence[Path] = ()
 ) -> Path:
@@ -139,6 +165,7 @@ def write_results(
             "",
             per_task_table(summary),
             "",
+            *solved_table(Path(run_dir), summary),
         ]
         if has_barriers(summary):
             lines += ["Barriers along linear paths:", "", barrier_table(summary), ""]
