@@ -140,3 +140,28 @@ def test_the_start_is_an_option_refused_where_it_does_not_apply() -> None:
         resolve_config("cartpole", "smoke", {"start": "independent"})
     with pytest.raises(ValueError, match="in-process"):
         FlowerSettings(config, seed=0, method="fedavg", out="/tmp/x", cache="/tmp/c")
+
+
+def test_round_zero_of_an_independent_start_rejects_a_malformed_update_and_merges_the_rest(
+    tmp_path: Path,
+) -> None:
+    def corrupt(method: str, r: int, updates: list[Update]) -> list[Update]:
+        if r == 0:
+            bad = updates[0]
+            params = {k: v * float("nan") if v.is_floating_point() else v for k, v in bad.params.items()}
+            updates[0] = Update(bad.robot, params, bad.num_samples, bad.metrics)
+        return updates
+
+    config = _config(
+        start="independent", robots=4, fraction=0.75, rounds=1, methods=("fleet_merge",),
+        align=AlignConfig(steps=10),
+    )  # fmt: skip
+    summary = run_fleet(
+        config, make_benchmark(config), tmp_path / "run", cache_dir=tmp_path / "cache", update_hook=corrupt
+    )
+    params, record = _round(tmp_path / "run", "fleet_merge", 0)
+    assert len(record["robots"]) == 3  # type: ignore[arg-type]
+    assert len(record["accepted"]) == 2 and len(record["rejected"]) == 1  # type: ignore[arg-type]
+    assert "non-finite" in record["rejected"][0]["reason"]  # type: ignore[index]
+    assert all(torch.isfinite(v).all() for v in params.values() if v.is_floating_point())
+    assert summary["methods"]["fleet_merge"]["per_seed"]
