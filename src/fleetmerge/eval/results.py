@@ -115,8 +115,9 @@ def _settings(config: dict[str, Any]) -> str:
 
 
 SOLVED = 0.5
-SUCCESS_BENCHMARKS = ("metaworld", "tools")
 """The success a task needs to count as solved in :func:`solved_table` (the MT50 target's 0.5)."""
+SUCCESS_BENCHMARKS = ("metaworld", "tools")
+"""Benchmarks whose per-task scores are success rates (digits' are accuracies, linear's costs)."""
 
 
 def solved_table(run_dir: Path, summary: dict[str, Any], threshold: float = SOLVED) -> list[str]:
