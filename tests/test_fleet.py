@@ -23,17 +23,9 @@ from fleetmerge.fleet.benchmarks.digits import DigitsFleet
 from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.robot import TrainConfig, Update
 from fleetmerge.fleet.run import RunDirError, SeedProcessError, bound_cpu_heap, run_fleet
-from fleetmerge.merge import AlignConfig
+from tiny import TINY_FLEET
 
-TINY = {
-    "robots": 3,
-    "rounds": 2,
-    "local_steps": 5,
-    "seeds": (0,),
-    "align": AlignConfig(steps=5),
-    "barrier_points": 3,
-    "train": TrainConfig(batch_size=16),
-}
+TINY = TINY_FLEET
 
 
 def _config(benchmark: str = "digits", **kw: object):  # type: ignore[no-untyped-def]

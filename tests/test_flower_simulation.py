@@ -13,24 +13,13 @@ from fleetmerge.cli.main import main, make_benchmark
 from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.flower.settings import FlowerSettings
 from fleetmerge.fleet.flower.simulation import check_methods
-from fleetmerge.fleet.robot import TrainConfig
 from fleetmerge.fleet.run import run_fleet
 from fleetmerge.fleet.store import RunStore
-from fleetmerge.merge import AlignConfig
+from tiny import TINY_FLEET
 
 pytestmark = pytest.mark.flower
 
-TINY = {
-    "robots": 3,
-    "rounds": 2,
-    "local_steps": 5,
-    "seeds": (0,),
-    "align": AlignConfig(steps=5),
-    "barrier_points": 3,
-    "train": TrainConfig(batch_size=16),
-    "methods": ("fleet_merge",),
-    "device": "cpu",
-}
+TINY = {**TINY_FLEET, "methods": ("fleet_merge",), "device": "cpu"}
 
 
 def test_settings_round_trip_through_flower_user_config(tmp_path: Path) -> None:

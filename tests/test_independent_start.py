@@ -13,22 +13,14 @@ from faults import Interrupt, crash_at
 from fleetmerge.cli.main import build_parser, config_from_args, make_benchmark
 from fleetmerge.fleet.config import FleetConfig, resolve_config
 from fleetmerge.fleet.flower.settings import FlowerSettings
-from fleetmerge.fleet.robot import TrainConfig, Update
+from fleetmerge.fleet.robot import Update
 from fleetmerge.fleet.run import run_fleet
 from fleetmerge.fleet.server import ServerOptConfig
 from fleetmerge.merge import AlignConfig, fedavg
 from fleetmerge.policies import RecurrentCore
+from tiny import TINY_FLEET
 
-TINY = {
-    "robots": 3,
-    "rounds": 2,
-    "local_steps": 5,
-    "seeds": (0,),
-    "align": AlignConfig(steps=5),
-    "round_align_steps": 3,
-    "barrier_points": 3,
-    "train": TrainConfig(batch_size=16),
-}
+TINY = {**TINY_FLEET, "round_align_steps": 3}
 
 
 def _config(**kw: object) -> FleetConfig:

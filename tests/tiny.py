@@ -1,0 +1,19 @@
+"""The smallest fleet the end-to-end tests run: 3 robots, 2 rounds of 5 steps, one seed."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fleetmerge.fleet.robot import TrainConfig
+from fleetmerge.merge import AlignConfig
+
+TINY_FLEET: dict[str, Any] = {
+    "robots": 3,
+    "rounds": 2,
+    "local_steps": 5,
+    "seeds": (0,),
+    "align": AlignConfig(steps=5),
+    "barrier_points": 3,
+    "train": TrainConfig(batch_size=16),
+}
+"""Overrides of a benchmark's ``smoke`` preset (``resolve_config(benchmark, "smoke", ...)``)."""
