@@ -202,7 +202,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         "rounds": args.rounds,
         "local_steps": args.local_steps,
         "fraction": args.fraction,
-        "start": getattr(args, "start", None),
+        "start": args.start,
         "seeds": args.seeds,
         "finetune_steps": args.finetune_steps,
         "joint_steps": getattr(args, "joint_steps", None),
