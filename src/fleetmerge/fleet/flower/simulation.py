@@ -97,7 +97,7 @@ def simulate_fleet(
             (progress or (lambda _: None))(f"{method} seed {seed}")
     data = benchmark.prepare(cache_dir, config.seeds[-1])
     core = RecurrentCore(benchmark.policy_config())
-    extra = {
+    extra: dict[str, Any] = {
         "device": str(resolve_device(config.device)),
         "engine": "flower",
         "pooling_bytes": sum(dataset_info(d.path).raw_nbytes for d in data.robots),
