@@ -133,43 +133,45 @@ def test_runs_of_ten_or_more_tasks_count_the_tasks_solved_overall_and_per_seed(t
     assert solved_table(tmp_path, {**summary, "benchmark": "digits"}) == []  # accuracies, not successes
 
 
-def test_a_page_of_several_runs_opens_with_one_table_and_pairs_the_gain_by_seed(tmp_path: Any) -> None:
+def _run_dir(
+    tmp_path: Any, name: str, rounds: int, fedavg: list[float], fleet_merge: list[float] | None
+) -> Any:
+    """A finished run directory of two seeds (digits, 100 local steps, fraction 0.5, independent)."""
     import json
 
+    methods = {"fedavg": fedavg} if fleet_merge is None else {"fedavg": fedavg, "fleet_merge": fleet_merge}
+    summary = {
+        "benchmark": "digits",
+        "preset": "default",
+        "seeds": [0, 1],
+        "methods": {
+            m: {**_method(sum(v) / 2, abs(v[0] - v[1]) / 2), "per_seed": v, "per_task": {"t": sum(v) / 2}}
+            | {"per_task_std": {"t": 0.0}}
+            for m, v in methods.items()
+        },
+    }
+    config = {
+        "config": {
+            "rounds": rounds,
+            "local_steps": 100,
+            "fraction": 0.5,
+            "start": "independent",
+            "align": {"steps": 100, "init_diag": 0.1},
+        },
+        "versions": {"fleetmerge": "0", "torch": "0"},
+    }
+    (tmp_path / name).mkdir()
+    (tmp_path / name / "summary.json").write_text(json.dumps(summary))
+    (tmp_path / name / "config.json").write_text(json.dumps(config))
+    return tmp_path / name
+
+
+def test_a_page_of_several_runs_opens_with_one_table_and_pairs_the_gain_by_seed(tmp_path: Any) -> None:
     from fleetmerge.eval.results import write_results
 
-    def run(name: str, rounds: int, fedavg: list[float], fleet_merge: list[float] | None) -> Any:
-        methods = (
-            {"fedavg": fedavg} if fleet_merge is None else {"fedavg": fedavg, "fleet_merge": fleet_merge}
-        )
-        summary = {
-            "benchmark": "digits",
-            "preset": "default",
-            "seeds": [0, 1],
-            "methods": {
-                m: {**_method(sum(v) / 2, abs(v[0] - v[1]) / 2), "per_seed": v, "per_task": {"t": sum(v) / 2}}
-                | {"per_task_std": {"t": 0.0}}
-                for m, v in methods.items()
-            },
-        }
-        config = {
-            "config": {
-                "rounds": rounds,
-                "local_steps": 100,
-                "fraction": 0.5,
-                "start": "independent",
-                "align": {"steps": 100, "init_diag": 0.1},
-            },
-            "versions": {"fleetmerge": "0", "torch": "0"},
-        }
-        (tmp_path / name).mkdir()
-        (tmp_path / name / "summary.json").write_text(json.dumps(summary))
-        (tmp_path / name / "config.json").write_text(json.dumps(config))
-        return tmp_path / name
-
     # seed 0 gains 0.3, seed 1 loses 0.1: the paired gain is +0.1 ± 0.2, whatever the spreads
-    a = run("a", 2, [0.2, 0.6], [0.5, 0.5])
-    b = run("b", 5, [0.9, 0.9], None)
+    a = _run_dir(tmp_path, "a", 2, [0.2, 0.6], [0.5, 0.5])
+    b = _run_dir(tmp_path, "b", 5, [0.9, 0.9], None)
     text = write_results([a, b], tmp_path / "page.md", "T", "cmd").read_text()
     assert (
         "| `a` | 2 | 2 × 100 | 0.5 | independent | 0.400 ± 0.200 | 0.500 ± 0.000 | +0.100 ± 0.200 |" in text
@@ -178,3 +180,13 @@ def test_a_page_of_several_runs_opens_with_one_table_and_pairs_the_gain_by_seed(
     assert text.index("fleet_merge − fedavg") < text.index("## digits / default — `a`")
     single = write_results([a], tmp_path / "one.md", "T", "cmd").read_text()
     assert "fleet_merge − fedavg" not in single  # one run: its own table says it all
+
+
+def test_fleetmerge_results_prints_the_table_over_its_runs(tmp_path: Any, capsys: Any) -> None:
+    from fleetmerge.cli.main import main
+
+    _run_dir(tmp_path, "a", 2, [0.2, 0.6], [0.5, 0.5])
+    _run_dir(tmp_path, "b", 5, [0.9, 0.9], None)
+    assert main(["results", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "p.md")]) == 0
+    out = capsys.readouterr().out
+    assert "a    2      2 × 100" in out and "+0.100 ± 0.200" in out and out.rstrip().endswith("p.md")

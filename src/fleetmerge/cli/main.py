@@ -326,15 +326,20 @@ def command_report(args: argparse.Namespace) -> int:
 
 
 def command_results(args: argparse.Namespace) -> int:
-    from fleetmerge.eval.results import write_results
+    from fleetmerge.eval.report import plain_table
+    from fleetmerge.eval.results import load_runs, overview, write_results
 
     command = "fleetmerge results " + " ".join(str(d) for d in args.run_dirs) + f" --out {args.out}"
     command += f" --title {shlex.quote(args.title)}"
     command += "".join(f" --append {a}" for a in args.append)
     try:
-        print(write_results(args.run_dirs, args.out, args.title, command, args.append))
+        page = write_results(args.run_dirs, args.out, args.title, command, args.append)
+        header, rows = overview(load_runs(args.run_dirs))
     except FileNotFoundError as err:
         raise SystemExit(f"fleetmerge results: {err}") from None
+    if rows:
+        print(plain_table(header, rows))
+    print(page)
     return 0
 
 

@@ -56,13 +56,18 @@ def table_rows(summary: Mapping[str, Any]) -> list[list[str]]:
 HEADER = ["method", "score (mean ± std)", "bytes sent", "wall s"]
 
 
-def format_table(summary: Mapping[str, Any]) -> str:
-    """A plain-text table for the terminal."""
-    rows = [HEADER, *table_rows(summary)]
-    widths = [max(len(r[i]) for r in rows) for i in range(len(HEADER))]
+def plain_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A plain-text table for the terminal: columns padded to their widest cell."""
+    rows = [header, *rows]
+    widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
     lines = ["  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)) for row in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
     return "\n".join(lines)
+
+
+def format_table(summary: Mapping[str, Any]) -> str:
+    """A plain-text table of a run's methods for the terminal."""
+    return plain_table(HEADER, table_rows(summary))
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
