@@ -53,6 +53,9 @@ def test_alignment_steps_are_set_per_phase_and_negative_ones_refused() -> None:
         _config("--benchmark", "digits", "--round-align-steps", "-1")
     with pytest.raises(SystemExit, match="steps must be >= 0"):
         _config("--benchmark", "digits", "--align-steps", "-1")
+    started = _config("--benchmark", "digits", "--align-init", "weight_matching")
+    assert (started.align.init, started.round_align.init) == ("weight_matching", "weight_matching")
+    assert _config("--benchmark", "digits").align.init == "identity"  # the paper's start by default
 
 
 def test_the_dart_preset_is_the_large_preset_with_noisy_demonstrations_and_256_points() -> None:

@@ -272,3 +272,21 @@ def test_fleet_merge_leave_one_out_moves_away_from_identity() -> None:
     assert loo.info["anchor_mode"] == "leave_one_out"
     moved = [not torch.equal(p, identity_perms(spec)[n]) for perms in loo.perms for n, p in perms.items()]
     assert any(moved)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_fleet_merge_can_start_from_the_weight_matching_permutation(kind: str) -> None:
+    """``AlignConfig.init="weight_matching"``: with no alignment step at all, the start alone undoes a
+    planted permutation (the identity start leaves it), so the logits encode weight matching's
+    permutation in the soft convention."""
+    c, spec, theta, _, other = _planted((kind, [5, 7, 4], 2, 21))
+    still = AlignConfig(steps=0, guard=False)
+    started = fleet_merge(spec, [other], anchor=theta, config=replace(still, init="weight_matching"))
+    plain = fleet_merge(spec, [other], anchor=theta, config=still)
+    target = _first_output(c.model, theta, c.inputs)
+    for key, value in theta.items():
+        torch.testing.assert_close(started.params[key], value)
+    torch.testing.assert_close(_first_output(c.model, started.params, c.inputs), target)
+    assert any(not torch.equal(plain.params[k], theta[k]) for k in theta)
+    with pytest.raises(ValueError, match="init must be"):
+        AlignConfig(init="greedy")  # type: ignore[arg-type]

@@ -116,6 +116,12 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> None:
         help="FLEET-MERGE alignment steps per robot in one-shot merging (the preset's align.steps)",
     )
     parser.add_argument(
+        "--align-init",
+        choices=("identity", "weight_matching"),
+        help="where FLEET-MERGE's first alignment of a model starts: the identity (the paper's, the "
+        "default) or the weight-matching permutation, refined by the data objective",
+    )
+    parser.add_argument(
         "--round-align-steps",
         type=int,
         help="FLEET-MERGE alignment steps per robot in each round of iterative merging "
@@ -221,6 +227,8 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         config = resolve_config(args.benchmark, args.preset, overrides)
         if getattr(args, "align_steps", None) is not None:
             config = replace(config, align=replace(config.align, steps=args.align_steps))
+        if getattr(args, "align_init", None) is not None:
+            config = replace(config, align=replace(config.align, init=args.align_init))
         train = {"lr": getattr(args, "lr", None), "batch_size": getattr(args, "batch_size", None)}
         if any(v is not None for v in train.values()):
             if config.benchmark in RL_BENCHMARKS:

@@ -34,10 +34,11 @@ import torch
 from scipy.optimize import linear_sum_assignment
 
 from fleetmerge.merge.average import weighted_average
+from fleetmerge.merge.matching import weight_matching
 from fleetmerge.merge.rebasin import _leave_one_out
 from fleetmerge.merge.result import MergeResult, check_models, normalise_weights
 from fleetmerge.merge.sinkhorn import SinkhornWarmStart, implicit_grad, sinkhorn
-from fleetmerge.symmetry.soft import SoftDistance, apply_soft_permutation
+from fleetmerge.symmetry.soft import SoftDistance, apply_soft_permutation, perm_to_matrix
 from fleetmerge.symmetry.spec import (
     Params,
     Perms,
@@ -77,6 +78,10 @@ class AlignConfig:
     init_diag: float = 0.1
     """Start ``(1 - β)·uniform + β·identity`` with this β: a soft identity (0.1 beat 0.5 and 0.02 in
     ``benchmarks/align_calibration.py``; a sharp start barely moves in 100 AdamW steps)."""
+    init: Literal["identity", "weight_matching"] = "identity"
+    """Where a model's first alignment starts: at the identity (the paper's), or at the weight-matching
+    permutation onto its target (``(1 - β)·uniform + β·P`` with ``P`` from :func:`weight_matching`,
+    data-free and cheap), which the data objective then refines. Warm starts (``logits``) win."""
     interpolate: bool = True
     """Data objective: evaluate ``loss_i`` at ``(1-λ)·anchor + λ·S(θ_i)``, λ~U(0,1); else at ``S(θ_i)``."""
     hard: bool = True
@@ -103,6 +108,8 @@ class AlignConfig:
             raise ValueError(f"sinkhorn_tol must be >= 0, got {self.sinkhorn_tol}")
         if not 0.0 < self.guard_at <= 1.0:
             raise ValueError(f"guard_at must lie in (0, 1], got {self.guard_at}")
+        if self.init not in ("identity", "weight_matching"):
+            raise ValueError(f"init must be identity or weight_matching, got {self.init!r}")
 
 
 @dataclass
@@ -116,14 +123,22 @@ class Alignment:
 
 
 def identity_logits(
-    spec: PermutationSpec, init_diag: float, tau: float, device: torch.device | str = "cpu"
+    spec: PermutationSpec,
+    init_diag: float,
+    tau: float,
+    device: torch.device | str = "cpu",
+    perms: Mapping[str, torch.Tensor] | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Logits of ``(1 - β)·uniform + β·identity`` (``β = init_diag``), a fixed point of Sinkhorn."""
+    """Logits of ``(1 - β)·uniform + β·identity`` (``β = init_diag``), a fixed point of Sinkhorn; with
+    ``perms``, of ``(1 - β)·uniform + β·P`` for each permutation ``P`` (whose hard projection is ``P``)."""
     out = {}
     for name, n in spec.sizes.items():
         off = (1.0 - init_diag) / n
         strength = math.log((off + init_diag) / off) * tau
-        out[name] = torch.eye(n, device=device) * strength
+        if perms is None:
+            out[name] = torch.eye(n, device=device) * strength
+        else:
+            out[name] = perm_to_matrix(perms[name].to(device)) * strength
     return out
 
 
@@ -387,13 +402,19 @@ def fleet_merge(
         for i in np.random.default_rng(seed + iteration).permutation(len(models)):
             target = centre if mode == "anchor" else _leave_one_out(total, aligned[i], w[i])
             previous = alignments[i]
+            logits = None if previous is None else previous.logits
+            if logits is None and config.init == "weight_matching":
+                cpu = [{k: v.detach().cpu() for k, v in m.items()} for m in (target, models[i])]
+                start_perms = weight_matching(spec, cpu[0], cpu[1], seed=seed + int(i))
+                device = next(iter(models[i].values())).device
+                logits = identity_logits(spec, config.init_diag, config.tau, device, start_perms)
             alignments[i] = soft_align(
                 spec,
                 target,
                 models[i],
                 loss_fn=None if loss_fns is None else loss_fns[i],
                 config=config,
-                logits=None if previous is None else previous.logits,
+                logits=logits,
                 generator=generator,
                 guard_fn=None if guard_fns is None else guard_fns[i],
             )
