@@ -167,6 +167,8 @@ def _run_dir(
 
 
 def test_a_page_of_several_runs_opens_with_one_table_and_pairs_the_gain_by_seed(tmp_path: Any) -> None:
+    import json
+
     from fleetmerge.eval.results import write_results
 
     # seed 0 gains 0.3, seed 1 loses 0.1: the paired gain is +0.1 ± 0.2, whatever the spreads
@@ -177,6 +179,12 @@ def test_a_page_of_several_runs_opens_with_one_table_and_pairs_the_gain_by_seed(
         "| `a` | 2 | 2 × 100 | 0.5 | independent | 0.400 ± 0.200 | 0.500 ± 0.000 | +0.100 ± 0.200 |" in text
     )
     assert "| `b` | 2 | 5 × 100 | 0.5 | independent | 0.900 ± 0.000 | – | – |" in text
+    config = json.loads((b / "config.json").read_text())
+    config["config"]["align"]["init"] = "weight_matching"  # a setting the row must not hide
+    (b / "config.json").write_text(json.dumps(config))
+    text = write_results([a, b], tmp_path / "page.md", "T", "cmd").read_text()
+    assert "| `b` | 2 | 5 × 100 | 0.5 | independent, align init weight_matching | 0.900" in text
+    assert "align init=weight_matching" in text  # and the run's own settings line names it
     assert text.index("fleet_merge − fedavg") < text.index("## digits / default — `a`")
     single = write_results([a], tmp_path / "one.md", "T", "cmd").read_text()
     assert "fleet_merge − fedavg" not in single  # one run: its own table says it all

@@ -99,6 +99,8 @@ def _settings(config: dict[str, Any]) -> str:
     if "round_align_steps" in c:  # older runs did not record it
         align += f" (per round {c['round_align_steps']})"
     parts.append(f"{align} init_diag={c['align']['init_diag']}")
+    if c["align"].get("init", "identity") != "identity":  # older runs did not record it
+        parts.append(f"align init={c['align']['init']}")
     if "train" in c:
         train = c["train"]
         optimizer = train.get("optimizer", "adamw")
@@ -170,6 +172,8 @@ def overview(runs: Sequence[tuple[str, dict[str, Any], dict[str, Any]]]) -> tupl
             str(c.get("fraction", "?")),
             c.get("start", "shared"),  # older runs did not record it: they started shared
         ]
+        if c.get("align", {}).get("init", "identity") != "identity":
+            budget[-1] += f", align init {c['align']['init']}"
         scores = [
             f"{methods[m]['score_mean']:.3f} ± {methods[m]['score_std']:.3f}" if m in methods else "–"
             for m in present
