@@ -341,8 +341,9 @@ def command_results(args: argparse.Namespace) -> int:
     command += f" --title {shlex.quote(args.title)}"
     command += "".join(f" --append {a}" for a in args.append)
     try:
-        page = write_results(args.run_dirs, args.out, args.title, command, args.append)
-        header, rows = overview(load_runs(args.run_dirs))
+        runs = load_runs(args.run_dirs)
+        page = write_results(args.run_dirs, args.out, args.title, command, args.append, runs)
+        header, rows = overview(runs)
     except FileNotFoundError as err:
         raise SystemExit(f"fleetmerge results: {err}") from None
     if rows:

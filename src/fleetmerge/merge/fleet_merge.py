@@ -350,6 +350,23 @@ def aligned_model(
         return apply_soft_permutation(spec, alignment.soft, model)
 
 
+def _start_logits(
+    spec: PermutationSpec,
+    target: Mapping[str, torch.Tensor],
+    model: Mapping[str, torch.Tensor],
+    config: AlignConfig,
+    seed: int,
+) -> dict[str, torch.Tensor] | None:
+    """A model's first logits: ``None`` (soft_align's identity start) or, with
+    ``config.init="weight_matching"``, those of weight matching's permutation onto ``target``."""
+    if config.init != "weight_matching":
+        return None
+    cpu = [{k: v.detach().cpu() for k, v in m.items()} for m in (target, model)]
+    perms = weight_matching(spec, cpu[0], cpu[1], seed=seed)
+    device = next(iter(model.values())).device
+    return identity_logits(spec, config.init_diag, config.tau, device, perms)
+
+
 def fleet_merge(
     spec: PermutationSpec,
     models: Sequence[Mapping[str, torch.Tensor]],
@@ -402,12 +419,10 @@ def fleet_merge(
         for i in np.random.default_rng(seed + iteration).permutation(len(models)):
             target = centre if mode == "anchor" else _leave_one_out(total, aligned[i], w[i])
             previous = alignments[i]
-            logits = None if previous is None else previous.logits
-            if logits is None and config.init == "weight_matching":
-                cpu = [{k: v.detach().cpu() for k, v in m.items()} for m in (target, models[i])]
-                start_perms = weight_matching(spec, cpu[0], cpu[1], seed=seed + int(i))
-                device = next(iter(models[i].values())).device
-                logits = identity_logits(spec, config.init_diag, config.tau, device, start_perms)
+            if previous is not None:
+                logits: dict[str, torch.Tensor] | None = previous.logits
+            else:
+                logits = _start_logits(spec, target, models[i], config, seed + int(i))
             alignments[i] = soft_align(
                 spec,
                 target,
