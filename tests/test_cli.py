@@ -56,6 +56,9 @@ def test_alignment_steps_are_set_per_phase_and_negative_ones_refused() -> None:
     started = _config("--benchmark", "digits", "--align-init", "weight_matching")
     assert (started.align.init, started.round_align.init) == ("weight_matching", "weight_matching")
     assert _config("--benchmark", "digits").align.init == "identity"  # the paper's start by default
+    assert _config("--benchmark", "digits").align_on_robot  # the data objective, on the robots
+    assert not _config("--benchmark", "digits", "--align-objective", "weights").align_on_robot
+    assert _config("--benchmark", "digits", "--align-objective", "data").align_on_robot
 
 
 def test_the_dart_preset_is_the_large_preset_with_noisy_demonstrations_and_256_points() -> None:

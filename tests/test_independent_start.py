@@ -94,6 +94,20 @@ def test_fleet_merge_and_git_rebasin_align_the_independent_round_zero_and_pay_fo
     assert set(summary["methods"]) == {"fedavg", "git_rebasin", "fleet_merge"}
 
 
+def test_data_free_fleet_merge_aligns_round_zero_on_the_server_without_the_extra_exchange(
+    tmp_path: Path,
+) -> None:
+    """``--align-objective weights``: round 0's alignment is the weight distance, on the server."""
+    config = _config(
+        start="independent", methods=("fleet_merge",), align=AlignConfig(steps=40), align_on_robot=False
+    )
+    run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=tmp_path / "cache")
+    _, first = _round(tmp_path / "run", "fleet_merge", 0)
+    assert float(first["align/moved_fraction"]) > 0.1  # independent robots: the distance moves units too
+    _, later = _round(tmp_path / "run", "fleet_merge", 1)
+    assert first["comm/bytes_up"] == later["comm/bytes_up"]  # no anchor went down for the robots to align
+
+
 def test_an_interrupted_independent_start_with_fedadam_resumes_to_the_same_weights(tmp_path: Path) -> None:
     cache = tmp_path / "cache"
     server = ServerOptConfig("adam", lr=1e-2, client_opt="sgd", client_lr=0.5)

@@ -122,6 +122,12 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> None:
         "default) or the weight-matching permutation, refined by the data objective",
     )
     parser.add_argument(
+        "--align-objective",
+        choices=("data", "weights"),
+        help="FLEET-MERGE's alignment objective: each robot's loss on its own data, on the robot "
+        "(data, the default), or the weight distance to the anchor, data-free on the server (weights)",
+    )
+    parser.add_argument(
         "--round-align-steps",
         type=int,
         help="FLEET-MERGE alignment steps per robot in each round of iterative merging "
@@ -201,6 +207,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _align_on_robot(objective: str | None) -> bool | None:
+    """``--align-objective``: ``data`` aligns on the robots, ``weights`` on the server (None: the preset)."""
+    return None if objective is None else objective == "data"
+
+
 def config_from_args(args: argparse.Namespace) -> FleetConfig:
     overrides = {
         "methods": args.methods,
@@ -214,6 +225,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         "joint_steps": getattr(args, "joint_steps", None),
         "eval_every": getattr(args, "eval_every", None),
         "round_align_steps": getattr(args, "round_align_steps", None),
+        "align_on_robot": _align_on_robot(getattr(args, "align_objective", None)),
         "device": args.device,
         "options": dict(args.option),
     }

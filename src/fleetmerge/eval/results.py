@@ -101,6 +101,8 @@ def _settings(config: dict[str, Any]) -> str:
     parts.append(f"{align} init_diag={c['align']['init_diag']}")
     if c["align"].get("init", "identity") != "identity":  # older runs did not record it
         parts.append(f"align init={c['align']['init']}")
+    if not c.get("align_on_robot", True):
+        parts.append("align objective=weights (data-free, on the server)")
     if "train" in c:
         train = c["train"]
         optimizer = train.get("optimizer", "adamw")
@@ -174,6 +176,8 @@ def overview(runs: Sequence[tuple[str, dict[str, Any], dict[str, Any]]]) -> tupl
         ]
         if c.get("align", {}).get("init", "identity") != "identity":
             budget[-1] += f", align init {c['align']['init']}"
+        if not c.get("align_on_robot", True):
+            budget[-1] += ", align data-free"
         scores = [
             f"{methods[m]['score_mean']:.3f} ± {methods[m]['score_std']:.3f}" if m in methods else "–"
             for m in present
