@@ -21,6 +21,12 @@ def _add_flower_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-robots", type=int, default=1, help="fewest valid updates that make a merge")
     parser.add_argument("--round-timeout", type=float, default=600.0, help="seconds to wait for replies")
     parser.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=300.0,
+        help="seconds to wait for every robot to connect, and for each try of the first query",
+    )
+    parser.add_argument(
         "--dp-noise", type=float, default=-1.0, help="server-side DP noise multiplier (<0: off)"
     )
     parser.add_argument("--dp-clip", type=float, default=10.0, help="server-side DP clipping norm")
@@ -57,6 +63,7 @@ def _flower_options(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "min_robots": args.min_robots,
         "round_timeout": args.round_timeout,
+        "connect_timeout": args.connect_timeout,
         "dp_noise": args.dp_noise,
         "dp_clip": args.dp_clip,
     }

@@ -60,6 +60,32 @@ def wait_for_nodes(grid: Grid, count: int, timeout: float) -> list[int]:
     return nodes
 
 
+QUERY_ATTEMPTS = 2
+"""Times the server asks a node that has not answered the first query (a slow or restarted node)."""
+
+
+def ask_nodes(grid: Grid, nodes: list[int], timeout: float, attempts: int = QUERY_ATTEMPTS) -> list[Message]:
+    """Each node's reply to the query, asking again those that did not answer within ``timeout``.
+
+    A node that drops the message (restarted, or its worker lost it) or that is still starting
+    (a simulation's actors on a saturated machine) gets another query and another ``timeout``
+    instead of failing the run. Replies with an error are returned as they are, for the caller.
+    """
+    replies: dict[int, Message] = {}
+    for attempt in range(attempts):
+        waiting = [n for n in nodes if n not in replies]
+        if not waiting:
+            break
+        if attempt:
+            log.warning(
+                "nodes %s did not answer the query within %.0f s: asking them again", waiting, timeout
+            )
+        asks = [Message(RecordDict({"config": ConfigRecord()}), n, MessageType.QUERY) for n in waiting]
+        for reply in grid.send_and_receive(asks, timeout=timeout):
+            replies.setdefault(reply.metadata.src_node_id, reply)
+    return [replies[n] for n in nodes if n in replies]
+
+
 def discover_robots(
     grid: Grid, settings: FlowerSettings, loss_kind: str, *, wait_for: int | None = None
 ) -> tuple[dict[int, int], tuple[Normalizer, Normalizer | None] | None]:
@@ -70,8 +96,7 @@ def discover_robots(
     """
     robots = settings.config.robots
     nodes = wait_for_nodes(grid, wait_for or robots, settings.connect_timeout)
-    asks = [Message(RecordDict({"config": ConfigRecord()}), n, MessageType.QUERY) for n in nodes]
-    replies = grid.send_and_receive(asks, timeout=settings.connect_timeout)
+    replies = ask_nodes(grid, nodes, settings.connect_timeout)
     robot_of_node: dict[int, int] = {}
     moments: dict[int, tuple[Normalizer, Normalizer]] = {}
     for reply in replies:
@@ -89,7 +114,11 @@ def discover_robots(
         moments[robot] = (obs, act)
     missing = sorted(set(range(robots)) - set(moments))
     if missing and wait_for is None:
-        raise RuntimeError(f"robots {missing} did not answer the query; every robot must join round 1")
+        raise RuntimeError(
+            f"robots {missing} did not answer the query ({QUERY_ATTEMPTS} tries of "
+            f"{settings.connect_timeout:.0f} s); every robot must join round 1: check that their "
+            "SuperNodes run, or give slow nodes longer with --connect-timeout"
+        )
     if missing:
         return robot_of_node, None
     ordered = [moments[i] for i in range(robots)]

@@ -51,6 +51,11 @@ class FlowerSettings:
             )
         if self.min_robots < 1:
             raise ValueError(f"min_robots must be >= 1, got {self.min_robots}")
+        if self.connect_timeout <= 0 or self.round_timeout <= 0:
+            raise ValueError(
+                f"connect_timeout and round_timeout must be positive seconds, got {self.connect_timeout} "
+                f"and {self.round_timeout}"
+            )
         if self.dp_noise >= 0 and self.config.server.active:
             raise ValueError(
                 "server-side DP noises the merged weights, and a server optimiser would act on the "
