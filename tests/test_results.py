@@ -188,11 +188,45 @@ def test_a_page_of_several_runs_opens_with_one_table_and_pairs_the_gain_by_seed(
     config["config"]["align_on_robot"] = False  # FLEET-MERGE aligned data-free, on the server
     (b / "config.json").write_text(json.dumps(config))
     text = write_results([a, b], tmp_path / "page.md", "T", "cmd").read_text()
-    assert "| `b` | 2 | 5 × 100 | 0.5 | independent, align init weight_matching, align data-free | 0.900" in text
+    assert (
+        "| `b` | 2 | 5 × 100 | 0.5 | independent, align init weight_matching, align data-free | 0.900" in text
+    )
     assert "align objective=weights (data-free, on the server)" in text
     assert text.index("fleet_merge − fedavg") < text.index("## digits / default — `a`")
     single = write_results([a], tmp_path / "one.md", "T", "cmd").read_text()
     assert "fleet_merge − fedavg" not in single  # one run: its own table says it all
+
+
+def test_a_fleet_merge_variant_without_fedavg_is_paired_with_the_fedavg_of_its_sibling_run(
+    tmp_path: Any,
+) -> None:
+    import json
+
+    from fleetmerge.eval.results import FEDAVG_KEYS, write_results
+
+    base = _run_dir(tmp_path, "base", 5, [0.2, 0.6], [0.5, 0.5])
+    variant = _run_dir(tmp_path, "variant", 5, [0.0, 0.0], [0.4, 0.9])  # its FedAvg is dropped below
+    other = _run_dir(tmp_path, "other", 2, [0.1, 0.1], None)  # another budget: not a sibling
+    for run in (base, variant, other):
+        config = json.loads((run / "config.json").read_text())
+        same = {"train": {"lr": 1e-3, "batch_size": 64}, "server": {"name": "none"}, "options": {}}
+        config["config"] |= {k: config["config"].get(k, same.get(k, f"same {k}")) for k in FEDAVG_KEYS}
+        config["config"]["align_on_robot"] = run != variant  # the variant aligns data-free
+        (run / "config.json").write_text(json.dumps(config))
+    summary = json.loads((variant / "summary.json").read_text())
+    del summary["methods"]["fedavg"]
+    (variant / "summary.json").write_text(json.dumps(summary))
+    text = write_results([base, variant, other], tmp_path / "page.md", "T", "cmd").read_text()
+    # seed by seed against base's FedAvg (0.2, 0.6): +0.2 and +0.3
+    assert (
+        "| `variant` | 2 | 5 × 100 | 0.5 | independent, align data-free | – | 0.650 ± 0.250 | +0.250 ± 0.050 (FedAvg of `base`) |"
+        in text
+    )
+    config = json.loads((variant / "config.json").read_text())
+    config["config"]["train"]["lr"] = 3e-3  # a FedAvg of other settings is no baseline
+    (variant / "config.json").write_text(json.dumps(config))
+    text = write_results([base, variant, other], tmp_path / "page.md", "T", "cmd").read_text()
+    assert "| `variant` | 2 | 5 × 100 | 0.5 | independent, align data-free | – | 0.650 ± 0.250 | – |" in text
 
 
 def test_fleetmerge_results_prints_the_table_over_its_runs(tmp_path: Any, capsys: Any) -> None:

@@ -157,11 +157,33 @@ def _paired_gain(result: dict[str, Any], base: dict[str, Any]) -> str:
     return f"{gains.mean():+.3f} ± {gains.std():.3f}"
 
 
+FEDAVG_KEYS = (
+    "benchmark", "preset", "options", "robots", "rounds", "local_steps", "fraction", "start", "seeds",
+    "train", "server", "eval_every",
+)  # fmt: skip
+"""The settings FedAvg's result depends on: two runs that agree on them have the same FedAvg, seed by
+seed (every method of a seed trains on the same robots and batches; alignment settings do not enter)."""
+
+
+def _fedavg_for(
+    runs: Sequence[tuple[str, dict[str, Any], dict[str, Any]]], config: dict[str, Any]
+) -> tuple[str, dict[str, Any]] | None:
+    """A run on the page whose FedAvg is ``config``'s (the same :data:`FEDAVG_KEYS`), and that FedAvg."""
+    c = config["config"]
+    for name, summary, other in runs:
+        fedavg = summary["methods"].get("fedavg", {})
+        o = other["config"]
+        if "per_seed" in fedavg and all(k in c and k in o and c[k] == o[k] for k in FEDAVG_KEYS):
+            return name, fedavg
+    return None
+
+
 def overview(runs: Sequence[tuple[str, dict[str, Any], dict[str, Any]]]) -> tuple[list[str], list[list[str]]]:
     """Header and rows of one table over several runs: a row per run with its budget (rounds ×
     local steps, fraction, start), each merger's and joint training's score, and FLEET-MERGE's gain
-    over FedAvg paired by seed. No rows for fewer than two runs, or when no run has one of the
-    methods."""
+    over FedAvg paired by seed. A run without FedAvg (a FLEET-MERGE variant) is paired with the
+    FedAvg of a run on the page with the same fleet, budget and seeds, which the cell names. No rows
+    for fewer than two runs, or when no run has one of the methods."""
     present = [m for m in OVERVIEW_METHODS if any(m in summary["methods"] for _, summary, _ in runs)]
     header = ["run", "seeds", "rounds × local steps", "fraction", "start", *present, "fleet_merge − fedavg"]
     if len(runs) < 2 or not present:
@@ -182,8 +204,12 @@ def overview(runs: Sequence[tuple[str, dict[str, Any], dict[str, Any]]]) -> tupl
             f"{methods[m]['score_mean']:.3f} ± {methods[m]['score_std']:.3f}" if m in methods else "–"
             for m in present
         ]
-        both = all("per_seed" in methods.get(m, {}) for m in ("fleet_merge", "fedavg"))
-        gain = _paired_gain(methods["fleet_merge"], methods["fedavg"]) if both else "–"
+        gain = "–"
+        if "per_seed" in methods.get("fleet_merge", {}):
+            if "per_seed" in methods.get("fedavg", {}):
+                gain = _paired_gain(methods["fleet_merge"], methods["fedavg"])
+            elif (sibling := _fedavg_for(runs, config)) is not None:
+                gain = f"{_paired_gain(methods['fleet_merge'], sibling[1])} (FedAvg of `{sibling[0]}`)"
         rows.append([name, str(len(summary["seeds"])), *budget, *scores, gain])
     return header, rows
 
