@@ -227,6 +227,13 @@ def test_a_fleet_merge_variant_without_fedavg_is_paired_with_the_fedavg_of_its_s
     (variant / "config.json").write_text(json.dumps(config))
     text = write_results([base, variant, other], tmp_path / "page.md", "T", "cmd").read_text()
     assert "| `variant` | 2 | 5 × 100 | 0.5 | independent, align data-free | – | 0.650 ± 0.250 | – |" in text
+    summary = json.loads((other / "summary.json").read_text())
+    summary["methods"]["local"] = summary["methods"]["fedavg"] | {"score_mean": 0.95}
+    (other / "summary.json").write_text(json.dumps(summary))
+    text = write_results([base, variant, other], tmp_path / "page.md", "T", "cmd").read_text()
+    assert (
+        "| start | local | fedavg | fleet_merge | fleet_merge − fedavg |" in text
+    )  # a column once a run has it
 
 
 def test_fleetmerge_results_prints_the_table_over_its_runs(tmp_path: Any, capsys: Any) -> None:

@@ -147,8 +147,9 @@ def solved_table(run_dir: Path, summary: dict[str, Any], threshold: float = SOLV
     return [f"Tasks solved (success >= {threshold}):", "", markdown_table(header, rows), ""]
 
 
-OVERVIEW_METHODS = ("fedavg", "git_rebasin", "fleet_merge", "joint")
-"""The methods an overview of several runs sets side by side (the mergers and the upper bound)."""
+OVERVIEW_METHODS = ("local", "fedavg", "git_rebasin", "fleet_merge", "fleet_merge+finetune", "joint")
+"""The methods an overview of several runs sets side by side (each robot alone, the mergers, the merge
+fine-tuned on each robot, the upper bound); a column only when some run on the page has it."""
 
 
 def _paired_gain(result: dict[str, Any], base: dict[str, Any]) -> str:
