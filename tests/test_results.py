@@ -184,14 +184,14 @@ def test_a_page_of_several_runs_opens_with_one_table_and_pairs_the_gain_by_seed(
     (b / "config.json").write_text(json.dumps(config))
     text = write_results([a, b], tmp_path / "page.md", "T", "cmd").read_text()
     assert "| `b` | 2 | 5 × 100 | 0.5 | independent, align init weight_matching | 0.900" in text
-    assert "align init=weight_matching" in text  # and the run's own settings line names it
+    assert "init_diag=0.1, align init weight_matching" in text  # and the run's own settings line names it
     config["config"]["align_on_robot"] = False  # FLEET-MERGE aligned data-free, on the server
     (b / "config.json").write_text(json.dumps(config))
     text = write_results([a, b], tmp_path / "page.md", "T", "cmd").read_text()
     assert (
         "| `b` | 2 | 5 × 100 | 0.5 | independent, align init weight_matching, align data-free | 0.900" in text
     )
-    assert "align objective=weights (data-free, on the server)" in text
+    assert "init_diag=0.1, align init weight_matching, align data-free" in text  # the settings line too
     assert text.index("fleet_merge − fedavg") < text.index("## digits / default — `a`")
     single = write_results([a], tmp_path / "one.md", "T", "cmd").read_text()
     assert "fleet_merge − fedavg" not in single  # one run: its own table says it all

@@ -89,6 +89,16 @@ def _load(run_dir: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     return json.loads(summary_path.read_text()), json.loads((run_dir / "config.json").read_text())
 
 
+def _align_variants(c: dict[str, Any]) -> list[str]:
+    """Labels of FLEET-MERGE settings that differ from the paper's (older runs recorded neither)."""
+    labels = []
+    if c.get("align", {}).get("init", "identity") != "identity":
+        labels.append(f"align init {c['align']['init']}")
+    if not c.get("align_on_robot", True):
+        labels.append("align data-free")
+    return labels
+
+
 def _settings(config: dict[str, Any]) -> str:
     c = config["config"]
     keys = ("robots", "rounds", "local_steps", "fraction", "oneshot_steps", "joint_steps", "finetune_steps")
@@ -99,10 +109,7 @@ def _settings(config: dict[str, Any]) -> str:
     if "round_align_steps" in c:  # older runs did not record it
         align += f" (per round {c['round_align_steps']})"
     parts.append(f"{align} init_diag={c['align']['init_diag']}")
-    if c["align"].get("init", "identity") != "identity":  # older runs did not record it
-        parts.append(f"align init={c['align']['init']}")
-    if not c.get("align_on_robot", True):
-        parts.append("align objective=weights (data-free, on the server)")
+    parts += _align_variants(c)
     if "train" in c:
         train = c["train"]
         optimizer = train.get("optimizer", "adamw")
@@ -197,10 +204,7 @@ def overview(runs: Sequence[tuple[str, dict[str, Any], dict[str, Any]]]) -> tupl
             str(c.get("fraction", "?")),
             c.get("start", "shared"),  # older runs did not record it: they started shared
         ]
-        if c.get("align", {}).get("init", "identity") != "identity":
-            budget[-1] += f", align init {c['align']['init']}"
-        if not c.get("align_on_robot", True):
-            budget[-1] += ", align data-free"
+        budget[-1] = ", ".join([budget[-1], *_align_variants(c)])
         scores = [
             f"{methods[m]['score_mean']:.3f} ± {methods[m]['score_std']:.3f}" if m in methods else "–"
             for m in present
