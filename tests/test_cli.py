@@ -121,3 +121,17 @@ def test_jobs_is_refused_for_online_rl_before_anything_runs(tmp_path) -> None:  
             ]
         )
     assert not (tmp_path / "r").exists()
+
+
+def test_help_groups_the_options_and_lists_every_benchmarks_presets(capsys) -> None:  # type: ignore[no-untyped-def]
+    from fleetmerge.fleet.config import PRESETS
+
+    with pytest.raises(SystemExit) as exit_info:
+        build_parser().parse_args(["run", "--help"])
+    assert exit_info.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    for group in ("what to run:", "rounds of merging:", "FLEET-MERGE alignment:", "server optimiser:"):
+        assert group in text
+    for benchmark, presets in PRESETS.items():
+        assert f"{benchmark}: {', '.join(presets)}" in text
+    assert "(default: metaworld)" in text

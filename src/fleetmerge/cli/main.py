@@ -72,103 +72,140 @@ def _option(text: str) -> tuple[str, Any]:
     return key, None if value == "none" else value
 
 
-def _add_fleet_options(parser: argparse.ArgumentParser) -> None:
-    """The options of a fleet run (shared by ``run`` and ``flower simulate``)."""
-    parser.add_argument("--benchmark", default="digits", help=f"one of {sorted(PRESETS)}")
-    parser.add_argument("--preset", default="default", help="smoke, default or paper")
-    parser.add_argument("--methods", type=_csv, help=f"comma-separated subset of {', '.join(METHODS)}")
-    parser.add_argument(
+def _preset_help() -> str:
+    listed = "; ".join(f"{name}: {', '.join(presets)}" for name, presets in PRESETS.items())
+    return f"the benchmark's budgets (default: default). {listed}"
+
+
+def _add_fleet_options(parser: argparse.ArgumentParser) -> argparse._ArgumentGroup:
+    """The options of a fleet run (shared by ``run`` and ``flower simulate``), in ``--help`` groups.
+
+    Returns the last group, "output and machine", where ``run`` adds ``--jobs``.
+    """
+    what = parser.add_argument_group("what to run")
+    what.add_argument(
+        "--benchmark", default="digits", help=f"one of {sorted(PRESETS)} (default: %(default)s)"
+    )
+    what.add_argument("--preset", default="default", help=_preset_help())
+    what.add_argument("--methods", type=_csv, help=f"comma-separated subset of {', '.join(METHODS)}")
+    what.add_argument(
         "--tasks",
         help="the benchmark's tasks: metaworld mt10, mt50 or names a,b,... (one robot per task unless "
         "--robots says otherwise); the same as --option tasks=...",
     )
-    parser.add_argument("--robots", type=int)
-    parser.add_argument("--rounds", type=int)
-    parser.add_argument("--local-steps", type=int)
-    parser.add_argument("--fraction", type=float)
-    parser.add_argument(
+    what.add_argument("--robots", type=int, help="robots in the fleet (the preset's)")
+    what.add_argument("--seeds", type=_seeds, help="a count (3 = seeds 0,1,2) or a list (0,4,7)")
+    what.add_argument(
+        "--option",
+        type=_option,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a benchmark option, repeatable (e.g. episodes=50, hidden=128, onehot=1; an unknown key "
+        "lists the valid ones)",
+    )
+
+    rounds = parser.add_argument_group("rounds of merging")
+    rounds.add_argument("--rounds", type=int, help="merges in iterative merging (the preset's)")
+    rounds.add_argument("--local-steps", type=int, help="each robot's training steps between merges")
+    rounds.add_argument(
+        "--fraction", type=float, help="fraction of the robots that train in each round (0, 1]"
+    )
+    rounds.add_argument(
         "--start",
         choices=["shared", "independent"],
         help="iterative merging starts every robot from one global initialisation (shared, default) or "
         "each from its own, as robots that trained apart joining a fleet (independent; docs/fleet.md)",
     )
-    parser.add_argument("--seeds", type=_seeds, help="a count (3 = seeds 0,1,2) or a list (0,4,7)")
-    parser.add_argument("--finetune-steps", type=int)
-    parser.add_argument(
-        "--joint-steps",
-        type=int,
-        help="joint training's steps (default: the fleet's total, robots x rounds x local steps)",
+    rounds.add_argument(
+        "--eval-every", type=int, help="evaluate the global policy every N rounds, and at the end"
     )
-    parser.add_argument(
+    rounds.add_argument(
+        "--finetune-steps",
+        type=int,
+        help="after the last merge, each robot fine-tunes the merged policy this many steps on its own "
+        "data (fleet_merge+finetune; default 0: off)",
+    )
+
+    train = parser.add_argument_group("training")
+    train.add_argument(
         "--lr",
         type=float,
         help="learning rate of local, one-shot and joint training, and of the rounds unless --client-lr",
     )
-    parser.add_argument(
-        "--batch-size", type=int, help="windows per gradient step, every phase (the preset's)"
+    train.add_argument("--batch-size", type=int, help="windows per gradient step, every phase (the preset's)")
+    train.add_argument(
+        "--joint-steps",
+        type=int,
+        help="joint training's steps (default: the fleet's total, robots x rounds x local steps)",
     )
-    parser.add_argument(
-        "--eval-every", type=int, help="evaluate the global policy every N rounds, and at the end"
+    train.add_argument(
+        "--client-opt", choices=["adamw", "sgd"], help="robots' optimiser in merging rounds (default adamw)"
     )
-    parser.add_argument(
+    train.add_argument("--client-lr", type=float, help="robots' learning rate in merging rounds")
+
+    align = parser.add_argument_group("FLEET-MERGE alignment")
+    align.add_argument(
         "--align-steps",
         type=int,
-        help="FLEET-MERGE alignment steps per robot in one-shot merging (the preset's align.steps)",
+        help="alignment steps per robot in one-shot merging (the preset's align.steps)",
     )
-    parser.add_argument(
-        "--align-init",
-        choices=("identity", "weight_matching"),
-        help="where FLEET-MERGE's first alignment of a model starts: the identity (the paper's, the "
-        "default) or the weight-matching permutation, refined by the data objective",
-    )
-    parser.add_argument(
-        "--align-objective",
-        choices=("data", "weights"),
-        help="FLEET-MERGE's alignment objective: each robot's loss on its own data, on the robot "
-        "(data, the default), or the weight distance to the anchor, data-free on the server (weights)",
-    )
-    parser.add_argument(
+    align.add_argument(
         "--round-align-steps",
         type=int,
-        help="FLEET-MERGE alignment steps per robot in each round of iterative merging "
+        help="alignment steps per robot in each round of iterative merging "
         "(default: the preset's, 25 unless it says otherwise)",
     )
-    parser.add_argument(
+    align.add_argument(
+        "--align-init",
+        choices=("identity", "weight_matching"),
+        help="where the first alignment of a model starts: the identity (the paper's, the "
+        "default) or the weight-matching permutation, refined by the data objective",
+    )
+    align.add_argument(
+        "--align-objective",
+        choices=("data", "weights"),
+        help="the alignment objective: each robot's loss on its own data, on the robot "
+        "(data, the default), or the weight distance to the anchor, data-free on the server (weights)",
+    )
+
+    server = parser.add_argument_group("server optimiser")
+    server.add_argument(
         "--server-opt",
         choices=["none", "momentum", "adam"],
         help="server optimiser on each merge: none (default), momentum (FedAvgM) or adam (FedAdam); "
         "docs/fleet.md, 'Server optimisers'",
     )
-    parser.add_argument("--server-lr", type=float, help="server step size (default: momentum 1, adam 1e-3)")
-    parser.add_argument("--server-momentum", type=float, help="FedAvgM momentum / Adam beta1 (default 0.9)")
-    parser.add_argument(
+    server.add_argument("--server-lr", type=float, help="server step size (default: momentum 1, adam 1e-3)")
+    server.add_argument("--server-momentum", type=float, help="FedAvgM momentum / Adam beta1 (default 0.9)")
+    server.add_argument(
         "--server-schedule",
         choices=["constant", "cosine"],
         help="server step over the rounds: constant (default) or cosine decay to 0",
     )
-    parser.add_argument(
-        "--client-opt", choices=["adamw", "sgd"], help="robots' optimiser in merging rounds (default adamw)"
-    )
-    parser.add_argument("--client-lr", type=float, help="robots' learning rate in merging rounds")
-    parser.add_argument(
-        "--option", type=_option, action="append", default=[], help="benchmark option KEY=VALUE"
-    )
-    parser.add_argument("--out", type=Path, help="run directory (default: runs/<benchmark>-<preset>-<time>)")
-    parser.add_argument(
+
+    out = parser.add_argument_group("output and machine")
+    out.add_argument("--out", type=Path, help="run directory (default: runs/<benchmark>-<preset>-<time>)")
+    out.add_argument(
         "--cache",
         type=Path,
         default=None,
         help="dataset cache (default: $FLEETMERGE_CACHE or ~/.cache/fleetmerge)",
     )
-    parser.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
-    parser.add_argument("--device", choices=["auto", "cpu", "cuda"])
-    parser.add_argument(
+    out.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    out.add_argument(
+        "--device", choices=["auto", "cpu", "cuda"], help="where torch runs (default auto: CUDA when present)"
+    )
+    out.add_argument(
         "--threads",
         type=int,
         default=1,
         help="torch CPU threads (default 1: small recurrent policies run fastest so; docs/fleet.md)",
     )
-    parser.add_argument("-v", "--verbose", action="store_true")
+    out.add_argument(
+        "-v", "--verbose", action="store_true", help="log at INFO level (default: warnings only)"
+    )
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -177,8 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser(
         "run", help=f"run a fleet end to end and compare methods (default: {DEFAULT_BENCHMARK})"
     )
-    _add_fleet_options(run)
-    run.add_argument(
+    machine = _add_fleet_options(run)
+    machine.add_argument(
         "--jobs",
         type=int,
         default=1,

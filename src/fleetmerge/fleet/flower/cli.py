@@ -32,7 +32,7 @@ def _add_flower_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dp-clip", type=float, default=10.0, help="server-side DP clipping norm")
 
 
-def add_flower_parser(sub: Any, add_fleet_options: Callable[[argparse.ArgumentParser], None]) -> None:
+def add_flower_parser(sub: Any, add_fleet_options: Callable[[argparse.ArgumentParser], object]) -> None:
     """``flower simulate | certs | app | register | submit`` under ``fleetmerge``."""
     flower = sub.add_parser("flower", help="the fleet on Flower: simulate, or deploy on real machines")
     commands = flower.add_subparsers(dest="flower_command", required=True)
