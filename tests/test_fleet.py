@@ -311,3 +311,20 @@ def test_train_reports_the_first_and_the_last_tenth_of_its_losses() -> None:
     assert metrics["train/loss_first"] == pytest.approx(first, rel=1e-5)
     assert metrics["train/loss"] < 0.5 * metrics["train/loss_first"]
     assert train(core, robot, 0, config, torch.Generator()) == {}
+
+
+def test_a_run_keeps_the_weights_of_its_last_and_evaluated_rounds_only(cache: Path, tmp_path: Path) -> None:
+    config = _config(methods=("fedavg",), rounds=5, eval_every=2)
+    run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=cache)
+    state = tmp_path / "run" / "state" / "seed_0" / "fedavg"
+    assert sorted(p.stem for p in state.glob("round_*.json")) == [f"round_{r:04d}" for r in range(5)]
+    # rounds 1 and 3 were evaluated (every 2), round 4 is the last: the others' weights were dropped
+    assert sorted(p.stem for p in state.glob("round_*.safetensors")) == [
+        "round_0001",
+        "round_0003",
+        "round_0004",
+    ]
+    from fleetmerge.fleet.store import RunStore
+
+    with pytest.raises(ValueError, match="was not kept.*--eval-every"):
+        RunStore(tmp_path / "run").params("seed_0/fedavg/round_0002")

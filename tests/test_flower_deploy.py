@@ -182,10 +182,11 @@ def test_a_killed_supernode_and_a_restarted_serverapp(deployment: Deployment, tm
     time.sleep(1.0)
     done = [r for r in range(4) if store.record(key(r)) is not None]
     assert done[-1] < 3 and store.record(settings.key("fleet_merge", "flower_result")) is None
-    first = (Path(settings.out) / "state" / f"{key(0)}.safetensors").read_bytes()
+    # round 0's weights gave way to round 1's; its record would change (wall_s) were it redone
+    first = (Path(settings.out) / "state" / f"{key(0)}.json").read_bytes()
     deployment.start_node(1)  # robot 1 comes back
     deploy.submit_run(app.parent, deployment.address, ca)  # the same run config: resume
     result = _wait_record(store, settings.key("fleet_merge", "flower_result"), 300, deployment)
     assert result["rounds"] == 4
-    assert (Path(settings.out) / "state" / f"{key(0)}.safetensors").read_bytes() == first
+    assert (Path(settings.out) / "state" / f"{key(0)}.json").read_bytes() == first
     assert store.record(key(3))["accepted"]  # type: ignore[index]

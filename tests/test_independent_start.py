@@ -28,8 +28,16 @@ def _config(**kw: object) -> FleetConfig:
 
 
 def _round(run: Path, method: str, r: int) -> tuple[dict[str, torch.Tensor], dict[str, object]]:
+    """Round ``r``'s weights (kept for the last and the evaluated rounds) and record."""
     base = run / "state" / "seed_0" / method / f"round_{r:04d}"
-    return load_file(f"{base}.safetensors"), json.loads(Path(f"{base}.json").read_text())
+    return load_file(f"{base}.safetensors"), _record(run, method, r)
+
+
+def _record(run: Path, method: str, r: int) -> dict[str, object]:
+    record: dict[str, object] = json.loads(
+        (run / "state" / "seed_0" / method / f"round_{r:04d}.json").read_text()
+    )
+    return record
 
 
 def _spread(updates: list[Update]) -> float:
@@ -54,7 +62,7 @@ def test_round_zero_trains_each_robot_from_its_own_initialisation_and_fedavg_ave
     cache = tmp_path / "cache"
     seen: dict[str, dict[str, list[Update]]] = {"shared": {}, "independent": {}}
     for start in seen:
-        config = _config(start=start, methods=("fedavg",))
+        config = _config(start=start, methods=("fedavg",), eval_every=1)  # every round's weights kept
         run_fleet(
             config,
             make_benchmark(config),
@@ -80,16 +88,16 @@ def test_fleet_merge_and_git_rebasin_align_the_independent_round_zero_and_pay_fo
         start="independent", methods=("fedavg", "git_rebasin", "fleet_merge"), align=AlignConfig(steps=40)
     )
     summary = run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=cache)
-    _, plain = _round(tmp_path / "run", "fedavg", 0)
-    _, aligned = _round(tmp_path / "run", "fleet_merge", 0)
-    _, matched = _round(tmp_path / "run", "git_rebasin", 0)
+    plain = _record(tmp_path / "run", "fedavg", 0)
+    aligned = _record(tmp_path / "run", "fleet_merge", 0)
+    matched = _record(tmp_path / "run", "git_rebasin", 0)
     # independently initialised robots: the alignment moves units (from a shared start it does not)
     assert float(aligned["align/moved_fraction"]) > 0.1
     assert float(matched["align/moved_fraction"]) > 0.1
     # FLEET-MERGE on the robots: the anchor goes down and the aligned policies come up once more
     assert aligned["comm/bytes_up"] == 2 * plain["comm/bytes_up"]
     assert aligned["comm/bytes_down"] == 2 * plain["comm/bytes_down"]
-    _, later = _round(tmp_path / "run", "fleet_merge", 1)
+    later = _record(tmp_path / "run", "fleet_merge", 1)
     assert later["comm/bytes_up"] == plain["comm/bytes_up"]  # round 1 starts shared: as before
     assert set(summary["methods"]) == {"fedavg", "git_rebasin", "fleet_merge"}
 
@@ -102,9 +110,9 @@ def test_data_free_fleet_merge_aligns_round_zero_on_the_server_without_the_extra
         start="independent", methods=("fleet_merge",), align=AlignConfig(steps=40), align_on_robot=False
     )
     run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=tmp_path / "cache")
-    _, first = _round(tmp_path / "run", "fleet_merge", 0)
+    first = _record(tmp_path / "run", "fleet_merge", 0)
     assert float(first["align/moved_fraction"]) > 0.1  # independent robots: the distance moves units too
-    _, later = _round(tmp_path / "run", "fleet_merge", 1)
+    later = _record(tmp_path / "run", "fleet_merge", 1)
     assert first["comm/bytes_up"] == later["comm/bytes_up"]  # no anchor went down for the robots to align
 
 

@@ -258,6 +258,8 @@ def run_iterative(fleet: Fleet, method: str) -> tuple[Params, dict[str, Any]]:
         global_params, record = _one_round(fleet, method, r, work, round_cfg, global_params, server)
         record["wall_s"] = time.perf_counter() - start
         fleet.store.save(fleet.key(method, f"round_{r:04d}"), global_params, record)
+        if r:
+            fleet.store.supersede_round(fleet.key(method, f"round_{r - 1:04d}"))
         rounds.append(record)
         fleet.progress(f"{method} round {r + 1}/{cfg.rounds}")
     comm = sum(int(x["comm/bytes_up"]) + int(x["comm/bytes_down"]) for x in rounds)

@@ -47,6 +47,21 @@ class RunStore:
         for suffix in (".json", ".safetensors"):
             self._path(name, suffix).unlink(missing_ok=True)
 
+    def drop_params(self, name: str) -> None:
+        """Delete step ``name``'s weights and keep its record (a round the next one superseded)."""
+        self._path(name, ".safetensors").unlink(missing_ok=True)
+
+    def supersede_round(self, previous: str) -> None:
+        """After a round is saved, drop the weights of the round before it, unless it was evaluated.
+
+        Resuming needs only the last round's weights, so a 2 000-round run keeps a handful of
+        checkpoints instead of 2 000; an evaluated round (``eval/score_mean`` in its record) keeps its
+        weights, so every point of the evaluation curve can be inspected or re-scored later.
+        """
+        record = self.record(previous)
+        if record is not None and "eval/score_mean" not in record:
+            self.drop_params(previous)
+
     def record(self, name: str) -> dict[str, Any] | None:
         """The record of a completed step, or ``None``."""
         path = self._path(name, ".json")
@@ -60,6 +75,11 @@ class RunStore:
 
     def params(self, name: str, device: torch.device | str = "cpu") -> Params:
         path = self._path(name, ".safetensors")
+        if not path.exists() and self._path(name, ".json").exists():
+            raise ValueError(
+                f"{path} was not kept: a run keeps the weights of its last and its evaluated rounds only "
+                "(RunStore.supersede_round); evaluate more often (--eval-every) to keep more"
+            )
         try:
             return {k: v.to(device) for k, v in load_file(str(path)).items()}
         except (OSError, SafetensorError) as err:

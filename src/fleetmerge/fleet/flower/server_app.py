@@ -196,6 +196,8 @@ class Checkpointer:
             record["eval/score_mean"] = float(np.mean(list(self.evaluator(params).values())))
         record["wall_s"] = time.perf_counter() - state.started if state is not None else 0.0
         self.store.save(self.settings.key(self.settings.method, f"round_{r:04d}"), params, record)
+        if r:
+            self.store.supersede_round(self.settings.key(self.settings.method, f"round_{r - 1:04d}"))
         log.info("round %d checkpointed: accepted %s", r, record["accepted"])
         return MetricRecord({k: v for k, v in record.items() if k.startswith("eval/")})
 

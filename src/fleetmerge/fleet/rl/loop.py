@@ -236,6 +236,10 @@ def run_iterative(fleet: RLFleet, method: str) -> tuple[Params, dict[str, Any]]:
             name = fleet.key(method, f"round_{r:04d}", f"robot_{learner.robot}")
             fleet.store.save(name, learner.state_tensors(), learner.snapshot())
         fleet.store.save(fleet.key(method, f"round_{r:04d}"), global_params, record)
+        if r:  # resuming restores the robots from the last round only
+            fleet.store.supersede_round(fleet.key(method, f"round_{r - 1:04d}"))
+            for learner in learners:
+                fleet.store.remove(fleet.key(method, f"round_{r - 1:04d}", f"robot_{learner.robot}"))
         rounds.append(record)
         fleet.progress(f"{method} round {r + 1}/{cfg.rounds}")
     comm = sum(int(x["comm/bytes_up"]) + int(x["comm/bytes_down"]) for x in rounds)
