@@ -38,6 +38,12 @@ def test_metaworld_fleet_runs_end_to_end(tmp_path: Path) -> None:
     assert set(summary["methods"]["fedavg"]["per_task"]) == {"reach-v3", "drawer-close-v3"}
     for method in on_disk["methods"].values():
         assert all(v in (0.0, 1.0) for v in method["per_task"].values())  # one episode per task
+    # fleetmerge evaluate: the same episode count gives the run's scores, on the real simulator
+    from fleetmerge.fleet.rescore import rescore_run
+
+    again = rescore_run(tmp_path / "run", 1, cache_dir=tmp_path / "cache", make_benchmark=make_benchmark)
+    for name, method in on_disk["methods"].items():
+        assert again["methods"][name]["per_task"] == method["per_task"], name
 
 
 def test_evaluation_keeps_the_suite_and_one_subset_of_environments() -> None:

@@ -1,4 +1,5 @@
-"""``fleetmerge`` command line: ``run`` a fleet, ``report`` a finished run, ``collect`` demonstrations."""
+"""``fleetmerge`` command line: ``run`` a fleet, ``report`` or ``evaluate`` a finished run, ``collect``
+demonstrations."""
 
 from __future__ import annotations
 
@@ -236,6 +237,21 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         help="Markdown file appended verbatim (repeatable)",
     )
+    evaluate = sub.add_parser(
+        "evaluate",
+        help="score a finished run's policies again with more evaluation episodes per task",
+    )
+    evaluate.add_argument("run_dirs", type=Path, nargs="+")
+    evaluate.add_argument("--episodes", type=int, required=True, help="evaluation episodes per task")
+    evaluate.add_argument("--methods", type=_csv, help="a subset of the run's methods (default: all)")
+    evaluate.add_argument("--out", type=Path, help="also write a Markdown page, e.g. docs/results/x.md")
+    evaluate.add_argument("--title", default="fleetmerge evaluation")
+    evaluate.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        help="dataset cache (default: $FLEETMERGE_CACHE or ~/.cache/fleetmerge)",
+    )
     from fleetmerge.cli.collect import add_collect_parser
     from fleetmerge.fleet.flower.cli import add_flower_parser
 
@@ -401,6 +417,46 @@ def command_results(args: argparse.Namespace) -> int:
     return 0
 
 
+def command_evaluate(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from fleetmerge.eval.report import plain_table
+    from fleetmerge.fleet.rescore import HEADER, rescore_run, rows, write_page
+
+    results = []
+    try:
+        for run_dir in args.run_dirs:
+            with tqdm(desc=f"evaluate {run_dir.name}", unit="policy", dynamic_ncols=True) as bar:
+
+                def advance(what: str, bar: Any = bar) -> None:
+                    bar.set_postfix_str(what)
+                    bar.update()
+
+                cache = args.cache or default_cache()
+                results.append(
+                    rescore_run(
+                        run_dir,
+                        args.episodes,
+                        cache_dir=cache,
+                        make_benchmark=make_benchmark,
+                        methods=args.methods,
+                        progress=advance,
+                    )
+                )
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"fleetmerge evaluate: {err}") from None
+    print(plain_table(HEADER, [r for result in results for r in rows(result)]))
+    for run_dir in args.run_dirs:
+        print(f"evaluations: {run_dir / 'evaluations' / f'episodes_{args.episodes}.json'}")
+    if args.out is not None:
+        command = "fleetmerge evaluate " + " ".join(str(d) for d in args.run_dirs)
+        command += f" --episodes {args.episodes}"
+        command += f" --methods {','.join(args.methods)}" if args.methods else ""
+        command += f" --out {args.out} --title {shlex.quote(args.title)}"
+        print(write_page(results, args.out, args.title, command))
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv if argv is not None else sys.argv[1:] or ["run"])
@@ -422,7 +478,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         from fleetmerge.cli.collect import command_collect
 
         return command_collect(args, args.cache or default_cache())
-    commands = {"run": command_run, "report": command_report, "results": command_results}
+    commands = {
+        "run": command_run,
+        "report": command_report,
+        "results": command_results,
+        "evaluate": command_evaluate,
+    }
     return commands[args.command](args)
 
 

@@ -1,0 +1,212 @@
+"""Score a finished run's policies again with more evaluation episodes (``fleetmerge evaluate``).
+
+A run evaluates few episodes per task to stay short (Meta-World's presets: 5), so a task's success
+reads in steps of 0.2 and the count of tasks at success >= 0.5 moves by a few between seeds by
+chance alone. This loads the final weights each method left in the run directory and evaluates
+them again on the benchmark's fixed evaluation seeds. Episode ``e`` of a task always starts from the
+same reset, so the first episodes are the run's own: scoring with the run's count reproduces its
+numbers exactly (``tests/test_rescore.py``).
+
+Each (seed, method) evaluation is stored as a record in the run's state
+(``state/seed_<s>/<method>/eval_episodes_<n>.json``), so an interrupted re-scoring resumes and a
+second call reads what the first computed; the summary goes to ``evaluations/episodes_<n>.json``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fleetmerge.fleet.benchmarks.base import Benchmark
+from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
+from fleetmerge.fleet.phases import Fleet, build_fleet
+from fleetmerge.fleet.run import resolve_device
+from fleetmerge.fleet.store import RunStore
+from fleetmerge.policies.policy import write_json_atomic
+from fleetmerge.symmetry.spec import Params
+
+SOLVED = 0.5
+"""A task counts as solved at success >= this (the Meta-World issue's threshold)."""
+
+NOT_KEPT = {f"{m}+finetune": "the fine-tuned copies' weights are not kept" for m in MERGE_METHODS}
+"""Methods whose final weights a run does not store, and why (they are reported, not re-scored)."""
+
+
+def load_config(run_dir: Path) -> FleetConfig:
+    path = Path(run_dir) / "config.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist: {run_dir} is not a fleetmerge run directory")
+    return FleetConfig.from_json(json.loads(path.read_text())["config"])
+
+
+def final_policies(fleet: Fleet, method: str) -> list[tuple[Params, list[str]]]:
+    """``(weights, tasks)`` to evaluate for ``method``: one policy on every task, or for ``local``
+    each robot's own policy on the tasks it owns (as the run scored them)."""
+    store, key = fleet.store, fleet.key
+    if store.record(key(method, "result")) is None:
+        raise ValueError(
+            f"{method} of seed {fleet.seed} has not finished in {store.root.parent}: "
+            "finish it with fleetmerge run --out DIR --resume"
+        )
+    if method == "local":
+        out = []
+        for robot in fleet.robots:
+            owned = [t for t in fleet.tasks if fleet.data.task_owner[t] == robot.robot]
+            if owned:
+                out.append((store.params(key("local", f"robot_{robot.robot}"), fleet.device), owned))
+        return out
+    if method in MERGE_METHODS:
+        last = f"round_{fleet.config.rounds - 1:04d}"
+        return [(store.params(key(method, last), fleet.device), fleet.tasks)]
+    return [(store.params(key(method, "result"), fleet.device), fleet.tasks)]  # one-shot merges, joint
+
+
+def rescore_run(
+    run_dir: Path,
+    episodes: int,
+    *,
+    cache_dir: Path,
+    make_benchmark: Callable[[FleetConfig], Benchmark],
+    methods: Sequence[str] | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Evaluate every finished method of every seed of ``run_dir`` with ``episodes`` per task.
+
+    Returns (and writes to ``run_dir/evaluations/episodes_<n>.json``) per method: the score of each
+    seed, their mean and std, the mean per task, and the tasks at success >= 0.5 on the mean and on
+    each seed, beside the run's own score. The data comes from the cache as the run's did.
+    """
+    run_dir = Path(run_dir)
+    if episodes < 1:
+        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    config = load_config(run_dir)
+    if config.benchmark in RL_BENCHMARKS:
+        raise ValueError(
+            f"{config.benchmark} is an online-RL run; fleetmerge evaluate scores behaviour-cloning runs"
+        )
+    summary_path = run_dir / "summary.json"
+    if not summary_path.exists():
+        raise ValueError(
+            f"{run_dir} has not finished (no summary.json): fleetmerge run --out DIR --resume first"
+        )
+    summary = json.loads(summary_path.read_text())
+    ran = list(summary["methods"])  # the configured methods and the fine-tuning they led to
+    chosen = list(methods or ran)
+    unknown = sorted(set(chosen) - set(ran))
+    if unknown:
+        raise ValueError(f"{run_dir.name} did not run {unknown}; it ran {ran}")
+    skipped = {m: NOT_KEPT[m] for m in chosen if m in NOT_KEPT}
+    chosen = [m for m in chosen if m not in skipped]
+    base = make_benchmark(config)
+    if not hasattr(base, "eval_episodes"):
+        raise ValueError(
+            f"{config.benchmark} scores a fixed test set, not episodes: there is nothing to evaluate again"
+        )
+    run_episodes = int(base.eval_episodes)
+    benchmark = make_benchmark(replace(config, options={**dict(config.options), "eval_episodes": episodes}))
+    store, device = RunStore(run_dir), resolve_device(config.device)
+    emit = progress or (lambda _: None)
+    per_seed: dict[str, list[dict[str, float]]] = {m: [] for m in chosen}
+    for seed in config.seeds:
+        fleet = build_fleet(config, benchmark, seed, cache_dir=cache_dir, store=store, device=device)
+        for method in chosen:
+            name = fleet.key(method, f"eval_episodes_{episodes}")
+            record = store.computed(name, partial(_evaluate, fleet, method, episodes))
+            per_seed[method].append(record["per_task"])
+            emit(f"seed {seed} {method}")
+    result = {
+        "run": run_dir.name,
+        "benchmark": config.benchmark,
+        "seeds": list(config.seeds),
+        "episodes": episodes,
+        "run_episodes": run_episodes,
+        "methods": {m: _summarise(per_seed[m], summary["methods"].get(m, {})) for m in chosen},
+        "not_rescored": skipped,
+    }
+    write_json_atomic(result, run_dir / "evaluations" / f"episodes_{episodes}.json")
+    return result
+
+
+def _evaluate(fleet: Fleet, method: str, episodes: int) -> dict[str, Any]:
+    per_task: dict[str, float] = {}
+    for params, tasks in final_policies(fleet, method):
+        per_task.update(fleet.evaluate(params, tasks))
+    return {"method": method, "episodes": episodes, "per_task": per_task}
+
+
+def _summarise(seeds: list[dict[str, float]], original: dict[str, Any]) -> dict[str, Any]:
+    scores = [float(np.mean(list(s.values()))) for s in seeds]
+    tasks = sorted(seeds[0])
+    mean = {t: float(np.mean([s[t] for s in seeds])) for t in tasks}
+    return {
+        "per_seed": scores,
+        "score_mean": float(np.mean(scores)),
+        "score_std": float(np.std(scores)),
+        "per_task": mean,
+        "solved_on_mean": sum(v >= SOLVED for v in mean.values()),
+        "solved_per_seed": [sum(v >= SOLVED for v in s.values()) for s in seeds],
+        "tasks": len(tasks),
+        "run_score_mean": original.get("score_mean"),
+        "run_per_seed": original.get("per_seed"),
+    }
+
+
+HEADER = [
+    "run",
+    "method",
+    "score (mean ± std)",
+    "per seed",
+    f"tasks >= {SOLVED} (mean; per seed)",
+    "the run's score",
+]
+
+
+def rows(result: dict[str, Any]) -> list[list[str]]:
+    """One row per method of a :func:`rescore_run` result."""
+    out = []
+    for method, m in result["methods"].items():
+        solved = f"{m['solved_on_mean']} / {m['tasks']}; " + ", ".join(map(str, m["solved_per_seed"]))
+        run = (
+            "–"
+            if m["run_score_mean"] is None
+            else f"{m['run_score_mean']:.3f} ({result['run_episodes']} ep.)"
+        )
+        out.append(
+            [
+                result["run"],
+                method,
+                f"{m['score_mean']:.3f} ± {m['score_std']:.3f}",
+                ", ".join(f"{s:.3f}" for s in m["per_seed"]),
+                solved,
+                run,
+            ]
+        )
+    return out
+
+
+def write_page(results: Sequence[dict[str, Any]], out: Path, title: str, command: str) -> Path:
+    """A ``docs/results`` page: the table of every run, then each run's per-task means."""
+    from fleetmerge.eval.report import markdown_table
+
+    lines = [f"# {title}", "", f"Generated by `{command}` from the run directories below.", ""]
+    lines += [markdown_table(HEADER, [r for result in results for r in rows(result)]), ""]
+    for result in results:
+        lines += [f"## `{result['run']}`: {result['episodes']} evaluation episodes per task", ""]
+        lines += [f"Seeds {result['seeds']}; the run itself evaluated {result['run_episodes']} per task.", ""]
+        methods = list(result["methods"])
+        if not methods:
+            continue
+        tasks = sorted(result["methods"][methods[0]]["per_task"])
+        body = [[t, *(f"{result['methods'][m]['per_task'][t]:.2f}" for m in methods)] for t in tasks]
+        lines += [markdown_table(["task", *methods], body), ""]
+        for method, why in result["not_rescored"].items():
+            lines += [f"{method}: not evaluated again ({why}).", ""]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines))
+    return out

@@ -1,0 +1,103 @@
+"""``fleetmerge evaluate``: a finished run's policies scored again with more evaluation episodes."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from fleetmerge.cli.main import main, make_benchmark
+from fleetmerge.fleet.benchmarks.linear import LinearFleet
+from fleetmerge.fleet.config import FleetConfig, resolve_config
+from fleetmerge.fleet.rescore import rescore_run
+from fleetmerge.fleet.run import run_fleet
+from tiny import TINY_FLEET
+
+METHODS = ("local", "oneshot_fedavg", "fedavg", "fleet_merge", "joint")
+
+
+@pytest.fixture(scope="module")
+def linear_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("rescore")
+    config = resolve_config(
+        "linear",
+        "smoke",
+        {
+            **TINY_FLEET,
+            "methods": METHODS,
+            "finetune_steps": 2,
+            "options": {"eval_episodes": 4, "episodes": 8},
+        },
+    )
+    run_fleet(config, make_benchmark(config), root / "run", cache_dir=root / "cache")
+    return root / "run", root / "cache"
+
+
+def test_the_runs_own_episode_count_reproduces_its_scores(linear_run: tuple[Path, Path]) -> None:
+    run, cache = linear_run
+    result = rescore_run(run, 4, cache_dir=cache, make_benchmark=make_benchmark)
+    for method in METHODS:
+        stored = json.loads((run / "state" / "seed_0" / method / "result.json").read_text())
+        assert result["methods"][method]["per_task"] == stored["per_task"], method
+        assert result["methods"][method]["per_seed"] == [stored["score_mean"]], method
+    # the fine-tuned copies are not kept: reported, not scored
+    assert "fleet_merge+finetune" not in result["methods"]
+    assert "not kept" in result["not_rescored"]["fleet_merge+finetune"]
+    on_disk = json.loads((run / "evaluations" / "episodes_4.json").read_text())
+    assert on_disk == json.loads(json.dumps(result))
+
+
+@dataclass
+class _NoEvaluation(LinearFleet):
+    def evaluate(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        raise AssertionError("evaluated again")
+
+
+def test_more_episodes_are_stored_so_a_second_call_evaluates_nothing(linear_run: tuple[Path, Path]) -> None:
+    run, cache = linear_run
+    first = rescore_run(run, 12, cache_dir=cache, make_benchmark=make_benchmark, methods=["fedavg", "joint"])
+    assert set(first["methods"]) == {"fedavg", "joint"} and first["run_episodes"] == 4
+    record = json.loads((run / "state" / "seed_0" / "fedavg" / "eval_episodes_12.json").read_text())
+    assert record["per_task"] == first["methods"]["fedavg"]["per_task"]
+    stored = json.loads((run / "state" / "seed_0" / "fedavg" / "result.json").read_text())
+    assert record["per_task"] != stored["per_task"]  # 12 episodes are not the run's 4
+
+    def frozen(config: FleetConfig) -> LinearFleet:
+        return _NoEvaluation(robots=config.robots, **dict(config.options))
+
+    again = rescore_run(run, 12, cache_dir=cache, make_benchmark=frozen, methods=["fedavg", "joint"])
+    assert again["methods"] == first["methods"]
+
+
+def test_the_command_prints_a_table_and_writes_a_page(
+    linear_run: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run, cache = linear_run
+    page = tmp_path / "page.md"
+    argv = ["evaluate", str(run), "--episodes", "4", "--methods", "fedavg,joint", "--cache", str(cache)]
+    assert main([*argv, "--out", str(page), "--title", "Linear, again"]) == 0
+    out = capsys.readouterr().out
+    assert "score (mean ± std)" in out and "fedavg" in out and "episodes_4.json" in out
+    text = page.read_text()
+    assert text.startswith("# Linear, again") and "fleetmerge evaluate" in text and "| joint" in text
+
+
+def test_bad_requests_say_what_is_wrong(linear_run: tuple[Path, Path], tmp_path: Path) -> None:
+    run, cache = linear_run
+    with pytest.raises(ValueError, match="did not run.*git_rebasin"):
+        rescore_run(run, 4, cache_dir=cache, make_benchmark=make_benchmark, methods=["git_rebasin"])
+    with pytest.raises(ValueError, match="at least 1"):
+        rescore_run(run, 0, cache_dir=cache, make_benchmark=make_benchmark)
+    with pytest.raises(FileNotFoundError, match="not a fleetmerge run directory"):
+        rescore_run(tmp_path, 4, cache_dir=cache, make_benchmark=make_benchmark)
+    config = resolve_config("digits", "smoke", {**TINY_FLEET, "methods": ("fedavg",)})
+    run_fleet(config, make_benchmark(config), tmp_path / "digits", cache_dir=cache)
+    with pytest.raises(ValueError, match="fixed test set"):
+        rescore_run(tmp_path / "digits", 4, cache_dir=cache, make_benchmark=make_benchmark)
+    (tmp_path / "digits" / "summary.json").unlink()
+    with pytest.raises(ValueError, match="has not finished.*--resume"):
+        rescore_run(tmp_path / "digits", 4, cache_dir=cache, make_benchmark=make_benchmark)
+    with pytest.raises(SystemExit, match="fleetmerge evaluate: .*has not finished"):
+        main(["evaluate", str(tmp_path / "digits"), "--episodes", "4", "--cache", str(cache)])
