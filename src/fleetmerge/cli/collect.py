@@ -24,6 +24,8 @@ def _ints(text: str) -> tuple[int, ...]:
 
 
 def add_collect_parser(sub: Any) -> None:
+    from fleetmerge.cli.main import add_cache_option
+
     collect = sub.add_parser("collect", help="collect expert demonstrations into the dataset cache")
     collect.add_argument("--benchmark", required=True, choices=["tools", "metaworld"])
     collect.add_argument(
@@ -51,9 +53,7 @@ def add_collect_parser(sub: Any) -> None:
     collect.add_argument("--onehot", action="store_true", help="metaworld: append the one-hot task id")
     collect.add_argument("--max-steps", type=int, default=500, help="metaworld: episode horizon")
     collect.add_argument("--out", type=Path, help="directory of the files (default: the benchmark's cache)")
-    collect.add_argument(
-        "--cache", type=Path, help="dataset cache (default: $FLEETMERGE_CACHE or ~/.cache/fleetmerge)"
-    )
+    add_cache_option(collect)
 
 
 def command_collect(args: argparse.Namespace, cache: Path) -> int:

@@ -51,6 +51,16 @@ def default_cache() -> Path:
     return Path(os.environ.get("FLEETMERGE_CACHE", Path.home() / ".cache" / "fleetmerge"))
 
 
+def add_cache_option(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """``--cache``: where datasets live (read by every command that needs data; ``default_cache``)."""
+    parser.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        help="dataset cache (default: $FLEETMERGE_CACHE or ~/.cache/fleetmerge)",
+    )
+
+
 def _csv(text: str) -> tuple[str, ...]:
     return tuple(x.strip() for x in text.split(",") if x.strip())
 
@@ -83,7 +93,18 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> argparse._ArgumentGro
 
     Returns the last group, "output and machine", where ``run`` adds ``--jobs``.
     """
-    what = parser.add_argument_group("what to run")
+    _what_to_run(parser.add_argument_group("what to run"))
+    _rounds_of_merging(parser.add_argument_group("rounds of merging"))
+    _training(parser.add_argument_group("training"))
+    _alignment(parser.add_argument_group("FLEET-MERGE alignment"))
+    _server_optimiser(parser.add_argument_group("server optimiser"))
+    out = parser.add_argument_group("output and machine")
+    _output_and_machine(out)
+    return out
+
+
+def _what_to_run(what: argparse._ArgumentGroup) -> None:
+    """Benchmark, preset, methods, tasks, robots, seeds, benchmark options."""
     what.add_argument(
         "--benchmark", default="digits", help=f"one of {sorted(PRESETS)} (default: %(default)s)"
     )
@@ -106,7 +127,9 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> argparse._ArgumentGro
         "lists the valid ones)",
     )
 
-    rounds = parser.add_argument_group("rounds of merging")
+
+def _rounds_of_merging(rounds: argparse._ArgumentGroup) -> None:
+    """How iterative merging runs: rounds, local steps, fraction, start, evaluation, fine-tuning."""
     rounds.add_argument("--rounds", type=int, help="merges in iterative merging (the preset's)")
     rounds.add_argument("--local-steps", type=int, help="each robot's training steps between merges")
     rounds.add_argument(
@@ -128,7 +151,9 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> argparse._ArgumentGro
         "data (fleet_merge+finetune; default 0: off)",
     )
 
-    train = parser.add_argument_group("training")
+
+def _training(train: argparse._ArgumentGroup) -> None:
+    """Behaviour-cloning training of every phase, and the robots' optimiser in the rounds."""
     train.add_argument(
         "--lr",
         type=float,
@@ -145,7 +170,9 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> argparse._ArgumentGro
     )
     train.add_argument("--client-lr", type=float, help="robots' learning rate in merging rounds")
 
-    align = parser.add_argument_group("FLEET-MERGE alignment")
+
+def _alignment(align: argparse._ArgumentGroup) -> None:
+    """FLEET-MERGE's alignment: steps, start and objective."""
     align.add_argument(
         "--align-steps",
         type=int,
@@ -170,7 +197,9 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> argparse._ArgumentGro
         "(data, the default), or the weight distance to the anchor, data-free on the server (weights)",
     )
 
-    server = parser.add_argument_group("server optimiser")
+
+def _server_optimiser(server: argparse._ArgumentGroup) -> None:
+    """The server's step on each merge (FedAvgM, FedAdam)."""
     server.add_argument(
         "--server-opt",
         choices=["none", "momentum", "adam"],
@@ -185,14 +214,11 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> argparse._ArgumentGro
         help="server step over the rounds: constant (default) or cosine decay to 0",
     )
 
-    out = parser.add_argument_group("output and machine")
+
+def _output_and_machine(out: argparse._ArgumentGroup) -> None:
+    """Run directory, cache, resume, device and threads."""
     out.add_argument("--out", type=Path, help="run directory (default: runs/<benchmark>-<preset>-<time>)")
-    out.add_argument(
-        "--cache",
-        type=Path,
-        default=None,
-        help="dataset cache (default: $FLEETMERGE_CACHE or ~/.cache/fleetmerge)",
-    )
+    add_cache_option(out)
     out.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     out.add_argument(
         "--device", choices=["auto", "cpu", "cuda"], help="where torch runs (default auto: CUDA when present)"
@@ -206,7 +232,6 @@ def _add_fleet_options(parser: argparse.ArgumentParser) -> argparse._ArgumentGro
     out.add_argument(
         "-v", "--verbose", action="store_true", help="log at INFO level (default: warnings only)"
     )
-    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -246,12 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--methods", type=_csv, help="a subset of the run's methods (default: all)")
     evaluate.add_argument("--out", type=Path, help="also write a Markdown page, e.g. docs/results/x.md")
     evaluate.add_argument("--title", default="fleetmerge evaluation")
-    evaluate.add_argument(
-        "--cache",
-        type=Path,
-        default=None,
-        help="dataset cache (default: $FLEETMERGE_CACHE or ~/.cache/fleetmerge)",
-    )
+    add_cache_option(evaluate)
     from fleetmerge.cli.collect import add_collect_parser
     from fleetmerge.fleet.flower.cli import add_flower_parser
 
@@ -342,13 +362,13 @@ def expected_steps(config: FleetConfig) -> int:
     return per_seed * len(config.seeds)
 
 
-def progress_bar(config: FleetConfig) -> tuple[Any, Callable[[str], None]]:
-    """A tqdm bar over the run's progress events, and the callback that advances it."""
+def progress_bar(
+    desc: str, total: int | None = None, unit: str = "step"
+) -> tuple[Any, Callable[[str], None]]:
+    """A tqdm bar over progress events, and the callback that advances it (labelled by the event)."""
     from tqdm import tqdm
 
-    bar = tqdm(
-        total=expected_steps(config), desc=f"{config.benchmark}/{config.preset}", unit="step", file=sys.stderr
-    )
+    bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr)
 
     def progress(label: str) -> None:
         bar.set_postfix_str(label, refresh=False)
@@ -363,7 +383,7 @@ def command_run(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     out = args.out or Path("runs") / f"{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
-    bar, progress = progress_bar(config)
+    bar, progress = progress_bar(f"{config.benchmark}/{config.preset}", expected_steps(config))
     try:
         if config.benchmark in RL_BENCHMARKS:  # online RL: robots learn from their own environments
             from fleetmerge.fleet.rl.loop import run_rl_fleet
@@ -418,29 +438,22 @@ def command_results(args: argparse.Namespace) -> int:
 
 
 def command_evaluate(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from fleetmerge.eval.report import plain_table
     from fleetmerge.fleet.rescore import HEADER, rescore_run, rows, write_page
 
     results = []
     try:
         for run_dir in args.run_dirs:
-            with tqdm(desc=f"evaluate {run_dir.name}", unit="policy", dynamic_ncols=True) as bar:
-
-                def advance(what: str, bar: Any = bar) -> None:
-                    bar.set_postfix_str(what)
-                    bar.update()
-
-                cache = args.cache or default_cache()
+            bar, progress = progress_bar(f"evaluate {run_dir.name}", unit="policy")
+            with bar:
                 results.append(
                     rescore_run(
                         run_dir,
                         args.episodes,
-                        cache_dir=cache,
+                        cache_dir=args.cache or default_cache(),
                         make_benchmark=make_benchmark,
                         methods=args.methods,
-                        progress=advance,
+                        progress=progress,
                     )
                 )
     except (FileNotFoundError, ValueError) as err:

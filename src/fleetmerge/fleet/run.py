@@ -104,6 +104,28 @@ def versions() -> dict[str, str]:
     }
 
 
+def read_run_config(out: Path) -> FleetConfig:
+    """The configuration a run directory was started with (its ``config.json``).
+
+    Read through ``FleetConfig``, so a run started before a setting existed reads with its default;
+    a setting this version does not know (a newer or an older fleetmerge's) is refused.
+    """
+    config_path = Path(out) / "config.json"
+    if not config_path.exists():
+        raise FileNotFoundError(f"{config_path} does not exist: {out} is not a fleetmerge run directory")
+    try:
+        raw = json.loads(config_path.read_text())["config"]
+        unknown = sorted(set(raw) - {f.name for f in fields(FleetConfig)})
+        if unknown:
+            raise ValueError(f"unknown settings {unknown}")
+        return FleetConfig.from_json(raw)
+    except (KeyError, TypeError, ValueError) as err:
+        raise RunDirError(
+            f"{config_path} is not a configuration this fleetmerge can read ({err}); use the fleetmerge "
+            "version that started it (config.json 'versions')"
+        ) from None
+
+
 def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
     """Create ``out`` with ``config.json``, or check that a resumed run has the same configuration."""
     config_path = out / "config.json"
@@ -112,20 +134,10 @@ def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
             raise RunDirError(
                 f"{out} already holds a run; pass --resume to continue it or choose another --out"
             )
-        # read through FleetConfig, so a run started before a setting existed resumes with its default;
-        # a setting this version does not know (a newer or an older fleetmerge's) is refused
-        raw = json.loads(config_path.read_text())["config"]
-        unknown = sorted(set(raw) - {f.name for f in fields(FleetConfig)})
         try:
-            if unknown:
-                raise ValueError(f"unknown settings {unknown}")
-            saved = json.loads(json.dumps(FleetConfig.from_json(raw).to_json()))
-        except (KeyError, TypeError, ValueError) as err:
-            raise RunDirError(
-                f"{config_path} is not a configuration this fleetmerge can resume ({err}); "
-                "resume it with the fleetmerge version that started it (config.json 'versions'), "
-                "or choose another --out"
-            ) from None
+            saved = json.loads(json.dumps(read_run_config(out).to_json()))
+        except RunDirError as err:
+            raise RunDirError(f"{err}, or choose another --out") from None
         wanted = json.loads(json.dumps(config.to_json()))
         if saved != wanted:
             diff = sorted(k for k in saved.keys() | wanted.keys() if saved.get(k) != wanted.get(k))
