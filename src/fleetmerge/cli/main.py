@@ -1,5 +1,5 @@
-"""``fleetmerge`` command line: ``run`` a fleet, ``report`` or ``evaluate`` a finished run, ``collect``
-demonstrations."""
+"""``fleetmerge`` command line: ``run`` a fleet, ``report`` or ``evaluate`` a finished run, ``combine``
+runs on different seeds, ``collect`` demonstrations."""
 
 from __future__ import annotations
 
@@ -272,6 +272,12 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--out", type=Path, help="also write a Markdown page, e.g. docs/results/x.md")
     evaluate.add_argument("--title", default="fleetmerge evaluation")
     add_cache_option(evaluate)
+    combine = sub.add_parser(
+        "combine",
+        help="one run from finished runs of one configuration on different seeds (e.g. from two machines)",
+    )
+    combine.add_argument("run_dirs", type=Path, nargs="+")
+    combine.add_argument("--out", type=Path, required=True, help="the combined run directory (new)")
     from fleetmerge.cli.collect import add_collect_parser
     from fleetmerge.fleet.flower.cli import add_flower_parser
 
@@ -470,6 +476,20 @@ def command_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def command_combine(args: argparse.Namespace) -> int:
+    from fleetmerge.eval.report import format_table
+    from fleetmerge.fleet.combine import combine_runs
+
+    try:
+        summary = combine_runs(args.run_dirs, args.out)
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"fleetmerge combine: {err}") from None
+    print(format_table(summary))
+    print(f"\nseeds {summary['seeds']}   report: {args.out / 'report.md'}", end="   ")
+    print(f"summary: {args.out / 'summary.json'}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv if argv is not None else sys.argv[1:] or ["run"])
@@ -496,6 +516,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "report": command_report,
         "results": command_results,
         "evaluate": command_evaluate,
+        "combine": command_combine,
     }
     return commands[args.command](args)
 
