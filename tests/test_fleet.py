@@ -130,7 +130,7 @@ class _DiesInAWorker(DigitsFleet):
 def test_a_dead_seed_process_names_the_remedy_and_the_run_resumes(cache: Path, tmp_path: Path) -> None:
     config = _config(methods=("local", "fedavg"), seeds=(0, 1))
     dying = _DiesInAWorker(robots=config.robots, **dict(config.options))
-    with pytest.raises(SeedProcessError, match="--resume and fewer --jobs"):
+    with pytest.raises(SeedProcessError, match="again with fewer --jobs, and --resume"):
         run_fleet(config, dying, tmp_path / "run", cache_dir=cache, jobs=2)
     assert not (tmp_path / "run" / "summary.json").exists()
     resumed = run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=cache, resume=True)

@@ -101,3 +101,26 @@ def test_bad_requests_say_what_is_wrong(linear_run: tuple[Path, Path], tmp_path:
         rescore_run(tmp_path / "digits", 4, cache_dir=cache, make_benchmark=make_benchmark)
     with pytest.raises(SystemExit, match="fleetmerge evaluate: .*has not finished"):
         main(["evaluate", str(tmp_path / "digits"), "--episodes", "4", "--cache", str(cache)])
+
+
+def test_seeds_evaluated_in_processes_score_as_in_this_one(tmp_path: Path) -> None:
+    config = resolve_config(
+        "linear",
+        "smoke",
+        {**TINY_FLEET, "methods": ("fedavg",), "seeds": (0, 1), "options": {"eval_episodes": 2}},
+    )
+    run, cache = tmp_path / "run", tmp_path / "cache"
+    run_fleet(config, make_benchmark(config), run, cache_dir=cache)
+    labels: list[str] = []
+    apart = rescore_run(
+        run, 6, cache_dir=cache, make_benchmark=make_benchmark, jobs=2, progress=labels.append
+    )
+    assert sorted(labels) == ["seed 0: fedavg", "seed 1: fedavg"]
+    assert len(set(apart["methods"]["fedavg"]["per_seed"])) == 2  # two seeds, two policies
+    for seed in (0, 1):
+        (run / "state" / f"seed_{seed}" / "fedavg" / "eval_episodes_6.json").unlink()
+    labels.clear()
+    here = rescore_run(run, 6, cache_dir=cache, make_benchmark=make_benchmark, progress=labels.append)
+    assert here["methods"] == apart["methods"] and labels == ["seed 0: fedavg", "seed 1: fedavg"]
+    with pytest.raises(ValueError, match="jobs must be at least 1"):
+        rescore_run(run, 6, cache_dir=cache, make_benchmark=make_benchmark, jobs=0)

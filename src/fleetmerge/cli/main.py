@@ -271,6 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--methods", type=_csv, help="a subset of the run's methods (default: all)")
     evaluate.add_argument("--out", type=Path, help="also write a Markdown page, e.g. docs/results/x.md")
     evaluate.add_argument("--title", default="fleetmerge evaluation")
+    evaluate.add_argument(
+        "--jobs", type=int, default=1, help="seeds evaluated at once, each in its own process (default 1)"
+    )
     add_cache_option(evaluate)
     combine = sub.add_parser(
         "combine",
@@ -446,6 +449,7 @@ def command_results(args: argparse.Namespace) -> int:
 def command_evaluate(args: argparse.Namespace) -> int:
     from fleetmerge.eval.report import plain_table
     from fleetmerge.fleet.rescore import HEADER, rescore_run, rows, write_page
+    from fleetmerge.fleet.run import SeedProcessError
 
     results = []
     try:
@@ -460,9 +464,10 @@ def command_evaluate(args: argparse.Namespace) -> int:
                         make_benchmark=make_benchmark,
                         methods=args.methods,
                         progress=progress,
+                        jobs=args.jobs,
                     )
                 )
-    except (FileNotFoundError, ValueError) as err:
+    except (FileNotFoundError, ValueError, SeedProcessError) as err:
         raise SystemExit(f"fleetmerge evaluate: {err}") from None
     print(plain_table(HEADER, [r for result in results for r in rows(result)]))
     for run_dir in args.run_dirs:

@@ -22,12 +22,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from fleetmerge.eval.results import SOLVED, page_header
 from fleetmerge.fleet.benchmarks.base import Benchmark
 from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
 from fleetmerge.fleet.phases import Fleet, build_fleet
-from fleetmerge.fleet.run import read_run_config, resolve_device
+from fleetmerge.fleet.run import read_run_config, resolve_device, run_seeds_in_processes, seed_progress
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies.policy import write_json_atomic
 from fleetmerge.symmetry.spec import Params
@@ -66,8 +67,10 @@ def rescore_run(
     make_benchmark: Callable[[FleetConfig], Benchmark],
     methods: Sequence[str] | None = None,
     progress: Callable[[str], None] | None = None,
+    jobs: int = 1,
 ) -> dict[str, Any]:
-    """Evaluate every finished method of every seed of ``run_dir`` with ``episodes`` per task.
+    """Evaluate every finished method of every seed of ``run_dir`` with ``episodes`` per task;
+    ``jobs > 1`` evaluates that many seeds at once, each in its own process (as ``run --jobs``).
 
     Returns (and writes to ``run_dir/evaluations/episodes_<n>.json``) per method: the score of each
     seed, their mean and std, the mean per task, and the tasks at success >= 0.5 on the mean and on
@@ -101,16 +104,19 @@ def rescore_run(
         )
     run_episodes = int(base.eval_episodes)
     benchmark = make_benchmark(replace(config, options={**dict(config.options), "eval_episodes": episodes}))
-    store, device = RunStore(run_dir), resolve_device(config.device)
+    device = resolve_device(config.device)
     emit = progress or (lambda _: None)
-    per_seed: dict[str, list[dict[str, float]]] = {m: [] for m in chosen}
-    for seed in config.seeds:
-        fleet = build_fleet(config, benchmark, seed, cache_dir=cache_dir, store=store, device=device)
-        for method in chosen:
-            name = fleet.key(method, f"eval_episodes_{episodes}")
-            record = store.computed(name, partial(_evaluate, fleet, method, episodes))
-            per_seed[method].append(record["per_task"])
-            emit(f"seed {seed} {method}")
+    if jobs < 1:
+        raise ValueError(f"jobs must be at least 1, got {jobs}")
+    work = partial(_evaluate_seed, methods=tuple(chosen), episodes=episodes)
+    if jobs > 1 and len(config.seeds) > 1:
+        scores = run_seeds_in_processes(config, benchmark, run_dir, cache_dir, device, jobs, emit, work)
+    else:
+        scores = {}
+        for seed in config.seeds:
+            label = partial(_labelled, emit, seed)
+            scores[seed] = work(config, benchmark, seed, run_dir, cache_dir, str(device), progress=label)
+    per_seed = {m: [scores[seed][m] for seed in config.seeds] for m in chosen}
     result = {
         "run": run_dir.name,
         "benchmark": config.benchmark,
@@ -122,6 +128,37 @@ def rescore_run(
     }
     write_json_atomic(result, run_dir / "evaluations" / f"episodes_{episodes}.json")
     return result
+
+
+def _evaluate_seed(
+    config: FleetConfig,
+    benchmark: Benchmark,
+    seed: int,
+    run_dir: Path,
+    cache_dir: Path,
+    device: str,
+    *,
+    methods: Sequence[str],
+    episodes: int,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, dict[str, float]]:
+    """Per task scores of ``methods`` of one seed, each computed once and stored (in this process, or
+    in a seed process of :func:`~fleetmerge.fleet.run.run_seeds_in_processes`)."""
+    store = RunStore(run_dir)
+    fleet = build_fleet(
+        config, benchmark, seed, cache_dir=cache_dir, store=store, device=torch.device(device)
+    )
+    emit = progress or seed_progress(seed)
+    out = {}
+    for method in methods:
+        name = fleet.key(method, f"eval_episodes_{episodes}")
+        out[method] = store.computed(name, partial(_evaluate, fleet, method, episodes))["per_task"]
+        emit(method)
+    return out
+
+
+def _labelled(progress: Callable[[str], None], seed: int, label: str) -> None:
+    progress(f"seed {seed}: {label}")  # as a seed process's labels read (seed_progress)
 
 
 def _evaluate(fleet: Fleet, method: str, episodes: int) -> dict[str, Any]:

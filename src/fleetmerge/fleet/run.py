@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 from dataclasses import fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -249,7 +249,9 @@ def run_fleet(
     emit = progress or (lambda _: None)
     parallel = jobs > 1 and len(config.seeds) > 1
     if parallel:
-        outcomes = _run_seeds_in_processes(config, benchmark, out, cache_dir, device, jobs, emit)
+        outcomes: dict[int, SeedOutcome] = run_seeds_in_processes(
+            config, benchmark, out, cache_dir, device, jobs, emit, _seed_in_process
+        )
     else:
         outcomes = {}
         for seed in config.seeds:
@@ -276,11 +278,13 @@ def run_fleet(
     return summary
 
 
+T = TypeVar("T")
+
 SeedOutcome = tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, Any], int, int]
 """One seed's results, metric rows, barriers, pooled-data bytes and parameter bytes."""
 
 
-def _run_seeds_in_processes(
+def run_seeds_in_processes(
     config: FleetConfig,
     benchmark: Benchmark,
     out: Path,
@@ -288,8 +292,12 @@ def _run_seeds_in_processes(
     device: torch.device,
     jobs: int,
     progress: Callable[[str], None],
-) -> dict[int, SeedOutcome]:
-    """Every seed in a pool of ``jobs`` spawned processes; their progress relayed to ``progress``."""
+    work: Callable[..., T],
+) -> dict[int, T]:
+    """``work(config, benchmark, seed, out, cache_dir, device)`` for every seed (a seed's run:
+    :func:`_seed_in_process`), in a pool of ``jobs`` spawned processes; their progress labels
+    (:func:`seed_progress`) relayed to ``progress``. ``work`` must be picklable: a
+    module-level function, or a ``functools.partial`` of one."""
     import multiprocessing as mp
     import pickle
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -306,7 +314,7 @@ def _run_seeds_in_processes(
         benchmark.prepare(cache_dir, seed)
     threads = torch.get_num_threads()
     context = mp.get_context("spawn")
-    outcomes: dict[int, SeedOutcome] = {}
+    outcomes: dict[int, T] = {}
     # a plain queue handed to each worker at its start, not a Manager: a manager's server process
     # would outlive a killed run, and keep the resource tracker alive with it
     events = context.Queue()
@@ -316,7 +324,7 @@ def _run_seeds_in_processes(
     )  # fmt: skip
     with pool:
         futures = {
-            pool.submit(_seed_in_process, config, benchmark, seed, out, cache_dir, str(device)): seed
+            pool.submit(work, config, benchmark, seed, out, cache_dir, str(device)): seed
             for seed in config.seeds
         }
         pending = set(futures)
@@ -329,8 +337,9 @@ def _run_seeds_in_processes(
         except BrokenProcessPool as err:
             raise SeedProcessError(
                 f"a seed's process died ({err}); on Linux the kernel log (dmesg) says whether it "
-                f"was killed for memory. Every finished step is kept in {out}: continue with "
-                f"--resume and fewer --jobs (each seed's process holds its own datasets)"
+                f"was killed for memory. Every finished step is kept in {out}: run the same "
+                f"command again with fewer --jobs, and --resume for fleetmerge run (each seed's "
+                f"process holds its own datasets)"
             ) from err
         except BaseException:
             # an error, or an interrupt of this process alone (Ctrl-C in a terminal reaches the
@@ -367,6 +376,12 @@ def _start_seed_process(events: Any, parent: int, threads: int) -> None:
     torch.set_num_threads(threads)
 
 
+def seed_progress(seed: int) -> Callable[[str], None]:
+    """In a seed process of :func:`run_seeds_in_processes`: report a progress label of ``seed``."""
+    events = _EVENTS
+    return lambda label: events.put(f"seed {seed}: {label}")
+
+
 def _seed_in_process(
     config: FleetConfig, benchmark: Benchmark, seed: int, out: Path, cache_dir: Path, device: str
 ) -> SeedOutcome:
@@ -374,8 +389,7 @@ def _seed_in_process(
     fleet = build_fleet(
         config, benchmark, seed, cache_dir=cache_dir, store=RunStore(out), device=torch.device(device)
     )
-    events = _EVENTS
-    fleet.progress = lambda label: events.put(f"seed {seed}: {label}")
+    fleet.progress = seed_progress(seed)
     results, rows, barriers = run_seed(fleet)
     return results, rows, barriers, fleet.pooling_bytes, fleet.param_bytes
 
