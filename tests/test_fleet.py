@@ -21,8 +21,9 @@ from fleetmerge.cli.main import expected_steps, make_benchmark
 from fleetmerge.data import DatasetError
 from fleetmerge.fleet.benchmarks.digits import DigitsFleet
 from fleetmerge.fleet.config import resolve_config
+from fleetmerge.fleet.processes import SeedProcessError, bound_cpu_heap
 from fleetmerge.fleet.robot import TrainConfig, Update
-from fleetmerge.fleet.run import RunDirError, SeedProcessError, bound_cpu_heap, run_fleet
+from fleetmerge.fleet.run import RunDirError, run_fleet
 from tiny import TINY_FLEET
 
 TINY = TINY_FLEET

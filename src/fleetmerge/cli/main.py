@@ -388,7 +388,8 @@ def progress_bar(
 
 def command_run(args: argparse.Namespace) -> int:
     from fleetmerge.eval.report import format_table
-    from fleetmerge.fleet.run import RunDirError, SeedProcessError, run_fleet
+    from fleetmerge.fleet.processes import SeedProcessError
+    from fleetmerge.fleet.run import RunDirError, run_fleet
 
     config = config_from_args(args)
     out = args.out or Path("runs") / f"{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -448,8 +449,8 @@ def command_results(args: argparse.Namespace) -> int:
 
 def command_evaluate(args: argparse.Namespace) -> int:
     from fleetmerge.eval.report import plain_table
+    from fleetmerge.fleet.processes import SeedProcessError
     from fleetmerge.fleet.rescore import HEADER, rescore_run, rows, write_page
-    from fleetmerge.fleet.run import SeedProcessError
 
     results = []
     try:

@@ -28,7 +28,8 @@ from fleetmerge.eval.results import SOLVED, page_header
 from fleetmerge.fleet.benchmarks.base import Benchmark
 from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
 from fleetmerge.fleet.phases import Fleet, build_fleet
-from fleetmerge.fleet.run import read_run_config, resolve_device, run_seeds_in_processes, seed_progress
+from fleetmerge.fleet.processes import run_seeds_in_processes, seed_progress
+from fleetmerge.fleet.run import read_run_config, resolve_device
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies.policy import write_json_atomic
 from fleetmerge.symmetry.spec import Params
@@ -143,7 +144,7 @@ def _evaluate_seed(
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, dict[str, float]]:
     """Per task scores of ``methods`` of one seed, each computed once and stored (in this process, or
-    in a seed process of :func:`~fleetmerge.fleet.run.run_seeds_in_processes`)."""
+    in a seed process of :func:`~fleetmerge.fleet.processes.run_seeds_in_processes`)."""
     store = RunStore(run_dir)
     fleet = build_fleet(
         config, benchmark, seed, cache_dir=cache_dir, store=store, device=torch.device(device)
