@@ -22,7 +22,7 @@ THRESHOLDS = {"glibc default": 0, "1 MiB (bound)": 1 << 20}
 _CHILD = r"""
 import json, resource, sys, time
 import numpy as np, torch
-from fleetmerge.fleet.run import bound_cpu_heap
+from fleetmerge.fleet.processes import bound_cpu_heap
 bounded = bound_cpu_heap()
 torch.set_num_threads(1)
 from fleetmerge.data import Episode
