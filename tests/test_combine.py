@@ -84,7 +84,8 @@ def test_a_combined_run_is_read_as_any_run_and_keeps_its_own_files(
     assert result["seeds"] == [1, 0]
     assert result["methods"]["fedavg"]["per_seed"] == both["methods"]["fedavg"]["per_seed"][::-1]
     page = write_results([tmp_path / "ba"], tmp_path / "page.md", "combined", "test")
-    assert "Seeds [1, 0]" in page.read_text()
+    text = page.read_text()
+    assert "Seeds [1, 0]" in text and "Combined (`fleetmerge combine`) from `b` (seeds [1], cpu" in text
     assert load_runs([tmp_path / "ba"])[0][1]["combined_from"][0]["seeds"] == [1]
 
 

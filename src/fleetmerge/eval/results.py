@@ -233,6 +233,19 @@ def overview_table(runs: Sequence[tuple[str, dict[str, Any], dict[str, Any]]]) -
     ]
 
 
+def _combined_from(config: dict[str, Any]) -> list[str]:
+    """A line naming the runs a ``fleetmerge combine`` run was made of (none for any other run)."""
+    sources = config.get("combined_from")
+    if not sources:
+        return []
+    parts = [
+        f"`{Path(s['run']).name}` (seeds {s['seeds']}, {s.get('device')}, "
+        f"fleetmerge {s.get('versions', {}).get('fleetmerge', '?')}, {s.get('wall_s_total') or 0:.0f} s)"
+        for s in sources
+    ]
+    return [f"Combined (`fleetmerge combine`) from {', '.join(parts)}.", ""]
+
+
 def load_runs(run_dirs: Sequence[Path]) -> list[tuple[str, dict[str, Any], dict[str, Any]]]:
     """``(name, summary, config)`` of each finished run directory."""
     return [(Path(run_dir).name, *_load(Path(run_dir))) for run_dir in run_dirs]
@@ -267,6 +280,7 @@ def write_results(
             f"fleetmerge {config['versions']['fleetmerge']}, torch {config['versions']['torch']}; "
             f"total {summary.get('wall_s_total', 0):.0f} s.",
             "",
+            *_combined_from(config),
             markdown_table(HEADER, table_rows(summary)),
             "",
             *paper_comparison(summary),
