@@ -279,7 +279,9 @@ def build_parser() -> argparse.ArgumentParser:
         "combine",
         help="one run from finished runs of one configuration on different seeds (e.g. from two machines)",
     )
-    combine.add_argument("run_dirs", type=Path, nargs="+")
+    combine.add_argument(
+        "run_dirs", type=Path, nargs="+", help="finished runs of one configuration on disjoint seeds"
+    )
     combine.add_argument("--out", type=Path, required=True, help="the combined run directory (new)")
     from fleetmerge.cli.collect import add_collect_parser
     from fleetmerge.fleet.flower.cli import add_flower_parser
