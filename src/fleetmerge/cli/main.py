@@ -248,6 +248,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="seeds run at once, each in its own process with --threads threads (default 1; "
         "--jobs 3 runs a 3-seed run in about half its time on 2 cores; docs/fleet.md)",
     )
+    machine.add_argument(
+        "--extend",
+        action="store_true",
+        help="give the run in --out more --rounds: it continues from its last round (its other "
+        "options repeated; iterative merges, constant server schedule; docs/fleet.md)",
+    )
     run.set_defaults(benchmark=DEFAULT_BENCHMARK)
     report = sub.add_parser("report", help="regenerate the report and plots of a finished run")
     report.add_argument("run_dir", type=Path)
@@ -400,8 +406,10 @@ def command_run(args: argparse.Namespace) -> int:
         if config.benchmark in RL_BENCHMARKS:  # online RL: robots learn from their own environments
             from fleetmerge.fleet.rl.loop import run_rl_fleet
 
-            if args.jobs != 1:
-                raise SystemExit(f"fleetmerge run: --jobs is for the data benchmarks, not {config.benchmark}")
+            if args.jobs != 1 or args.extend:
+                raise SystemExit(
+                    f"fleetmerge run: --jobs and --extend are for the data benchmarks, not {config.benchmark}"
+                )
 
             summary = run_rl_fleet(config, out, resume=args.resume, progress=progress)
         else:
@@ -409,7 +417,14 @@ def command_run(args: argparse.Namespace) -> int:
             benchmark = make_benchmark(config)
             resume = args.resume
             summary = run_fleet(
-                config, benchmark, out, cache_dir=cache, resume=resume, progress=progress, jobs=args.jobs
+                config,
+                benchmark,
+                out,
+                cache_dir=cache,
+                resume=resume,
+                progress=progress,
+                jobs=args.jobs,
+                extend=args.extend,
             )
     except (RunDirError, SeedProcessError, ValueError, ImportError) as err:
         raise SystemExit(f"fleetmerge run: {err}") from None

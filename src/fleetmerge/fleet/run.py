@@ -193,13 +193,15 @@ def run_fleet(
     progress: Callable[[str], None] | None = None,
     update_hook: UpdateHook | None = None,
     jobs: int = 1,
+    extend: bool = False,
 ) -> dict[str, Any]:
     """Run every seed and method of ``config``; write the run directory; return the summary.
 
     ``jobs > 1`` runs that many seeds at once, each in its own spawned process writing its own
     ``state/seed_<s>`` (docs/fleet.md, "Seeds in parallel"); the data of every seed is prepared
     first, one seed after another, in this process, so no two processes fill the cache at once.
-    ``update_hook`` needs ``jobs == 1`` (it is a callable of this process).
+    ``update_hook`` needs ``jobs == 1`` (it is a callable of this process). ``extend`` continues the
+    run in ``out`` for ``config.rounds`` rounds, more than it ran (:mod:`fleetmerge.fleet.extend`).
     """
     out = Path(out)
     bound_cpu_heap()
@@ -207,7 +209,11 @@ def run_fleet(
         raise ValueError(f"jobs must be at least 1, got {jobs}")
     if jobs > 1 and update_hook is not None:
         raise ValueError("an update_hook runs in this process only: use jobs=1 with it")
-    prepare_run_dir(out, config, resume)
+    if extend:  # a run in out, given more rounds (fleet/extend.py)
+        from fleetmerge.fleet.extend import prepare_extension
+
+        prepare_extension(out, config)
+    prepare_run_dir(out, config, resume or extend)
     device = resolve_device(config.device)
     store = RunStore(out)
     start = time.perf_counter()

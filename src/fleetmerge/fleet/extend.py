@@ -1,0 +1,75 @@
+"""More rounds for a run: ``fleetmerge run ... --rounds N --out DIR --extend``.
+
+An iterative merge whose server step does not depend on the run's length (the constant schedule)
+runs the same first R rounds whether it was asked for R or for more: every round's randomness
+derives from the seed and the round, and resuming restores the server optimiser's state. So a
+finished R-round run, given more rounds, continues from its last round, and the longer run it
+becomes is the one a fresh run of that length would have been (tested against one, on the linear
+fleet). ``prepare_extension`` checks that, rewrites ``config.json`` with the new round count, and
+removes what the extra rounds make stale: the summary (the run is unfinished again until the new
+last round), each iterative method's final result, fine-tuning from the merged policy, and the
+barriers (they read the final merge). A budget that grows with the rounds refuses it: the local
+and one-shot models' ``rounds × local_steps`` steps (unless ``oneshot_steps`` fixed them), joint
+training's (unless ``--joint-steps`` did), and a cosine server schedule, whose every step would change.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
+from fleetmerge.fleet.run import RunDirError, read_run_config, versions
+from fleetmerge.fleet.store import RunStore
+from fleetmerge.policies import write_json_atomic
+
+
+def _refusal(saved: FleetConfig, config: FleetConfig) -> str | None:
+    """Why ``saved`` cannot be extended to ``config`` (``None``: it can)."""
+    if config.benchmark in RL_BENCHMARKS:
+        return f"{config.benchmark} is an online-RL fleet; --extend continues the data benchmarks' merges"
+    if config.rounds < saved.rounds:
+        return f"--rounds {config.rounds} is fewer than the run's {saved.rounds}"
+    if config.server.schedule != "constant":
+        return f"the {config.server.schedule} server schedule sets every round's step from --rounds"
+    alone = any(m == "local" or m.startswith("oneshot_") for m in config.methods)
+    if alone and saved.resolved_oneshot_steps != config.resolved_oneshot_steps:
+        return "the local and one-shot models train rounds × local_steps steps: start a new run"
+    if "joint" in config.methods and saved.resolved_joint_steps != config.resolved_joint_steps:
+        return "joint training's steps grow with the rounds (no --joint-steps fixed them): start a new run"
+    return None
+
+
+def prepare_extension(out: Path, config: FleetConfig) -> int:
+    """Make run directory ``out`` the start of ``config``'s longer run; return its old round count.
+
+    ``config`` must be the run's configuration with more ``rounds``: anything else raises
+    :class:`RunDirError` saying what differs or which budget would change.
+    """
+    out = Path(out)
+    saved = read_run_config(out)
+    old, new = json.loads(json.dumps(saved.to_json())), json.loads(json.dumps(config.to_json()))
+    differ = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k) and k != "rounds")
+    if differ:
+        raise RunDirError(
+            f"{out} was started with a different configuration (differs in {differ}): --extend changes "
+            "--rounds alone; repeat the run's other options"
+        )
+    why = _refusal(saved, config)
+    if why is not None:
+        raise RunDirError(f"cannot extend {out} from {saved.rounds} to {config.rounds} rounds: {why}")
+    if config.rounds == saved.rounds:
+        return saved.rounds
+    (out / "summary.json").unlink(missing_ok=True)  # first: from here on the run reads as unfinished
+    raw = json.loads((out / "config.json").read_text())
+    history = [*raw.get("extended", []), {"rounds": saved.rounds, "versions": raw.get("versions", {})}]
+    write_json_atomic(
+        {"config": config.to_json(), "versions": versions(), "extended": history}, out / "config.json"
+    )
+    store = RunStore(out)
+    stale = [m for m in MERGE_METHODS if m in config.methods]
+    stale += [f"{m}+finetune" for m in stale] + ["barriers"]
+    for seed in config.seeds:
+        for name in stale:
+            store.remove(f"seed_{seed}/{name}/result")
+    return saved.rounds

@@ -1,0 +1,97 @@
+"""``fleetmerge run --extend``: a finished run given more rounds is the longer run a fresh start gives."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+from safetensors.torch import load_file
+
+from fleetmerge.cli.main import main, make_benchmark
+from fleetmerge.fleet.config import FleetConfig, resolve_config
+from fleetmerge.fleet.run import RunDirError, run_fleet
+from fleetmerge.fleet.server import ServerOptConfig
+from tiny import TINY_FLEET
+
+FEDADAM = ServerOptConfig("adam", lr=1e-2, client_opt="sgd", client_lr=0.5)
+
+
+def _config(rounds: int, **overrides: Any) -> FleetConfig:
+    settings = {
+        **TINY_FLEET,
+        "rounds": rounds,
+        "seeds": (0, 1),
+        "methods": ("fedavg", "fleet_merge"),
+        "finetune_steps": 2,
+        "eval_every": 2,
+        "server": FEDADAM,
+        "options": {"eval_episodes": 3},
+    }
+    return resolve_config("linear", "smoke", {**settings, **overrides})
+
+
+def _without_times(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _without_times(v) for k, v in value.items() if "wall" not in k}
+    if isinstance(value, list):
+        return [_without_times(v) for v in value]
+    return value
+
+
+def test_more_rounds_continue_a_finished_run_to_the_longer_runs_numbers(tmp_path: Path) -> None:
+    cache = tmp_path / "cache"
+    longer = _config(4)
+    fresh = run_fleet(longer, make_benchmark(longer), tmp_path / "fresh", cache_dir=cache)
+    shorter = _config(2)
+    first = run_fleet(shorter, make_benchmark(shorter), tmp_path / "run", cache_dir=cache)
+    assert first["methods"]["fedavg"]["per_seed"] != fresh["methods"]["fedavg"]["per_seed"]
+    extended = run_fleet(longer, make_benchmark(longer), tmp_path / "run", cache_dir=cache, extend=True)
+    assert _without_times(extended["methods"]) == _without_times(fresh["methods"])
+    assert set(extended["methods"]) == {"fedavg", "fleet_merge", "fleet_merge+finetune"}
+    for seed in (0, 1):
+        for method in ("fedavg", "fleet_merge"):
+            name = f"state/seed_{seed}/{method}/round_0003.safetensors"
+            a, b = load_file(str(tmp_path / "run" / name)), load_file(str(tmp_path / "fresh" / name))
+            assert all((a[k] == b[k]).all() for k in a), (seed, method)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [(r["method"], r["seed"], r["round"]) for r in rows] == [
+        (m, s, r) for s in (0, 1) for m in ("fedavg", "fleet_merge") for r in range(4)
+    ]
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["config"]["rounds"] == 4 and [e["rounds"] for e in saved["extended"]] == [2]
+
+
+def test_what_more_rounds_would_change_is_refused_with_the_reason(tmp_path: Path) -> None:
+    cache = tmp_path / "cache"
+    base = _config(2, seeds=(0,), finetune_steps=0, methods=("local", "fedavg", "joint"))
+    run_fleet(base, make_benchmark(base), tmp_path / "run", cache_dir=cache)
+    before = (tmp_path / "run" / "summary.json").read_text()
+
+    def extend(config: FleetConfig) -> None:
+        run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=cache, extend=True)
+
+    with pytest.raises(RunDirError, match=r"local and one-shot models train rounds × local_steps"):
+        extend(_config(4, seeds=(0,), finetune_steps=0, methods=("local", "fedavg", "joint")))
+    with pytest.raises(RunDirError, match=r"differs in \['local_steps'\].*--rounds alone"):
+        extend(_config(4, seeds=(0,), finetune_steps=0, methods=("local", "fedavg", "joint"), local_steps=3))
+    with pytest.raises(RunDirError, match="fewer than the run's 2"):
+        extend(_config(1, seeds=(0,), finetune_steps=0, methods=("local", "fedavg", "joint")))
+    assert (tmp_path / "run" / "summary.json").read_text() == before  # a refusal changes nothing
+    cosine = _config(2, seeds=(0,), finetune_steps=0, server=ServerOptConfig("adam", schedule="cosine"))
+    run_fleet(cosine, make_benchmark(cosine), tmp_path / "cosine", cache_dir=cache)
+    with pytest.raises(RunDirError, match="cosine server schedule"):
+        run_fleet(
+            _config(4, seeds=(0,), finetune_steps=0, server=ServerOptConfig("adam", schedule="cosine")),
+            make_benchmark(cosine),
+            tmp_path / "cosine",
+            cache_dir=cache,
+            extend=True,
+        )
+    with pytest.raises(FileNotFoundError, match="not a fleetmerge run directory"):
+        extend_cfg = _config(4, seeds=(0,))
+        run_fleet(extend_cfg, make_benchmark(extend_cfg), tmp_path / "none", cache_dir=cache, extend=True)
+    argv = ["run", "--benchmark", "cartpole", "--preset", "smoke", "--extend", "--out", str(tmp_path / "rl")]
+    with pytest.raises(SystemExit, match="--extend are for the data benchmarks"):
+        main(argv)
