@@ -93,5 +93,5 @@ def test_what_more_rounds_would_change_is_refused_with_the_reason(tmp_path: Path
         extend_cfg = _config(4, seeds=(0,))
         run_fleet(extend_cfg, make_benchmark(extend_cfg), tmp_path / "none", cache_dir=cache, extend=True)
     argv = ["run", "--benchmark", "cartpole", "--preset", "smoke", "--extend", "--out", str(tmp_path / "rl")]
-    with pytest.raises(SystemExit, match="--extend are for the data benchmarks"):
+    with pytest.raises(SystemExit, match="--extend is for the data benchmarks, not cartpole"):
         main(argv)

@@ -406,10 +406,10 @@ def command_run(args: argparse.Namespace) -> int:
         if config.benchmark in RL_BENCHMARKS:  # online RL: robots learn from their own environments
             from fleetmerge.fleet.rl.loop import run_rl_fleet
 
-            if args.jobs != 1 or args.extend:
-                raise SystemExit(
-                    f"fleetmerge run: --jobs and --extend are for the data benchmarks, not {config.benchmark}"
-                )
+            for flag, given in (("--jobs", args.jobs != 1), ("--extend", args.extend)):
+                if given:
+                    name = config.benchmark
+                    raise SystemExit(f"fleetmerge run: {flag} is for the data benchmarks, not {name}")
 
             summary = run_rl_fleet(config, out, resume=args.resume, progress=progress)
         else:
