@@ -11,6 +11,7 @@ from safetensors.torch import load_file
 
 from fleetmerge.cli.main import main, make_benchmark
 from fleetmerge.fleet.config import FleetConfig, resolve_config
+from fleetmerge.fleet.rescore import rescore_run
 from fleetmerge.fleet.run import RunDirError, run_fleet
 from fleetmerge.fleet.server import ServerOptConfig
 from tiny import TINY_FLEET
@@ -46,6 +47,7 @@ def test_more_rounds_continue_a_finished_run_to_the_longer_runs_numbers(tmp_path
     fresh = run_fleet(longer, make_benchmark(longer), tmp_path / "fresh", cache_dir=cache)
     shorter = _config(2)
     first = run_fleet(shorter, make_benchmark(shorter), tmp_path / "run", cache_dir=cache)
+    rescore_run(tmp_path / "run", 5, cache_dir=cache, make_benchmark=make_benchmark)  # of the 2-round merge
     assert first["methods"]["fedavg"]["per_seed"] != fresh["methods"]["fedavg"]["per_seed"]
     extended = run_fleet(longer, make_benchmark(longer), tmp_path / "run", cache_dir=cache, extend=True)
     assert _without_times(extended["methods"]) == _without_times(fresh["methods"])
@@ -59,6 +61,9 @@ def test_more_rounds_continue_a_finished_run_to_the_longer_runs_numbers(tmp_path
     assert [(r["method"], r["seed"], r["round"]) for r in rows] == [
         (m, s, r) for s in (0, 1) for m in ("fedavg", "fleet_merge") for r in range(4)
     ]
+    again = rescore_run(tmp_path / "run", 5, cache_dir=cache, make_benchmark=make_benchmark)
+    of_fresh = rescore_run(tmp_path / "fresh", 5, cache_dir=cache, make_benchmark=make_benchmark)
+    assert again["methods"] == of_fresh["methods"]  # the 4-round merge scored, not the stored 2-round one
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved["config"]["rounds"] == 4 and [e["rounds"] for e in saved["extended"]] == [2]
 

@@ -7,10 +7,11 @@ finished R-round run, given more rounds, continues from its last round, and the 
 becomes is the one a fresh run of that length would have been (tested against one, on the linear
 fleet). ``prepare_extension`` checks that, rewrites ``config.json`` with the new round count, and
 removes what the extra rounds make stale: the summary (the run is unfinished again until the new
-last round), each iterative method's final result, fine-tuning from the merged policy, and the
-barriers (they read the final merge). A budget that grows with the rounds refuses it: the local
-and one-shot models' ``rounds × local_steps`` steps (unless ``oneshot_steps`` fixed them), joint
-training's (unless ``--joint-steps`` did), and a cosine server schedule, whose every step would change.
+last round), each iterative method's final result and its ``fleetmerge evaluate`` scores,
+fine-tuning from the merged policy, and the barriers (they read the final merge). A budget that
+grows with the rounds refuses it: the local and one-shot models' ``rounds × local_steps`` steps
+(unless ``oneshot_steps`` fixed them), joint training's (unless ``--joint-steps`` did), and a
+cosine server schedule, whose every step would change.
 """
 
 from __future__ import annotations
@@ -72,4 +73,8 @@ def prepare_extension(out: Path, config: FleetConfig) -> int:
     for seed in config.seeds:
         for name in stale:
             store.remove(f"seed_{seed}/{name}/result")
+            for scored in (out / "state" / f"seed_{seed}" / name).glob("eval_episodes_*.json"):
+                scored.unlink()  # fleetmerge evaluate's scores of the old final policy
+    for summary in (out / "evaluations").glob("episodes_*.json"):
+        summary.unlink()
     return saved.rounds
