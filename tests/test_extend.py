@@ -9,7 +9,7 @@ from typing import Any
 import pytest
 from safetensors.torch import load_file
 
-from fleetmerge.cli.main import main, make_benchmark
+from fleetmerge.cli.main import main, make_benchmark, rounds_done
 from fleetmerge.fleet.config import FleetConfig, resolve_config
 from fleetmerge.fleet.rescore import rescore_run
 from fleetmerge.fleet.run import RunDirError, run_fleet
@@ -49,6 +49,9 @@ def test_more_rounds_continue_a_finished_run_to_the_longer_runs_numbers(tmp_path
     first = run_fleet(shorter, make_benchmark(shorter), tmp_path / "run", cache_dir=cache)
     rescore_run(tmp_path / "run", 5, cache_dir=cache, make_benchmark=make_benchmark)  # of the 2-round merge
     assert first["methods"]["fedavg"]["per_seed"] != fresh["methods"]["fedavg"]["per_seed"]
+    assert (
+        rounds_done(tmp_path / "run", longer) == 2 * 2 * 2
+    )  # 2 seeds × 2 merges × 2 rounds: the bar's start
     extended = run_fleet(longer, make_benchmark(longer), tmp_path / "run", cache_dir=cache, extend=True)
     assert _without_times(extended["methods"]) == _without_times(fresh["methods"])
     assert set(extended["methods"]) == {"fedavg", "fleet_merge", "fleet_merge+finetune"}

@@ -15,7 +15,14 @@ from pathlib import Path
 from typing import Any
 
 from fleetmerge.fleet.benchmarks.base import Benchmark
-from fleetmerge.fleet.config import METHODS, PRESETS, RL_BENCHMARKS, FleetConfig, resolve_config
+from fleetmerge.fleet.config import (
+    MERGE_METHODS,
+    METHODS,
+    PRESETS,
+    RL_BENCHMARKS,
+    FleetConfig,
+    resolve_config,
+)
 
 
 def make_benchmark(config: FleetConfig) -> Benchmark:
@@ -379,13 +386,24 @@ def expected_steps(config: FleetConfig) -> int:
     return per_seed * len(config.seeds)
 
 
+def rounds_done(out: Path, config: FleetConfig) -> int:
+    """The rounds of ``config``'s iterative merges already finished in ``out``: a resumed or extended
+    run does not report them again, so its bar starts there (the other steps report when reused)."""
+    done = 0
+    for seed in config.seeds:
+        for method in (m for m in config.methods if m in MERGE_METHODS):
+            rounds = out / "state" / f"seed_{seed}" / method
+            done += sum((rounds / f"round_{r:04d}.json").exists() for r in range(config.rounds))
+    return done
+
+
 def progress_bar(
-    desc: str, total: int | None = None, unit: str = "step"
+    desc: str, total: int | None = None, unit: str = "step", initial: int = 0
 ) -> tuple[Any, Callable[[str], None]]:
     """A tqdm bar over progress events, and the callback that advances it (labelled by the event)."""
     from tqdm import tqdm
 
-    bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr)
+    bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, initial=initial)
 
     def progress(label: str) -> None:
         bar.set_postfix_str(label, refresh=False)
@@ -401,7 +419,8 @@ def command_run(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     out = args.out or Path("runs") / f"{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
-    bar, progress = progress_bar(f"{config.benchmark}/{config.preset}", expected_steps(config))
+    done = rounds_done(out, config) if args.resume or args.extend else 0
+    bar, progress = progress_bar(f"{config.benchmark}/{config.preset}", expected_steps(config), initial=done)
     try:
         if config.benchmark in RL_BENCHMARKS:  # online RL: robots learn from their own environments
             from fleetmerge.fleet.rl.loop import run_rl_fleet
