@@ -10,12 +10,13 @@ from typing import Any
 import pytest
 
 from fleetmerge.cli.main import main, make_benchmark
+from fleetmerge.eval.report import read_metrics
 from fleetmerge.eval.results import load_runs, write_results
 from fleetmerge.fleet.combine import combine_runs
 from fleetmerge.fleet.config import FleetConfig, resolve_config
 from fleetmerge.fleet.rescore import rescore_run
 from fleetmerge.fleet.run import RunDirError, run_fleet
-from tiny import TINY_FLEET
+from tiny import TINY_FLEET, without_times
 
 METHODS = ("local", "fedavg", "fleet_merge", "joint")
 
@@ -36,26 +37,13 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return out
 
 
-def _without_times(value: Any) -> Any:
-    """``value`` without its wall-clock entries (they differ between any two runs)."""
-    if isinstance(value, dict):
-        return {k: _without_times(v) for k, v in value.items() if "wall" not in k}
-    if isinstance(value, list):
-        return [_without_times(v) for v in value]
-    return value
-
-
-def _metrics(run: Path) -> list[dict[str, Any]]:
-    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-
-
 def test_two_one_seed_runs_combine_into_the_two_seed_run(runs: dict[str, Path], tmp_path: Path) -> None:
     summary = combine_runs([runs["a"], runs["b"]], tmp_path / "ab")
     both = json.loads((runs["both"] / "summary.json").read_text())
     assert summary["seeds"] == [0, 1]
-    assert _without_times(summary["methods"]) == _without_times(both["methods"])
+    assert without_times(summary["methods"]) == without_times(both["methods"])
     assert summary["barriers"] == both["barriers"] and summary["barriers"]["1"]
-    assert _without_times(_metrics(tmp_path / "ab")) == _without_times(_metrics(runs["both"]))
+    assert without_times(read_metrics(tmp_path / "ab")) == without_times(read_metrics(runs["both"]))
     assert json.loads((tmp_path / "ab" / "summary.json").read_text()) == json.loads(json.dumps(summary))
     for part in ("a", "b"):
         spent = json.loads((runs[part] / "summary.json").read_text())["wall_s_total"]

@@ -14,7 +14,7 @@ from fleetmerge.fleet.config import FleetConfig, resolve_config
 from fleetmerge.fleet.rescore import rescore_run
 from fleetmerge.fleet.run import RunDirError, run_fleet
 from fleetmerge.fleet.server import ServerOptConfig
-from tiny import TINY_FLEET
+from tiny import TINY_FLEET, without_times
 
 FEDADAM = ServerOptConfig("adam", lr=1e-2, client_opt="sgd", client_lr=0.5)
 
@@ -33,14 +33,6 @@ def _config(rounds: int, **overrides: Any) -> FleetConfig:
     return resolve_config("linear", "smoke", {**settings, **overrides})
 
 
-def _without_times(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _without_times(v) for k, v in value.items() if "wall" not in k}
-    if isinstance(value, list):
-        return [_without_times(v) for v in value]
-    return value
-
-
 def test_more_rounds_continue_a_finished_run_to_the_longer_runs_numbers(tmp_path: Path) -> None:
     cache = tmp_path / "cache"
     longer = _config(4)
@@ -53,7 +45,7 @@ def test_more_rounds_continue_a_finished_run_to_the_longer_runs_numbers(tmp_path
         rounds_done(tmp_path / "run", longer) == 2 * 2 * 2
     )  # 2 seeds × 2 merges × 2 rounds: the bar's start
     extended = run_fleet(longer, make_benchmark(longer), tmp_path / "run", cache_dir=cache, extend=True)
-    assert _without_times(extended["methods"]) == _without_times(fresh["methods"])
+    assert without_times(extended["methods"]) == without_times(fresh["methods"])
     assert set(extended["methods"]) == {"fedavg", "fleet_merge", "fleet_merge+finetune"}
     for seed in (0, 1):
         for method in ("fedavg", "fleet_merge"):

@@ -17,3 +17,13 @@ TINY_FLEET: dict[str, Any] = {
     "train": TrainConfig(batch_size=16),
 }
 """Overrides of a benchmark's ``smoke`` preset (``resolve_config(benchmark, "smoke", ...)``)."""
+
+
+def without_times(value: Any) -> Any:
+    """``value`` (a summary, record or metric rows) without its wall-clock entries: they differ between
+    any two runs, so runs that must agree are compared without them."""
+    if isinstance(value, dict):
+        return {k: without_times(v) for k, v in value.items() if "wall" not in k}
+    if isinstance(value, list):
+        return [without_times(v) for v in value]
+    return value

@@ -162,8 +162,12 @@ def regenerate_report(run_dir: Path) -> Path:
             f"{run_dir} has no summary.json: the run is unfinished (resume it with --resume)"
         )
     summary = json.loads(summary_path.read_text())
-    metrics_path = run_dir / "metrics.jsonl"
-    metrics = (
-        [json.loads(line) for line in metrics_path.read_text().splitlines()] if metrics_path.exists() else []
-    )
-    return write_report(run_dir, summary, metrics)
+    return write_report(run_dir, summary, read_metrics(run_dir))
+
+
+def read_metrics(run_dir: Path) -> list[dict[str, Any]]:
+    """The rows of a run's ``metrics.jsonl`` (none when the run has no such file)."""
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]

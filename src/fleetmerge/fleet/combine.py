@@ -22,8 +22,16 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from fleetmerge.eval.report import read_metrics
 from fleetmerge.fleet.config import FleetConfig
-from fleetmerge.fleet.run import RunDirError, _write_outputs, read_run_config, summarise, versions
+from fleetmerge.fleet.run import (
+    RunDirError,
+    _write_outputs,
+    config_differences,
+    read_run_config,
+    summarise,
+    versions,
+)
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies import write_json_atomic
 
@@ -43,21 +51,12 @@ def _finished(run_dir: Path) -> tuple[FleetConfig, dict[str, Any], dict[str, Any
     return config, json.loads(summary_path.read_text()), raw
 
 
-def _without_seeds(config: FleetConfig) -> dict[str, Any]:
-    settings: dict[str, Any] = json.loads(json.dumps(config.to_json()))
-    settings.pop("seeds")
-    return settings
-
-
 def _check_compatible(runs: Sequence[tuple[Path, FleetConfig, dict[str, Any], dict[str, Any]]]) -> None:
     first_dir, first, first_summary, _ = runs[0]
-    reference = _without_seeds(first)
     seen: dict[int, Path] = {}
     for run_dir, config, summary, _ in runs:
-        settings = _without_seeds(config)
-        if settings != reference:
-            keys = settings.keys() | reference.keys()
-            differ = sorted(k for k in keys if settings.get(k) != reference.get(k))
+        differ = config_differences(config, first, ignore=("seeds",))
+        if differ:
             raise RunDirError(
                 f"{run_dir} and {first_dir} were started with different configurations (differ in "
                 f"{differ}): only runs that differ in their seeds alone can be combined"
@@ -82,13 +81,6 @@ def _link_or_copy(source: str, target: str) -> None:
         os.link(source, target)
     except OSError:  # another file system, or one without hard links
         shutil.copy2(source, target)
-
-
-def _metric_rows(run_dir: Path) -> list[dict[str, Any]]:
-    path = run_dir / "metrics.jsonl"
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def combine_runs(run_dirs: Sequence[Path], out: Path) -> dict[str, Any]:
@@ -118,7 +110,7 @@ def combine_runs(run_dirs: Sequence[Path], out: Path) -> dict[str, Any]:
                 )
             per_seed[seed] = [r for r in records if r is not None]
             barriers[str(seed)] = summary.get("barriers", {}).get(str(seed), {})
-        metrics += [row for row in _metric_rows(run_dir) if row.get("seed") in run_config.seeds]
+        metrics += [row for row in read_metrics(run_dir) if row.get("seed") in run_config.seeds]
     out.mkdir(parents=True, exist_ok=True)
     for run_dir, run_config, _, _ in runs:
         for seed in run_config.seeds:

@@ -20,7 +20,7 @@ import json
 from pathlib import Path
 
 from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
-from fleetmerge.fleet.run import RunDirError, read_run_config, versions
+from fleetmerge.fleet.run import RunDirError, config_differences, read_run_config, versions
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies import write_json_atomic
 
@@ -49,8 +49,7 @@ def prepare_extension(out: Path, config: FleetConfig) -> int:
     """
     out = Path(out)
     saved = read_run_config(out)
-    old, new = json.loads(json.dumps(saved.to_json())), json.loads(json.dumps(config.to_json()))
-    differ = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k) and k != "rounds")
+    differ = config_differences(saved, config, ignore=("rounds",))
     if differ:
         raise RunDirError(
             f"{out} was started with a different configuration (differs in {differ}): --extend changes "

@@ -91,6 +91,12 @@ def read_run_config(out: Path) -> FleetConfig:
         ) from None
 
 
+def config_differences(a: FleetConfig, b: FleetConfig, ignore: tuple[str, ...] = ()) -> list[str]:
+    """The top-level ``config.json`` settings in which ``a`` and ``b`` differ (sorted), less ``ignore``."""
+    x, y = json.loads(json.dumps(a.to_json())), json.loads(json.dumps(b.to_json()))
+    return sorted(k for k in x.keys() | y.keys() if x.get(k) != y.get(k) and k not in ignore)
+
+
 def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
     """Create ``out`` with ``config.json``, or check that a resumed run has the same configuration."""
     config_path = out / "config.json"
@@ -100,12 +106,11 @@ def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
                 f"{out} already holds a run; pass --resume to continue it or choose another --out"
             )
         try:
-            saved = json.loads(json.dumps(read_run_config(out).to_json()))
+            saved = read_run_config(out)
         except RunDirError as err:
             raise RunDirError(f"{err}, or choose another --out") from None
-        wanted = json.loads(json.dumps(config.to_json()))
-        if saved != wanted:
-            diff = sorted(k for k in saved.keys() | wanted.keys() if saved.get(k) != wanted.get(k))
+        diff = config_differences(saved, config)
+        if diff:
             raise RunDirError(f"{out} was started with a different configuration (differs in {diff})")
         return
     if out.exists() and any(out.iterdir()):
