@@ -61,6 +61,8 @@ def test_more_rounds_continue_a_finished_run_to_the_longer_runs_numbers(tmp_path
     assert again["methods"] == of_fresh["methods"]  # the 4-round merge scored, not the stored 2-round one
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved["config"]["rounds"] == 4 and [e["rounds"] for e in saved["extended"]] == [2]
+    assert saved["extended"][0]["wall_s_total"] == first["wall_s_total"]  # the 2 rounds' seconds
+    assert extended["wall_s_total"] > first["wall_s_total"]  # they count in the 4-round run's total
 
 
 def test_what_more_rounds_would_change_is_refused_with_the_reason(tmp_path: Path) -> None:

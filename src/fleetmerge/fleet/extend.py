@@ -60,9 +60,13 @@ def prepare_extension(out: Path, config: FleetConfig) -> int:
         raise RunDirError(f"cannot extend {out} from {saved.rounds} to {config.rounds} rounds: {why}")
     if config.rounds == saved.rounds:
         return saved.rounds
+    spent = earlier_wall_s(out)  # an unfinished run's own seconds are not known: the earlier ones are
+    if (out / "summary.json").exists():
+        spent = json.loads((out / "summary.json").read_text()).get("wall_s_total") or spent
     (out / "summary.json").unlink(missing_ok=True)  # first: from here on the run reads as unfinished
     raw = json.loads((out / "config.json").read_text())
-    history = [*raw.get("extended", []), {"rounds": saved.rounds, "versions": raw.get("versions", {})}]
+    earlier = {"rounds": saved.rounds, "versions": raw.get("versions", {}), "wall_s_total": spent}
+    history = [*raw.get("extended", []), earlier]
     write_json_atomic(
         {"config": config.to_json(), "versions": versions(), "extended": history}, out / "config.json"
     )
@@ -77,3 +81,14 @@ def prepare_extension(out: Path, config: FleetConfig) -> int:
     for summary in (out / "evaluations").glob("episodes_*.json"):
         summary.unlink()
     return saved.rounds
+
+
+def earlier_wall_s(out: Path) -> float:
+    """Seconds the run in ``out`` spent before it was extended (0 for a run never extended).
+
+    Each extension records the finished run's ``wall_s_total``, which already counts the
+    extensions before it, so the last entry is the whole; an entry written before this was
+    recorded counts as nothing.
+    """
+    history = json.loads((Path(out) / "config.json").read_text()).get("extended", [])
+    return float(history[-1].get("wall_s_total") or 0.0) if history else 0.0

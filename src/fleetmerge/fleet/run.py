@@ -214,11 +214,12 @@ def run_fleet(
         raise ValueError(f"jobs must be at least 1, got {jobs}")
     if jobs > 1 and update_hook is not None:
         raise ValueError("an update_hook runs in this process only: use jobs=1 with it")
-    if extend:  # a run in out, given more rounds (fleet/extend.py)
-        from fleetmerge.fleet.extend import prepare_extension
+    from fleetmerge.fleet.extend import earlier_wall_s, prepare_extension  # it imports this module
 
+    if extend:  # a run in out, given more rounds
         prepare_extension(out, config)
     prepare_run_dir(out, config, resume or extend)
+    spent = earlier_wall_s(out)  # seconds of the rounds run before an extension (0 without one)
     device = resolve_device(config.device)
     store = RunStore(out)
     start = time.perf_counter()
@@ -245,7 +246,7 @@ def run_fleet(
         "pooling_bytes": data_bytes,
         "param_bytes": param_bytes,
         "barriers": barriers,
-        "wall_s_total": time.perf_counter() - start,
+        "wall_s_total": spent + time.perf_counter() - start,
     }
     if parallel:  # recorded only when seeds shared the machine
         extra["jobs"] = min(jobs, len(config.seeds))
