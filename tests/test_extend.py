@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +46,11 @@ def test_more_rounds_continue_a_finished_run_to_the_longer_runs_numbers(tmp_path
     assert (
         rounds_done(tmp_path / "run", longer) == 2 * 2 * 2
     )  # 2 seeds × 2 merges × 2 rounds: the bar's start
+    before = {p: p.read_bytes() for p in (tmp_path / "run").rglob("*") if p.is_file()}
+    shutil.copytree(tmp_path / "run", tmp_path / "kept", copy_function=os.link)  # as `cp -al` does
     extended = run_fleet(longer, make_benchmark(longer), tmp_path / "run", cache_dir=cache, extend=True)
+    for path, content in before.items():  # every file is replaced, never written through the links
+        assert (tmp_path / "kept" / path.relative_to(tmp_path / "run")).read_bytes() == content, path
     assert without_times(extended["methods"]) == without_times(fresh["methods"])
     assert set(extended["methods"]) == {"fedavg", "fleet_merge", "fleet_merge+finetune"}
     for seed in (0, 1):

@@ -11,6 +11,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
+from fleetmerge.policies.policy import write_atomic
+
 
 def plot_scores(summary: Mapping[str, Any], path: Path) -> Path:
     """Bar chart: mean score per method (error bar = std over seeds), and per task."""
@@ -80,8 +82,8 @@ def plot_barriers(barriers: Mapping[str, Any], path: Path) -> Path:
 
 
 def _save(fig: Any, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """``fig`` as a PNG at ``path``, written atomically (a hard-linked copy of the run keeps its own)."""
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
     return path

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from fleetmerge.eval.plots import plot_barriers, plot_rounds, plot_scores
+from fleetmerge.policies.policy import write_text_atomic
 
 
 def format_bytes(n: float) -> str:
@@ -150,7 +151,7 @@ def write_report(out: Path, summary: Mapping[str, Any], metrics: Sequence[Mappin
             "",
         ]
     path = out / "report.md"
-    path.write_text("\n".join(lines))
+    write_text_atomic("\n".join(lines), path)
     return path
 
 

@@ -19,6 +19,7 @@ from fleetmerge.eval.report import (
     table_rows,
 )
 from fleetmerge.fleet.config import FleetConfig
+from fleetmerge.policies.policy import write_text_atomic
 
 PAPER = "Wang et al., *Robot Fleet Learning via Policy Merging*, ICLR 2024"
 PAPER_FIGURES: dict[str, tuple[str, list[tuple[str, str, tuple[str, ...]]]]] = {
@@ -298,5 +299,5 @@ def write_results(
             lines += [f"![{plot.stem}]({images.name}/{target.name})", ""]
     for extra in append:
         lines += [Path(extra).read_text().rstrip(), ""]
-    out.write_text("\n".join(lines))
+    write_text_atomic("\n".join(lines), out)
     return out

@@ -31,7 +31,7 @@ from fleetmerge.fleet.phases import Fleet, build_fleet
 from fleetmerge.fleet.processes import run_seeds_in_processes, seed_progress
 from fleetmerge.fleet.run import read_run_config, resolve_device
 from fleetmerge.fleet.store import RunStore
-from fleetmerge.policies.policy import write_json_atomic
+from fleetmerge.policies.policy import write_json_atomic, write_text_atomic
 from fleetmerge.symmetry.spec import Params
 
 NOT_KEPT = {f"{m}+finetune": "the fine-tuned copies' weights are not kept" for m in MERGE_METHODS}
@@ -236,6 +236,5 @@ def write_page(results: Sequence[dict[str, Any]], out: Path, title: str, command
         lines += [markdown_table(["task", *methods], body), ""]
         for method, why in result["not_rescored"].items():
             lines += [f"{method}: not evaluated again ({why}).", ""]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines))
+    write_text_atomic("\n".join(lines), out)
     return out

@@ -35,7 +35,7 @@ from fleetmerge.fleet.phases import (
 )
 from fleetmerge.fleet.processes import bound_cpu_heap, run_seeds_in_processes, seed_progress
 from fleetmerge.fleet.store import RunStore
-from fleetmerge.policies import write_json_atomic
+from fleetmerge.policies import write_json_atomic, write_text_atomic
 from fleetmerge.symmetry.spec import Params
 
 
@@ -274,8 +274,7 @@ def _seed_in_process(
 def _write_outputs(out: Path, summary: dict[str, Any], metrics: list[dict[str, Any]]) -> None:
     from fleetmerge.eval.report import write_report
 
-    tmp = out / ".metrics.jsonl.tmp"
-    tmp.write_text("".join(json.dumps(row, sort_keys=True) + "\n" for row in metrics))
-    tmp.replace(out / "metrics.jsonl")
+    rows = "".join(json.dumps(row, sort_keys=True) + "\n" for row in metrics)
+    write_text_atomic(rows, out / "metrics.jsonl")
     write_report(out, summary, metrics)
     write_json_atomic(summary, out / "summary.json")  # last: its presence marks a finished run

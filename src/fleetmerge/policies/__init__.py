@@ -11,7 +11,9 @@ from fleetmerge.policies.policy import (
     load_policy,
     save_policy,
     save_tensors_atomic,
+    write_atomic,
     write_json_atomic,
+    write_text_atomic,
 )
 
 __all__ = [
@@ -29,5 +31,7 @@ __all__ = [
     "save_policy",
     "save_tensors_atomic",
     "try_numpy_actor",
+    "write_atomic",
     "write_json_atomic",
+    "write_text_atomic",
 ]

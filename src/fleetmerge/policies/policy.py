@@ -133,7 +133,13 @@ def load_policy(directory: str | Path, device: torch.device | str = "cpu") -> Re
     return RecurrentPolicy(core.to(device), Normalizer.from_state(tensors, "obs_norm"), act_norm)
 
 
-def _atomic(path: Path, write: Any) -> None:
+def write_atomic(path: str | Path, write: Any) -> None:
+    """``write(tmp)`` fills a temporary file beside ``path``; it is fsynced, then renamed into place.
+
+    A reader sees the old file or the new one, never half of one, and a hard link to the old file
+    (a run directory copied with ``cp -al``) keeps the old content.
+    """
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
@@ -149,9 +155,14 @@ def _atomic(path: Path, write: Any) -> None:
 
 def save_tensors_atomic(tensors: dict[str, torch.Tensor], path: str | Path) -> None:
     """``safetensors`` file written to a temporary name, fsynced, then renamed into place."""
-    _atomic(Path(path), lambda tmp: save_file(tensors, tmp))
+    write_atomic(path, lambda tmp: save_file(tensors, tmp))
+
+
+def write_text_atomic(text: str, path: str | Path) -> None:
+    """Text file written by :func:`write_atomic`."""
+    write_atomic(path, lambda tmp: Path(tmp).write_text(text))
 
 
 def write_json_atomic(data: Any, path: str | Path) -> None:
     """JSON file written to a temporary name, fsynced, then renamed into place."""
-    _atomic(Path(path), lambda tmp: Path(tmp).write_text(json.dumps(data, indent=2, sort_keys=True) + "\n"))
+    write_atomic(path, lambda tmp: Path(tmp).write_text(json.dumps(data, indent=2, sort_keys=True) + "\n"))

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from fleetmerge.eval.report import markdown_table, ordered
+from fleetmerge.policies.policy import write_atomic, write_text_atomic
 
 
 def returns_markdown(summary: Mapping[str, Any], title: str) -> str:
@@ -83,8 +84,7 @@ def plot_returns(metrics: Sequence[Mapping[str, Any]], path: Path) -> Path:
         ax.set_xlabel("round")
         ax.legend(fontsize=7)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
     return path
 
@@ -92,7 +92,7 @@ def plot_returns(metrics: Sequence[Mapping[str, Any]], path: Path) -> Path:
 def write_rl_report(out: Path, summary: Mapping[str, Any], metrics: Sequence[Mapping[str, Any]]) -> None:
     """``out/returns.md`` and ``out/plots/returns.png``."""
     name = f"{summary['benchmark']} / {summary['preset']} — `{Path(out).name}`: returns"
-    (Path(out) / "returns.md").write_text(returns_markdown(summary, name))
+    write_text_atomic(returns_markdown(summary, name), Path(out) / "returns.md")
     plot_returns(metrics, Path(out) / "plots" / "returns.png")
 
 
