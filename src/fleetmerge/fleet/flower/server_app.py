@@ -34,7 +34,13 @@ from fleetmerge.fleet.phases import _record
 from fleetmerge.fleet.robot import RoundConfig, derive_seed
 from fleetmerge.fleet.server import ServerOptimiser
 from fleetmerge.fleet.store import RunStore
-from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy, pool_normalizers
+from fleetmerge.policies import (
+    Normalizer,
+    RecurrentCore,
+    RecurrentPolicy,
+    pool_normalizers,
+    write_text_atomic,
+)
 from fleetmerge.symmetry.spec import Params
 
 log = logging.getLogger(__name__)
@@ -220,7 +226,7 @@ def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
 
     out = Path(settings.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / PID_FILE).write_text(str(os.getpid()))
+    write_text_atomic(str(os.getpid()), out / PID_FILE)
     cfg, store = settings.config, RunStore(out)
     benchmark = make_benchmark(cfg)
     done = completed_rounds(store, settings)
