@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from fleetmerge.eval.results import paper_comparison
 
 
@@ -244,3 +246,12 @@ def test_fleetmerge_results_prints_the_table_over_its_runs(tmp_path: Any, capsys
     assert main(["results", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "p.md")]) == 0
     out = capsys.readouterr().out
     assert "a    2      2 × 100" in out and "+0.100 ± 0.200" in out and out.rstrip().endswith("p.md")
+
+
+def test_a_gain_of_zero_up_to_rounding_reads_plus_zero() -> None:
+    from fleetmerge.eval.results import _paired_gain
+
+    merged = {"per_seed": [0.12, 0.13999999999999999, 0.22000000000000003]}  # a run's own summary
+    fedavg = {"per_seed": [0.08, 0.2, 0.2]}
+    assert float(np.subtract(merged["per_seed"], fedavg["per_seed"]).mean()) < 0  # the float error
+    assert _paired_gain(merged, fedavg).startswith("+0.000 ± ")

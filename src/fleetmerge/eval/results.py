@@ -163,7 +163,8 @@ fine-tuned on each robot, the upper bound); a column only when some run on the p
 def _paired_gain(result: dict[str, Any], base: dict[str, Any]) -> str:
     """``result − base`` seed by seed (both lists follow the run's seeds): mean ± std of the gains."""
     gains = np.subtract(result["per_seed"], base["per_seed"])
-    return f"{gains.mean():+.3f} ± {gains.std():.3f}"
+    mean = round(float(gains.mean()), 3) + 0.0  # a rounding error's -1e-18 reads +0.000, not -0.000
+    return f"{mean:+.3f} ± {gains.std():.3f}"
 
 
 FEDAVG_KEYS = (
