@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -103,3 +104,30 @@ def test_what_more_rounds_would_change_is_refused_with_the_reason(tmp_path: Path
     argv = ["run", "--benchmark", "cartpole", "--preset", "smoke", "--extend", "--out", str(tmp_path / "rl")]
     with pytest.raises(SystemExit, match="--extend is for the data benchmarks, not cartpole"):
         main(argv)
+
+
+def test_an_extension_may_lower_the_server_step_of_its_new_rounds_only(tmp_path: Path) -> None:
+    cache = tmp_path / "cache"
+    lower = ServerOptConfig("adam", lr=1e-2, client_opt="sgd", client_lr=0.5, lr_after=((2, 1e-3),))
+    settings = {"seeds": (0,), "methods": ("fedavg",), "finetune_steps": 0}
+    fresh_cfg = _config(4, server=lower, **settings)
+    fresh = run_fleet(fresh_cfg, make_benchmark(fresh_cfg), tmp_path / "fresh", cache_dir=cache)
+    constant = _config(4, **settings)
+    run_fleet(constant, make_benchmark(constant), tmp_path / "constant", cache_dir=cache)
+    short = _config(2, **settings)
+    run_fleet(short, make_benchmark(short), tmp_path / "run", cache_dir=cache)
+
+    def extend(server: ServerOptConfig) -> dict[str, Any]:
+        config = _config(4, server=server, **settings)
+        return run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=cache, extend=True)
+
+    with pytest.raises(RunDirError, match="changes the step of round 1, which the run has done"):
+        extend(replace(lower, lr_after=((1, 1e-3),)))
+    with pytest.raises(RunDirError, match="only --server-lr-after may gain new steps"):
+        extend(replace(lower, lr=2e-2))
+    extended = extend(lower)
+    assert without_times(extended["methods"]) == without_times(fresh["methods"])
+    name = "state/seed_0/fedavg/round_0003.safetensors"
+    a, b, c = (load_file(str(tmp_path / d / name)) for d in ("run", "fresh", "constant"))
+    assert all((a[k] == b[k]).all() for k in a)  # the fresh run with the lower step, bit for bit
+    assert any((a[k] != c[k]).any() for k in a)  # and not the constant one: the step did change

@@ -94,11 +94,24 @@ def test_none_returns_the_merge_and_keeps_no_state() -> None:
         ({"name": "adam", "lr": 0.0}, "server lr must be a positive"),
         ({"name": "momentum", "momentum": 1.0}, r"must lie in \[0, 1\)"),
         ({"name": "adam", "eps": 0.0}, "eps must be positive"),
+        ({"name": "adam", "lr_after": ((5, 1e-3), (3, 1e-4))}, "rounds must be >= 0 and increasing"),
+        ({"name": "adam", "lr_after": ((5, 0.0),)}, "steps must be positive numbers"),
+        ({"name": "adam", "lr_after": ((5, 1e-4),), "schedule": "cosine"}, "steps the constant schedule"),
     ],
 )
 def test_a_bad_server_optimiser_is_refused_with_the_choices(kwargs: dict[str, object], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         ServerOptConfig(**kwargs)  # type: ignore[arg-type]
+
+
+def test_lr_after_steps_the_constant_schedule_from_its_rounds_on() -> None:
+    stepped = ServerOptConfig("adam", lr=4e-3, lr_after=((2, 1e-3), (4, 4e-4)))
+    assert [stepped.step_size * stepped.lr_scale(r, 6) for r in range(6)] == pytest.approx(
+        [4e-3, 4e-3, 1e-3, 1e-3, 4e-4, 4e-4]
+    )
+    assert [stepped.lr_scale(r, 100) for r in range(6)] == [stepped.lr_scale(r, 6) for r in range(6)]
+    assert ServerOptConfig("adam", lr=3e-3).lr_scale(7, 8) == 1.0  # exactly: no steps, no change
+    assert FleetConfig.from_json(FleetConfig(server=stepped).to_json()).server == stepped  # lists → tuples
 
 
 def test_each_server_optimiser_defaults_to_its_own_step() -> None:
@@ -145,6 +158,12 @@ def test_the_command_line_sets_both_optimisers_with_adam_s_default_step() -> Non
         config_from_args(_args("--server-lr", "0.5"))
     with pytest.raises(SystemExit, match="need --server-opt momentum or adam"):
         config_from_args(_args("--server-schedule", "cosine"))
+    with pytest.raises(SystemExit, match="need --server-opt momentum or adam"):
+        config_from_args(_args("--server-lr-after", "5:1e-4"))
+    with pytest.raises(SystemExit):  # argparse: not ROUND:LR
+        _args("--server-opt", "adam", "--server-lr-after", "5=1e-4")
+    stepped = config_from_args(_args("--server-opt", "adam", "--server-lr-after", "5:1e-4,9:1e-5"))
+    assert stepped.server.lr_after == ((5, 1e-4), (9, 1e-5))
     cosine = config_from_args(_args("--server-opt", "adam", "--server-schedule", "cosine"))
     assert cosine.server == ServerOptConfig("adam", schedule="cosine")
     assert FleetConfig.from_json(cosine.to_json()) == cosine

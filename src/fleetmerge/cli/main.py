@@ -220,6 +220,23 @@ def _server_optimiser(server: argparse._ArgumentGroup) -> None:
         choices=["constant", "cosine"],
         help="server step over the rounds: constant (default) or cosine decay to 0",
     )
+    server.add_argument(
+        "--server-lr-after",
+        type=_lr_steps,
+        metavar="ROUND:LR[,ROUND:LR...]",
+        help="from round ROUND (0-based) on, the server step is LR (the constant schedule in steps); "
+        "with --extend, a new step at or after the run's last round lowers the step of the new rounds",
+    )
+
+
+def _lr_steps(text: str) -> tuple[tuple[int, float], ...]:
+    """``--server-lr-after 5000:1e-3,5500:3e-4`` as ``((5000, 0.001), (5500, 0.0003))``."""
+    try:
+        return tuple((int(r), float(lr)) for r, lr in (item.split(":") for item in text.split(",")))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not ROUND:LR[,ROUND:LR...] (for example 5000:1e-3)"
+        ) from None
 
 
 def _output_and_machine(out: argparse._ArgumentGroup) -> None:
@@ -360,14 +377,15 @@ def with_optimisers(config: FleetConfig, args: argparse.Namespace) -> FleetConfi
         "lr": getattr(args, "server_lr", None),
         "momentum": getattr(args, "server_momentum", None),
         "schedule": getattr(args, "server_schedule", None),
+        "lr_after": getattr(args, "server_lr_after", None),
         "client_opt": getattr(args, "client_opt", None),
         "client_lr": getattr(args, "client_lr", None),
     }
-    if (server["lr"] is not None or server["momentum"] is not None or server["schedule"] is not None) and (
-        server["name"] or config.server.name
-    ) == "none":
+    tuned = ("lr", "momentum", "schedule", "lr_after")
+    if any(server[k] is not None for k in tuned) and (server["name"] or config.server.name) == "none":
         raise ValueError(
-            "--server-lr, --server-momentum and --server-schedule need --server-opt momentum or adam"
+            "--server-lr, --server-momentum, --server-schedule and --server-lr-after need "
+            "--server-opt momentum or adam"
         )
     given = {k: v for k, v in server.items() if v is not None}
     if server["name"] and server["lr"] is None:

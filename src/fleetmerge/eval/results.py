@@ -120,7 +120,8 @@ def _settings(config: dict[str, Any]) -> str:
         rounds = resolved.round_train
         parts.append(
             f"server {resolved.server.name} lr={resolved.server.lr}"
-            f"{'' if resolved.server.schedule == 'constant' else ' ' + resolved.server.schedule}, "
+            f"{'' if resolved.server.schedule == 'constant' else ' ' + resolved.server.schedule}"
+            f"{''.join(f', from round {r} lr={lr}' for r, lr in resolved.server.lr_after)}, "
             f"robots in rounds {rounds.optimizer} {rounds.lr}"
         )
     if c.get("options"):

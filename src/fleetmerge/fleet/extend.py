@@ -1,7 +1,7 @@
 """More rounds for a run: ``fleetmerge run ... --rounds N --out DIR --extend``.
 
-An iterative merge whose server step does not depend on the run's length (the constant schedule)
-runs the same first R rounds whether it was asked for R or for more: every round's randomness
+An iterative merge whose server step does not depend on the run's length (the constant schedule,
+in steps or not) runs the same first R rounds whether it was asked for R or for more: every round's randomness
 derives from the seed and the round, and resuming restores the server optimiser's state. So a
 finished R-round run, given more rounds, continues from its last round, and the longer run it
 becomes is the one a fresh run of that length would have been (tested against one, on the linear
@@ -11,12 +11,15 @@ last round), each iterative method's final result and its ``fleetmerge evaluate`
 fine-tuning from the merged policy, and the barriers (they read the final merge). A budget that
 grows with the rounds refuses it: the local and one-shot models' ``rounds × local_steps`` steps
 (unless ``oneshot_steps`` fixed them), joint training's (unless ``--joint-steps`` did), and a
-cosine server schedule, whose every step would change.
+cosine server schedule, whose every step would change. The server's ``lr_after`` steps may gain
+entries at or after the run's last round: the longer run then lowers (or raises) the step of its
+new rounds only, as a fresh run with those steps would.
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
@@ -33,6 +36,18 @@ def _refusal(saved: FleetConfig, config: FleetConfig) -> str | None:
         return f"--rounds {config.rounds} is fewer than the run's {saved.rounds}"
     if config.server.schedule != "constant":
         return f"the {config.server.schedule} server schedule sets every round's step from --rounds"
+    if replace(config.server, lr_after=saved.server.lr_after) != saved.server:
+        return "the server optimiser's settings changed: only --server-lr-after may gain new steps"
+    changed = [
+        r
+        for r in range(saved.rounds)
+        if config.server.lr_scale(r, config.rounds) != saved.server.lr_scale(r, saved.rounds)
+    ]
+    if changed:
+        return (
+            f"--server-lr-after changes the step of round {changed[0]}, which the run has done: "
+            f"a new step must start at round {saved.rounds} or later"
+        )
     alone = any(m == "local" or m.startswith("oneshot_") for m in config.methods)
     if alone and saved.resolved_oneshot_steps != config.resolved_oneshot_steps:
         return "the local and one-shot models train rounds × local_steps steps: start a new run"
@@ -49,11 +64,12 @@ def prepare_extension(out: Path, config: FleetConfig) -> int:
     """
     out = Path(out)
     saved = read_run_config(out)
-    differ = config_differences(saved, config, ignore=("rounds",))
+    differ = config_differences(saved, config, ignore=("rounds", "server"))
+    differ += ["server"] if saved.server.name != config.server.name else []
     if differ:
         raise RunDirError(
             f"{out} was started with a different configuration (differs in {differ}): --extend changes "
-            "--rounds alone; repeat the run's other options"
+            "--rounds alone (and may add --server-lr-after steps); repeat the run's other options"
         )
     why = _refusal(saved, config)
     if why is not None:

@@ -159,6 +159,11 @@ class ServerOptConfig:
     schedule: Literal["constant", "cosine"] = "constant"
     """The server step over the run: ``constant``, or ``cosine`` decay from ``lr`` in round 0 towards
     0 after the last round (``lr * (1 + cos(pi * r / rounds)) / 2`` in round ``r``)."""
+    lr_after: tuple[tuple[int, float], ...] = ()
+    """Steps down (or up) of the constant schedule: ``((r1, lr1), (r2, lr2), ...)``, from round
+    ``r1`` (0-based) on the step is ``lr1``, from ``r2`` on ``lr2``; rounds increasing. A round's step
+    does not depend on the run's length, so a run given more rounds with a new entry at or after its
+    last round (``fleetmerge run --extend``) is the longer run a fresh start gives."""
 
     def __post_init__(self) -> None:
         if self.name not in SERVER_OPTIMISERS:
@@ -179,6 +184,15 @@ class ServerOptConfig:
             raise ValueError(
                 f"unknown server lr schedule {self.schedule!r}; choose one of {list(SERVER_SCHEDULES)}"
             )
+        steps = tuple((int(r), float(lr)) for r, lr in self.lr_after)  # from JSON: lists
+        object.__setattr__(self, "lr_after", steps)
+        starts = [r for r, _ in steps]
+        if any(r < 0 for r in starts) or starts != sorted(set(starts)):
+            raise ValueError(f"server lr_after rounds must be >= 0 and increasing, got {starts}")
+        if any(not (math.isfinite(lr) and lr > 0) for _, lr in steps):
+            raise ValueError(f"server lr_after steps must be positive numbers, got {[lr for _, lr in steps]}")
+        if steps and self.schedule != "constant":
+            raise ValueError(f"server lr_after steps the constant schedule, not {self.schedule}")
         if self.client_opt not in (None, "adamw", "sgd"):
             raise ValueError(f"unknown client optimiser {self.client_opt!r}; choose adamw or sgd")
         if self.client_lr is not None and not (math.isfinite(self.client_lr) and self.client_lr > 0):
@@ -195,9 +209,12 @@ class ServerOptConfig:
         return self.lr
 
     def lr_scale(self, r: int, rounds: int) -> float:
-        """The multiple of ``lr`` that round ``r`` (0-based) of ``rounds`` uses under ``schedule``."""
+        """The multiple of ``lr`` that round ``r`` (0-based) of ``rounds`` uses under ``schedule``
+        (and ``lr_after``)."""
         if self.schedule == "constant":
-            return 1.0
+            return next((lr for start, lr in reversed(self.lr_after) if r >= start), self.step_size) / (
+                self.step_size
+            )
         if not 0 <= r < rounds:
             raise ValueError(f"round {r} lies outside a {rounds}-round schedule")
         return 0.5 * (1.0 + math.cos(math.pi * r / rounds))
