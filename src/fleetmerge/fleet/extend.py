@@ -36,17 +36,14 @@ def _refusal(saved: FleetConfig, config: FleetConfig) -> str | None:
         return f"--rounds {config.rounds} is fewer than the run's {saved.rounds}"
     if config.server.schedule != "constant":
         return f"the {config.server.schedule} server schedule sets every round's step from --rounds"
-    if replace(config.server, lr_after=saved.server.lr_after) != saved.server:
+    new, old, done = config.server, saved.server, saved.rounds
+    if replace(new, lr_after=old.lr_after) != old:
         return "the server optimiser's settings changed: only --server-lr-after may gain new steps"
-    changed = [
-        r
-        for r in range(saved.rounds)
-        if config.server.lr_scale(r, config.rounds) != saved.server.lr_scale(r, saved.rounds)
-    ]
-    if changed:
+    changed = next((r for r in range(done) if new.lr_scale(r, done) != old.lr_scale(r, done)), None)
+    if changed is not None:
         return (
-            f"--server-lr-after changes the step of round {changed[0]}, which the run has done: "
-            f"a new step must start at round {saved.rounds} or later"
+            f"--server-lr-after changes the step of round {changed}, which the run has done: "
+            f"a new step must start at round {done} or later"
         )
     alone = any(m == "local" or m.startswith("oneshot_") for m in config.methods)
     if alone and saved.resolved_oneshot_steps != config.resolved_oneshot_steps:
@@ -64,8 +61,7 @@ def prepare_extension(out: Path, config: FleetConfig) -> int:
     """
     out = Path(out)
     saved = read_run_config(out)
-    differ = config_differences(saved, config, ignore=("rounds", "server"))
-    differ += ["server"] if saved.server.name != config.server.name else []
+    differ = config_differences(saved, config, ignore=("rounds", "server"))  # server: _refusal
     if differ:
         raise RunDirError(
             f"{out} was started with a different configuration (differs in {differ}): --extend changes "

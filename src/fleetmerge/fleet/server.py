@@ -212,9 +212,8 @@ class ServerOptConfig:
         """The multiple of ``lr`` that round ``r`` (0-based) of ``rounds`` uses under ``schedule``
         (and ``lr_after``)."""
         if self.schedule == "constant":
-            return next((lr for start, lr in reversed(self.lr_after) if r >= start), self.step_size) / (
-                self.step_size
-            )
+            stepped = next((lr for start, lr in reversed(self.lr_after) if r >= start), None)
+            return 1.0 if stepped is None else stepped / self.step_size
         if not 0 <= r < rounds:
             raise ValueError(f"round {r} lies outside a {rounds}-round schedule")
         return 0.5 * (1.0 + math.cos(math.pi * r / rounds))
