@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -279,3 +281,23 @@ def test_mixture_config_rejects_bad_values() -> None:
         PolicyConfig(5, 3, mixture=-1)
     with pytest.raises(ValueError, match="mixture"):
         PolicyConfig(5, 3, mixture=2, gaussian=True)
+
+
+def test_atomic_writes_give_files_the_mode_of_a_plain_open(tmp_path: Path) -> None:
+    """A run's files are readable by the group and others under the usual umask (0o644), as a plain
+    ``open`` makes them, not the ``0o600`` of a temporary file."""
+    import os
+    import stat
+
+    from fleetmerge.policies.policy import save_tensors_atomic, write_json_atomic
+
+    old = os.umask(0o022)
+    try:
+        write_json_atomic({"a": 1}, tmp_path / "a.json")
+        save_tensors_atomic({"w": torch.zeros(2)}, tmp_path / "w.safetensors")
+        os.umask(0o077)
+        write_json_atomic({"a": 1}, tmp_path / "private.json")
+    finally:
+        os.umask(old)
+    modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in tmp_path.iterdir()}
+    assert modes == {"a.json": 0o644, "w.safetensors": 0o644, "private.json": 0o600}

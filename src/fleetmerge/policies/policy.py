@@ -137,7 +137,8 @@ def write_atomic(path: str | Path, write: Any) -> None:
     """``write(tmp)`` fills a temporary file beside ``path``; it is fsynced, then renamed into place.
 
     A reader sees the old file or the new one, never half of one, and a hard link to the old file
-    (a run directory copied with ``cp -al``) keeps the old content.
+    (a run directory copied with ``cp -al``) keeps the old content. The file gets the mode a plain
+    ``open`` would give it (``0o666`` less the umask; a temporary file alone would be ``0o600``).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -145,12 +146,20 @@ def write_atomic(path: str | Path, write: Any) -> None:
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())  # after: a writer may replace the file (safetensors does)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _umask() -> int:
+    """The process's umask (read by setting it and setting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def save_tensors_atomic(tensors: dict[str, torch.Tensor], path: str | Path) -> None:
