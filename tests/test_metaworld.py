@@ -241,6 +241,20 @@ def test_waves_task_by_task_give_the_results_of_waves_episode_by_episode(mw: Mod
     assert a.per_task == b.per_task
 
 
+@metaworld_test
+def test_a_later_first_episode_scores_the_later_episodes_of_the_seed(mw: ModuleType) -> None:
+    """``first_episode=k`` starts where episode ``k`` of a run from 0 starts (fresh or validation
+    episodes: ``fleetmerge evaluate --first-episode``)."""
+    actor = ExpertActor("reach-v3")
+    with Evaluator(["reach-v3"], task_id_onehot=False, max_steps=60, num_envs=2) as evaluator:
+        full = evaluator.run(actor, episodes_per_task=3, seed=4).per_task["reach-v3"]
+        tail = evaluator.run(actor, episodes_per_task=1, seed=4, first_episode=2).per_task["reach-v3"]
+        with pytest.raises(ValueError, match="first_episode"):
+            evaluator.run(actor, episodes_per_task=1, seed=4, first_episode=-1)
+    assert tail.returns == full.returns[2:] and tail.successes == full.successes[2:]
+    assert full.returns[0] != full.returns[2]  # the episodes differ, so the check can fail
+
+
 class _ConstantActor:
     """A memoryless actor that counts its calls."""
 

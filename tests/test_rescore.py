@@ -90,6 +90,8 @@ def test_bad_requests_say_what_is_wrong(linear_run: tuple[Path, Path], tmp_path:
         rescore_run(run, 4, cache_dir=cache, make_benchmark=make_benchmark, methods=["git_rebasin"])
     with pytest.raises(ValueError, match="at least 1"):
         rescore_run(run, 0, cache_dir=cache, make_benchmark=make_benchmark)
+    with pytest.raises(ValueError, match="cannot score other episodes"):  # linear: one fixed set
+        rescore_run(run, 4, cache_dir=cache, make_benchmark=make_benchmark, first_episode=1000)
     with pytest.raises(FileNotFoundError, match="not a fleetmerge run directory"):
         rescore_run(tmp_path, 4, cache_dir=cache, make_benchmark=make_benchmark)
     config = resolve_config("digits", "smoke", {**TINY_FLEET, "methods": ("fedavg",)})

@@ -69,9 +69,12 @@ def rescore_run(
     methods: Sequence[str] | None = None,
     progress: Callable[[str], None] | None = None,
     jobs: int = 1,
+    first_episode: int = 0,
 ) -> dict[str, Any]:
     """Evaluate every finished method of every seed of ``run_dir`` with ``episodes`` per task;
     ``jobs > 1`` evaluates that many seeds at once, each in its own process (as ``run --jobs``).
+    ``first_episode > 0`` scores episodes ``first_episode, ...`` of each seed's evaluation range
+    instead of the first ones (fresh or validation episodes that no run has scored).
 
     Returns (and writes to ``run_dir/evaluations/episodes_<n>.json``) per method: the score of each
     seed, their mean and std, the mean per task, and the tasks at success >= 0.5 on the mean and on
@@ -80,6 +83,8 @@ def rescore_run(
     run_dir = Path(run_dir)
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")
+    if first_episode < 0:
+        raise ValueError(f"the first episode must be >= 0, got {first_episode}")
     config = read_run_config(run_dir)
     if config.benchmark in RL_BENCHMARKS:
         raise ValueError(
@@ -98,18 +103,13 @@ def rescore_run(
         raise ValueError(f"{run_dir.name} did not run {unknown}; it ran {ran}")
     skipped = {m: NOT_KEPT[m] for m in chosen if m in NOT_KEPT}
     chosen = [m for m in chosen if m not in skipped]
-    base = make_benchmark(config)
-    if not hasattr(base, "eval_episodes"):
-        raise ValueError(
-            f"{config.benchmark} scores a fixed test set, not episodes: there is nothing to evaluate again"
-        )
-    run_episodes = int(base.eval_episodes)
-    benchmark = make_benchmark(replace(config, options={**dict(config.options), "eval_episodes": episodes}))
+    run_episodes, benchmark = _rescoring_benchmark(config, make_benchmark, episodes, first_episode)
     device = resolve_device(config.device)
     emit = progress or (lambda _: None)
     if jobs < 1:
         raise ValueError(f"jobs must be at least 1, got {jobs}")
-    work = partial(_evaluate_seed, methods=tuple(chosen), episodes=episodes)
+    stored_as = episodes_label(episodes, first_episode)
+    work = partial(_evaluate_seed, methods=tuple(chosen), episodes=episodes, label=stored_as)
     if jobs > 1 and len(config.seeds) > 1:
         scores = run_seeds_in_processes(config, benchmark, run_dir, cache_dir, device, jobs, emit, work)
     else:
@@ -123,12 +123,36 @@ def rescore_run(
         "benchmark": config.benchmark,
         "seeds": list(config.seeds),
         "episodes": episodes,
+        "first_episode": first_episode,
         "run_episodes": run_episodes,
         "methods": {m: _summarise(per_seed[m], summary["methods"].get(m, {})) for m in chosen},
         "not_rescored": skipped,
     }
-    write_json_atomic(result, run_dir / "evaluations" / f"episodes_{episodes}.json")
+    write_json_atomic(result, run_dir / "evaluations" / f"{stored_as}.json")
     return result
+
+
+def _rescoring_benchmark(
+    config: FleetConfig, make_benchmark: Callable[[FleetConfig], Benchmark], episodes: int, first_episode: int
+) -> tuple[int, Benchmark]:
+    """The run's own evaluation episodes per task, and its benchmark scoring ``episodes`` from
+    ``first_episode`` on; a benchmark with a fixed test set (or no episode offset) is refused."""
+    base = make_benchmark(config)
+    if not hasattr(base, "eval_episodes"):
+        raise ValueError(
+            f"{config.benchmark} scores a fixed test set, not episodes: there is nothing to evaluate again"
+        )
+    options = {**dict(config.options), "eval_episodes": episodes}
+    if first_episode:
+        if not hasattr(base, "eval_first"):
+            raise ValueError(f"{config.benchmark} cannot score other episodes (no eval_first option)")
+        options["eval_first"] = first_episode
+    return int(base.eval_episodes), make_benchmark(replace(config, options=options))
+
+
+def episodes_label(episodes: int, first_episode: int = 0) -> str:
+    """The name a re-scoring is stored under: ``episodes_<n>``, or ``episodes_<n>_from_<first>``."""
+    return f"episodes_{episodes}" + (f"_from_{first_episode}" if first_episode else "")
 
 
 def _evaluate_seed(
@@ -141,6 +165,7 @@ def _evaluate_seed(
     *,
     methods: Sequence[str],
     episodes: int,
+    label: str = "",
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, dict[str, float]]:
     """Per task scores of ``methods`` of one seed, each computed once and stored (in this process, or
@@ -152,7 +177,7 @@ def _evaluate_seed(
     emit = progress or seed_progress(seed)
     out = {}
     for method in methods:
-        name = fleet.key(method, f"eval_episodes_{episodes}")
+        name = fleet.key(method, f"eval_{label or episodes_label(episodes)}")
         out[method] = store.computed(name, partial(_evaluate, fleet, method, episodes))["per_task"]
         emit(method)
     return out
@@ -227,7 +252,16 @@ def write_page(results: Sequence[dict[str, Any]], out: Path, title: str, command
     lines += [markdown_table(HEADER, [r for result in results for r in rows(result)]), ""]
     for result in results:
         lines += [f"## `{result['run']}`: {result['episodes']} evaluation episodes per task", ""]
-        lines += [f"Seeds {result['seeds']}; the run itself evaluated {result['run_episodes']} per task.", ""]
+        first = result.get("first_episode", 0)
+        where = (
+            f"episodes {first} to {first + result['episodes'] - 1} of each seed's evaluation range; "
+            if first
+            else ""
+        )
+        lines += [
+            f"Seeds {result['seeds']}; {where}the run itself evaluated {result['run_episodes']} per task.",
+            "",
+        ]
         methods = list(result["methods"])
         if not methods:
             continue

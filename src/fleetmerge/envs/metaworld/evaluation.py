@@ -139,10 +139,14 @@ class Evaluator:
             RemoteSlots(task_id_onehot=task_id_onehot, max_steps=max_steps) for _ in range(workers - 1)
         ]
 
-    def run(self, actor: Actor, *, episodes_per_task: int, seed: int) -> EvalResult:
-        """Run ``episodes_per_task`` episodes of every task with ``actor``; see the module doc."""
+    def run(self, actor: Actor, *, episodes_per_task: int, seed: int, first_episode: int = 0) -> EvalResult:
+        """Run ``episodes_per_task`` episodes of every task with ``actor``; see the module doc.
+        ``first_episode``: episode ``k`` starts from ``eval_seed(seed, first_episode + k)`` (0: the
+        reported episodes; a far offset gives validation episodes that no report uses)."""
         if episodes_per_task < 1:
             raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
+        if first_episode < 0:
+            raise ValueError(f"first_episode must be >= 0, got {first_episode}")
         jobs = self.jobs(episodes_per_task)
         waves = [jobs[first : first + self.num_envs] for first in range(0, len(jobs), self.num_envs)]
         for wave in waves:  # build every environment before the clock starts
@@ -151,7 +155,7 @@ class Evaluator:
         outcomes: dict[tuple[str, int], tuple[bool, float, int]] = {}
         start = time.perf_counter()
         for wave in waves:
-            outcomes.update(zip(wave, self._run_wave(actor, wave, seed), strict=True))
+            outcomes.update(zip(wave, self._run_wave(actor, wave, seed, first_episode), strict=True))
         seconds = time.perf_counter() - start
         result = _result(self.tasks, episodes_per_task, outcomes, seconds)
         logger.info("Meta-World evaluation: success %.3f over %d tasks", result.success_rate, len(self.tasks))
@@ -193,12 +197,12 @@ class Evaluator:
         return [wave[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
 
     def _run_wave(
-        self, actor: Actor, wave: list[tuple[str, int]], seed: int
+        self, actor: Actor, wave: list[tuple[str, int]], seed: int, first_episode: int = 0
     ) -> list[tuple[bool, float, int]]:
         groups = [(group, part) for group, part in zip(self._groups, self._split(wave), strict=True) if part]
         obs = np.concatenate(
             [
-                group.reset([t for t, _ in part], [eval_seed(seed, k) for _, k in part])
+                group.reset([t for t, _ in part], [eval_seed(seed, first_episode + k) for _, k in part])
                 for group, part in groups
             ]
         )

@@ -35,6 +35,9 @@ class MetaWorldFleet:
     """Successful expert demonstrations per robot."""
     eval_episodes: int = 5
     """Evaluation episodes per task (fixed seeds, disjoint from the demonstrations')."""
+    eval_first: int = 0
+    """Index of the first evaluation episode (0: the episodes every page reports; ``fleetmerge
+    evaluate --first-episode 500000`` scores validation episodes that no page reports)."""
     onehot: bool = False
     """Append the 50-way one-hot task id to the observation (the paper infers the task from the state)."""
     hidden: int = 128
@@ -56,6 +59,8 @@ class MetaWorldFleet:
         from fleetmerge.envs.metaworld import require_metaworld, resolve_tasks
 
         require_metaworld()
+        if self.eval_first < 0:
+            raise ValueError(f"eval_first must be >= 0, got {self.eval_first}")
         self.task_list = resolve_tasks(self.tasks)
         self.loss_kind = regression_loss(self.mixture)
 
@@ -119,6 +124,9 @@ class MetaWorldFleet:
                     self._evaluators.pop(other).close()
             self._evaluators[key] = Evaluator(list(key), task_id_onehot=self.onehot, max_steps=self.max_steps)
         result = self._evaluators[key].run(
-            policy.actor(), episodes_per_task=self.eval_episodes, seed=int(data.meta["seed"])
+            policy.actor(),
+            episodes_per_task=self.eval_episodes,
+            seed=int(data.meta["seed"]),
+            first_episode=self.eval_first,
         )
         return {t: float(np.mean(result.per_task[t].successes)) for t in tasks}

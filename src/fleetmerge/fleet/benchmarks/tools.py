@@ -109,6 +109,9 @@ class ToolsFleet:
     """Successful expert demonstrations per robot."""
     eval_episodes: int = 5
     """Evaluation episodes per pair (fixed seeds, disjoint from the demonstrations')."""
+    eval_first: int = 0
+    """Index of the first evaluation episode (0: the reported ones; see ``fleetmerge evaluate
+    --first-episode``)."""
     points: int = 128
     """Points per step the policy sees (drawn from the collected cloud; the env's at evaluation)."""
     resamples: int = 1
@@ -147,6 +150,8 @@ class ToolsFleet:
         for mode in (self.point_cloud, self.eval_point_cloud):
             if mode not in ("sampled", "rendered"):
                 raise ValueError(f"point clouds are 'sampled' or 'rendered', got {mode!r}")
+        if self.eval_first < 0:
+            raise ValueError(f"eval_first must be >= 0, got {self.eval_first}")
         if min(self.episodes, self.eval_episodes, self.workers, self.resamples) < 1 or self.max_steps < 0:
             raise ValueError(
                 "episodes, eval_episodes, workers and resamples must be >= 1 and max_steps >= 0; got "
@@ -251,7 +256,8 @@ class ToolsFleet:
             task, _, tool = name.partition("/tool")
             env = self._env(task, int(tool))
             wins = [
-                rollout(env, actor, eval_seed(seed, e), self.max_steps) for e in range(self.eval_episodes)
+                rollout(env, actor, eval_seed(seed, self.eval_first + e), self.max_steps)
+                for e in range(self.eval_episodes)
             ]
             scores[name] = float(np.mean(wins))
         return scores
