@@ -95,25 +95,28 @@ def test_naive_averaging_of_a_permuted_copy_changes_the_function() -> None:
 
 
 def test_fleet_merge_with_a_loss_callable_merges_a_permuted_copy_exactly() -> None:
-    """The per-robot objective path: loss_i is called on the interpolation with the anchor."""
+    """The per-robot objective path: loss_i is called on the interpolation with the anchor, once per
+    alignment step with gradients (the guard's judge calls run without)."""
     c, spec, theta, _, other = _planted(("gru", [5, 7, 4], 2, 11))
-    calls: list[float] = []
+    target = _first_output(c.model, theta, c.inputs)
+    steps: list[float] = []
 
-    def loss(params: dict) -> torch.Tensor:  # each robot: stay close to model 0's weights
-        value = sum((params[k] - theta[k]).square().sum() for k in theta if theta[k].is_floating_point())
-        calls.append(float(value))
-        return value  # type: ignore[return-value]
+    def loss(params: dict) -> torch.Tensor:  # each robot: imitate the same behaviour (its own data)
+        value = (functional_call(c.model, params, (c.inputs,))[0] - target).square().mean()
+        if value.requires_grad:
+            steps.append(float(value.detach()))
+        return value
 
     result = fleet_merge(
         spec, [theta, other], loss_fns=[loss, loss], anchor_mode="leave_one_out", config=AlignConfig(steps=60)
     )
-    target = _first_output(c.model, theta, c.inputs)
     torch.testing.assert_close(_first_output(c.model, result.params, c.inputs), target, atol=1e-5, rtol=1e-4)
     assert result.info["objective"] == "data"
-    # per robot 60 steps; the guard's loss judge (P and the identity, 4 calls each) runs only where
-    # P is closer to the anchor: for the first robot visited (it undoes the planted permutation),
-    # not for the second, already aligned to it (its P is the identity)
-    assert len(calls) == 2 * 60 + 8
+    # MergeMany's start matches one model to the other and leaves that other where it is: its
+    # alignment is skipped (weight matching found the identity), the moved one takes its 60 steps
+    skipped = sorted(str(a["skipped"]) for a in result.info["align"])
+    assert skipped == ["None", "weight matching found the identity"]
+    assert len(steps) == 60
 
 
 def test_the_guard_refuses_a_permutation_that_moves_the_weights_away_from_the_anchor() -> None:
@@ -127,7 +130,7 @@ def test_the_guard_refuses_a_permutation_that_moves_the_weights_away_from_the_an
     def moved(alignment) -> int:  # type: ignore[no-untyped-def]
         return sum(int((p != torch.arange(len(p))).sum()) for p in alignment.perms.values())
 
-    config = AlignConfig(steps=80, interpolate=False)
+    config = AlignConfig(steps=80, interpolate=False, init="identity")
     unguarded = soft_align(spec, theta, theta, loss_fn=loss, config=replace(config, guard=False))
     guarded = soft_align(spec, theta, theta, loss_fn=loss, config=config)
     assert moved(unguarded) > 0 and not unguarded.info["guard_rejected"]
@@ -282,7 +285,7 @@ def test_fleet_merge_can_start_from_the_weight_matching_permutation(kind: str) -
     c, spec, theta, _, other = _planted((kind, [5, 7, 4], 2, 21))
     still = AlignConfig(steps=0, guard=False)
     started = fleet_merge(spec, [other], anchor=theta, config=replace(still, init="weight_matching"))
-    plain = fleet_merge(spec, [other], anchor=theta, config=still)
+    plain = fleet_merge(spec, [other], anchor=theta, config=replace(still, init="identity"))
     target = _first_output(c.model, theta, c.inputs)
     for key, value in theta.items():
         torch.testing.assert_close(started.params[key], value)

@@ -5,9 +5,10 @@ Every merger has the signature ``merger(spec, models, weights=None, **options) -
 
 from collections.abc import Callable, Mapping
 
+from fleetmerge.merge.alignment import AlignConfig, Alignment, LossFn, aligned_model, soft_align, start_perms
 from fleetmerge.merge.average import fedavg, interpolate, weighted_average
 from fleetmerge.merge.barrier import BarrierCurve, barrier
-from fleetmerge.merge.fleet_merge import AlignConfig, Alignment, LossFn, fleet_merge, soft_align
+from fleetmerge.merge.fleet_merge import fleet_merge
 from fleetmerge.merge.matching import matching_objective, weight_matching
 from fleetmerge.merge.rebasin import git_rebasin
 from fleetmerge.merge.result import MergeInputError, MergeResult, check_models
@@ -41,6 +42,7 @@ __all__ = [
     "MergeResult",
     "Merger",
     "SinkhornWarmStart",
+    "aligned_model",
     "barrier",
     "check_models",
     "fedavg",
@@ -52,6 +54,7 @@ __all__ = [
     "sinkhorn",
     "sinkhorn_unrolled",
     "soft_align",
+    "start_perms",
     "weight_matching",
     "weighted_average",
 ]

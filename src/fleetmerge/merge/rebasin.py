@@ -15,7 +15,7 @@ from fleetmerge.merge.result import MergeResult, check_models, normalise_weights
 from fleetmerge.symmetry.spec import Params, Perms, PermutationSpec, apply_permutation, identity_perms
 
 
-def _leave_one_out(total: Params, model: Mapping[str, torch.Tensor], weight: float) -> Params:
+def leave_one_out_mean(total: Params, model: Mapping[str, torch.Tensor], weight: float) -> Params:
     """The weighted mean of all models but one, from the weighted sum ``total``."""
     rest = 1.0 - weight
     return {k: (v - weight * model[k]) / rest if v.is_floating_point() else v for k, v in total.items()}
@@ -52,7 +52,7 @@ def git_rebasin(
     if mode == "reference":
         perms, sweeps = _align_to_reference(spec, models, reference, max_iter, seed), 1
     elif mode == "merge_many":
-        perms, sweeps = _merge_many(spec, models, w, max_sweeps, max_iter, seed, tol_changed)
+        perms, sweeps = merge_many(spec, models, w, max_sweeps, max_iter, seed, tol_changed)
     else:
         raise ValueError(f"mode must be 'merge_many' or 'reference', got {mode!r}")
     aligned = [apply_permutation(spec, p, m) for p, m in zip(perms, models, strict=True)]
@@ -82,15 +82,18 @@ def _align_to_reference(
     ]
 
 
-def _merge_many(
+def merge_many(
     spec: PermutationSpec,
     models: Sequence[Mapping[str, torch.Tensor]],
     weights: list[float],
-    max_sweeps: int,
-    max_iter: int,
-    seed: int,
-    tol_changed: float,
+    max_sweeps: int = 10,
+    max_iter: int = 100,
+    seed: int = 0,
+    tol_changed: float = 0.01,
 ) -> tuple[list[Perms], int]:
+    """MergeMany's permutations: each model in turn, in random order, matched to the weighted mean of
+    the others (already aligned), until a sweep moves at most ``tol_changed`` of the units or after
+    ``max_sweeps`` sweeps. Returns one permutation per model and the sweeps it took."""
     perms = [identity_perms(spec) for _ in models]
     if len(models) == 1:
         return perms, 0
@@ -102,7 +105,7 @@ def _merge_many(
     for sweeps in range(1, max_sweeps + 1):
         changed = 0
         for i in rng.permutation(len(models)):
-            target = _leave_one_out(total, aligned[i], weights[i])
+            target = leave_one_out_mean(total, aligned[i], weights[i])
             start = perms[i] if sweeps > 1 else None  # first visit: greedy layer-by-layer start
             new = weight_matching(
                 spec, target, models[i], init_perms=start, max_iter=max_iter, seed=seed,
