@@ -11,13 +11,12 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
+from fleetmerge.eval.order import ordered
 from fleetmerge.policies.policy import write_atomic
 
 
 def plot_scores(summary: Mapping[str, Any], path: Path) -> Path:
     """Bar chart: mean score per method (error bar = std over seeds), and per task."""
-    from fleetmerge.eval.report import ordered
-
     methods = summary["methods"]
     names = ordered(methods)
     tasks = sorted(next(iter(methods.values()))["per_task"])

@@ -7,6 +7,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from fleetmerge.eval.order import ordered
 from fleetmerge.eval.plots import plot_barriers, plot_rounds, plot_scores
 from fleetmerge.policies.policy import write_text_atomic
 
@@ -17,25 +18,6 @@ def format_bytes(n: float) -> str:
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
         n /= 1000
     return f"{n:.1f} TB"
-
-
-ORDER = (
-    "local",
-    "oneshot_fedavg",
-    "oneshot_git_rebasin",
-    "oneshot_fleet_merge",
-    "fedavg",
-    "git_rebasin",
-    "fleet_merge",
-    "fleet_merge+finetune",
-    "joint",
-)
-
-
-def ordered(methods: Mapping[str, Any]) -> list[str]:
-    """Method names in reading order (references first, then one-shot, iterative, joint)."""
-    rank = {name: i for i, name in enumerate(ORDER)}
-    return sorted(methods, key=lambda name: (rank.get(name, len(ORDER)), name))
 
 
 def table_rows(summary: Mapping[str, Any]) -> list[list[str]]:
@@ -131,6 +113,9 @@ def write_report(out: Path, summary: Mapping[str, Any], metrics: Sequence[Mappin
         "## Methods",
         "",
         markdown_table(HEADER, table_rows(summary)),
+        "",
+        "± is the population standard deviation over seeds (ddof = 0); `fleetmerge results` adds paired "
+        "differences with 95 % intervals.",
         "",
         "![scores](plots/scores.png)",
         "",

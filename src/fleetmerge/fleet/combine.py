@@ -26,11 +26,11 @@ from fleetmerge.eval.report import read_metrics
 from fleetmerge.fleet.config import FleetConfig
 from fleetmerge.fleet.run import (
     RunDirError,
-    _write_outputs,
     config_differences,
     read_run_config,
     summarise,
     versions,
+    write_outputs,
 )
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies import write_json_atomic
@@ -142,5 +142,5 @@ def combine_runs(run_dirs: Sequence[Path], out: Path) -> dict[str, Any]:
         "combined_from": [{"run": s["run"], "seeds": s["seeds"]} for s in sources],
     }
     summary = summarise(config, per_seed, extra)
-    _write_outputs(out, summary, metrics)
+    write_outputs(out, summary, metrics)
     return summary

@@ -23,7 +23,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
-from fleetmerge.fleet.run import RunDirError, config_differences, read_run_config, versions
+from fleetmerge.fleet.rundir import RunDirError, config_differences, read_run_config, versions
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies import write_json_atomic
 

@@ -9,19 +9,17 @@ A run directory holds ``config.json`` (resolved configuration and versions, writ
 from __future__ import annotations
 
 import json
-import platform
 import time
 from collections.abc import Callable
-from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-import fleetmerge
 from fleetmerge.fleet.benchmarks.base import Benchmark
 from fleetmerge.fleet.config import MERGE_METHODS, FleetConfig
+from fleetmerge.fleet.extend import earlier_wall_s, prepare_extension
 from fleetmerge.fleet.phases import (
     Fleet,
     UpdateHook,
@@ -34,89 +32,30 @@ from fleetmerge.fleet.phases import (
     run_oneshot,
 )
 from fleetmerge.fleet.processes import bound_cpu_heap, run_seeds_in_processes, seed_progress
+from fleetmerge.fleet.rundir import (
+    RunDirError,
+    config_differences,
+    prepare_run_dir,
+    read_run_config,
+    resolve_device,
+    versions,
+)
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies import write_json_atomic, write_text_atomic
 from fleetmerge.symmetry.spec import Params
 
-
-class RunDirError(ValueError):
-    """The output directory cannot be used as asked (exists without --resume, or another config)."""
-
-
-def resolve_device(name: str) -> torch.device:
-    """``auto`` picks CUDA when it is available, else the CPU."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError(
-            "--device cuda was asked for but torch sees no CUDA device; use --device cpu or auto"
-        )
-    return torch.device(name)
-
-
-def versions() -> dict[str, str]:
-    import scipy
-
-    return {
-        "fleetmerge": fleetmerge.__version__,
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "numpy": np.__version__,
-        "scipy": scipy.__version__,
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "torch_threads": str(torch.get_num_threads()),
-    }
-
-
-def read_run_config(out: Path) -> FleetConfig:
-    """The configuration a run directory was started with (its ``config.json``).
-
-    Read through ``FleetConfig``, so a run started before a setting existed reads with its default;
-    a setting this version does not know (a newer or an older fleetmerge's) is refused.
-    """
-    config_path = Path(out) / "config.json"
-    if not config_path.exists():
-        raise FileNotFoundError(f"{config_path} does not exist: {out} is not a fleetmerge run directory")
-    try:
-        raw = json.loads(config_path.read_text())["config"]
-        unknown = sorted(set(raw) - {f.name for f in fields(FleetConfig)})
-        if unknown:
-            raise ValueError(f"unknown settings {unknown}")
-        return FleetConfig.from_json(raw)
-    except (KeyError, TypeError, ValueError) as err:
-        raise RunDirError(
-            f"{config_path} is not a configuration this fleetmerge can read ({err}); use the fleetmerge "
-            "version that started it (config.json 'versions')"
-        ) from None
-
-
-def config_differences(a: FleetConfig, b: FleetConfig, ignore: tuple[str, ...] = ()) -> list[str]:
-    """The top-level ``config.json`` settings in which ``a`` and ``b`` differ (sorted), less ``ignore``."""
-    x, y = json.loads(json.dumps(a.to_json())), json.loads(json.dumps(b.to_json()))
-    return sorted(k for k in x.keys() | y.keys() if x.get(k) != y.get(k) and k not in ignore)
-
-
-def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
-    """Create ``out`` with ``config.json``, or check that a resumed run has the same configuration."""
-    config_path = out / "config.json"
-    if config_path.exists():
-        if not resume:
-            raise RunDirError(
-                f"{out} already holds a run; pass --resume to continue it or choose another --out"
-            )
-        try:
-            saved = read_run_config(out)
-        except RunDirError as err:
-            raise RunDirError(f"{err}, or choose another --out") from None
-        diff = config_differences(saved, config)
-        if diff:
-            raise RunDirError(f"{out} was started with a different configuration (differs in {diff})")
-        return
-    if out.exists() and any(out.iterdir()):
-        raise RunDirError(f"{out} exists and is not a fleetmerge run directory; choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic({"config": config.to_json(), "versions": versions()}, config_path)
+__all__ = [  # the run-directory helpers live in fleet.rundir; importing them from here still works
+    "RunDirError",
+    "config_differences",
+    "prepare_run_dir",
+    "read_run_config",
+    "resolve_device",
+    "run_fleet",
+    "run_seed",
+    "summarise",
+    "versions",
+    "write_outputs",
+]
 
 
 def run_seed(fleet: Fleet) -> tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, Any]]:
@@ -214,8 +153,6 @@ def run_fleet(
         raise ValueError(f"jobs must be at least 1, got {jobs}")
     if jobs > 1 and update_hook is not None:
         raise ValueError("an update_hook runs in this process only: use jobs=1 with it")
-    from fleetmerge.fleet.extend import earlier_wall_s, prepare_extension  # it imports this module
-
     if extend:  # a run in out, given more rounds
         prepare_extension(out, config)
     prepare_run_dir(out, config, resume or extend)
@@ -251,7 +188,7 @@ def run_fleet(
     if parallel:  # recorded only when seeds shared the machine
         extra["jobs"] = min(jobs, len(config.seeds))
     summary = summarise(config, per_seed, extra)
-    _write_outputs(out, summary, metrics)
+    write_outputs(out, summary, metrics)
     return summary
 
 
@@ -271,7 +208,8 @@ def _seed_in_process(
     return results, rows, barriers, fleet.pooling_bytes, fleet.param_bytes
 
 
-def _write_outputs(out: Path, summary: dict[str, Any], metrics: list[dict[str, Any]]) -> None:
+def write_outputs(out: Path, summary: dict[str, Any], metrics: list[dict[str, Any]]) -> None:
+    """A finished run's files: ``summary.json``, ``metrics.jsonl``, ``report.md`` and ``plots/``."""
     from fleetmerge.eval.report import write_report
 
     rows = "".join(json.dumps(row, sort_keys=True) + "\n" for row in metrics)

@@ -18,7 +18,7 @@ from fleetmerge.data import dataset_info
 from fleetmerge.fleet.benchmarks.base import Benchmark
 from fleetmerge.fleet.config import MERGE_METHODS, FleetConfig
 from fleetmerge.fleet.flower.settings import FlowerSettings
-from fleetmerge.fleet.run import _write_outputs, prepare_run_dir, resolve_device, summarise
+from fleetmerge.fleet.run import prepare_run_dir, resolve_device, summarise, write_outputs
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies import RecurrentCore
 
@@ -106,5 +106,5 @@ def simulate_fleet(
         "wall_s_total": time.perf_counter() - start,
     }
     summary = summarise(config, per_seed, extra)
-    _write_outputs(out, summary, metrics)
+    write_outputs(out, summary, metrics)
     return summary

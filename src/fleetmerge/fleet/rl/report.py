@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from fleetmerge.eval.report import markdown_table, ordered
+from fleetmerge.eval.order import ordered
+from fleetmerge.eval.report import markdown_table
 from fleetmerge.policies.policy import write_atomic, write_text_atomic
 
 
