@@ -196,7 +196,10 @@ def test_a_page_of_several_runs_opens_with_one_table_and_pairs_the_gain_by_seed(
     assert "init_diag=0.1, align init weight_matching, align data-free" in text  # the settings line too
     assert text.index("fleet_merge − fedavg") < text.index("## digits / default — `a`")
     single = write_results([a], tmp_path / "one.md", "T", "cmd").read_text()
-    assert "fleet_merge − fedavg" not in single  # one run: its own table says it all
+    assert "| run | seeds |" not in single  # one run: no overview, its own table says it all
+    # the paired differences, with the sample std and a 95 % t interval (t(0.975, 1) = 12.706)
+    assert "| `a` | fleet_merge − fedavg | 2 | +0.100 | 0.283 | [-2.441, +2.641] | not resolved |" in single
+    assert "population standard deviation over seeds (numpy's default, ddof = 0)" in single
 
 
 def test_a_fleet_merge_variant_without_fedavg_is_paired_with_the_fedavg_of_its_sibling_run(
@@ -204,7 +207,8 @@ def test_a_fleet_merge_variant_without_fedavg_is_paired_with_the_fedavg_of_its_s
 ) -> None:
     import json
 
-    from fleetmerge.eval.results import FEDAVG_KEYS, write_results
+    from fleetmerge.eval.paired import FEDAVG_KEYS
+    from fleetmerge.eval.results import write_results
 
     base = _run_dir(tmp_path, "base", 5, [0.2, 0.6], [0.5, 0.5])
     variant = _run_dir(tmp_path, "variant", 5, [0.0, 0.0], [0.4, 0.9])  # its FedAvg is dropped below

@@ -10,6 +10,15 @@ from typing import Any
 
 import numpy as np
 
+from fleetmerge.eval.paired import (
+    STD_NOTE,
+    alignment_cost,
+    cost_table,
+    paired_table,
+    plain_words,
+    same_fleet,
+    signed,
+)
 from fleetmerge.eval.report import (
     HEADER,
     barrier_table,
@@ -97,6 +106,12 @@ def _align_variants(c: dict[str, Any]) -> list[str]:
         labels.append(f"align init {c['align']['init']}")
     if not c.get("align_on_robot", True):
         labels.append("align data-free")
+    align = c.get("align", {})
+    for key, label in (("guard", "guard off"), ("hard", "soft merge"), ("skip_matched", "no align skip")):
+        if align.get(key, True) is False:
+            labels.append(label)
+    if c.get("round_anchor", "broadcast") != "broadcast":
+        labels.append(f"round anchor {c['round_anchor']}")
     return labels
 
 
@@ -164,27 +179,16 @@ fine-tuned on each robot, the upper bound); a column only when some run on the p
 def _paired_gain(result: dict[str, Any], base: dict[str, Any]) -> str:
     """``result − base`` seed by seed (both lists follow the run's seeds): mean ± std of the gains."""
     gains = np.subtract(result["per_seed"], base["per_seed"])
-    mean = round(float(gains.mean()), 3) + 0.0  # a rounding error's -1e-18 reads +0.000, not -0.000
-    return f"{mean:+.3f} ± {gains.std():.3f}"
-
-
-FEDAVG_KEYS = (
-    "benchmark", "preset", "options", "robots", "rounds", "local_steps", "fraction", "start", "seeds",
-    "train", "server", "eval_every",
-)  # fmt: skip
-"""The settings FedAvg's result depends on: two runs that agree on them have the same FedAvg, seed by
-seed (every method of a seed trains on the same robots and batches; alignment settings do not enter)."""
+    return f"{signed(float(gains.mean()))} ± {gains.std():.3f}"
 
 
 def _fedavg_for(
     runs: Sequence[tuple[str, dict[str, Any], dict[str, Any]]], config: dict[str, Any]
 ) -> tuple[str, dict[str, Any]] | None:
     """A run on the page whose FedAvg is ``config``'s (the same :data:`FEDAVG_KEYS`), and that FedAvg."""
-    c = config["config"]
     for name, summary, other in runs:
         fedavg = summary["methods"].get("fedavg", {})
-        o = other["config"]
-        if "per_seed" in fedavg and all(k in c and k in o and c[k] == o[k] for k in FEDAVG_KEYS):
+        if "per_seed" in fedavg and same_fleet(config, other):
             return name, fedavg
     return None
 
@@ -274,7 +278,9 @@ def write_results(
     images.mkdir(parents=True, exist_ok=True)
     lines = page_header(title, command)
     runs = load_runs(run_dirs) if runs is None else runs
-    lines += overview_table(runs)
+    costs = [alignment_cost(Path(d), summary) for d, (_, summary, _) in zip(run_dirs, runs, strict=True)]
+    lines += [*plain_words(runs, costs), STD_NOTE, "", *overview_table(runs)]
+    lines += [*paired_table(runs), *cost_table(runs, costs)]
     for run_dir, (name, summary, config) in zip(run_dirs, runs, strict=True):
         lines += [
             f"## {summary['benchmark']} / {summary['preset']} — `{name}`",
