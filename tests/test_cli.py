@@ -53,9 +53,10 @@ def test_alignment_steps_are_set_per_phase_and_negative_ones_refused() -> None:
         _config("--benchmark", "digits", "--round-align-steps", "-1")
     with pytest.raises(SystemExit, match="steps must be >= 0"):
         _config("--benchmark", "digits", "--align-steps", "-1")
-    started = _config("--benchmark", "digits", "--align-init", "weight_matching")
-    assert (started.align.init, started.round_align.init) == ("weight_matching", "weight_matching")
-    assert _config("--benchmark", "digits").align.init == "identity"  # the paper's start by default
+    started = _config("--benchmark", "digits", "--align-init", "identity")
+    assert (started.align.init, started.round_align.init) == ("identity", "identity")  # the paper's start
+    # the default start: weight matching (from the identity, existing alignments are missed: issue 26)
+    assert _config("--benchmark", "digits").align.init == "weight_matching"
     assert _config("--benchmark", "digits").align_on_robot  # the data objective, on the robots
     assert not _config("--benchmark", "digits", "--align-objective", "weights").align_on_robot
     assert _config("--benchmark", "digits", "--align-objective", "data").align_on_robot
@@ -135,3 +136,35 @@ def test_help_groups_the_options_and_lists_every_benchmarks_presets(capsys) -> N
     for benchmark, presets in PRESETS.items():
         assert f"{benchmark}: {', '.join(presets)}" in text
     assert "(default: metaworld)" in text
+
+
+def test_alignment_switches_and_the_server_mixing_step() -> None:
+    """--no-align-skip, --no-guard, --soft-merge, --round-anchor and --server-mix set what they say;
+    --server-mix is FedAvgM with momentum 0, and --round-anchor fresh needs server-side alignment."""
+    plain = _config("--benchmark", "digits")
+    assert (plain.align.skip_matched, plain.align.guard, plain.align.hard, plain.round_anchor) == (
+        True, True, True, "broadcast",
+    )  # fmt: skip
+    switched = _config("--benchmark", "digits", "--no-align-skip", "--no-guard", "--soft-merge")
+    assert (switched.align.skip_matched, switched.align.guard, switched.align.hard) == (False, False, False)
+    assert switched.round_align.guard is False  # the rounds' alignment takes them too
+    fresh = _config("--benchmark", "digits", "--align-objective", "weights", "--round-anchor", "fresh")
+    assert fresh.round_anchor == "fresh" and not fresh.align_on_robot
+    with pytest.raises(SystemExit, match="needs --align-objective weights"):
+        _config("--benchmark", "digits", "--round-anchor", "fresh")
+    mixed = _config("--benchmark", "digits", "--server-mix", "0.1")
+    assert (mixed.server.name, mixed.server.lr, mixed.server.momentum) == ("momentum", 0.1, 0.0)
+    with pytest.raises(SystemExit, match="server-mix"):
+        _config("--benchmark", "digits", "--server-mix", "0.1", "--server-opt", "adam")
+    with pytest.raises(SystemExit, match=r"\(0, 1\]"):
+        _config("--benchmark", "digits", "--server-mix", "1.5")
+
+
+def test_duplicate_and_negative_seeds_are_refused_before_anything_runs() -> None:
+    with pytest.raises(SystemExit, match=r"seeds \[0\] are given twice"):
+        _config("--benchmark", "digits", "--seeds", "0,0")
+    with pytest.raises(SystemExit, match="seeds must be >= 0"):
+        _config("--benchmark", "digits", "--seeds", "0,-1")
+    with pytest.raises(SystemExit, match="seeds must be >= 0"):
+        _config("--benchmark", "digits", "--seeds=-1")
+    assert _config("--benchmark", "digits", "--seeds", "4,7").seeds == (4, 7)

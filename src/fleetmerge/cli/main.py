@@ -203,6 +203,30 @@ def _alignment(align: argparse._ArgumentGroup) -> None:
         help="the alignment objective: each robot's loss on its own data, on the robot "
         "(data, the default), or the weight distance to the anchor, data-free on the server (weights)",
     )
+    align.add_argument(
+        "--round-anchor",
+        choices=("broadcast", "fresh"),
+        help="with --align-objective weights: align each round's updates to the model the robots "
+        "started from (broadcast, the default) or each to the mean of the round's others (fresh)",
+    )
+    align.add_argument(
+        "--no-align-skip",
+        action="store_true",
+        help="run the soft alignment even where weight matching found the identity (the full path; "
+        "by default such a robot keeps the identity without it: docs/merging.md)",
+    )
+    align.add_argument(
+        "--no-guard",
+        action="store_true",
+        help="keep the hard projection of the soft permutation as it is (no comparison with the "
+        "identity and the start)",
+    )
+    align.add_argument(
+        "--soft-merge",
+        action="store_true",
+        help="average the soft-permuted models instead of their hard projections (the paper's "
+        "ablation; not function-preserving)",
+    )
 
 
 def _server_optimiser(server: argparse._ArgumentGroup) -> None:
@@ -226,6 +250,13 @@ def _server_optimiser(server: argparse._ArgumentGroup) -> None:
         metavar="ROUND:LR[,ROUND:LR...]",
         help="from round ROUND (0-based) on, the server step is LR (the constant schedule in steps); "
         "with --extend, a new step at or after the run's last round lowers the step of the new rounds",
+    )
+    server.add_argument(
+        "--server-mix",
+        type=float,
+        metavar="ALPHA",
+        help="the server's mixing step: the next global model is (1 - ALPHA) x the last + ALPHA x the "
+        "merge (FedAvgM with momentum 0 and step ALPHA; 1 is the merge itself)",
     )
 
 
@@ -298,6 +329,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     evaluate.add_argument("run_dirs", type=Path, nargs="+")
     evaluate.add_argument("--episodes", type=int, required=True, help="evaluation episodes per task")
+    evaluate.add_argument(
+        "--first-episode",
+        type=int,
+        default=0,
+        help="score episodes from this index of each seed's evaluation range (default 0: the run's own "
+        "first episodes; e.g. 1000 for fresh ones no page has used, 500000 for validation episodes)",
+    )
     evaluate.add_argument("--methods", type=_csv, help="a subset of the run's methods (default: all)")
     evaluate.add_argument("--out", type=Path, help="also write a Markdown page, e.g. docs/results/x.md")
     evaluate.add_argument("--title", default="fleetmerge evaluation")
@@ -355,6 +393,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
             config = replace(config, align=replace(config.align, steps=args.align_steps))
         if getattr(args, "align_init", None) is not None:
             config = replace(config, align=replace(config.align, init=args.align_init))
+        config = _with_alignment_switches(config, args)
         train = {"lr": getattr(args, "lr", None), "batch_size": getattr(args, "batch_size", None)}
         if any(v is not None for v in train.values()):
             if config.benchmark in RL_BENCHMARKS:
@@ -370,8 +409,38 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         raise SystemExit(f"fleetmerge run: {err}") from None
 
 
+def _with_alignment_switches(config: FleetConfig, args: argparse.Namespace) -> FleetConfig:
+    """``config`` with ``--round-anchor``, ``--no-align-skip``, ``--no-guard`` and ``--soft-merge``."""
+    switches = {
+        "skip_matched": False if getattr(args, "no_align_skip", False) else None,
+        "guard": False if getattr(args, "no_guard", False) else None,
+        "hard": False if getattr(args, "soft_merge", False) else None,
+    }
+    given: dict[str, Any] = {k: v for k, v in switches.items() if v is not None}
+    if given:
+        config = replace(config, align=replace(config.align, **given))
+    if getattr(args, "round_anchor", None) is not None:
+        config = replace(config, round_anchor=args.round_anchor)
+    return config
+
+
+def _server_mix(config: FleetConfig, args: argparse.Namespace) -> FleetConfig:
+    """``--server-mix ALPHA`` as the optimiser it is: FedAvgM with momentum 0 and step ALPHA."""
+    alpha = getattr(args, "server_mix", None)
+    if alpha is None:
+        return config
+    if any(getattr(args, k, None) is not None for k in ("server_opt", "server_lr", "server_momentum")):
+        raise ValueError(
+            "--server-mix is a server optimiser of its own: give it without --server-opt/-lr/-momentum"
+        )
+    if not 0.0 < alpha <= 1.0:
+        raise ValueError(f"--server-mix must lie in (0, 1], got {alpha}")
+    return replace(config, server=replace(config.server, name="momentum", lr=alpha, momentum=0.0))
+
+
 def with_optimisers(config: FleetConfig, args: argparse.Namespace) -> FleetConfig:
     """``config`` with the ``--server-*`` and ``--client-*`` options applied."""
+    config = _server_mix(config, args)
     server: dict[str, Any] = {
         "name": getattr(args, "server_opt", None),
         "lr": getattr(args, "server_lr", None),
@@ -504,7 +573,7 @@ def command_results(args: argparse.Namespace) -> int:
 def command_evaluate(args: argparse.Namespace) -> int:
     from fleetmerge.eval.report import plain_table
     from fleetmerge.fleet.processes import SeedProcessError
-    from fleetmerge.fleet.rescore import HEADER, rescore_run, rows, write_page
+    from fleetmerge.fleet.rescore import HEADER, episodes_label, rescore_run, rows, write_page
 
     results = []
     try:
@@ -520,16 +589,19 @@ def command_evaluate(args: argparse.Namespace) -> int:
                         methods=args.methods,
                         progress=progress,
                         jobs=args.jobs,
+                        first_episode=args.first_episode,
                     )
                 )
     except (FileNotFoundError, ValueError, SeedProcessError) as err:
         raise SystemExit(f"fleetmerge evaluate: {err}") from None
     print(plain_table(HEADER, [r for result in results for r in rows(result)]))
+    label = episodes_label(args.episodes, args.first_episode)
     for run_dir in args.run_dirs:
-        print(f"evaluations: {run_dir / 'evaluations' / f'episodes_{args.episodes}.json'}")
+        print(f"evaluations: {run_dir / 'evaluations' / f'{label}.json'}")
     if args.out is not None:
         command = "fleetmerge evaluate " + " ".join(str(d) for d in args.run_dirs)
         command += f" --episodes {args.episodes}"
+        command += f" --first-episode {args.first_episode}" if args.first_episode else ""
         command += f" --methods {','.join(args.methods)}" if args.methods else ""
         command += f" --out {args.out} --title {shlex.quote(args.title)}"
         print(write_page(results, args.out, args.title, command))

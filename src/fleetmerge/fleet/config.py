@@ -19,6 +19,9 @@ METHODS = (
 )
 """Every method a run can compare: local-only, iterative merging, one-shot merging, pooled data."""
 
+ROUND_ANCHORS = ("broadcast", "fresh")
+"""What the server aligns a round's updates to (``FleetConfig.round_anchor``)."""
+
 STARTS = ("shared", "independent")
 """Where the robots start iterative merging (``FleetConfig.start``)."""
 
@@ -68,6 +71,11 @@ class FleetConfig:
     at the anchor, so far fewer steps are needed than the one-shot ``align.steps``)."""
     align_on_robot: bool = True
     """FLEET-MERGE aligns on each robot's data (True) or data-free on the server (False)."""
+    round_anchor: str = "broadcast"
+    """What the server aligns a round's updates to when it aligns them itself (``align_on_robot``
+    False): ``broadcast``, the round's global model that every robot started from; ``fresh``, each
+    update to the mean of the round's other updates (leave-one-out, as in MergeMany), so that an
+    anchor that went stale while the robots trained long is not the reference."""
     eval_every: int = 5
     """Evaluate the global model of iterative methods every this many rounds (and at the end)."""
     barrier_points: int = 11
@@ -101,10 +109,26 @@ class FleetConfig:
                 raise ValueError(f"{name} must be >= 0 (0: the default), got {getattr(self, name)}")
         if self.round_align_steps < 0:
             raise ValueError(f"round_align_steps must be >= 0, got {self.round_align_steps}")
+        if self.round_anchor not in ROUND_ANCHORS:
+            raise ValueError(
+                f"unknown round anchor {self.round_anchor!r}; choose one of {list(ROUND_ANCHORS)}"
+            )
+        if self.round_anchor == "fresh" and self.align_on_robot:
+            raise ValueError(
+                "--round-anchor fresh aligns the round's updates to each other on the server: it needs "
+                "--align-objective weights (a robot sees only the broadcast model, not the others' updates)"
+            )
         if self.eval_every < 1:
             raise ValueError(f"eval_every must be >= 1, got {self.eval_every}")
         if not self.seeds:
             raise ValueError("at least one seed is needed")
+        twice = sorted({s for s in self.seeds if list(self.seeds).count(s) > 1})
+        if twice:
+            raise ValueError(
+                f"seeds {twice} are given twice: each seed is one run of the fleet, list it once"
+            )
+        if any(s < 0 for s in self.seeds):
+            raise ValueError(f"seeds must be >= 0, got {list(self.seeds)}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
 

@@ -127,7 +127,10 @@ def build_fleet(
     return Fleet(config, benchmark, data, robots, obs_norm, act_norm, spec, seed, device, store)
 
 
-def _record(method: str, per_task: dict[str, float], comm: int, wall: float, **extra: Any) -> dict[str, Any]:
+def method_record(
+    method: str, per_task: dict[str, float], comm: int, wall: float, **extra: Any
+) -> dict[str, Any]:
+    """One method's result of one seed: scores per task and their mean, bytes sent, wall seconds."""
     return {
         "method": method,
         "per_task": per_task,
@@ -165,7 +168,7 @@ def local_result(fleet: Fleet, locals_: list[Params]) -> dict[str, Any]:
             if owned:
                 per_task.update(fleet.evaluate(locals_[robot.robot], owned))
         walls = [fleet.store.record(fleet.key("local", f"robot_{r.robot}")) or {} for r in fleet.robots]
-        return _record("local", per_task, 0, sum(w.get("wall_s", 0.0) for w in walls))
+        return method_record("local", per_task, 0, sum(w.get("wall_s", 0.0) for w in walls))
 
     return fleet.store.computed(fleet.key("local", "result"), evaluate)
 
@@ -228,7 +231,7 @@ def run_oneshot(fleet: Fleet, method: str, locals_: list[Params]) -> dict[str, A
     result, extra = merge_apart(fleet, method, locals_, fleet.robots, "oneshot", fleet.seed)
     comm = 2 * len(locals_) * fleet.param_bytes + extra  # every robot uploads its policy, downloads the merge
     per_task = fleet.evaluate(result.params)
-    record = _record(f"oneshot_{method}", per_task, comm, time.perf_counter() - start)
+    record = method_record(f"oneshot_{method}", per_task, comm, time.perf_counter() - start)
     fleet.store.save(name, result.params, record)
     fleet.progress(f"one-shot {method}")
     return record
@@ -266,7 +269,7 @@ def run_iterative(fleet: Fleet, method: str) -> tuple[Params, dict[str, Any]]:
     wall = sum(float(x["wall_s"]) for x in rounds)
     record = fleet.store.computed(  # the final evaluation; the params are the last round's
         fleet.key(method, "result"),
-        lambda: _record(method, fleet.evaluate(global_params), comm, wall, rounds=len(rounds)),
+        lambda: method_record(method, fleet.evaluate(global_params), comm, wall, rounds=len(rounds)),
         redo=start_round < cfg.rounds,
     )
     return global_params, record
@@ -319,6 +322,7 @@ def _one_round(
         result = merge_updates(
             method, fleet.spec, global_params, updates, align=fleet.config.align,
             align_on_robot=fleet.config.align_on_robot, seed=server_seed,
+            anchor_mode="leave_one_out" if fleet.config.round_anchor == "fresh" else "anchor",
         )  # fmt: skip
         params = server.step(r, global_params, result)
     record = round_record(r, chosen, updates, result, fleet.param_bytes)
@@ -370,7 +374,7 @@ def run_joint(fleet: Fleet) -> tuple[Params, dict[str, Any]]:
     generator = torch.Generator().manual_seed(derive_seed(fleet.seed, "joint"))
     train(core, pooled, fleet.config.resolved_joint_steps, fleet.config.train, generator)
     params = core.state_dict()
-    record = _record("joint", fleet.evaluate(params), fleet.pooling_bytes, time.perf_counter() - start)
+    record = method_record("joint", fleet.evaluate(params), fleet.pooling_bytes, time.perf_counter() - start)
     fleet.store.save(name, params, record)
     fleet.progress("joint")
     return params, record
@@ -391,6 +395,6 @@ def run_finetune(fleet: Fleet, method: str, merged: Params, base_comm: int) -> d
             generator = torch.Generator().manual_seed(derive_seed(fleet.seed, "finetune", robot.robot))
             train(core, robot, fleet.config.finetune_steps, fleet.config.train, generator)
             per_task.update(fleet.evaluate(core.state_dict(), owned))
-        return _record(f"{method}+finetune", per_task, base_comm, time.perf_counter() - start)
+        return method_record(f"{method}+finetune", per_task, base_comm, time.perf_counter() - start)
 
     return fleet.store.computed(fleet.key(f"{method}+finetune", "result"), finetune)

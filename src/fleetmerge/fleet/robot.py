@@ -20,9 +20,9 @@ from torch.func import functional_call
 
 from fleetmerge.data import Episode, SequenceWindows, WindowBatch, raw_nbytes, read_episodes
 from fleetmerge.fleet.benchmarks.base import LossKind, RobotDataset, bc_loss
-from fleetmerge.merge import AlignConfig, soft_align
+from fleetmerge.merge import AlignConfig, aligned_model, soft_align
 from fleetmerge.policies import Normalizer, RecurrentCore
-from fleetmerge.symmetry import PermutationSpec, apply_permutation, moved_fraction
+from fleetmerge.symmetry import PermutationSpec, moved_fraction
 from fleetmerge.symmetry.spec import Params
 
 
@@ -261,7 +261,9 @@ def align_on_robot(
         "align/seconds": float(alignment.info["seconds"]),
         "align/proposed_fraction": float(alignment.info["proposed_fraction"]),
         "align/guard_rejected": float(alignment.info["guard_rejected"]),
+        "align/skipped": float(alignment.info["skipped"] is not None),
+        "align/start_fraction": float(alignment.info["start_fraction"]),
     }
     if alignment.info["loss_last"] is not None and math.isfinite(alignment.info["loss_last"]):
         metrics["align/loss"] = float(alignment.info["loss_last"])
-    return apply_permutation(spec, alignment.perms, params), metrics
+    return aligned_model(spec, alignment, params, config.hard), metrics

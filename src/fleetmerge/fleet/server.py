@@ -40,6 +40,17 @@ class ServerResult:
     info: dict[str, Any] = field(default_factory=dict)
 
 
+ALIGN_METRICS = (
+    "align/moved_fraction",
+    "align/proposed_fraction",
+    "align/guard_rejected",
+    "align/skipped",
+    "align/start_fraction",
+)
+"""Robot-side alignment metrics a round record averages over its robots (``align/skipped``: the
+fraction whose weight-matching start was the identity, so no soft step ran)."""
+
+
 def round_record(
     r: int, chosen: Sequence[int], updates: Sequence[Update], result: ServerResult, size: int
 ) -> dict[str, Any]:
@@ -52,7 +63,7 @@ def round_record(
         "comm/bytes_down": len(chosen) * size,
         "comm/bytes_up": len(updates) * size,
     }
-    for key in ("align/moved_fraction", "align/proposed_fraction", "align/guard_rejected"):
+    for key in ALIGN_METRICS:
         values = [u.metrics[key] for u in updates if key in u.metrics]
         if values:
             record[key] = sum(values) / len(values)
@@ -93,13 +104,15 @@ def merge_updates(
     *,
     align: AlignConfig = AlignConfig(),
     align_on_robot: bool = True,
+    anchor_mode: Literal["anchor", "leave_one_out"] = "anchor",
     seed: int = 0,
 ) -> ServerResult:
     """Merge the valid updates; an invalid one is rejected with a logged reason, the rest go on.
 
     ``fleet_merge`` with ``align_on_robot``: the robots already aligned their weights to the
     anchor on their own data, so the server takes the sample-weighted average. Without it, the
-    server runs data-free FLEET-MERGE around the anchor. ``git_rebasin`` merges the updates by
+    server runs data-free FLEET-MERGE around the anchor (``anchor_mode="anchor"``) or each update
+    around the mean of the others (``"leave_one_out"``, a fresh anchor). ``git_rebasin`` merges the updates by
     MergeMany weight matching; ``fedavg`` averages.
     """
     good, rejected = screen_updates(spec, anchor, updates)
@@ -110,7 +123,10 @@ def merge_updates(
     if method in ("fedavg", "fleet_merge") and (method == "fedavg" or align_on_robot):
         result = fedavg(spec, models, weights)
     elif method == "fleet_merge":
-        result = fleet_merge(spec, models, weights, anchor=anchor, config=align, seed=seed)
+        centre = anchor if anchor_mode == "anchor" else None
+        result = fleet_merge(
+            spec, models, weights, anchor=centre, anchor_mode=anchor_mode, config=align, seed=seed
+        )
     elif method == "git_rebasin":
         result = git_rebasin(spec, models, weights, seed=seed)
     else:

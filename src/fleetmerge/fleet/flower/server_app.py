@@ -30,7 +30,7 @@ from fleetmerge.fleet.flower.codec import (
 )
 from fleetmerge.fleet.flower.settings import FlowerSettings
 from fleetmerge.fleet.flower.strategy import FleetMergeStrategy
-from fleetmerge.fleet.phases import _record
+from fleetmerge.fleet.phases import method_record
 from fleetmerge.fleet.robot import RoundConfig, derive_seed
 from fleetmerge.fleet.server import ServerOptimiser
 from fleetmerge.fleet.store import RunStore
@@ -268,7 +268,9 @@ def finish(settings: FlowerSettings, store: RunStore, evaluator: Evaluator, para
     rounds = completed_rounds(store, settings)
     comm = sum(int(x["comm/bytes_up"]) + int(x["comm/bytes_down"]) for x in rounds)
     wall = sum(float(x["wall_s"]) for x in rounds)
-    record = _record(settings.method, evaluator(params), comm, wall, rounds=len(rounds), engine="flower")
+    record = method_record(
+        settings.method, evaluator(params), comm, wall, rounds=len(rounds), engine="flower"
+    )
     store.save(settings.key(settings.method, "flower_result"), params, record)
     return record
 

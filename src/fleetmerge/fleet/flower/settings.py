@@ -44,6 +44,11 @@ class FlowerSettings:
             raise ValueError(f"Flower runs iterative methods {list(MERGE_METHODS)}, got {self.method!r}")
         if self.seed not in self.config.seeds:
             raise ValueError(f"seed {self.seed} is not one of the run's seeds {list(self.config.seeds)}")
+        if self.config.round_anchor != "broadcast":
+            raise ValueError(
+                "the Flower strategy aligns each update to the broadcast model; --round-anchor fresh "
+                "runs in-process (fleetmerge run)"
+            )
         if self.config.start != "shared":
             raise ValueError(
                 "Flower rounds start every robot from the server's global policy; --start independent "

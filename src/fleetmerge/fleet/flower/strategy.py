@@ -33,7 +33,7 @@ from fleetmerge.fleet.flower.codec import (
 )
 from fleetmerge.fleet.phases import choose_robots
 from fleetmerge.fleet.robot import RoundConfig, Update, derive_seed
-from fleetmerge.fleet.server import Rejection, ServerOptimiser, merge_updates
+from fleetmerge.fleet.server import ALIGN_METRICS, Rejection, ServerOptimiser, merge_updates
 from fleetmerge.policies import Normalizer
 from fleetmerge.symmetry import PermutationSpec
 
@@ -217,8 +217,9 @@ class FleetMergeStrategy(FedAvg):
             if updates
             else float("nan"),
         }
-        moved = [u.metrics["align/moved_fraction"] for u in updates if "align/moved_fraction" in u.metrics]
-        if moved:
-            record["align/moved_fraction"] = float(np.mean(moved))
+        for key in ALIGN_METRICS:
+            values = [u.metrics[key] for u in updates if key in u.metrics]
+            if values:
+                record[key] = float(np.mean(values))
         state.record = record
         self.current = state

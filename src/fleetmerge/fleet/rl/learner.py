@@ -190,7 +190,10 @@ def align_learner(
     loss_fn = distillation_loss(learner.agent, params, obs, mask)
     alignment = soft_align(spec, anchor, params, loss_fn=loss_fn, config=config, generator=generator)
     perms, aligned = alignment.perms, apply_permutation(spec, alignment.perms, params)
-    metrics = {"align/seconds": float(alignment.info["seconds"])}
+    metrics = {
+        "align/seconds": float(alignment.info["seconds"]),
+        "align/skipped": float(alignment.info["skipped"] is not None),
+    }
     if learner.config.align_guard:
         kept = path_loss(loss_fn, anchor, aligned) < path_loss(loss_fn, anchor, params)
         metrics["align/kept"] = float(kept)

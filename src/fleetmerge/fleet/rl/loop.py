@@ -31,7 +31,7 @@ from fleetmerge.fleet.rl.report import write_rl_report
 from fleetmerge.fleet.rl.robot_env import RobotEnv
 from fleetmerge.fleet.rl.rollout import collect, pad_episodes
 from fleetmerge.fleet.robot import Update, derive_seed
-from fleetmerge.fleet.run import _write_outputs, prepare_run_dir, summarise
+from fleetmerge.fleet.run import prepare_run_dir, summarise, write_outputs
 from fleetmerge.fleet.server import ServerOptimiser, merge_updates, round_record
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.merge import fedavg, fleet_merge, git_rebasin
@@ -417,5 +417,5 @@ def run_rl_fleet(
     summary = summarise(config, per_seed, extra)
     add_returns(summary, per_seed)
     write_rl_report(out, summary, metrics)
-    _write_outputs(out, summary, metrics)
+    write_outputs(out, summary, metrics)
     return summary
