@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from fleetmerge.cli.main import make_benchmark
+from fleetmerge.fleet.benchmarks.registry import make_benchmark
 from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.flower.simulation import simulate_fleet
 from fleetmerge.fleet.run import run_fleet

@@ -32,8 +32,9 @@ import torch
 from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.rl.agent import RecurrentActorCritic
 from fleetmerge.fleet.rl.config import RLConfig
-from fleetmerge.fleet.rl.family import EnvFamily, resolve_rl
+from fleetmerge.fleet.rl.family import EnvFamily
 from fleetmerge.fleet.rl.learner import learner_step, make_learner
+from fleetmerge.fleet.rl.registry import resolve_rl
 from fleetmerge.fleet.rl.robot_env import RobotEnv, make_vector_env
 from fleetmerge.fleet.rl.rollout import collect
 from fleetmerge.fleet.server import merge_updates

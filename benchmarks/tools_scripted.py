@@ -63,8 +63,8 @@ class Scripted:
 
 def _demo_actions(task: str, tool: int, seed: int) -> list[np.ndarray]:
     """The cached demonstrations' actions of (task, tool) for a run seed (as a robot gets them)."""
-    from fleetmerge.cli.main import default_cache
     from fleetmerge.data import read_episodes
+    from fleetmerge.data.cache import default_cache
     from fleetmerge.fleet.benchmarks.tools import demo_dir
 
     path = demo_dir(default_cache(), "sampled", 512, seed) / f"{task}-tool{tool}.hdf5"

@@ -17,8 +17,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from fleetmerge.cli.main import make_benchmark
 from fleetmerge.eval.paired import alignment_cost, paired_difference, paired_rows
+from fleetmerge.fleet.benchmarks.registry import make_benchmark
 from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.run import run_fleet
 from fleetmerge.merge import AlignConfig, soft_align

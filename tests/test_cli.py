@@ -168,3 +168,31 @@ def test_duplicate_and_negative_seeds_are_refused_before_anything_runs() -> None
     with pytest.raises(SystemExit, match="seeds must be >= 0"):
         _config("--benchmark", "digits", "--seeds=-1")
     assert _config("--benchmark", "digits", "--seeds", "4,7").seeds == (4, 7)
+
+
+def test_the_benchmark_registry_names_what_is_valid_and_the_cli_says_it_plainly(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from dataclasses import replace
+
+    from fleetmerge.cli.main import main
+    from fleetmerge.fleet.benchmarks.registry import make_benchmark
+
+    config = _config("--benchmark", "digits", "--option", "bogus=1")
+    valid = r"\['alpha', 'hidden', 'loss_kind', 'name', 'window', 'window_starts'\]"
+    with pytest.raises(ValueError, match=r"digits has no options \['bogus'\]; it knows " + valid):
+        make_benchmark(config)
+    with pytest.raises(ValueError, match=r"unknown benchmark 'nope'; choose one of \['digits', 'linear'"):
+        make_benchmark(replace(config, benchmark="nope"))
+    argv = [
+        "run",
+        "--benchmark",
+        "digits",
+        "--preset",
+        "smoke",
+        "--option",
+        "bogus=1",
+        "--out",
+        str(tmp_path / "r"),
+    ]
+    with pytest.raises(SystemExit, match=r"fleetmerge run: digits has no options \['bogus'\]"):
+        main(argv)
+    assert not (tmp_path / "r").exists()  # nothing was started

@@ -9,9 +9,10 @@ from typing import Any
 
 import pytest
 
-from fleetmerge.cli.main import main, make_benchmark
+from fleetmerge.cli.main import main
 from fleetmerge.eval.report import read_metrics
 from fleetmerge.eval.results import load_runs, write_results
+from fleetmerge.fleet.benchmarks.registry import make_benchmark
 from fleetmerge.fleet.combine import combine_runs
 from fleetmerge.fleet.config import FleetConfig, resolve_config
 from fleetmerge.fleet.rescore import rescore_run

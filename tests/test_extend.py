@@ -12,7 +12,8 @@ from typing import Any
 import pytest
 from safetensors.torch import load_file
 
-from fleetmerge.cli.main import main, make_benchmark, rounds_done
+from fleetmerge.cli.main import main, rounds_done
+from fleetmerge.fleet.benchmarks.registry import make_benchmark
 from fleetmerge.fleet.config import FleetConfig, resolve_config
 from fleetmerge.fleet.rescore import rescore_run
 from fleetmerge.fleet.run import RunDirError, run_fleet

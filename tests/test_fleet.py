@@ -17,9 +17,10 @@ import pytest
 import torch
 
 from faults import Interrupt, crash_at
-from fleetmerge.cli.main import expected_steps, make_benchmark
+from fleetmerge.cli.main import expected_steps
 from fleetmerge.data import DatasetError
 from fleetmerge.fleet.benchmarks.digits import DigitsFleet
+from fleetmerge.fleet.benchmarks.registry import make_benchmark
 from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.processes import SeedProcessError, bound_cpu_heap
 from fleetmerge.fleet.robot import TrainConfig, Update

@@ -19,7 +19,7 @@ import pytest
 
 pytest.importorskip("flwr")
 
-from fleetmerge.cli.main import make_benchmark
+from fleetmerge.fleet.benchmarks.registry import make_benchmark
 from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.flower import deploy
 from fleetmerge.fleet.flower.server_app import PID_FILE

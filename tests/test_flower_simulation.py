@@ -9,7 +9,8 @@ import pytest
 
 pytest.importorskip("flwr")
 
-from fleetmerge.cli.main import main, make_benchmark
+from fleetmerge.cli.main import main
+from fleetmerge.fleet.benchmarks.registry import make_benchmark
 from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.flower.settings import FlowerSettings
 from fleetmerge.fleet.flower.simulation import check_methods

@@ -10,7 +10,8 @@ import torch
 from safetensors.torch import load_file
 
 from faults import Interrupt, crash_at
-from fleetmerge.cli.main import build_parser, config_from_args, make_benchmark
+from fleetmerge.cli.main import build_parser, config_from_args
+from fleetmerge.fleet.benchmarks.registry import make_benchmark
 from fleetmerge.fleet.config import FleetConfig, resolve_config
 from fleetmerge.fleet.flower.settings import FlowerSettings
 from fleetmerge.fleet.robot import Update

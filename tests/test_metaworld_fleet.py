@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("metaworld")
 
-from fleetmerge.cli.main import make_benchmark
+from fleetmerge.fleet.benchmarks.registry import make_benchmark
 from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.robot import TrainConfig
 from fleetmerge.fleet.run import run_fleet

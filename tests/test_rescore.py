@@ -8,8 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from fleetmerge.cli.main import main, make_benchmark
+from fleetmerge.cli.main import main
 from fleetmerge.fleet.benchmarks.linear import LinearFleet
+from fleetmerge.fleet.benchmarks.registry import make_benchmark
 from fleetmerge.fleet.config import FleetConfig, resolve_config
 from fleetmerge.fleet.rescore import rescore_run
 from fleetmerge.fleet.run import run_fleet

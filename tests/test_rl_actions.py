@@ -11,8 +11,9 @@ from torch.distributions import Normal, kl_divergence
 from fleetmerge.fleet.rl.actions import Categorical, Gaussian
 from fleetmerge.fleet.rl.agent import AgentConfig, RecurrentActorCritic
 from fleetmerge.fleet.rl.envs import CartPoleVariant
-from fleetmerge.fleet.rl.family import CartPoleFamily, resolve_rl
+from fleetmerge.fleet.rl.family import CartPoleFamily
 from fleetmerge.fleet.rl.learner import distillation_loss
+from fleetmerge.fleet.rl.registry import resolve_rl
 from fleetmerge.fleet.rl.rollout import EnvRunner, collect
 from fleetmerge.symmetry import apply_permutation, random_perms
 

@@ -16,10 +16,10 @@ from fleetmerge.cli.main import main
 from fleetmerge.envs.metaworld.seeds import EVAL_SEED_OFFSET
 from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.rl.agent import RecurrentActorCritic
-from fleetmerge.fleet.rl.family import resolve_rl
 from fleetmerge.fleet.rl.learner import make_learner
 from fleetmerge.fleet.rl.loop import run_rl_fleet
 from fleetmerge.fleet.rl.metaworld import MetaWorldTask, training_seed
+from fleetmerge.fleet.rl.registry import resolve_rl
 
 pytestmark = pytest.mark.metaworld
 

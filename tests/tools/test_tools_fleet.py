@@ -12,10 +12,11 @@ import torch
 
 pytest.importorskip("pydrake")
 
-from fleetmerge.cli.main import main, make_benchmark
+from fleetmerge.cli.main import main
 from fleetmerge.data import dataset_info, read_episodes
 from fleetmerge.envs.tools import ExpertPolicy, ToolsEnv
 from fleetmerge.envs.tools.demos import demo_path, eval_seed
+from fleetmerge.fleet.benchmarks.registry import make_benchmark
 from fleetmerge.fleet.benchmarks.tools import ToolsFleet, demo_dir, flat_observation, rollout
 from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.robot import _flat_obs, local_moments

@@ -24,7 +24,7 @@ def _ints(text: str) -> tuple[int, ...]:
 
 
 def add_collect_parser(sub: Any) -> None:
-    from fleetmerge.cli.main import add_cache_option
+    from fleetmerge.cli.options import add_cache_option
 
     collect = sub.add_parser("collect", help="collect expert demonstrations into the dataset cache")
     collect.add_argument("--benchmark", required=True, choices=["tools", "metaworld"])

@@ -1,292 +1,26 @@
 """``fleetmerge`` command line: ``run`` a fleet, ``report`` or ``evaluate`` a finished run, ``combine``
-runs on different seeds, ``collect`` demonstrations."""
+runs on different seeds, ``collect`` demonstrations, ``flower`` for Flower."""
 
 from __future__ import annotations
 
 import argparse
 import logging
-import os
 import shlex
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
-from fleetmerge.fleet.benchmarks.base import Benchmark
-from fleetmerge.fleet.config import (
-    MERGE_METHODS,
-    METHODS,
-    PRESETS,
-    RL_BENCHMARKS,
-    FleetConfig,
-    resolve_config,
-)
+from fleetmerge.cli.options import add_cache_option, add_fleet_options, config_from_args, csv_list
+from fleetmerge.data.cache import default_cache
+from fleetmerge.fleet.benchmarks.registry import make_benchmark
+from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
 
-
-def make_benchmark(config: FleetConfig) -> Benchmark:
-    """The one registry of fleet benchmarks: name -> constructed benchmark."""
-    from fleetmerge.fleet.benchmarks.digits import DigitsFleet
-    from fleetmerge.fleet.benchmarks.linear import LinearFleet
-    from fleetmerge.fleet.benchmarks.metaworld import MetaWorldFleet
-    from fleetmerge.fleet.benchmarks.tools import ToolsFleet
-
-    registry: dict[str, Any] = {
-        "linear": LinearFleet,
-        "digits": DigitsFleet,
-        "metaworld": MetaWorldFleet,
-        "tools": ToolsFleet,
-    }
-    if config.benchmark not in registry:
-        raise SystemExit(f"unknown benchmark {config.benchmark!r}; choose one of {sorted(registry)}")
-    cls = registry[config.benchmark]
-    known = {f.name for f in fields(cls)}
-    bad = sorted(set(config.options) - known)
-    if bad:
-        valid = sorted(k for k in known if not k.startswith("_") and k != "robots")
-        raise SystemExit(f"{config.benchmark} has no options {bad}; it knows {valid}")
-    benchmark: Benchmark = cls(robots=config.robots, **dict(config.options))
-    return benchmark
-
+__all__ = ["DEFAULT_BENCHMARK", "build_parser", "config_from_args", "main", "make_benchmark"]
 
 DEFAULT_BENCHMARK = "metaworld"
 """What ``fleetmerge run`` runs with no arguments (a small Meta-World fleet; needs the metaworld extra)."""
-
-
-def default_cache() -> Path:
-    return Path(os.environ.get("FLEETMERGE_CACHE", Path.home() / ".cache" / "fleetmerge"))
-
-
-def add_cache_option(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
-    """``--cache``: where datasets live (read by every command that needs data; ``default_cache``)."""
-    parser.add_argument(
-        "--cache",
-        type=Path,
-        default=None,
-        help="dataset cache (default: $FLEETMERGE_CACHE or ~/.cache/fleetmerge)",
-    )
-
-
-def _csv(text: str) -> tuple[str, ...]:
-    return tuple(x.strip() for x in text.split(",") if x.strip())
-
-
-def _seeds(text: str) -> tuple[int, ...]:
-    if text.isdigit():
-        return tuple(range(int(text)))
-    return tuple(int(x) for x in _csv(text))
-
-
-def _option(text: str) -> tuple[str, Any]:
-    key, _, value = text.partition("=")
-    if not value:
-        raise argparse.ArgumentTypeError(f"--option needs KEY=VALUE, got {text!r}")
-    for cast in (int, float):
-        try:
-            return key, cast(value)
-        except ValueError:
-            pass
-    return key, None if value == "none" else value
-
-
-def _preset_help() -> str:
-    listed = "; ".join(f"{name}: {', '.join(presets)}" for name, presets in PRESETS.items())
-    return f"the benchmark's budgets (default: default). {listed}"
-
-
-def _add_fleet_options(parser: argparse.ArgumentParser) -> argparse._ArgumentGroup:
-    """The options of a fleet run (shared by ``run`` and ``flower simulate``), in ``--help`` groups.
-
-    Returns the last group, "output and machine", where ``run`` adds ``--jobs``.
-    """
-    _what_to_run(parser.add_argument_group("what to run"))
-    _rounds_of_merging(parser.add_argument_group("rounds of merging"))
-    _training(parser.add_argument_group("training"))
-    _alignment(parser.add_argument_group("FLEET-MERGE alignment"))
-    _server_optimiser(parser.add_argument_group("server optimiser"))
-    out = parser.add_argument_group("output and machine")
-    _output_and_machine(out)
-    return out
-
-
-def _what_to_run(what: argparse._ArgumentGroup) -> None:
-    """Benchmark, preset, methods, tasks, robots, seeds, benchmark options."""
-    what.add_argument(
-        "--benchmark", default="digits", help=f"one of {sorted(PRESETS)} (default: %(default)s)"
-    )
-    what.add_argument("--preset", default="default", help=_preset_help())
-    what.add_argument("--methods", type=_csv, help=f"comma-separated subset of {', '.join(METHODS)}")
-    what.add_argument(
-        "--tasks",
-        help="the benchmark's tasks: metaworld mt10, mt50 or names a,b,... (one robot per task unless "
-        "--robots says otherwise); the same as --option tasks=...",
-    )
-    what.add_argument("--robots", type=int, help="robots in the fleet (the preset's)")
-    what.add_argument("--seeds", type=_seeds, help="a count (3 = seeds 0,1,2) or a list (0,4,7)")
-    what.add_argument(
-        "--option",
-        type=_option,
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="a benchmark option, repeatable (e.g. episodes=50, hidden=128, onehot=1; an unknown key "
-        "lists the valid ones)",
-    )
-
-
-def _rounds_of_merging(rounds: argparse._ArgumentGroup) -> None:
-    """How iterative merging runs: rounds, local steps, fraction, start, evaluation, fine-tuning."""
-    rounds.add_argument("--rounds", type=int, help="merges in iterative merging (the preset's)")
-    rounds.add_argument("--local-steps", type=int, help="each robot's training steps between merges")
-    rounds.add_argument(
-        "--fraction", type=float, help="fraction of the robots that train in each round (0, 1]"
-    )
-    rounds.add_argument(
-        "--start",
-        choices=["shared", "independent"],
-        help="iterative merging starts every robot from one global initialisation (shared, default) or "
-        "each from its own, as robots that trained apart joining a fleet (independent; docs/fleet.md)",
-    )
-    rounds.add_argument(
-        "--eval-every", type=int, help="evaluate the global policy every N rounds, and at the end"
-    )
-    rounds.add_argument(
-        "--finetune-steps",
-        type=int,
-        help="after the last merge, each robot fine-tunes the merged policy this many steps on its own "
-        "data (fleet_merge+finetune; default 0: off)",
-    )
-
-
-def _training(train: argparse._ArgumentGroup) -> None:
-    """Behaviour-cloning training of every phase, and the robots' optimiser in the rounds."""
-    train.add_argument(
-        "--lr",
-        type=float,
-        help="learning rate of local, one-shot and joint training, and of the rounds unless --client-lr",
-    )
-    train.add_argument("--batch-size", type=int, help="windows per gradient step, every phase (the preset's)")
-    train.add_argument(
-        "--joint-steps",
-        type=int,
-        help="joint training's steps (default: the fleet's total, robots x rounds x local steps)",
-    )
-    train.add_argument(
-        "--client-opt", choices=["adamw", "sgd"], help="robots' optimiser in merging rounds (default adamw)"
-    )
-    train.add_argument("--client-lr", type=float, help="robots' learning rate in merging rounds")
-
-
-def _alignment(align: argparse._ArgumentGroup) -> None:
-    """FLEET-MERGE's alignment: steps, start and objective."""
-    align.add_argument(
-        "--align-steps",
-        type=int,
-        help="alignment steps per robot in one-shot merging (the preset's align.steps)",
-    )
-    align.add_argument(
-        "--round-align-steps",
-        type=int,
-        help="alignment steps per robot in each round of iterative merging "
-        "(default: the preset's, 25 unless it says otherwise)",
-    )
-    align.add_argument(
-        "--align-init",
-        choices=("identity", "weight_matching"),
-        help="where the first alignment of a model starts: the identity (the paper's, the "
-        "default) or the weight-matching permutation, refined by the data objective",
-    )
-    align.add_argument(
-        "--align-objective",
-        choices=("data", "weights"),
-        help="the alignment objective: each robot's loss on its own data, on the robot "
-        "(data, the default), or the weight distance to the anchor, data-free on the server (weights)",
-    )
-    align.add_argument(
-        "--round-anchor",
-        choices=("broadcast", "fresh"),
-        help="with --align-objective weights: align each round's updates to the model the robots "
-        "started from (broadcast, the default) or each to the mean of the round's others (fresh)",
-    )
-    align.add_argument(
-        "--no-align-skip",
-        action="store_true",
-        help="run the soft alignment even where weight matching found the identity (the full path; "
-        "by default such a robot keeps the identity without it: docs/merging.md)",
-    )
-    align.add_argument(
-        "--no-guard",
-        action="store_true",
-        help="keep the hard projection of the soft permutation as it is (no comparison with the "
-        "identity and the start)",
-    )
-    align.add_argument(
-        "--soft-merge",
-        action="store_true",
-        help="average the soft-permuted models instead of their hard projections (the paper's "
-        "ablation; not function-preserving)",
-    )
-
-
-def _server_optimiser(server: argparse._ArgumentGroup) -> None:
-    """The server's step on each merge (FedAvgM, FedAdam)."""
-    server.add_argument(
-        "--server-opt",
-        choices=["none", "momentum", "adam"],
-        help="server optimiser on each merge: none (default), momentum (FedAvgM) or adam (FedAdam); "
-        "docs/fleet.md, 'Server optimisers'",
-    )
-    server.add_argument("--server-lr", type=float, help="server step size (default: momentum 1, adam 1e-3)")
-    server.add_argument("--server-momentum", type=float, help="FedAvgM momentum / Adam beta1 (default 0.9)")
-    server.add_argument(
-        "--server-schedule",
-        choices=["constant", "cosine"],
-        help="server step over the rounds: constant (default) or cosine decay to 0",
-    )
-    server.add_argument(
-        "--server-lr-after",
-        type=_lr_steps,
-        metavar="ROUND:LR[,ROUND:LR...]",
-        help="from round ROUND (0-based) on, the server step is LR (the constant schedule in steps); "
-        "with --extend, a new step at or after the run's last round lowers the step of the new rounds",
-    )
-    server.add_argument(
-        "--server-mix",
-        type=float,
-        metavar="ALPHA",
-        help="the server's mixing step: the next global model is (1 - ALPHA) x the last + ALPHA x the "
-        "merge (FedAvgM with momentum 0 and step ALPHA; 1 is the merge itself)",
-    )
-
-
-def _lr_steps(text: str) -> tuple[tuple[int, float], ...]:
-    """``--server-lr-after 5000:1e-3,5500:3e-4`` as ``((5000, 0.001), (5500, 0.0003))``."""
-    try:
-        return tuple((int(r), float(lr)) for r, lr in (item.split(":") for item in text.split(",")))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not ROUND:LR[,ROUND:LR...] (for example 5000:1e-3)"
-        ) from None
-
-
-def _output_and_machine(out: argparse._ArgumentGroup) -> None:
-    """Run directory, cache, resume, device and threads."""
-    out.add_argument("--out", type=Path, help="run directory (default: runs/<benchmark>-<preset>-<time>)")
-    add_cache_option(out)
-    out.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
-    out.add_argument(
-        "--device", choices=["auto", "cpu", "cuda"], help="where torch runs (default auto: CUDA when present)"
-    )
-    out.add_argument(
-        "--threads",
-        type=int,
-        default=1,
-        help="torch CPU threads (default 1: small recurrent policies run fastest so; docs/fleet.md)",
-    )
-    out.add_argument(
-        "-v", "--verbose", action="store_true", help="log at INFO level (default: warnings only)"
-    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -295,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser(
         "run", help=f"run a fleet end to end and compare methods (default: {DEFAULT_BENCHMARK})"
     )
-    machine = _add_fleet_options(run)
+    machine = add_fleet_options(run)
     machine.add_argument(
         "--jobs",
         type=int,
@@ -336,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="score episodes from this index of each seed's evaluation range (default 0: the run's own "
         "first episodes; e.g. 1000 for fresh ones no page has used, 500000 for validation episodes)",
     )
-    evaluate.add_argument("--methods", type=_csv, help="a subset of the run's methods (default: all)")
+    evaluate.add_argument("--methods", type=csv_list, help="a subset of the run's methods (default: all)")
     evaluate.add_argument("--out", type=Path, help="also write a Markdown page, e.g. docs/results/x.md")
     evaluate.add_argument("--title", default="fleetmerge evaluation")
     evaluate.add_argument(
@@ -352,114 +86,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     combine.add_argument("--out", type=Path, required=True, help="the combined run directory (new)")
     from fleetmerge.cli.collect import add_collect_parser
-    from fleetmerge.fleet.flower.cli import add_flower_parser
+    from fleetmerge.cli.flower import add_flower_parser
 
     add_collect_parser(sub)
-    add_flower_parser(sub, _add_fleet_options)
+    add_flower_parser(sub, add_fleet_options)
     return parser
-
-
-def _align_on_robot(objective: str | None) -> bool | None:
-    """``--align-objective``: ``data`` aligns on the robots, ``weights`` on the server (None: the preset)."""
-    return None if objective is None else objective == "data"
-
-
-def config_from_args(args: argparse.Namespace) -> FleetConfig:
-    overrides = {
-        "methods": args.methods,
-        "robots": args.robots,
-        "rounds": args.rounds,
-        "local_steps": args.local_steps,
-        "fraction": args.fraction,
-        "start": args.start,
-        "seeds": args.seeds,
-        "finetune_steps": args.finetune_steps,
-        "joint_steps": getattr(args, "joint_steps", None),
-        "eval_every": getattr(args, "eval_every", None),
-        "round_align_steps": getattr(args, "round_align_steps", None),
-        "align_on_robot": _align_on_robot(getattr(args, "align_objective", None)),
-        "device": args.device,
-        "options": dict(args.option),
-    }
-    try:
-        if getattr(args, "tasks", None):
-            overrides["options"]["tasks"] = args.tasks
-            if args.robots is None and args.benchmark == "metaworld":
-                from fleetmerge.envs.metaworld import resolve_tasks
-
-                overrides["robots"] = len(resolve_tasks(args.tasks))
-        config = resolve_config(args.benchmark, args.preset, overrides)
-        if getattr(args, "align_steps", None) is not None:
-            config = replace(config, align=replace(config.align, steps=args.align_steps))
-        if getattr(args, "align_init", None) is not None:
-            config = replace(config, align=replace(config.align, init=args.align_init))
-        config = _with_alignment_switches(config, args)
-        train = {"lr": getattr(args, "lr", None), "batch_size": getattr(args, "batch_size", None)}
-        if any(v is not None for v in train.values()):
-            if config.benchmark in RL_BENCHMARKS:
-                raise ValueError(
-                    "--lr and --batch-size set behaviour-cloning training; RL robots take the RL "
-                    "options (--option lr=...)"
-                )
-            config = replace(
-                config, train=replace(config.train, **{k: v for k, v in train.items() if v is not None})
-            )
-        return with_optimisers(config, args)
-    except ValueError as err:
-        raise SystemExit(f"fleetmerge run: {err}") from None
-
-
-def _with_alignment_switches(config: FleetConfig, args: argparse.Namespace) -> FleetConfig:
-    """``config`` with ``--round-anchor``, ``--no-align-skip``, ``--no-guard`` and ``--soft-merge``."""
-    switches = {
-        "skip_matched": False if getattr(args, "no_align_skip", False) else None,
-        "guard": False if getattr(args, "no_guard", False) else None,
-        "hard": False if getattr(args, "soft_merge", False) else None,
-    }
-    given: dict[str, Any] = {k: v for k, v in switches.items() if v is not None}
-    if given:
-        config = replace(config, align=replace(config.align, **given))
-    if getattr(args, "round_anchor", None) is not None:
-        config = replace(config, round_anchor=args.round_anchor)
-    return config
-
-
-def _server_mix(config: FleetConfig, args: argparse.Namespace) -> FleetConfig:
-    """``--server-mix ALPHA`` as the optimiser it is: FedAvgM with momentum 0 and step ALPHA."""
-    alpha = getattr(args, "server_mix", None)
-    if alpha is None:
-        return config
-    if any(getattr(args, k, None) is not None for k in ("server_opt", "server_lr", "server_momentum")):
-        raise ValueError(
-            "--server-mix is a server optimiser of its own: give it without --server-opt/-lr/-momentum"
-        )
-    if not 0.0 < alpha <= 1.0:
-        raise ValueError(f"--server-mix must lie in (0, 1], got {alpha}")
-    return replace(config, server=replace(config.server, name="momentum", lr=alpha, momentum=0.0))
-
-
-def with_optimisers(config: FleetConfig, args: argparse.Namespace) -> FleetConfig:
-    """``config`` with the ``--server-*`` and ``--client-*`` options applied."""
-    config = _server_mix(config, args)
-    server: dict[str, Any] = {
-        "name": getattr(args, "server_opt", None),
-        "lr": getattr(args, "server_lr", None),
-        "momentum": getattr(args, "server_momentum", None),
-        "schedule": getattr(args, "server_schedule", None),
-        "lr_after": getattr(args, "server_lr_after", None),
-        "client_opt": getattr(args, "client_opt", None),
-        "client_lr": getattr(args, "client_lr", None),
-    }
-    tuned = ("lr", "momentum", "schedule", "lr_after")
-    if any(server[k] is not None for k in tuned) and (server["name"] or config.server.name) == "none":
-        raise ValueError(
-            "--server-lr, --server-momentum, --server-schedule and --server-lr-after need "
-            "--server-opt momentum or adam"
-        )
-    given = {k: v for k, v in server.items() if v is not None}
-    if server["name"] and server["lr"] is None:
-        given["lr"] = None  # a new optimiser takes its own default step
-    return replace(config, server=replace(config.server, **given))
 
 
 def expected_steps(config: FleetConfig) -> int:
@@ -636,7 +267,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         torch.set_num_threads(args.threads)
     if args.command == "flower":
-        from fleetmerge.fleet.flower.cli import command_flower
+        from fleetmerge.cli.flower import command_flower
 
         return command_flower(args)
     if args.command == "collect":

@@ -24,25 +24,41 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 from scipy.special import erf
 from torch import nn
 
+from fleetmerge.policies.core import PolicyConfig, RecurrentCore
+from fleetmerge.policies.normalizer import Normalizer
 from fleetmerge.policies.pointnet import PointNetEncoder
 
-if TYPE_CHECKING:
-    from fleetmerge.policies.policy import RecurrentPolicy
-
-__all__ = ["NumpyPolicyActor", "NumpyState", "UnsupportedPolicy", "try_numpy_actor"]
+__all__ = ["NormalisedCore", "NumpyPolicyActor", "NumpyState", "UnsupportedPolicy", "try_numpy_actor"]
 
 NumpyState = np.ndarray | tuple[np.ndarray, np.ndarray]
 """LSTM: ``(h, c)``; GRU and RNN: ``h``; each ``(layers, E, hidden)`` float32."""
 
 Array = np.ndarray
 Step = Callable[[Array], Array]
+
+
+class NormalisedCore(Protocol):
+    """What the numpy actor reads of a policy: a recurrent core between its normalisers
+    (:class:`fleetmerge.policies.policy.RecurrentPolicy` is one)."""
+
+    @property
+    def core(self) -> RecurrentCore: ...
+
+    @property
+    def config(self) -> PolicyConfig: ...
+
+    @property
+    def obs_norm(self) -> Normalizer: ...
+
+    @property
+    def act_norm(self) -> Normalizer | None: ...
 
 
 class UnsupportedPolicy(ValueError):
@@ -282,7 +298,7 @@ class NumpyPolicyActor:
     Raises :class:`UnsupportedPolicy` for a configuration it cannot run.
     """
 
-    def __init__(self, policy: RecurrentPolicy) -> None:
+    def __init__(self, policy: NormalisedCore) -> None:
         core = policy.core
         dtypes = {p.dtype for p in core.parameters()}
         if dtypes != {torch.float32}:
@@ -355,7 +371,7 @@ class NumpyPolicyActor:
         return np.ascontiguousarray(action, dtype=np.float32)
 
 
-def try_numpy_actor(policy: RecurrentPolicy) -> NumpyPolicyActor | None:
+def try_numpy_actor(policy: NormalisedCore) -> NumpyPolicyActor | None:
     """The numpy actor of ``policy``, or ``None`` where it has a part the numpy path cannot run."""
     try:
         return NumpyPolicyActor(policy)

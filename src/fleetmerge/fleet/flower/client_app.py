@@ -55,7 +55,7 @@ class NodeData:
 
 def node_data(context: Context, settings: FlowerSettings | None) -> NodeData:
     """The node's data from its node config (``dataset``+``robot``, or ``partition-id``)."""
-    from fleetmerge.cli.main import make_benchmark
+    from fleetmerge.fleet.benchmarks.registry import make_benchmark
 
     settings = settings or FlowerSettings.from_user_config(context.run_config)
     benchmark = make_benchmark(settings.config)

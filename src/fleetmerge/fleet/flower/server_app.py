@@ -222,7 +222,7 @@ def build_strategy(
 
 def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
     """The whole run of one seed and method; returns (and stores) its result record."""
-    from fleetmerge.cli.main import make_benchmark
+    from fleetmerge.fleet.benchmarks.registry import make_benchmark
 
     out = Path(settings.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -11,9 +11,10 @@ from fleetmerge.fleet.rl.actions import ActionHead, Categorical, Gaussian
 from fleetmerge.fleet.rl.agent import AgentConfig, RecurrentActorCritic
 from fleetmerge.fleet.rl.config import RLConfig
 from fleetmerge.fleet.rl.envs import ENV_ID, CartPoleVariant, MaskedCartPoleEnv, draw_variants, register_envs
-from fleetmerge.fleet.rl.family import FAMILIES, CartPoleFamily, EnvFamily, EvalScore, resolve_rl
+from fleetmerge.fleet.rl.family import CartPoleFamily, EnvFamily, EvalScore
 from fleetmerge.fleet.rl.learner import Learner, distillation_loss, evaluate, learner_step, make_learner
 from fleetmerge.fleet.rl.loop import run_rl_fleet
+from fleetmerge.fleet.rl.registry import FAMILIES, resolve_rl
 from fleetmerge.fleet.rl.robot_env import RobotEnv, SnapshotEnv, make_vector_env
 
 __all__ = [

@@ -1,7 +1,7 @@
 """Settings of the online-RL fleet's learners, read from ``FleetConfig.options`` (validated, never mutated).
 
 The environment's own settings (CartPole's variant ranges, Meta-World's tasks) belong to its
-family (:mod:`fleetmerge.fleet.rl.family`); :func:`fleetmerge.fleet.rl.family.resolve_rl` splits the
+family (:mod:`fleetmerge.fleet.rl.family`); :func:`fleetmerge.fleet.rl.registry.resolve_rl` splits the
 options between the two.
 """
 

@@ -2,9 +2,8 @@
 
 An :class:`EnvFamily` is everything benchmark-specific the fleet loop needs — the robots' env
 variants per seed, the agent's observation and action spaces, and the evaluation that gives a
-variant's score in [0, 1] and mean return. :data:`FAMILIES` is the one mapping from benchmark name to
-family; :func:`resolve_rl` splits ``FleetConfig.options`` between the family's settings and the
-learner's :class:`fleetmerge.fleet.rl.config.RLConfig`.
+variant's score in [0, 1] and mean return. The one mapping from benchmark name to family
+is :mod:`fleetmerge.fleet.rl.registry` (it sits above the families, which import this module).
 
 - ``cartpole`` (:class:`CartPoleFamily`): masked CartPole, one pole length and mass per robot,
   discrete actions, score = greedy return / ``max_episode_steps``.
@@ -14,8 +13,7 @@ learner's :class:`fleetmerge.fleet.rl.config.RLConfig`.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Any, Protocol
 
 from fleetmerge.fleet.rl.agent import AgentConfig, RecurrentActorCritic
@@ -115,33 +113,6 @@ class CartPoleFamily:
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
-
-
-def _metaworld_family() -> type:
-    from fleetmerge.fleet.rl.metaworld import MetaWorldFamily
-
-    return MetaWorldFamily
-
-
-FAMILIES: Mapping[str, Any] = {"cartpole": lambda: CartPoleFamily, "metaworld-rl": _metaworld_family}
-"""Benchmark name -> the family's class (imported on use: Meta-World is an optional extra)."""
-
-
-def resolve_rl(benchmark: str, options: Mapping[str, Any]) -> tuple[EnvFamily, RLConfig]:
-    """The family and learner settings of ``options``; an unknown key raises, listing the valid ones."""
-    if benchmark not in FAMILIES:
-        raise ValueError(f"no RL benchmark {benchmark!r}; choose one of {sorted(FAMILIES)}")
-    cls = FAMILIES[benchmark]()
-    family_keys = {f.name for f in fields(cls) if f.init} - {"name"}
-    learner_keys = {f.name for f in fields(RLConfig)}
-    unknown = sorted(set(options) - family_keys - learner_keys)
-    if unknown:
-        raise ValueError(
-            f"{benchmark} has no options {unknown}; it knows {sorted(family_keys | learner_keys)}"
-        )
-    family = cls(**{k: v for k, v in options.items() if k in family_keys})
-    rl = RLConfig(**{k: v for k, v in options.items() if k in learner_keys})
-    return family, rl
 
 
 def with_spaces(config: AgentConfig, obs_dim: int, actions: int, gaussian: bool) -> AgentConfig:

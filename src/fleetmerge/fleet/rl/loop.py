@@ -25,8 +25,9 @@ import torch
 from fleetmerge.fleet.config import FleetConfig
 from fleetmerge.fleet.rl.agent import AgentConfig, RecurrentActorCritic
 from fleetmerge.fleet.rl.config import RLConfig
-from fleetmerge.fleet.rl.family import EnvFamily, EvalScore, resolve_rl
+from fleetmerge.fleet.rl.family import EnvFamily, EvalScore
 from fleetmerge.fleet.rl.learner import Learner, distillation_loss, learner_step, make_learner
+from fleetmerge.fleet.rl.registry import resolve_rl
 from fleetmerge.fleet.rl.report import write_rl_report
 from fleetmerge.fleet.rl.robot_env import RobotEnv
 from fleetmerge.fleet.rl.rollout import collect, pad_episodes

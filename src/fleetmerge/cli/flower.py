@@ -70,7 +70,7 @@ def _flower_options(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _config(args: argparse.Namespace) -> Any:
-    from fleetmerge.cli.main import config_from_args
+    from fleetmerge.cli.options import config_from_args
 
     if args.methods is None:
         args.methods = tuple(FLOWER_DEFAULT_METHODS.split(","))
@@ -78,8 +78,9 @@ def _config(args: argparse.Namespace) -> Any:
 
 
 def command_simulate(args: argparse.Namespace) -> int:
-    from fleetmerge.cli.main import default_cache, make_benchmark
+    from fleetmerge.data.cache import default_cache
     from fleetmerge.eval.report import format_table
+    from fleetmerge.fleet.benchmarks.registry import make_benchmark
     from fleetmerge.fleet.flower.simulation import simulate_fleet
     from fleetmerge.fleet.run import RunDirError
 
@@ -115,7 +116,7 @@ def command_flower(args: argparse.Namespace) -> int:
         print("\n".join(str(p) for p in [*paths.values(), *(k for pair in keys for k in pair)]))
         return 0
     if args.flower_command == "app":
-        from fleetmerge.cli.main import default_cache
+        from fleetmerge.data.cache import default_cache
         from fleetmerge.fleet.flower.settings import FlowerSettings
 
         config = _config(args)
