@@ -11,8 +11,8 @@ PY=${PYTHON:-python3}
 python -m pip install --quiet --upgrade pip
 python -m pip install --quiet -e ".[test,tools,metaworld,flower,rl]"
 
-ruff check src tests benchmarks examples
-ruff format --check src tests benchmarks examples
+ruff check src tests perf examples
+ruff format --check src tests perf examples
 mypy
 
 tier=${FLEETMERGE_TEST_TIER:-$([ "${CI:-}" = "true" ] && echo all || echo fast)}

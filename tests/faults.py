@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from fleetmerge.fleet.phases import UpdateHook
 from fleetmerge.fleet.robot import Update
+from fleetmerge.fleet.rounds import UpdateHook
 
 
 class Interrupt(Exception):

@@ -17,11 +17,11 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from fleetmerge.benchmarks.presets import resolve_config
+from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.eval.paired import alignment_cost, paired_difference, paired_rows
-from fleetmerge.fleet.benchmarks.registry import make_benchmark
-from fleetmerge.fleet.config import resolve_config
-from fleetmerge.fleet.run import run_fleet
 from fleetmerge.merge import AlignConfig, soft_align
+from fleetmerge.runs.run import run_fleet
 from fleetmerge.symmetry import apply_permutation, random_perms, spec_for
 from tiny import TINY_FLEET
 
@@ -95,7 +95,7 @@ def test_iterative_fleet_merge_skips_where_nothing_moves_and_equals_the_full_pat
 
 
 def test_flower_refuses_a_fresh_round_anchor_it_would_not_honour() -> None:
-    from fleetmerge.fleet.flower.settings import FlowerSettings
+    from fleetmerge.flower.settings import FlowerSettings
 
     config = resolve_config("digits", "smoke", {"align_on_robot": False, "round_anchor": "fresh"})
     with pytest.raises(ValueError, match="round-anchor fresh runs in-process"):

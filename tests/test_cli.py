@@ -63,11 +63,11 @@ def test_alignment_steps_are_set_per_phase_and_negative_ones_refused() -> None:
 
 
 def test_the_dart_preset_is_the_large_preset_with_noisy_demonstrations_and_256_points() -> None:
-    """``--preset dart`` is what docs/benchmarks/tools.md measured as ``--preset large --option
+    """``--preset dart`` is what docs/notes/tools.md measured as ``--preset large --option
     action_noise=0.3 --option points=256``; its options give the clean large preset back."""
     from dataclasses import replace
 
-    from fleetmerge.fleet.benchmarks.tools import ToolsFleet
+    from fleetmerge.benchmarks.tools import ToolsFleet
 
     dart = _config("--benchmark", "tools", "--preset", "dart")
     spelled = _config(
@@ -125,7 +125,7 @@ def test_jobs_is_refused_for_online_rl_before_anything_runs(tmp_path) -> None:  
 
 
 def test_help_groups_the_options_and_lists_every_benchmarks_presets(capsys) -> None:  # type: ignore[no-untyped-def]
-    from fleetmerge.fleet.config import PRESETS
+    from fleetmerge.benchmarks.presets import PRESETS
 
     with pytest.raises(SystemExit) as exit_info:
         build_parser().parse_args(["run", "--help"])
@@ -173,8 +173,8 @@ def test_duplicate_and_negative_seeds_are_refused_before_anything_runs() -> None
 def test_the_benchmark_registry_names_what_is_valid_and_the_cli_says_it_plainly(tmp_path) -> None:  # type: ignore[no-untyped-def]
     from dataclasses import replace
 
+    from fleetmerge.benchmarks.registry import make_benchmark
     from fleetmerge.cli.main import main
-    from fleetmerge.fleet.benchmarks.registry import make_benchmark
 
     config = _config("--benchmark", "digits", "--option", "bogus=1")
     valid = r"\['alpha', 'hidden', 'loss_kind', 'name', 'window', 'window_starts'\]"
@@ -196,3 +196,40 @@ def test_the_benchmark_registry_names_what_is_valid_and_the_cli_says_it_plainly(
     with pytest.raises(SystemExit, match=r"fleetmerge run: digits has no options \['bogus'\]"):
         main(argv)
     assert not (tmp_path / "r").exists()  # nothing was started
+
+
+def test_benchmark_options_are_typed_and_checked_before_anything_runs(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from fleetmerge.benchmarks.registry import make_benchmark
+    from fleetmerge.cli.main import main
+    from fleetmerge.fleet.rl.registry import resolve_rl
+
+    for option, message in (
+        ("hidden=abc", "digits option hidden must be an int, got 'abc'"),
+        ("alpha=x", "digits option alpha must be a number or none, got 'x'"),
+        ("window_starts=some", r"digits option window_starts must be one of \['all', 'episode'\]"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            make_benchmark(_config("--benchmark", "digits", "--option", option))
+    assert make_benchmark(_config("--benchmark", "digits", "--option", "alpha=none")).alpha is None
+    assert (
+        make_benchmark(_config("--benchmark", "digits", "--option", "alpha=2")).alpha == 2
+    )  # an int is a number
+    with pytest.raises(
+        ValueError, match=r"cartpole option algo must be one of \['ppo', 'reinforce'\], got 'dqn'"
+    ):
+        resolve_rl("cartpole", {"algo": "dqn"})
+    with pytest.raises(ValueError, match="cartpole option lr must be a number, got 'fast'"):
+        resolve_rl("cartpole", {"lr": "fast"})
+    argv = [
+        "run",
+        "--benchmark",
+        "digits",
+        "--preset",
+        "smoke",
+        "--option",
+        "hidden=abc",
+        "--out",
+        str(tmp_path / "r"),
+    ]
+    with pytest.raises(SystemExit, match="fleetmerge run: digits option hidden must be an int, got 'abc'"):
+        main(argv)

@@ -8,9 +8,9 @@ import pytest
 
 pytest.importorskip("metaworld")
 
+from fleetmerge.benchmarks.metaworld import MetaWorldFleet, demo_dir
 from fleetmerge.cli.main import main
 from fleetmerge.envs.metaworld import demo_path
-from fleetmerge.fleet.benchmarks.metaworld import MetaWorldFleet, demo_dir
 
 pytestmark = pytest.mark.metaworld
 

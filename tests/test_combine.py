@@ -9,14 +9,15 @@ from typing import Any
 
 import pytest
 
+from fleetmerge.benchmarks.presets import resolve_config
+from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.cli.main import main
 from fleetmerge.eval.report import read_metrics
 from fleetmerge.eval.results import load_runs, write_results
-from fleetmerge.fleet.benchmarks.registry import make_benchmark
-from fleetmerge.fleet.combine import combine_runs
-from fleetmerge.fleet.config import FleetConfig, resolve_config
-from fleetmerge.fleet.rescore import rescore_run
-from fleetmerge.fleet.run import RunDirError, run_fleet
+from fleetmerge.fleet.config import FleetConfig
+from fleetmerge.runs.combine import combine_runs
+from fleetmerge.runs.rescore import rescore_run
+from fleetmerge.runs.run import RunDirError, run_fleet
 from tiny import TINY_FLEET, without_times
 
 METHODS = ("local", "fedavg", "fleet_merge", "joint")

@@ -12,12 +12,13 @@ from typing import Any
 import pytest
 from safetensors.torch import load_file
 
+from fleetmerge.benchmarks.presets import resolve_config
+from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.cli.main import main, rounds_done
-from fleetmerge.fleet.benchmarks.registry import make_benchmark
-from fleetmerge.fleet.config import FleetConfig, resolve_config
-from fleetmerge.fleet.rescore import rescore_run
-from fleetmerge.fleet.run import RunDirError, run_fleet
+from fleetmerge.fleet.config import FleetConfig
 from fleetmerge.fleet.server import ServerOptConfig
+from fleetmerge.runs.rescore import rescore_run
+from fleetmerge.runs.run import RunDirError, run_fleet
 from tiny import TINY_FLEET, without_times
 
 FEDADAM = ServerOptConfig("adam", lr=1e-2, client_opt="sgd", client_lr=0.5)

@@ -17,14 +17,14 @@ import pytest
 import torch
 
 from faults import Interrupt, crash_at
+from fleetmerge.benchmarks.digits import DigitsFleet
+from fleetmerge.benchmarks.presets import resolve_config
+from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.cli.main import expected_steps
 from fleetmerge.data import DatasetError
-from fleetmerge.fleet.benchmarks.digits import DigitsFleet
-from fleetmerge.fleet.benchmarks.registry import make_benchmark
-from fleetmerge.fleet.config import resolve_config
-from fleetmerge.fleet.processes import SeedProcessError, bound_cpu_heap
 from fleetmerge.fleet.robot import TrainConfig, Update
-from fleetmerge.fleet.run import RunDirError, run_fleet
+from fleetmerge.runs.processes import SeedProcessError, bound_cpu_heap
+from fleetmerge.runs.run import RunDirError, run_fleet
 from tiny import TINY_FLEET
 
 TINY = TINY_FLEET
@@ -291,7 +291,7 @@ def test_train_reports_the_first_and_the_last_tenth_of_its_losses() -> None:
     import numpy as np
 
     from fleetmerge.data import Episode
-    from fleetmerge.fleet.benchmarks.base import bc_loss
+    from fleetmerge.fleet.benchmark import bc_loss
     from fleetmerge.fleet.robot import make_robot, train
     from fleetmerge.policies import PolicyConfig, RecurrentCore
 

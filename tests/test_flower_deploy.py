@@ -19,15 +19,15 @@ import pytest
 
 pytest.importorskip("flwr")
 
-from fleetmerge.fleet.benchmarks.registry import make_benchmark
-from fleetmerge.fleet.config import resolve_config
-from fleetmerge.fleet.flower import deploy
-from fleetmerge.fleet.flower.server_app import PID_FILE
-from fleetmerge.fleet.flower.settings import FlowerSettings
+from fleetmerge.benchmarks.presets import resolve_config
+from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.fleet.robot import TrainConfig
-from fleetmerge.fleet.run import run_fleet
 from fleetmerge.fleet.store import RunStore
+from fleetmerge.flower import deploy
+from fleetmerge.flower.server_app import PID_FILE
+from fleetmerge.flower.settings import FlowerSettings
 from fleetmerge.merge import AlignConfig
+from fleetmerge.runs.run import run_fleet
 
 pytestmark = [pytest.mark.flower, pytest.mark.slow]
 HOST = "127.0.0.1"

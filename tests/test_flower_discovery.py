@@ -15,10 +15,10 @@ pytest.importorskip("flwr")
 
 from flwr.app import ConfigRecord, Message, RecordDict
 
-from fleetmerge.fleet.config import resolve_config
-from fleetmerge.fleet.flower.codec import normalizer_to_record
-from fleetmerge.fleet.flower.server_app import QUERY_ATTEMPTS, ask_nodes, discover_robots
-from fleetmerge.fleet.flower.settings import FlowerSettings
+from fleetmerge.benchmarks.presets import resolve_config
+from fleetmerge.flower.codec import normalizer_to_record
+from fleetmerge.flower.server_app import QUERY_ATTEMPTS, ask_nodes, discover_robots
+from fleetmerge.flower.settings import FlowerSettings
 from fleetmerge.policies import Normalizer
 
 pytestmark = pytest.mark.flower

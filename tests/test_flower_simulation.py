@@ -9,13 +9,13 @@ import pytest
 
 pytest.importorskip("flwr")
 
+from fleetmerge.benchmarks.presets import resolve_config
+from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.cli.main import main
-from fleetmerge.fleet.benchmarks.registry import make_benchmark
-from fleetmerge.fleet.config import resolve_config
-from fleetmerge.fleet.flower.settings import FlowerSettings
-from fleetmerge.fleet.flower.simulation import check_methods
-from fleetmerge.fleet.run import run_fleet
 from fleetmerge.fleet.store import RunStore
+from fleetmerge.flower.settings import FlowerSettings
+from fleetmerge.flower.simulation import check_methods
+from fleetmerge.runs.run import run_fleet
 from tiny import TINY_FLEET
 
 pytestmark = pytest.mark.flower

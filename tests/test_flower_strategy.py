@@ -17,7 +17,10 @@ from flwr.serverapp.strategy import (
     DifferentialPrivacyServerSideFixedClipping,
 )
 
-from fleetmerge.fleet.flower.codec import (
+from fleetmerge.fleet.robot import RoundConfig, Update, derive_seed
+from fleetmerge.fleet.server import ServerOptConfig, ServerOptimiser
+from fleetmerge.fleet.store import RunStore
+from fleetmerge.flower.codec import (
     ARRAYS,
     CONFIG,
     params_to_record,
@@ -25,10 +28,7 @@ from fleetmerge.fleet.flower.codec import (
     record_to_round_config,
     update_to_content,
 )
-from fleetmerge.fleet.flower.strategy import FleetMergeStrategy
-from fleetmerge.fleet.robot import RoundConfig, Update, derive_seed
-from fleetmerge.fleet.server import ServerOptConfig, ServerOptimiser
-from fleetmerge.fleet.store import RunStore
+from fleetmerge.flower.strategy import FleetMergeStrategy
 from fleetmerge.merge import AlignConfig
 from fleetmerge.policies import PolicyConfig, RecurrentCore
 

@@ -10,15 +10,16 @@ import torch
 from safetensors.torch import load_file
 
 from faults import Interrupt, crash_at
+from fleetmerge.benchmarks.presets import resolve_config
+from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.cli.main import build_parser, config_from_args
-from fleetmerge.fleet.benchmarks.registry import make_benchmark
-from fleetmerge.fleet.config import FleetConfig, resolve_config
-from fleetmerge.fleet.flower.settings import FlowerSettings
+from fleetmerge.fleet.config import FleetConfig
 from fleetmerge.fleet.robot import Update
-from fleetmerge.fleet.run import run_fleet
 from fleetmerge.fleet.server import ServerOptConfig
+from fleetmerge.flower.settings import FlowerSettings
 from fleetmerge.merge import AlignConfig, fedavg
 from fleetmerge.policies import RecurrentCore
+from fleetmerge.runs.run import run_fleet
 from tiny import TINY_FLEET
 
 TINY = {**TINY_FLEET, "round_align_steps": 3}

@@ -9,11 +9,11 @@ import pytest
 
 pytest.importorskip("metaworld")
 
-from fleetmerge.fleet.benchmarks.registry import make_benchmark
-from fleetmerge.fleet.config import resolve_config
+from fleetmerge.benchmarks.presets import resolve_config
+from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.fleet.robot import TrainConfig
-from fleetmerge.fleet.run import run_fleet
 from fleetmerge.merge import AlignConfig
+from fleetmerge.runs.run import run_fleet
 
 pytestmark = pytest.mark.metaworld
 
@@ -39,7 +39,7 @@ def test_metaworld_fleet_runs_end_to_end(tmp_path: Path) -> None:
     for method in on_disk["methods"].values():
         assert all(v in (0.0, 1.0) for v in method["per_task"].values())  # one episode per task
     # fleetmerge evaluate: the same episode count gives the run's scores, on the real simulator
-    from fleetmerge.fleet.rescore import rescore_run
+    from fleetmerge.runs.rescore import rescore_run
 
     again = rescore_run(tmp_path / "run", 1, cache_dir=tmp_path / "cache", make_benchmark=make_benchmark)
     for name, method in on_disk["methods"].items():
@@ -49,8 +49,8 @@ def test_metaworld_fleet_runs_end_to_end(tmp_path: Path) -> None:
 def test_evaluation_keeps_the_suite_and_one_subset_of_environments() -> None:
     import torch
 
-    from fleetmerge.fleet.benchmarks.base import FleetData
-    from fleetmerge.fleet.benchmarks.metaworld import MetaWorldFleet
+    from fleetmerge.benchmarks.metaworld import MetaWorldFleet
+    from fleetmerge.fleet.benchmark import FleetData
     from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy
 
     fleet = MetaWorldFleet(robots=2, tasks="reach,drawer-close", eval_episodes=3, max_steps=5, hidden=8)

@@ -239,7 +239,7 @@ def test_mixture_mode_is_the_mean_of_the_most_likely_component() -> None:
 def test_a_mixture_head_keeps_both_modes_where_squared_error_averages_them() -> None:
     """One observation, two equally likely expert actions (+1 and -1, as at the wrench's face
     choice): MSE learns their mean (0); the mixture's mode is one of the two."""
-    from fleetmerge.fleet.benchmarks.base import bc_loss
+    from fleetmerge.fleet.benchmark import bc_loss
 
     gen = torch.Generator().manual_seed(0)
     obs = torch.zeros(64, 1, 2)

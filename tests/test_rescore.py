@@ -8,12 +8,13 @@ from pathlib import Path
 
 import pytest
 
+from fleetmerge.benchmarks.linear import LinearFleet
+from fleetmerge.benchmarks.presets import resolve_config
+from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.cli.main import main
-from fleetmerge.fleet.benchmarks.linear import LinearFleet
-from fleetmerge.fleet.benchmarks.registry import make_benchmark
-from fleetmerge.fleet.config import FleetConfig, resolve_config
-from fleetmerge.fleet.rescore import rescore_run
-from fleetmerge.fleet.run import run_fleet
+from fleetmerge.fleet.config import FleetConfig
+from fleetmerge.runs.rescore import rescore_run
+from fleetmerge.runs.run import run_fleet
 from tiny import TINY_FLEET
 
 METHODS = ("local", "oneshot_fedavg", "fedavg", "fleet_merge", "joint")

@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from faults import Interrupt, crash_at
+from fleetmerge.benchmarks.presets import resolve_config
 from fleetmerge.cli.main import main
-from fleetmerge.fleet.config import resolve_config
-from fleetmerge.fleet.rl.loop import run_rl_fleet
 from fleetmerge.fleet.robot import Update
 from fleetmerge.merge import AlignConfig
+from fleetmerge.runs.rl import run_rl_fleet
 
 TINY = {
     "methods": ("local", "fedavg", "fleet_merge", "oneshot_fleet_merge"),

@@ -12,14 +12,14 @@ import torch
 pytest.importorskip("metaworld")
 
 from faults import Interrupt, crash_at
+from fleetmerge.benchmarks.presets import resolve_config
 from fleetmerge.cli.main import main
 from fleetmerge.envs.metaworld.seeds import EVAL_SEED_OFFSET
-from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.rl.agent import RecurrentActorCritic
 from fleetmerge.fleet.rl.learner import make_learner
-from fleetmerge.fleet.rl.loop import run_rl_fleet
 from fleetmerge.fleet.rl.metaworld import MetaWorldTask, training_seed
 from fleetmerge.fleet.rl.registry import resolve_rl
+from fleetmerge.runs.rl import run_rl_fleet
 
 pytestmark = pytest.mark.metaworld
 

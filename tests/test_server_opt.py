@@ -10,14 +10,15 @@ import torch
 from safetensors.torch import load_file
 
 from faults import Interrupt, crash_at
+from fleetmerge.benchmarks.presets import resolve_config
+from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.cli.main import build_parser, config_from_args
-from fleetmerge.fleet.benchmarks.registry import make_benchmark
-from fleetmerge.fleet.config import FleetConfig, resolve_config
+from fleetmerge.fleet.config import FleetConfig
 from fleetmerge.fleet.robot import TrainConfig
-from fleetmerge.fleet.run import run_fleet
 from fleetmerge.fleet.server import ServerOptConfig, ServerOptimiser, ServerResult, server_step
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.merge import AlignConfig
+from fleetmerge.runs.run import run_fleet
 
 
 def _params(seed: int) -> dict[str, torch.Tensor]:
@@ -137,7 +138,7 @@ def test_the_server_optimiser_survives_the_run_config_round_trip() -> None:
 
 
 def test_flower_refuses_server_side_dp_with_a_server_optimiser() -> None:
-    from fleetmerge.fleet.flower.settings import FlowerSettings
+    from fleetmerge.flower.settings import FlowerSettings
 
     config = FleetConfig(seeds=(0,), server=ServerOptConfig("adam", lr=1e-3))
     with pytest.raises(ValueError, match="run DP with --server-opt none"):
@@ -228,3 +229,11 @@ def test_a_skipped_round_does_not_move_the_anchor_and_keeps_the_state(tmp_path: 
     resumed = ServerOptimiser(server.config, store, lambda r: f"server_{r}", rounds=3)
     resumed.resume(2)
     assert resumed.state is not None and torch.equal(resumed.state["m/w"], state["m/w"])
+
+
+def test_a_saved_configuration_with_an_unknown_key_is_refused_not_dropped() -> None:
+    saved = FleetConfig().to_json()
+    assert FleetConfig.from_json(saved) == FleetConfig()
+    saved["no_such_setting"] = 1  # a newer fleetmerge's, or a typo in a hand-edited file
+    with pytest.raises(ValueError, match=r"unknown settings \['no_such_setting'\] in a saved configuration"):
+        FleetConfig.from_json(saved)

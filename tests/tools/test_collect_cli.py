@@ -8,10 +8,10 @@ import pytest
 
 pytest.importorskip("pydrake")
 
+from fleetmerge.benchmarks.tools import ToolsFleet, demo_dir
 from fleetmerge.cli.main import main
 from fleetmerge.data import read_episodes
 from fleetmerge.envs.tools.demos import demo_path
-from fleetmerge.fleet.benchmarks.tools import ToolsFleet, demo_dir
 
 pytestmark = pytest.mark.tools
 

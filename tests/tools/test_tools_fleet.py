@@ -12,16 +12,16 @@ import torch
 
 pytest.importorskip("pydrake")
 
+from fleetmerge.benchmarks.presets import resolve_config
+from fleetmerge.benchmarks.registry import make_benchmark
+from fleetmerge.benchmarks.tools import ToolsFleet, demo_dir, flat_observation, rollout
 from fleetmerge.cli.main import main
 from fleetmerge.data import dataset_info, read_episodes
 from fleetmerge.envs.tools import ExpertPolicy, ToolsEnv
 from fleetmerge.envs.tools.demos import demo_path, eval_seed
-from fleetmerge.fleet.benchmarks.registry import make_benchmark
-from fleetmerge.fleet.benchmarks.tools import ToolsFleet, demo_dir, flat_observation, rollout
-from fleetmerge.fleet.config import resolve_config
 from fleetmerge.fleet.robot import _flat_obs, local_moments
-from fleetmerge.fleet.run import run_fleet
 from fleetmerge.policies import RecurrentCore, RecurrentPolicy
+from fleetmerge.runs.run import run_fleet
 
 pytestmark = pytest.mark.tools
 

@@ -75,8 +75,8 @@ def command_collect(args: argparse.Namespace, cache: Path) -> int:
 
 
 def _collect_tools(args: argparse.Namespace, cache: Path, seed: int) -> None:
+    from fleetmerge.benchmarks.tools import demo_dir, resolve_pairs, task_name
     from fleetmerge.envs.tools.demos import collect_demos, collection_progress, demo_path
-    from fleetmerge.fleet.benchmarks.tools import demo_dir, resolve_pairs, task_name
 
     out = args.out or demo_dir(cache, args.point_cloud, args.points, seed, args.action_noise)
     for task, k in resolve_pairs(args.tasks, args.tool_instance):  # every pair is checked before any runs
@@ -111,8 +111,8 @@ def _collect_tools(args: argparse.Namespace, cache: Path, seed: int) -> None:
 
 
 def _collect_metaworld(args: argparse.Namespace, cache: Path, seed: int) -> None:
+    from fleetmerge.benchmarks.metaworld import demo_dir
     from fleetmerge.envs.metaworld import collect, require_metaworld
-    from fleetmerge.fleet.benchmarks.metaworld import demo_dir
 
     require_metaworld()
     out = args.out or demo_dir(cache, args.onehot, seed)

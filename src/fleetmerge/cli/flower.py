@@ -78,11 +78,11 @@ def _config(args: argparse.Namespace) -> Any:
 
 
 def command_simulate(args: argparse.Namespace) -> int:
+    from fleetmerge.benchmarks.registry import make_benchmark
     from fleetmerge.data.cache import default_cache
     from fleetmerge.eval.report import format_table
-    from fleetmerge.fleet.benchmarks.registry import make_benchmark
-    from fleetmerge.fleet.flower.simulation import simulate_fleet
-    from fleetmerge.fleet.run import RunDirError
+    from fleetmerge.flower.simulation import simulate_fleet
+    from fleetmerge.runs.run import RunDirError
 
     config = _config(args)
     out = (
@@ -105,7 +105,7 @@ def command_flower(args: argparse.Namespace) -> int:
     """Dispatch ``fleetmerge flower <command>``."""
     if args.flower_command == "simulate":
         return command_simulate(args)
-    from fleetmerge.fleet.flower import deploy
+    from fleetmerge.flower import deploy
 
     if args.flower_command == "certs":
         root = args.dir or deploy.secrets_dir()
@@ -117,7 +117,7 @@ def command_flower(args: argparse.Namespace) -> int:
         return 0
     if args.flower_command == "app":
         from fleetmerge.data.cache import default_cache
-        from fleetmerge.fleet.flower.settings import FlowerSettings
+        from fleetmerge.flower.settings import FlowerSettings
 
         config = _config(args)
         out = args.out or Path("runs") / f"flower-{config.benchmark}-seed{args.seed}-{args.method}"

@@ -12,9 +12,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.cli.options import add_cache_option, add_fleet_options, config_from_args, csv_list
 from fleetmerge.data.cache import default_cache
-from fleetmerge.fleet.benchmarks.registry import make_benchmark
 from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
 
 __all__ = ["DEFAULT_BENCHMARK", "build_parser", "config_from_args", "main", "make_benchmark"]
@@ -132,8 +132,8 @@ def progress_bar(
 
 def command_run(args: argparse.Namespace) -> int:
     from fleetmerge.eval.report import format_table
-    from fleetmerge.fleet.processes import SeedProcessError
-    from fleetmerge.fleet.run import RunDirError, run_fleet
+    from fleetmerge.runs.processes import SeedProcessError
+    from fleetmerge.runs.run import RunDirError, run_fleet
 
     config = config_from_args(args)
     out = args.out or Path("runs") / f"{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -141,7 +141,7 @@ def command_run(args: argparse.Namespace) -> int:
     bar, progress = progress_bar(f"{config.benchmark}/{config.preset}", expected_steps(config), initial=done)
     try:
         if config.benchmark in RL_BENCHMARKS:  # online RL: robots learn from their own environments
-            from fleetmerge.fleet.rl.loop import run_rl_fleet
+            from fleetmerge.runs.rl import run_rl_fleet
 
             for flag, given in (("--jobs", args.jobs != 1), ("--extend", args.extend)):
                 if given:
@@ -203,8 +203,8 @@ def command_results(args: argparse.Namespace) -> int:
 
 def command_evaluate(args: argparse.Namespace) -> int:
     from fleetmerge.eval.report import plain_table
-    from fleetmerge.fleet.processes import SeedProcessError
-    from fleetmerge.fleet.rescore import HEADER, episodes_label, rescore_run, rows, write_page
+    from fleetmerge.runs.processes import SeedProcessError
+    from fleetmerge.runs.rescore import HEADER, episodes_label, rescore_run, rows, write_page
 
     results = []
     try:
@@ -241,7 +241,7 @@ def command_evaluate(args: argparse.Namespace) -> int:
 
 def command_combine(args: argparse.Namespace) -> int:
     from fleetmerge.eval.report import format_table
-    from fleetmerge.fleet.combine import combine_runs
+    from fleetmerge.runs.combine import combine_runs
 
     try:
         summary = combine_runs(args.run_dirs, args.out)

@@ -8,7 +8,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from fleetmerge.fleet.config import METHODS, PRESETS, RL_BENCHMARKS, FleetConfig, resolve_config
+from fleetmerge.benchmarks.presets import PRESETS, resolve_config
+from fleetmerge.fleet.config import METHODS, RL_BENCHMARKS, FleetConfig
 
 
 def add_cache_option(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:

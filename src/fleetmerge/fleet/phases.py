@@ -20,8 +20,9 @@ import numpy as np
 import torch
 
 from fleetmerge.data import dataset_info
-from fleetmerge.fleet.benchmarks.base import Benchmark, FleetData
+from fleetmerge.fleet.benchmark import Benchmark, FleetData
 from fleetmerge.fleet.config import FleetConfig
+from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, merge_models
 from fleetmerge.fleet.robot import (
     Robot,
     RoundConfig,
@@ -34,17 +35,16 @@ from fleetmerge.fleet.robot import (
     robot_step,
     train,
 )
-from fleetmerge.fleet.server import ServerOptimiser, ServerResult, merge_updates, round_record, screen_updates
+from fleetmerge.fleet.rounds import Rounds, UpdateHook, run_rounds
+from fleetmerge.fleet.server import ServerResult, screen_updates
 from fleetmerge.fleet.store import RunStore
-from fleetmerge.merge import MergeResult, fedavg, fleet_merge, git_rebasin
+from fleetmerge.merge import MergeResult
 from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy, pool_normalizers
 from fleetmerge.symmetry import PermutationSpec, moved_fraction
 from fleetmerge.symmetry.spec import Params
 
 log = logging.getLogger(__name__)
 
-UpdateHook = Callable[[str, int, list[Update]], list[Update]]
-"""Called with (method, round, updates) before the server merges them (tests inject faults here)."""
 Progress = Callable[[str], None]
 
 
@@ -201,24 +201,14 @@ def merge_apart(
     (FLEET-MERGE on the robots: the anchor goes down, the aligned policies come up).
     """
     weights = [float(r.num_samples) for r in robots]
-    if method == "fedavg":
-        return fedavg(fleet.spec, models, weights), 0
-    if method == "git_rebasin":
-        return git_rebasin(fleet.spec, models, weights, seed=seed), 0
-    if not fleet.config.align_on_robot:
-        return fleet_merge(fleet.spec, models, weights, config=fleet.config.align, seed=seed), 0
+    if not aligns_on_robot(method, fleet.config.align_on_robot):
+        context = MergeContext(seed=seed, align=fleet.config.align)
+        return merge_models(method, fleet.spec, models, weights, context), 0
     core = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
     judges = [fixed_batch_loss(r, core, derive_seed(fleet.seed, phase, "guard", r.robot)) for r in robots]
-    result = fleet_merge(
-        fleet.spec,
-        models,
-        weights,
-        loss_fns=robot_loss_fns(fleet, phase, robots),
-        guard_fns=judges,
-        config=fleet.config.align,
-        seed=seed,
-    )
-    return result, 2 * len(models) * fleet.param_bytes
+    losses = robot_loss_fns(fleet, phase, robots)
+    context = MergeContext(seed=seed, align=fleet.config.align, loss_fns=losses, guard_fns=judges)
+    return merge_models(method, fleet.spec, models, weights, context), 2 * len(models) * fleet.param_bytes
 
 
 def run_oneshot(fleet: Fleet, method: str, locals_: list[Params]) -> dict[str, Any]:
@@ -238,120 +228,75 @@ def run_oneshot(fleet: Fleet, method: str, locals_: list[Params]) -> dict[str, A
 
 
 def run_iterative(fleet: Fleet, method: str) -> tuple[Params, dict[str, Any]]:
-    """R rounds: a fraction of robots trains K steps from the global policy, the server merges."""
-    cfg = fleet.config
-    global_params = {k: v.detach().clone() for k, v in fleet.new_core("global").state_dict().items()}
-    rounds, start_round = [], 0
-    for r in range(cfg.rounds):
-        record = fleet.store.record(fleet.key(method, f"round_{r:04d}"))
-        if record is None:
-            break
-        rounds.append(record)
-        start_round = r + 1
-    if start_round:
-        global_params = fleet.store.params(fleet.key(method, f"round_{start_round - 1:04d}"), fleet.device)
-    work = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
-    round_cfg = RoundConfig(method, cfg.local_steps, cfg.round_train, cfg.round_align, cfg.align_on_robot)
-    server = ServerOptimiser(
-        cfg.server, fleet.store, lambda r: fleet.key(method, f"server_{r:04d}"), cfg.rounds
-    )
-    server.resume(start_round)
-    for r in range(start_round, cfg.rounds):
-        start = time.perf_counter()
-        global_params, record = _one_round(fleet, method, r, work, round_cfg, global_params, server)
-        record["wall_s"] = time.perf_counter() - start
-        fleet.store.save(fleet.key(method, f"round_{r:04d}"), global_params, record)
-        if r:
-            fleet.store.supersede_round(fleet.key(method, f"round_{r - 1:04d}"))
-        rounds.append(record)
-        fleet.progress(f"{method} round {r + 1}/{cfg.rounds}")
-    comm = sum(int(x["comm/bytes_up"]) + int(x["comm/bytes_down"]) for x in rounds)
-    wall = sum(float(x["wall_s"]) for x in rounds)
-    record = fleet.store.computed(  # the final evaluation; the params are the last round's
-        fleet.key(method, "result"),
-        lambda: method_record(method, fleet.evaluate(global_params), comm, wall, rounds=len(rounds)),
-        redo=start_round < cfg.rounds,
-    )
-    return global_params, record
+    """R rounds: a fraction of robots trains K steps from the global policy, the server merges
+    (the loop is :func:`fleetmerge.fleet.rounds.run_rounds`)."""
+    return run_rounds(BCRounds(fleet, method, len(fleet.robots), fleet.device))
 
 
-def sample_robots(fleet: Fleet, r: int) -> list[int]:
-    """The robots sampled in round ``r`` (the same for every method: paired comparisons)."""
-    return choose_robots(fleet.seed, len(fleet.robots), fleet.config.fraction, r)
+@dataclass
+class BCRounds(Rounds[Fleet]):
+    """The behaviour-cloning robots in the round loop: K BC steps from the global policy (FLEET-MERGE
+    robots align theirs on their data); from an independent start, round 0 trains each robot from its
+    own initialisation and merges the policies as the one-shot merge does."""
 
+    work: RecurrentCore = field(init=False)
+    """The module every robot trains in (each step overwrites its weights)."""
+    round_cfg: RoundConfig = field(init=False)
 
-def choose_robots(seed: int, robots: int, fraction: float, r: int) -> list[int]:
-    """Indices of the ``max(1, round(fraction * robots))`` robots sampled in round ``r`` of ``seed``."""
-    count = max(1, round(fraction * robots))
-    rng = np.random.default_rng(derive_seed(seed, "sample", r))
-    return sorted(int(i) for i in rng.choice(robots, size=count, replace=False))
-
-
-def _one_round(
-    fleet: Fleet,
-    method: str,
-    r: int,
-    work: RecurrentCore,
-    round_cfg: RoundConfig,
-    global_params: Params,
-    server: ServerOptimiser,
-) -> tuple[Params, dict[str, Any]]:
-    chosen = sample_robots(fleet, r)
-    apart = r == 0 and fleet.config.start == "independent"
-    if apart:  # each robot trains from its own initialisation; nothing to align to yet
-        round_cfg = replace(round_cfg, align_on_robot=False)
-    updates = [
-        robot_step(
-            fleet.robots[i],
-            work,
-            fleet.spec,
-            fleet.new_core("local", fleet.robots[i].robot).state_dict() if apart else global_params,
-            round_cfg,
-            derive_seed(fleet.seed, "round", r, i),
+    def initial_params(self) -> Params:
+        fleet, cfg = self.fleet, self.fleet.config
+        global_params = {k: v.detach().clone() for k, v in fleet.new_core("global").state_dict().items()}
+        self.work = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
+        self.round_cfg = RoundConfig(
+            self.method, cfg.local_steps, cfg.round_train, cfg.round_align, cfg.align_on_robot
         )
-        for i in chosen
-    ]
-    if fleet.update_hook is not None:
-        updates = fleet.update_hook(method, r, updates)
-    server_seed = derive_seed(fleet.seed, "server", r) % 2**31
-    extra = 0
-    if apart:
-        result, extra = _merge_first_round(fleet, method, global_params, updates, server_seed)
-        params = result.params  # the server optimiser's first move is in round 1
-    else:
-        result = merge_updates(
-            method, fleet.spec, global_params, updates, align=fleet.config.align,
-            align_on_robot=fleet.config.align_on_robot, seed=server_seed,
-            anchor_mode="leave_one_out" if fleet.config.round_anchor == "fresh" else "anchor",
-        )  # fmt: skip
-        params = server.step(r, global_params, result)
-    record = round_record(r, chosen, updates, result, fleet.param_bytes)
-    record["comm/bytes_up"] += extra // 2
-    record["comm/bytes_down"] += extra - extra // 2
-    if "moved_fraction" in result.info:
-        record["align/moved_fraction"] = result.info["moved_fraction"]
-    record["train/loss"] = float(np.mean([u.metrics.get("train/loss", np.nan) for u in updates]))
-    if (r + 1) % fleet.config.eval_every == 0 or r + 1 == fleet.config.rounds:
-        scores = fleet.evaluate(params)
-        record["eval/score_mean"] = float(np.mean(list(scores.values())))
-    return params, record
+        return global_params
 
+    def apart(self, r: int) -> bool:
+        """Round ``r`` starts each robot from its own initialisation (nothing to align to yet)."""
+        return r == 0 and self.fleet.config.start == "independent"
 
-def _merge_first_round(
-    fleet: Fleet, method: str, global_params: Params, updates: list[Update], seed: int
-) -> tuple[ServerResult, int]:
-    """Round 0 of an independent start: the valid updates merged as the one-shot merge does it."""
-    good, rejected = screen_updates(fleet.spec, global_params, updates)
-    if not good:
-        kept = {k: v.clone() for k, v in global_params.items()}
-        return ServerResult(kept, [], rejected, {"skipped": True}), 0
-    by_id = {r.robot: r for r in fleet.robots}
-    robots = [by_id[u.robot] for u in good]
-    merged, extra = merge_apart(fleet, method, [u.params for u in good], robots, "round0", seed)
-    info: dict[str, Any] = {"merge": merged.info}
-    if merged.perms:  # Git Re-Basin and FLEET-MERGE: how far the alignment moved the robots' units
-        info["moved_fraction"] = float(np.mean([moved_fraction(p) for p in merged.perms]))
-    return ServerResult(merged.params, [u.robot for u in good], rejected, info), extra
+    def robot_updates(self, r: int, chosen: list[int], global_params: Params) -> list[Update]:
+        fleet, apart = self.fleet, self.apart(r)
+        round_cfg = replace(self.round_cfg, align_on_robot=False) if apart else self.round_cfg
+        return [
+            robot_step(
+                fleet.robots[i],
+                self.work,
+                fleet.spec,
+                fleet.new_core("local", fleet.robots[i].robot).state_dict() if apart else global_params,
+                round_cfg,
+                derive_seed(fleet.seed, "round", r, i),
+            )
+            for i in chosen
+        ]
+
+    def merge_apart(
+        self, r: int, global_params: Params, updates: list[Update], seed: int
+    ) -> tuple[ServerResult, int] | None:
+        if not self.apart(r):
+            return None
+        fleet = self.fleet
+        good, rejected = screen_updates(fleet.spec, global_params, updates)
+        if not good:
+            kept = {k: v.clone() for k, v in global_params.items()}
+            return ServerResult(kept, [], rejected, {"skipped": True}), 0
+        by_id = {x.robot: x for x in fleet.robots}
+        robots = [by_id[u.robot] for u in good]
+        merged, extra = merge_apart(fleet, self.method, [u.params for u in good], robots, "round0", seed)
+        info: dict[str, Any] = {"merge": merged.info}
+        if merged.perms:  # Git Re-Basin and FLEET-MERGE: how far the alignment moved the robots' units
+            info["moved_fraction"] = float(np.mean([moved_fraction(p) for p in merged.perms]))
+        return ServerResult(merged.params, [u.robot for u in good], rejected, info), extra
+
+    def describe(self, updates: list[Update]) -> dict[str, Any]:
+        return {"train/loss": float(np.mean([u.metrics.get("train/loss", np.nan) for u in updates]))}
+
+    def scores(self, params: Params) -> dict[str, Any]:
+        return {"eval/score_mean": float(np.mean(list(self.fleet.evaluate(params).values())))}
+
+    def result(self, params: Params, comm: int, wall: float, rounds: int) -> dict[str, Any]:
+        return method_record(self.method, self.fleet.evaluate(params), comm, wall, rounds=rounds)
 
 
 def run_joint(fleet: Fleet) -> tuple[Params, dict[str, Any]]:

@@ -19,7 +19,8 @@ import torch
 from torch.func import functional_call
 
 from fleetmerge.data import Episode, SequenceWindows, WindowBatch, raw_nbytes, read_episodes
-from fleetmerge.fleet.benchmarks.base import LossKind, RobotDataset, bc_loss
+from fleetmerge.fleet.benchmark import LossKind, RobotDataset, bc_loss
+from fleetmerge.fleet.methods import aligns_on_robot
 from fleetmerge.merge import AlignConfig, aligned_model, soft_align
 from fleetmerge.policies import Normalizer, RecurrentCore
 from fleetmerge.symmetry import PermutationSpec, moved_fraction
@@ -209,7 +210,7 @@ def robot_step(
     core.load_state_dict({k: v.to(next(core.parameters()).device) for k, v in global_params.items()})
     metrics = train(core, robot, config.local_steps, config.train, generator)
     params = {k: v.detach().clone() for k, v in core.state_dict().items()}
-    if config.method == "fleet_merge" and config.align_on_robot:
+    if aligns_on_robot(config.method, config.align_on_robot):
         params, align_metrics = align_on_robot(robot, core, spec, global_params, params, config.align, seed)
         metrics.update(align_metrics)
     metrics["robot/seconds"] = time.perf_counter() - start

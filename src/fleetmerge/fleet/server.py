@@ -15,9 +15,10 @@ from typing import Any, Literal
 
 import torch
 
+from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, merge_models
 from fleetmerge.fleet.robot import Update
 from fleetmerge.fleet.store import RunStore
-from fleetmerge.merge import AlignConfig, MergeInputError, check_models, fedavg, fleet_merge, git_rebasin
+from fleetmerge.merge import AlignConfig, MergeInputError, check_models, fedavg
 from fleetmerge.symmetry import PermutationSpec
 from fleetmerge.symmetry.spec import Params
 
@@ -120,17 +121,12 @@ def merge_updates(
         return ServerResult({k: v.clone() for k, v in anchor.items()}, [], rejected, {"skipped": True})
     models = [u.params for u in good]
     weights = [float(u.num_samples) for u in good]
-    if method in ("fedavg", "fleet_merge") and (method == "fedavg" or align_on_robot):
+    if aligns_on_robot(method, align_on_robot):  # the robots aligned to the anchor: average
         result = fedavg(spec, models, weights)
-    elif method == "fleet_merge":
-        centre = anchor if anchor_mode == "anchor" else None
-        result = fleet_merge(
-            spec, models, weights, anchor=centre, anchor_mode=anchor_mode, config=align, seed=seed
-        )
-    elif method == "git_rebasin":
-        result = git_rebasin(spec, models, weights, seed=seed)
     else:
-        raise ValueError(f"unknown merge method {method!r}; choose fedavg, git_rebasin or fleet_merge")
+        centre = anchor if anchor_mode == "anchor" else None
+        context = MergeContext(seed=seed, align=align, anchor=centre, anchor_mode=anchor_mode)
+        result = merge_models(method, spec, models, weights, context)
     return ServerResult(result.params, [u.robot for u in good], rejected, {"merge": result.info})
 
 

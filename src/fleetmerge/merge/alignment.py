@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
+from fleetmerge.merge.guard import guard, mean_of_calls, permuted_keys, same_perms
 from fleetmerge.merge.matching import weight_matching
 from fleetmerge.merge.sinkhorn import SinkhornWarmStart, implicit_grad, sinkhorn
 from fleetmerge.symmetry.soft import SoftDistance, apply_soft_permutation, perm_to_matrix
@@ -62,7 +63,7 @@ class AlignConfig:
     float32. The hard projection, the guard and every result stay float32."""
     init_diag: float = 0.1
     """Start ``(1 - β)·uniform + β·identity`` with this β: a soft identity (0.1 beat 0.5 and 0.02 in
-    ``benchmarks/align_calibration.py``; a sharp start barely moves in 100 AdamW steps)."""
+    ``perf/align_calibration.py``; a sharp start barely moves in 100 AdamW steps)."""
     init: Literal["identity", "weight_matching"] = "weight_matching"
     """Where a model's first alignment starts: at the weight-matching permutation onto its target
     (``(1 - β)·uniform + β·P`` with ``P`` from :func:`weight_matching`, exact and cheap; the default,
@@ -168,19 +169,6 @@ def hard_projection(soft: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(perm).long().to(soft.device)
 
 
-def _permuted_keys(spec: PermutationSpec) -> list[str]:
-    return [k for k, entries in spec.axes.items() if any(e is not None for e in entries)]
-
-
-def _distance(spec: PermutationSpec, anchor: Mapping[str, torch.Tensor]) -> LossFn:
-    permuted = _permuted_keys(spec)
-
-    def loss(params: Params) -> torch.Tensor:
-        return sum((params[k] - anchor[k]).square().sum() for k in permuted)  # type: ignore[return-value]
-
-    return loss
-
-
 Gradient = Callable[[int], float | None]
 """One alignment step's gradient: sets ``.grad`` of every logit, returns the objective (or None)."""
 
@@ -221,9 +209,9 @@ def _data_gradient(
     generator: torch.Generator | None,
 ) -> Gradient:
     """The robot loss at ``lerp(anchor, S(θ), λ)`` (λ ~ U(0, 1)), differentiated through Sinkhorn."""
-    permuted_keys = set(_permuted_keys(spec))
+    moved = set(permuted_keys(spec))
     frozen_lp = {  # the model in the product dtype, cast once
-        k: v.to(dtype) if v.is_floating_point() and k in permuted_keys else v for k, v in frozen.items()
+        k: v.to(dtype) if v.is_floating_point() and k in moved else v for k, v in frozen.items()
     }
 
     def gradient(step: int) -> float | None:
@@ -320,12 +308,16 @@ def soft_align(
     with torch.no_grad():
         soft = {n: normalise(n, x) for n, x in params.items()}
     projected = {n: hard_projection(s) for n, s in soft.items()}
-    judge = guard_fn or (_mean_of_calls(loss_fn) if loss_fn is not None else None)
-    perms, kept = _guarded(spec, centre, frozen, projected, start, judge, config)
+    judge = guard_fn or (mean_of_calls(loss_fn) if loss_fn is not None else None)
+    perms, kept = (
+        guard(spec, centre, frozen, projected, start, judge, config.guard_at)
+        if config.guard and config.hard
+        else (projected, "projection")
+    )
     info = {
         "proposed_fraction": moved_fraction(projected),
         "start_fraction": moved_fraction(start),
-        "guard_rejected": kept != "projection" and not _same(projected, perms),
+        "guard_rejected": kept != "projection" and not same_perms(projected, perms),
         "kept": kept,
         "skipped": None,
         "loss_first": losses[0] if losses else None,
@@ -342,10 +334,6 @@ def _step(gradient: Gradient, optimiser: torch.optim.Optimizer, step: int) -> fl
     value = gradient(step)
     optimiser.step()
     return value
-
-
-def _same(a: Perms, b: Perms) -> bool:
-    return all(torch.equal(a[n], b[n]) for n in a)
 
 
 def _unmoved(
@@ -368,71 +356,6 @@ def _unmoved(
         "seconds": time.perf_counter() - clock,
     }
     return Alignment(dict(start), logits, soft, info)
-
-
-def _guarded(
-    spec: PermutationSpec,
-    centre: Params,
-    frozen: Params,
-    projected: Perms,
-    start: Perms,
-    judge: Callable[[Params], float] | None,
-    config: AlignConfig,
-) -> tuple[Perms, str]:
-    """The permutation the guard keeps, and which it was (``identity``, ``start`` or ``projection``).
-
-    Without the guard (or for the soft ablation) the projection. Otherwise the candidates are the
-    identity, the start and the projection (each once); one that moves a unit must bring ``frozen``
-    closer to ``centre`` than the identity does; of those, the lowest ``judge`` at
-    ``lerp(centre, P·θ, guard_at)`` wins, data-free the closest. Ties keep the earlier candidate.
-    """
-    if not (config.guard and config.hard):
-        return projected, "projection"
-    device = next(iter(frozen.values())).device
-    candidates = {"identity": identity_perms(spec, device)}
-    for name, perms in (("start", start), ("projection", projected)):
-        if not any(_same(perms, seen) for seen in candidates.values()):
-            candidates[name] = perms
-    if len(candidates) == 1:
-        return projected, "projection"
-    scores = _guard_scores(spec, centre, frozen, candidates, judge, config.guard_at)
-    best = min(scores, key=lambda name: scores[name])
-    return candidates[best], best
-
-
-@torch.no_grad()
-def _guard_scores(
-    spec: PermutationSpec,
-    centre: Params,
-    model: Params,
-    candidates: Mapping[str, Perms],
-    judge: Callable[[Params], float] | None,
-    at: float,
-) -> dict[str, float]:
-    """Each admissible candidate's score: ``judge(lerp(centre, P·θ, at))`` (data-free: the squared
-    distance ``|P·θ - centre|²``, which decides the same as ``|lerp(c, P·θ, g) - c|² = g²·|P·θ - c|²``).
-    The identity is always admissible; another only when ``P·θ`` lies closer to ``centre``."""
-    distance = _distance(spec, centre)
-    base = float(distance(model))
-    scores: dict[str, float] = {}
-    for name, perms in candidates.items():
-        permuted = model if name == "identity" else apply_permutation(spec, perms, model)
-        gap = base if name == "identity" else float(distance(permuted))
-        if name != "identity" and gap >= base:
-            continue
-        if judge is None:
-            scores[name] = gap
-        else:
-            point = {
-                k: torch.lerp(centre[k], v, at) if v.is_floating_point() else v for k, v in permuted.items()
-            }
-            scores[name] = judge(point)
-    return scores
-
-
-def _mean_of_calls(objective: LossFn, calls: int = 4) -> Callable[[Params], float]:
-    """The default data judge: the mean of a few calls of the (stochastic) robot loss."""
-    return lambda candidate: float(np.mean([float(objective(candidate)) for _ in range(calls)]))
 
 
 def aligned_model(

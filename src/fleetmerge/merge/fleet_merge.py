@@ -17,7 +17,7 @@ around the new anchor.
 
 Anchor choice: with no given anchor, each model is aligned to the mean of the *others*
 (leave-one-out, updated model by model as in MergeMany): an average that contains the model being
-aligned pulls its alignment towards the identity (``SPEC.md`` §6; ``benchmarks/align_calibration.py``
+aligned pulls its alignment towards the identity (``SPEC.md`` §6; ``perf/align_calibration.py``
 measured it for the data objective too). With an anchor (the previous round's global policy, which
 does not contain the fresh local models) every robot aligns to it, in parallel.
 """
@@ -27,6 +27,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -91,47 +92,14 @@ def fleet_merge(
     if mode == "auto":
         mode = "leave_one_out" if anchor is None and len(models) > 1 else "anchor"
     clock = time.perf_counter()
-    generator = torch.Generator().manual_seed(seed)
     centre = dict(anchor) if anchor is not None else weighted_average(models, w)
-    alignments: list[Alignment | None] = [None] * len(models)
     starts = _first_starts(spec, models, w, mode, config, seed)
-    aligned = [
-        dict(m) if s is None else apply_permutation(spec, s, m) for s, m in zip(starts, models, strict=True)
-    ]
+    sweep = _Sweep(spec, models, w, mode, config, loss_fns, guard_fns, starts, seed)
     for iteration in range(iterations):
-        total = weighted_average(aligned, w)
-        for i in np.random.default_rng(seed + iteration).permutation(len(models)):
-            target = centre if mode == "anchor" else leave_one_out_mean(total, aligned[i], w[i])
-            previous = alignments[i]
-            if previous is None:
-                found = starts[i]
-                begin = (
-                    found
-                    if found is not None
-                    else start_perms(spec, target, models[i], config, seed + int(i))
-                )
-            else:  # re-anchoring: warm-started, weighed against the permutation it had
-                begin = previous.perms
-            alignments[i] = soft_align(
-                spec,
-                target,
-                models[i],
-                loss_fn=None if loss_fns is None else loss_fns[i],
-                config=config,
-                logits=None if previous is None else previous.logits,
-                start=begin,
-                generator=generator,
-                guard_fn=None if guard_fns is None else guard_fns[i],
-            )
-            updated = aligned_model(spec, alignments[i], models[i], config.hard)
-            if mode == "leave_one_out":
-                for key, value in total.items():
-                    if value.is_floating_point():
-                        value.add_(updated[key] - aligned[i][key], alpha=w[i])
-            aligned[i] = updated
-        centre = weighted_average(aligned, w)
+        sweep.run(iteration, centre)
+        centre = weighted_average(sweep.aligned, w)
         log.debug("fleet_merge iteration %d/%d done", iteration + 1, iterations)
-    done = [a for a in alignments if a is not None]
+    done = [a for a in sweep.alignments if a is not None]
     info = {
         "method": "fleet_merge",
         "anchor_mode": mode,
@@ -141,6 +109,71 @@ def fleet_merge(
         "align": [a.info for a in done],
     }
     return MergeResult(centre, [a.perms for a in done], info)
+
+
+@dataclass
+class _Sweep:
+    """One merge's models, aligned in turn: each sweep visits every model once (in a random order)
+    and aligns it to the anchor, or to the mean of the others already aligned (leave-one-out)."""
+
+    spec: PermutationSpec
+    models: Sequence[Mapping[str, torch.Tensor]]
+    weights: list[float]
+    mode: str
+    config: AlignConfig
+    loss_fns: Sequence[LossFn] | None
+    guard_fns: Sequence[Callable[[Params], float]] | None
+    starts: list[Perms | None]
+    seed: int
+    aligned: list[Params] = field(init=False)
+    alignments: list[Alignment | None] = field(init=False)
+    generator: torch.Generator = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self.alignments = [None] * len(self.models)
+        self.aligned = [
+            dict(m) if s is None else apply_permutation(self.spec, s, m)
+            for s, m in zip(self.starts, self.models, strict=True)
+        ]
+
+    def run(self, iteration: int, centre: Params) -> None:
+        """Align every model once, around ``centre`` (mode ``anchor``) or the others' mean."""
+        w, total = self.weights, weighted_average(self.aligned, self.weights)
+        for i in np.random.default_rng(self.seed + iteration).permutation(len(self.models)):
+            target = centre if self.mode == "anchor" else leave_one_out_mean(total, self.aligned[i], w[i])
+            self.alignments[i] = self.align(int(i), target)
+            updated = aligned_model(self.spec, self.alignments[i], self.models[i], self.config.hard)
+            if self.mode == "leave_one_out":
+                for key, value in total.items():
+                    if value.is_floating_point():
+                        value.add_(updated[key] - self.aligned[i][key], alpha=w[i])
+            self.aligned[i] = updated
+
+    def align(self, i: int, target: Params) -> Alignment:
+        """Model ``i`` soft-aligned to ``target``: from its first start, or warm-started from its last
+        alignment when re-anchoring (and weighed against the permutation it had)."""
+        previous = self.alignments[i]
+        if previous is not None:
+            begin = previous.perms
+        else:
+            found = self.starts[i]
+            begin = (
+                found
+                if found is not None
+                else start_perms(self.spec, target, self.models[i], self.config, self.seed + i)
+            )
+        return soft_align(
+            self.spec,
+            target,
+            self.models[i],
+            loss_fn=None if self.loss_fns is None else self.loss_fns[i],
+            config=self.config,
+            logits=None if previous is None else previous.logits,
+            start=begin,
+            generator=self.generator,
+            guard_fn=None if self.guard_fns is None else self.guard_fns[i],
+        )
 
 
 def _first_starts(

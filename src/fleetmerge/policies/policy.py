@@ -66,7 +66,7 @@ class RecurrentPolicy:
         """This policy behind the numpy :class:`fleetmerge.envs.actor.Actor` protocol.
 
         ``auto`` (the default): on the CPU, the pure-numpy :class:`NumpyPolicyActor` (weights copied
-        once; 2.5-4x cheaper per call than torch for one step, ``docs/benchmarks/metaworld.md``; a
+        once; 2.5-4x cheaper per call than torch for one step, ``docs/notes/metaworld.md``; a
         snapshot, so build a new actor after changing the weights), falling back to the torch
         :class:`NumpyActor` for a configuration the numpy path cannot run; on another device, the
         torch one. ``numpy`` / ``torch`` force

@@ -5,7 +5,7 @@ Importing this package needs no simulator; anything that does raises ``ImportErr
 demonstration / evaluation seed ranges), ``env`` (``make_env``, experts), ``gym_env`` (the
 Gymnasium environment; importing it imports the simulator), ``evaluation`` (with ``remote``, its
 worker processes) and ``collection`` (with ``chunks``, its worker side).
-See ``docs/benchmarks/metaworld.md``.
+See ``docs/notes/metaworld.md``.
 """
 
 from fleetmerge.envs.metaworld.collection import OBS_KEY, CollectStats, collect, demo_path

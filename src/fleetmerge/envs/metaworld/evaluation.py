@@ -9,7 +9,7 @@ so the results do not depend on ``num_envs``.
 
 Why this loop and not Gymnasium's vector envs: it skips finished slots instead of auto-resetting
 them, pins every episode to its evaluation seed, and batches the actor over the wave. Measured on
-the shared 2-core machine (``benchmarks/metaworld_throughput.py``, ``docs/benchmarks/metaworld.md``)
+the shared 2-core machine (``perf/metaworld_throughput.py``, ``docs/notes/metaworld.md``)
 it matches ``SyncVectorEnv`` and beats ``AsyncVectorEnv``, whose per-step pipe round trips cost
 more than they gain when the second core is busy. ``workers > 1`` moves part of each wave into
 worker processes (``remote``) for machines with idle cores; results are identical either way.
@@ -167,7 +167,7 @@ class Evaluator:
         Task by task where the environments that needs (``tasks x min(episodes, num_envs)``) stay
         within ``max_envs``: a wave then steps copies of one or a few tasks, which loses less to
         cache misses than stepping ten different ones (MT10, 10 episodes per task: 0.80 of the raw
-        step rate against 0.71 in one paired run, docs/benchmarks/metaworld.md). Otherwise episode
+        step rate against 0.71 in one paired run, docs/notes/metaworld.md). Otherwise episode
         by episode, one environment per task. Episode seeds are pinned, so the results are the
         same either way.
         """

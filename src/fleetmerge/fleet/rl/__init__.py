@@ -3,7 +3,8 @@
 Benchmarks (``fleetmerge.fleet.rl.family``): ``cartpole`` (masked CartPole, one pole per robot;
 needs the ``rl`` extra, ``gymnasium``) and ``metaworld-rl`` (one Meta-World task per robot, continuous
 actions; needs the ``metaworld`` extra, imported only when used: ``fleetmerge.fleet.rl.metaworld``).
-``fleetmerge run --benchmark cartpole`` / ``--benchmark metaworld-rl`` runs them.
+``fleetmerge run --benchmark cartpole`` / ``--benchmark metaworld-rl`` runs them
+(:func:`fleetmerge.runs.rl.run_rl_fleet`).
 """
 
 from fleetmerge.fleet.config import RL_BENCHMARKS
@@ -13,7 +14,6 @@ from fleetmerge.fleet.rl.config import RLConfig
 from fleetmerge.fleet.rl.envs import ENV_ID, CartPoleVariant, MaskedCartPoleEnv, draw_variants, register_envs
 from fleetmerge.fleet.rl.family import CartPoleFamily, EnvFamily, EvalScore
 from fleetmerge.fleet.rl.learner import Learner, distillation_loss, evaluate, learner_step, make_learner
-from fleetmerge.fleet.rl.loop import run_rl_fleet
 from fleetmerge.fleet.rl.registry import FAMILIES, resolve_rl
 from fleetmerge.fleet.rl.robot_env import RobotEnv, SnapshotEnv, make_vector_env
 
@@ -43,5 +43,4 @@ __all__ = [
     "make_vector_env",
     "register_envs",
     "resolve_rl",
-    "run_rl_fleet",
 ]

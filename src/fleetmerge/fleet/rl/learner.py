@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch.func import functional_call
 
+from fleetmerge.fleet.methods import aligns_on_robot
 from fleetmerge.fleet.rl.agent import RecurrentActorCritic
 from fleetmerge.fleet.rl.config import RLConfig
 from fleetmerge.fleet.rl.ppo import ppo_update
@@ -228,7 +229,7 @@ def learner_step(
     learner.load(global_params)
     metrics = learner.train(updates)
     params = learner.params()
-    if method == "fleet_merge" and align_on_robot:
+    if aligns_on_robot(method, align_on_robot):
         params, perms, align_metrics = align_learner(
             learner, spec, global_params, align, learner.config.align_window
         )

@@ -1,11 +1,12 @@
-"""The online-RL fleet: every seed and method, checkpointed per round, written as a run directory.
+"""The online-RL fleet: every method of one seed, checkpointed per round (the run directory around it is
+:func:`fleetmerge.runs.rl.run_rl_fleet`).
 
 Same robots / server / strategy ideas as the behaviour-cloning fleet: robots run K on-policy updates
 on their own env variant (a CartPole physics, a Meta-World task) from the global weights, FLEET-MERGE
 robots align their update on their own recent trajectories, and the server step is
 :func:`fleetmerge.fleet.server.merge_updates`. The run directory (``config.json``, ``state/``,
 ``metrics.jsonl``, ``summary.json``, ``report.md``, ``plots/``) and the summary schema are those of
-:func:`fleetmerge.fleet.run.run_fleet`. A task is a robot's variant; its score (in [0, 1]) is the
+:func:`fleetmerge.runs.run.run_fleet`. A task is a robot's variant; its score (in [0, 1]) is the
 family's (:mod:`fleetmerge.fleet.rl.family`): CartPole's greedy return / ``max_episode_steps``,
 Meta-World's success rate. Every method also reports the mean return (``return_mean``,
 ``per_task_return``).
@@ -15,27 +16,25 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 import torch
 
 from fleetmerge.fleet.config import FleetConfig
+from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, merge_models
 from fleetmerge.fleet.rl.agent import AgentConfig, RecurrentActorCritic
 from fleetmerge.fleet.rl.config import RLConfig
 from fleetmerge.fleet.rl.family import EnvFamily, EvalScore
 from fleetmerge.fleet.rl.learner import Learner, distillation_loss, learner_step, make_learner
 from fleetmerge.fleet.rl.registry import resolve_rl
-from fleetmerge.fleet.rl.report import write_rl_report
 from fleetmerge.fleet.rl.robot_env import RobotEnv
 from fleetmerge.fleet.rl.rollout import collect, pad_episodes
 from fleetmerge.fleet.robot import Update, derive_seed
-from fleetmerge.fleet.run import prepare_run_dir, summarise, write_outputs
-from fleetmerge.fleet.server import ServerOptimiser, merge_updates, round_record
+from fleetmerge.fleet.rounds import Rounds, UpdateHook, round_metrics, run_rounds
+from fleetmerge.fleet.seed import Phases, run_methods
 from fleetmerge.fleet.store import RunStore
-from fleetmerge.merge import fedavg, fleet_merge, git_rebasin
 from fleetmerge.symmetry import PermutationSpec
 from fleetmerge.symmetry.spec import Params
 
@@ -48,7 +47,6 @@ RL_METHODS = (
     "oneshot_fleet_merge",
     "joint",
 )
-UpdateHook = Callable[[str, int, list[Update]], list[Update]]
 
 
 @dataclass
@@ -176,133 +174,95 @@ def run_oneshot(fleet: RLFleet, method: str, locals_: list[Params]) -> dict[str,
         return done
     start = time.perf_counter()
     comm = 2 * len(locals_) * fleet.param_bytes
-    if method == "fedavg":
-        result = fedavg(fleet.spec, locals_)
-    elif method == "git_rebasin":
-        result = git_rebasin(fleet.spec, locals_, seed=fleet.seed)
-    elif fleet.config.align_on_robot:
+    context = MergeContext(seed=fleet.seed, align=fleet.config.align)
+    if aligns_on_robot(method, fleet.config.align_on_robot):
         agent = fleet.new_agent("align")
         losses = [distillation_loss(agent, p, *trajectories(fleet, i, p)) for i, p in enumerate(locals_)]
-        result = fleet_merge(fleet.spec, locals_, loss_fns=losses, config=fleet.config.align, seed=fleet.seed)
+        context = replace(context, loss_fns=losses)
         comm *= 2  # the anchor goes down and the aligned policy comes up, robot by robot
-    else:
-        result = fleet_merge(fleet.spec, locals_, config=fleet.config.align, seed=fleet.seed)
+    result = merge_models(method, fleet.spec, locals_, None, context)
     record = _record(f"oneshot_{method}", fleet.evaluate(result.params), comm, time.perf_counter() - start)
     fleet.store.save(name, result.params, record)
     fleet.progress(f"one-shot {method}")
     return record
 
 
-def sample_robots(fleet: RLFleet, r: int) -> list[int]:
-    count = max(1, round(fleet.config.fraction * len(fleet.variants)))
-    rng = np.random.default_rng(derive_seed(fleet.seed, "sample", r))
-    return sorted(int(i) for i in rng.choice(len(fleet.variants), size=count, replace=False))
-
-
-def _resume_iterative(
-    fleet: RLFleet, method: str, learners: list[Learner], global_params: Params
-) -> tuple[int, Params, list[dict[str, Any]]]:
-    rounds: list[dict[str, Any]] = []
-    for r in range(fleet.config.rounds):
-        record = fleet.store.record(fleet.key(method, f"round_{r:04d}"))
-        if record is None:
-            break
-        rounds.append(record)
-    if not rounds:
-        return 0, global_params, rounds
-    last = len(rounds) - 1
-    for learner in learners:
-        name = fleet.key(method, f"round_{last:04d}", f"robot_{learner.robot}")
-        snapshot = fleet.store.record(name)
-        assert snapshot is not None, f"{name} is missing: delete {fleet.key(method)} to redo the method"
-        learner.restore(snapshot, fleet.store.params(name))
-    return len(rounds), fleet.store.params(fleet.key(method, f"round_{last:04d}")), rounds
-
-
 def run_iterative(fleet: RLFleet, method: str) -> tuple[Params, dict[str, Any]]:
-    """R rounds: the sampled robots run K updates from the global weights, the server merges."""
-    cfg = fleet.config
-    global_params = {k: v.detach().clone() for k, v in fleet.new_agent("global").state_dict().items()}
-    learners = [fleet.new_learner(i, "iterative", global_params) for i in range(len(fleet.variants))]
-    start_round, global_params, rounds = _resume_iterative(fleet, method, learners, global_params)
-    server = ServerOptimiser(
-        cfg.server, fleet.store, lambda r: fleet.key(method, f"server_{r:04d}"), cfg.rounds
-    )
-    server.resume(start_round)
-    for r in range(start_round, cfg.rounds):
-        start = time.perf_counter()
-        global_params, record = _one_round(fleet, method, r, learners, global_params, server)
-        record["wall_s"] = time.perf_counter() - start
-        for learner in learners:  # robots' state first: the round's record marks it complete
-            name = fleet.key(method, f"round_{r:04d}", f"robot_{learner.robot}")
-            fleet.store.save(name, learner.state_tensors(), learner.snapshot())
-        fleet.store.save(fleet.key(method, f"round_{r:04d}"), global_params, record)
-        if r:  # resuming restores the robots from the last round only
-            fleet.store.supersede_round(fleet.key(method, f"round_{r - 1:04d}"))
-            for learner in learners:
-                fleet.store.remove(fleet.key(method, f"round_{r - 1:04d}", f"robot_{learner.robot}"))
-        rounds.append(record)
-        fleet.progress(f"{method} round {r + 1}/{cfg.rounds}")
-    comm = sum(int(x["comm/bytes_up"]) + int(x["comm/bytes_down"]) for x in rounds)
-    wall = sum(float(x["wall_s"]) for x in rounds)
-    record = fleet.store.computed(  # the final evaluation; the params are the last round's
-        fleet.key(method, "result"),
-        lambda: _record(method, fleet.evaluate(global_params), comm, wall, rounds=len(rounds)),
-        redo=start_round < cfg.rounds,
-    )
-    return global_params, record
+    """R rounds: the sampled robots run K updates from the global weights, the server merges (the
+    loop is :func:`fleetmerge.fleet.rounds.run_rounds`)."""
+    return run_rounds(RLRounds(fleet, method, len(fleet.variants)))
 
 
-def _one_round(
-    fleet: RLFleet,
-    method: str,
-    r: int,
-    learners: list[Learner],
-    global_params: Params,
-    server: ServerOptimiser,
-) -> tuple[Params, dict[str, Any]]:
-    cfg = fleet.config
-    align = cfg.round_align  # as the behaviour-cloning fleet's rounds
-    chosen = sample_robots(fleet, r)
-    updates = [
-        learner_step(
-            learners[i],
-            fleet.spec,
-            global_params,
-            method=method,
-            updates=cfg.local_steps,
-            align=align,
-            align_on_robot=cfg.align_on_robot,
-        )
-        for i in chosen
-    ]
-    if fleet.update_hook is not None:
-        updates = fleet.update_hook(method, r, updates)
-    server_seed = derive_seed(fleet.seed, "server", r) % 2**31
-    result = merge_updates(
-        method,
-        fleet.spec,
-        global_params,
-        updates,
-        align=cfg.align,
-        align_on_robot=cfg.align_on_robot,
-        seed=server_seed,
-    )
-    params = server.step(r, global_params, result)
-    record = round_record(r, chosen, updates, result, fleet.param_bytes)
-    record["env_steps"] = int(sum(u.metrics.get("train/env_steps", 0) for u in updates))
-    returns = {str(u.robot): u.metrics.get("train/episode_return") for u in updates}
-    record["robot/episode_return"] = {k: v for k, v in returns.items() if v is not None}
-    successes = {str(u.robot): u.metrics.get("train/success") for u in updates}
-    if any(v is not None for v in successes.values()):
-        record["robot/success"] = {k: v for k, v in successes.items() if v is not None}
-    if (r + 1) % cfg.eval_every == 0 or r + 1 == cfg.rounds:
-        evaluated = _record("global", fleet.evaluate(params), 0, 0.0)
-        record["eval/score_mean"] = evaluated["score_mean"]
-        record["eval/per_task"] = evaluated["per_task"]
-        record["eval/return_mean"] = evaluated["return_mean"]
-        record["eval/per_task_return"] = evaluated["per_task_return"]
-    return params, record
+@dataclass
+class RLRounds(Rounds[RLFleet]):
+    """The RL robots in the round loop: each keeps its learner (optimiser moments, the envs' state)
+    from round to round, stored with the round so that a resumed run continues it."""
+
+    learners: list[Learner] = field(init=False)
+
+    def initial_params(self) -> Params:
+        fleet = self.fleet
+        global_params = {k: v.detach().clone() for k, v in fleet.new_agent("global").state_dict().items()}
+        self.learners = [fleet.new_learner(i, "iterative", global_params) for i in range(len(fleet.variants))]
+        return global_params
+
+    def robot_updates(self, r: int, chosen: list[int], global_params: Params) -> list[Update]:
+        cfg = self.fleet.config
+        return [
+            learner_step(
+                self.learners[i],
+                self.fleet.spec,
+                global_params,
+                method=self.method,
+                updates=cfg.local_steps,
+                align=cfg.round_align,  # as the behaviour-cloning fleet's rounds
+                align_on_robot=cfg.align_on_robot,
+            )
+            for i in chosen
+        ]
+
+    def describe(self, updates: list[Update]) -> dict[str, Any]:
+        record: dict[str, Any] = {"env_steps": int(sum(u.metrics.get("train/env_steps", 0) for u in updates))}
+        returns = {str(u.robot): u.metrics.get("train/episode_return") for u in updates}
+        record["robot/episode_return"] = {k: v for k, v in returns.items() if v is not None}
+        successes = {str(u.robot): u.metrics.get("train/success") for u in updates}
+        if any(v is not None for v in successes.values()):
+            record["robot/success"] = {k: v for k, v in successes.items() if v is not None}
+        return record
+
+    def scores(self, params: Params) -> dict[str, Any]:
+        evaluated = _record("global", self.fleet.evaluate(params), 0, 0.0)
+        return {
+            "eval/score_mean": evaluated["score_mean"],
+            "eval/per_task": evaluated["per_task"],
+            "eval/return_mean": evaluated["return_mean"],
+            "eval/per_task_return": evaluated["per_task_return"],
+        }
+
+    def result(self, params: Params, comm: int, wall: float, rounds: int) -> dict[str, Any]:
+        return _record(self.method, self.fleet.evaluate(params), comm, wall, rounds=rounds)
+
+    def _name(self, r: int, learner: Learner) -> str:
+        return self.fleet.key(self.method, f"round_{r:04d}", f"robot_{learner.robot}")
+
+    def save_robots(self, r: int) -> None:
+        for learner in self.learners:
+            self.fleet.store.save(self._name(r, learner), learner.state_tensors(), learner.snapshot())
+
+    def restore_robots(self, r: int) -> None:
+        for learner in self.learners:
+            name = self._name(r, learner)
+            snapshot = self.fleet.store.record(name)
+            if snapshot is None:
+                raise RuntimeError(
+                    f"{name} is missing from the run directory: delete {self.fleet.key(self.method)} "
+                    "to redo the method"
+                )
+            learner.restore(snapshot, self.fleet.store.params(name))
+
+    def drop_robots(self, r: int) -> None:
+        for learner in self.learners:
+            self.fleet.store.remove(self._name(r, learner))
 
 
 def run_joint(fleet: RLFleet) -> dict[str, Any]:
@@ -326,24 +286,21 @@ def run_joint(fleet: RLFleet) -> dict[str, Any]:
 
 def run_rl_seed(fleet: RLFleet) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Every method of one seed: results and per-round metrics."""
-    methods = fleet.config.methods
-    results, metrics = [], []
-    locals_ = run_local(fleet) if "local" in methods or any(m.startswith("oneshot_") for m in methods) else []
-    if "local" in methods:
-        results.append(local_result(fleet, locals_))
-    for method in ("fedavg", "git_rebasin", "fleet_merge"):
-        if f"oneshot_{method}" in methods:
-            results.append(run_oneshot(fleet, method, locals_))
-    for method in ("fedavg", "git_rebasin", "fleet_merge"):
-        if method in methods:
-            _, record = run_iterative(fleet, method)
-            results.append(record)
-            for r in range(fleet.config.rounds):
-                row = fleet.store.record(fleet.key(method, f"round_{r:04d}"))
-                if row is not None:
-                    metrics.append({"method": method, "seed": fleet.seed, **row})
-    if "joint" in methods:
-        results.append(run_joint(fleet))
+    metrics: list[dict[str, Any]] = []
+
+    def after_iterative(method: str, params: Params, record: dict[str, Any]) -> list[dict[str, Any]]:
+        metrics.extend(round_metrics(fleet, method))
+        return []
+
+    phases = Phases(
+        local=lambda: run_local(fleet),
+        local_result=lambda locals_: local_result(fleet, locals_),
+        oneshot=lambda method, locals_: run_oneshot(fleet, method, locals_),
+        iterative=lambda method: run_iterative(fleet, method),
+        joint=lambda: (None, run_joint(fleet)),
+        after_iterative=after_iterative,
+    )
+    results = run_methods(fleet.config.methods, phases).results
     return results, metrics
 
 
@@ -361,62 +318,3 @@ def check_config(config: FleetConfig) -> tuple[EnvFamily, RLConfig]:
     if config.finetune_steps:
         raise ValueError("finetune_steps is not implemented for the RL fleet; leave it at 0")
     return resolve_rl(config.benchmark, config.options)
-
-
-def add_returns(summary: dict[str, Any], per_seed: dict[int, list[dict[str, Any]]]) -> None:
-    """Beside each method's score: ``return_mean``/``return_std`` over seeds and ``per_task_return``."""
-    for name, method in summary["methods"].items():
-        rows = [next(r for r in results if r["method"] == name) for results in per_seed.values()]
-        method["return_mean"] = float(np.mean([r["return_mean"] for r in rows]))
-        method["return_std"] = float(np.std([r["return_mean"] for r in rows]))
-        tasks = sorted(rows[0]["per_task_return"])
-        method["per_task_return"] = {
-            t: float(np.mean([r["per_task_return"][t] for r in rows])) for t in tasks
-        }
-        method["per_task_return_std"] = {
-            t: float(np.std([r["per_task_return"][t] for r in rows])) for t in tasks
-        }
-
-
-def run_rl_fleet(
-    config: FleetConfig,
-    out: Path,
-    *,
-    resume: bool = False,
-    progress: Callable[[str], None] | None = None,
-    update_hook: UpdateHook | None = None,
-) -> dict[str, Any]:
-    """Run every seed and method of an RL ``config``; write the run directory; return the summary."""
-    family, rl = check_config(config)
-    out = Path(out)
-    prepare_run_dir(out, config, resume)
-    store = RunStore(out)
-    start = time.perf_counter()
-    spec = RecurrentActorCritic(family.agent_config(rl)).permutation_spec()
-    per_seed, metrics, variants = {}, [], {}
-    try:
-        for seed in config.seeds:
-            drawn = family.variants(config.robots, seed)
-            fleet = RLFleet(
-                config, rl, family, drawn, spec, seed, store, progress or (lambda _: None), update_hook
-            )
-            per_seed[seed], rows = run_rl_seed(fleet)
-            metrics += rows
-            variants[str(seed)] = [v.to_json() for v in drawn]
-    finally:
-        family.close()
-    extra = {
-        "device": "cpu",
-        "score": family.score_name,
-        "rl": rl.to_json(),
-        "env": family.to_json(),
-        "variants": variants,
-        "param_bytes": fleet.param_bytes,
-        "pooling_bytes": pooling_bytes(config, rl, family),
-        "wall_s_total": time.perf_counter() - start,
-    }
-    summary = summarise(config, per_seed, extra)
-    add_returns(summary, per_seed)
-    write_rl_report(out, summary, metrics)
-    write_outputs(out, summary, metrics)
-    return summary

@@ -8,6 +8,7 @@ from collections.abc import Mapping
 from dataclasses import fields
 from typing import Any
 
+from fleetmerge.fleet.options import check_options
 from fleetmerge.fleet.rl.config import RLConfig
 from fleetmerge.fleet.rl.family import CartPoleFamily, EnvFamily
 
@@ -34,6 +35,10 @@ def resolve_rl(benchmark: str, options: Mapping[str, Any]) -> tuple[EnvFamily, R
         raise ValueError(
             f"{benchmark} has no options {unknown}; it knows {sorted(family_keys | learner_keys)}"
         )
-    family = cls(**{k: v for k, v in options.items() if k in family_keys})
-    rl = RLConfig(**{k: v for k, v in options.items() if k in learner_keys})
+    family_options = {k: v for k, v in options.items() if k in family_keys}
+    learner_options = {k: v for k, v in options.items() if k in learner_keys}
+    check_options(cls, family_options, benchmark, fixed=("name",))
+    check_options(RLConfig, learner_options, benchmark)
+    family = cls(**family_options)
+    rl = RLConfig(**learner_options)
     return family, rl

@@ -1,0 +1,132 @@
+"""Meta-World fleet: one robot per task (or several per task), scripted-expert demonstrations.
+
+The simulator is an optional extra: constructing the benchmark without it raises an ImportError
+that names ``pip install -e '.[metaworld]'``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from fleetmerge.data import dataset_info, read_episodes, write_episodes
+from fleetmerge.fleet.benchmark import FleetData, LossKind, RobotDataset, dataset_key, regression_loss
+from fleetmerge.policies import PolicyConfig, RecurrentPolicy
+
+
+def demo_dir(cache_dir: Path, onehot: bool, seed: int) -> Path:
+    """Where the benchmark (and ``fleetmerge collect --benchmark metaworld``) keeps demonstrations."""
+    return Path(cache_dir) / "metaworld" / "demos" / f"onehot{int(onehot)}-seed{seed}"
+
+
+@dataclass
+class MetaWorldFleet:
+    """Robots hold demonstrations of their task(s); score = success rate per task."""
+
+    robots: int = 5
+    """Robots; the tasks are dealt round-robin (robots > tasks gives several robots per task)."""
+    tasks: str = "reach,push,pick-place,door-open,drawer-open"
+    """Task names, ``mt10`` or ``mt50`` (see ``fleetmerge.envs.metaworld.resolve_tasks``)."""
+    episodes: int = 20
+    """Successful expert demonstrations per robot."""
+    eval_episodes: int = 5
+    """Evaluation episodes per task (fixed seeds, disjoint from the demonstrations')."""
+    eval_first: int = 0
+    """Index of the first evaluation episode (0: the episodes every page reports; ``fleetmerge
+    evaluate --first-episode 500000`` scores validation episodes that no page reports)."""
+    onehot: bool = False
+    """Append the 50-way one-hot task id to the observation (the paper infers the task from the state)."""
+    hidden: int = 128
+    """LSTM hidden units."""
+    max_steps: int = 500
+    """Episode horizon."""
+    workers: int = 2
+    """Collection worker processes."""
+    name: str = "metaworld"
+    window: int = 10
+    window_starts: Literal["all", "episode"] = "all"
+    mixture: int = 0
+    """Components of a Gaussian-mixture action head trained by likelihood (robomimic's BC-RNN-GMM;
+    ``docs/fleet.md``); 0: a deterministic head trained by mean squared error."""
+    loss_kind: LossKind = "mse"
+    _evaluators: dict[tuple[str, ...], Any] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        from fleetmerge.envs.metaworld import require_metaworld, resolve_tasks
+
+        require_metaworld()
+        if self.eval_first < 0:
+            raise ValueError(f"eval_first must be >= 0, got {self.eval_first}")
+        self.task_list = resolve_tasks(self.tasks)
+        self.loss_kind = regression_loss(self.mixture)
+
+    def robot_tasks(self) -> list[str]:
+        return [self.task_list[i % len(self.task_list)] for i in range(self.robots)]
+
+    def policy_config(self) -> PolicyConfig:
+        from fleetmerge.envs.metaworld import obs_dim
+
+        return PolicyConfig(
+            obs_dim(task_id_onehot=self.onehot),
+            4,
+            encoder=(256,),
+            hidden=self.hidden,
+            head=(256,),
+            mixture=self.mixture,
+        )
+
+    def prepare(self, cache_dir: Path, seed: int) -> FleetData:
+        """Collect (once, cached) enough demonstrations per task, then deal them to the robots."""
+        from fleetmerge.envs.metaworld import collect, demo_path
+
+        per_task = {t: self.robot_tasks().count(t) for t in self.task_list}
+        needed = max(per_task.values()) * self.episodes
+        demos = demo_dir(cache_dir, self.onehot, seed)
+        stats = collect(self.task_list, episodes=needed, out_dir=demos, seed=seed, task_id_onehot=self.onehot,
+                        workers=self.workers, max_steps=self.max_steps)  # fmt: skip
+        short = {t: s.episodes for t, s in stats.items() if s.episodes < needed}
+        if short:
+            raise RuntimeError(
+                f"the scripted experts collected fewer than {needed} successful demonstrations for {short} "
+                f"within max_steps={self.max_steps}; raise max_steps or choose other tasks"
+            )
+        params = {"robots": self.robots, "tasks": self.task_list, "episodes": self.episodes,
+                  "onehot": self.onehot, "seed": seed}  # fmt: skip
+        root = Path(cache_dir) / self.name / dataset_key(self.name, params)
+        seen: dict[str, int] = {}
+        robots = []
+        for i, task in enumerate(self.robot_tasks()):
+            k = seen[task] = seen.get(task, -1) + 1
+            path = root / f"robot_{i}.hdf5"
+            if not path.exists():
+                episodes = read_episodes(demo_path(demos, task))[k * self.episodes : (k + 1) * self.episodes]
+                write_episodes(path, episodes, env_meta={"benchmark": "metaworld", "task": task, "robot": i})
+            dataset_info(path)
+            robots.append(RobotDataset(i, path, (task,)))
+        owner = {t: self.robot_tasks().index(t) for t in self.task_list}
+        return FleetData(tuple(robots), owner, {"seed": seed, **params})
+
+    def evaluate(self, policy: RecurrentPolicy, tasks: Sequence[str], data: FleetData) -> dict[str, float]:
+        from fleetmerge.envs.metaworld import Evaluator
+
+        key, suite = tuple(tasks), tuple(self.task_list)
+        if key not in self._evaluators:
+            # The suite's environments are kept; of the subsets (a robot's own task, for its local
+            # policy: one ~22 MB environment per episode) only the latest, as keeping all of them
+            # held 2.4 GB per process on MT10. An episode starts from its seeded reset on a fresh
+            # or a reused environment alike, so results do not depend on it.
+            if key != suite:
+                for other in [k for k in self._evaluators if k != suite]:
+                    self._evaluators.pop(other).close()
+            self._evaluators[key] = Evaluator(list(key), task_id_onehot=self.onehot, max_steps=self.max_steps)
+        result = self._evaluators[key].run(
+            policy.actor(),
+            episodes_per_task=self.eval_episodes,
+            seed=int(data.meta["seed"]),
+            first_episode=self.eval_first,
+        )
+        return {t: float(np.mean(result.per_task[t].successes)) for t in tasks}

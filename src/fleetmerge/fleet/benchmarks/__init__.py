@@ -1,5 +1,0 @@
-"""Fleet benchmarks: what each robot holds, the policy it trains, how the fleet is scored."""
-
-from fleetmerge.fleet.benchmarks.base import Benchmark, FleetData, RobotDataset, bc_loss
-
-__all__ = ["Benchmark", "FleetData", "RobotDataset", "bc_loss"]

@@ -1,0 +1,156 @@
+"""The robot as a Flower ``ClientApp``: train = :func:`robot_step` on the node's own data.
+
+A node says which data it holds through its node config:
+
+- ``dataset="/path/robot_3.hdf5" robot=3``: a real robot's HDF5 file (the project's format);
+- ``partition-id=3``: robot 3 of the run's benchmark, prepared in the run's cache (simulation and
+  loopback tests; Flower's simulation engine sets ``partition-id`` itself).
+
+Message types: ``query`` (the robot's index and normalisation moments, asked once before round
+1), ``train`` (local training from the anchor, then FLEET-MERGE's alignment to the anchor on the
+same data: raw data never leaves the node), ``evaluate`` (the global model's loss on local data).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from flwr.app import ConfigRecord, Context, Message, MetricRecord, RecordDict
+from flwr.clientapp import ClientApp
+
+from fleetmerge.fleet.benchmark import Benchmark, RobotDataset
+from fleetmerge.fleet.robot import Robot, derive_seed, local_moments, make_robot, read_normalised, robot_step
+from fleetmerge.flower.codec import (
+    ARRAYS,
+    CONFIG,
+    METRICS,
+    WEIGHT_KEY,
+    as_int,
+    normalizer_to_record,
+    record_to_normalizer,
+    record_to_params,
+    record_to_round_config,
+    update_to_content,
+)
+from fleetmerge.flower.settings import FlowerSettings
+from fleetmerge.policies import RecurrentCore
+from fleetmerge.runs.run import resolve_device
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class NodeData:
+    """What a node holds: its robot index, dataset, and the benchmark describing the policy."""
+
+    robot: int
+    dataset: RobotDataset
+    benchmark: Benchmark
+    settings: FlowerSettings
+
+
+def node_data(context: Context, settings: FlowerSettings | None) -> NodeData:
+    """The node's data from its node config (``dataset``+``robot``, or ``partition-id``)."""
+    from fleetmerge.benchmarks.registry import make_benchmark
+
+    settings = settings or FlowerSettings.from_user_config(context.run_config)
+    benchmark = make_benchmark(settings.config)
+    node = context.node_config
+    if "dataset" in node:
+        robot = int(node.get("robot", -1))
+        if robot < 0:
+            raise ValueError("a node with dataset=... also needs robot=<index> in its node config")
+        path = Path(str(node["dataset"])).expanduser()
+        if not path.exists():
+            raise FileNotFoundError(f"node config dataset={path} does not exist on this node")
+        return NodeData(robot, RobotDataset(robot, path, ()), benchmark, settings)
+    if "partition-id" not in node:
+        raise ValueError("node config needs dataset=<file> robot=<index>, or partition-id=<index>")
+    robot = int(node["partition-id"])
+    data = benchmark.prepare(Path(settings.cache), settings.seed)
+    return NodeData(robot, data.robots[robot], benchmark, settings)
+
+
+def load_robot(data: NodeData, config: ConfigRecord, device: torch.device) -> Robot:
+    """The node's robot, its data normalised with the fleet-wide moments the server broadcast."""
+    obs_norm = record_to_normalizer("obs", config)
+    if obs_norm is None:
+        raise ValueError("the train instruction carries no 'obs' normaliser")
+    act_norm = record_to_normalizer("act", config)
+    b = data.benchmark
+    return make_robot(
+        data.robot,
+        read_normalised(data.dataset, obs_norm, act_norm),
+        window=b.window,
+        window_starts=b.window_starts,
+        loss_kind=b.loss_kind,
+        device=device,
+    )
+
+
+def query(msg: Message, context: Context, settings: FlowerSettings | None) -> Message:
+    """The robot's index and its local normalisation moments (count, mean, var)."""
+    data = node_data(context, settings)
+    obs, act = local_moments(data.dataset)
+    values: dict[str, Any] = {"robot": data.robot, "num-samples": int(obs.count)}
+    values |= normalizer_to_record("obs", obs) | normalizer_to_record("act", act)
+    return Message(RecordDict({"robot": ConfigRecord(values)}), reply_to=msg)
+
+
+def train(msg: Message, context: Context, settings: FlowerSettings | None) -> Message:
+    """The in-process fleet's robot step, run on this node's data."""
+    data = node_data(context, settings)
+    config = msg.content.config_records[CONFIG]
+    if as_int(config["robot"]) != data.robot:
+        raise ValueError(f"instruction for robot {config['robot']!r} reached the node of robot {data.robot}")
+    device = resolve_device(data.settings.config.device)
+    robot = load_robot(data, config, device)
+    core = RecurrentCore(data.benchmark.policy_config()).to(device)
+    anchor = {k: v.to(device) for k, v in record_to_params(msg.content.array_records[ARRAYS]).items()}
+    round_config = record_to_round_config(config)
+    update = robot_step(
+        robot, core, core.permutation_spec(), anchor, round_config, as_int(config["robot-seed"])
+    )
+    return Message(update_to_content(update), reply_to=msg)
+
+
+def evaluate(msg: Message, context: Context, settings: FlowerSettings | None) -> Message:
+    """Mean BC loss of the broadcast weights on up to 8 local batches (fixed seed)."""
+    data = node_data(context, settings)
+    config = msg.content.config_records[CONFIG]
+    robot = load_robot(data, config, torch.device("cpu"))
+    core = RecurrentCore(data.benchmark.policy_config())
+    params = record_to_params(msg.content.array_records[ARRAYS])
+    generator = torch.Generator().manual_seed(derive_seed(data.settings.seed, "evaluate", data.robot))
+    batch_size = data.settings.config.train.batch_size
+    with torch.no_grad():
+        losses = [float(robot.loss(core, params, robot.sample(batch_size, generator))) for _ in range(8)]
+    metrics = MetricRecord({WEIGHT_KEY: robot.num_samples, "eval/loss": sum(losses) / len(losses)})
+    return Message(RecordDict({METRICS: metrics}), reply_to=msg)
+
+
+def make_client_app(settings: FlowerSettings | None = None) -> ClientApp:
+    """A ``ClientApp``; ``settings=None`` reads them from the run config (deployment)."""
+    app = ClientApp()
+
+    @app.query()
+    def _query(msg: Message, context: Context) -> Message:
+        return query(msg, context, settings)
+
+    @app.train()
+    def _train(msg: Message, context: Context) -> Message:
+        return train(msg, context, settings)
+
+    @app.evaluate()
+    def _evaluate(msg: Message, context: Context) -> Message:
+        return evaluate(msg, context, settings)
+
+    return app
+
+
+app = make_client_app()
+"""The deployment ``ClientApp`` (``fleetmerge.flower.client_app:app``)."""

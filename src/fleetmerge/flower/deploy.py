@@ -1,0 +1,202 @@
+"""Deployment helpers: TLS certificates, SuperNode keys, the Flower app directory, run submission.
+
+Nothing here installs anything: the app directory declares no dependencies (fleetmerge and flwr
+are installed on every machine beforehand), the SuperLink runs with
+``--disable-runtime-dependency-installation`` and SuperNodes never get
+``--allow-runtime-dependency-installation``. Certificates and keys go into a directory outside
+git (default ``~/.config/fleetmerge/flower``); the private keys are written with mode 0600.
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import NameOID
+
+from fleetmerge.flower.settings import FlowerSettings
+
+DEFAULT_SECRETS = Path.home() / ".config" / "fleetmerge" / "flower"
+_SKEW = datetime.timedelta(minutes=5)
+_VALID = datetime.timedelta(days=365)
+
+
+def _write_private(path: Path, key: ec.EllipticCurvePrivateKey, fmt: serialization.PrivateFormat) -> None:
+    path.write_bytes(key.private_bytes(serialization.Encoding.PEM, fmt, serialization.NoEncryption()))
+    path.chmod(0o600)
+
+
+def _name(common: str) -> x509.Name:
+    return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common)])
+
+
+def write_tls_certificates(
+    directory: Path, hosts: Sequence[str] = ("127.0.0.1", "localhost")
+) -> dict[str, Path]:
+    """A CA and a SuperLink server certificate for ``hosts`` (IPs or DNS names), valid 1 year.
+
+    Writes ``ca.crt``, ``ca.key``, ``server.crt``, ``server.key``; returns their paths. Give the
+    SuperLink ``--ssl-ca-certfile ca.crt --ssl-certfile server.crt --ssl-keyfile server.key`` and
+    every SuperNode ``--root-certificates ca.crt``.
+    """
+    directory.mkdir(parents=True, exist_ok=True)
+    now = datetime.datetime.now(datetime.UTC)
+    ca_key = ec.generate_private_key(ec.SECP384R1())
+    ca = (
+        x509.CertificateBuilder().subject_name(_name("fleetmerge CA")).issuer_name(_name("fleetmerge CA"))
+        .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
+        .not_valid_before(now - _SKEW).not_valid_after(now + _VALID)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .sign(ca_key, hashes.SHA256())
+    )  # fmt: skip
+    server_key = ec.generate_private_key(ec.SECP384R1())
+    names: list[x509.GeneralName] = []
+    for host in hosts:
+        try:
+            names.append(x509.IPAddress(ipaddress.ip_address(host)))
+        except ValueError:
+            names.append(x509.DNSName(host))
+    server = (
+        x509.CertificateBuilder().subject_name(_name(hosts[0])).issuer_name(ca.subject)
+        .public_key(server_key.public_key()).serial_number(x509.random_serial_number())
+        .not_valid_before(now - _SKEW).not_valid_after(now + _VALID)
+        .add_extension(x509.SubjectAlternativeName(names), critical=False)
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .sign(ca_key, hashes.SHA256())
+    )  # fmt: skip
+    paths = {name: directory / name for name in ("ca.crt", "ca.key", "server.crt", "server.key")}
+    paths["ca.crt"].write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    paths["server.crt"].write_bytes(server.public_bytes(serialization.Encoding.PEM))
+    _write_private(paths["ca.key"], ca_key, serialization.PrivateFormat.TraditionalOpenSSL)
+    _write_private(paths["server.key"], server_key, serialization.PrivateFormat.TraditionalOpenSSL)
+    return paths
+
+
+def write_node_keys(directory: Path, robots: int) -> list[tuple[Path, Path]]:
+    """One P-384 key pair per robot: ``robot_<i>`` (PEM private) and ``robot_<i>.pub`` (OpenSSH public)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    pairs = []
+    for i in range(robots):
+        key = ec.generate_private_key(ec.SECP384R1())
+        private, public = directory / f"robot_{i}", directory / f"robot_{i}.pub"
+        _write_private(private, key, serialization.PrivateFormat.OpenSSH)
+        public.write_bytes(
+            key.public_key().public_bytes(serialization.Encoding.OpenSSH, serialization.PublicFormat.OpenSSH)
+        )
+        pairs.append((private, public))
+    return pairs
+
+
+def _toml_value(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    text = str(value).replace("\\", "\\\\").replace('"', '\\"')
+    return f'"{text}"'
+
+
+def write_app(directory: Path, settings: FlowerSettings) -> Path:
+    """A Flower app directory (``pyproject.toml`` only) naming fleetmerge's ServerApp and ClientApp.
+
+    Its run config defaults are ``settings``; it declares no dependencies, so building and running
+    it never installs anything.
+    """
+    directory.mkdir(parents=True, exist_ok=True)
+    config = "\n".join(f"{k} = {_toml_value(v)}" for k, v in settings.to_user_config().items())
+    text = f"""[build-system]
+requires = ["hatchling"]
+build-backend = "hatchling.build"
+
+[project]
+name = "fleetmerge-flower"
+version = "0.1.0"
+description = "fleetmerge fleet on Flower (the code is the installed fleetmerge package)"
+license = "MIT"
+dependencies = []
+
+[tool.hatch.build.targets.wheel]
+packages = ["."]
+
+[tool.flwr.app]
+publisher = "fleetmerge"
+
+[tool.flwr.app.components]
+serverapp = "fleetmerge.flower.server_app:app"
+clientapp = "fleetmerge.flower.client_app:app"
+
+[tool.flwr.app.config]
+{config}
+"""
+    path = directory / "pyproject.toml"
+    path.write_text(text)
+    return path
+
+
+def _control_client(address: str, ca: Path | None):  # type: ignore[no-untyped-def]
+    """Flower's Control API client for a user-managed SuperLink (never starts one)."""
+    from flwr.cli.typing import SuperLinkConnection
+    from flwr.cli.utils import init_http_client_from_connection
+
+    connection = SuperLinkConnection(
+        name="fleetmerge", address=address, root_certificates=str(ca) if ca else None, insecure=ca is None
+    )
+    return init_http_client_from_connection(connection)
+
+
+def submit_run(
+    app_dir: Path,
+    address: str,
+    ca: Path | None,
+    overrides: Mapping[str, str | int | float | bool] | None = None,
+) -> int:
+    """Start a run of the app in ``app_dir`` on the SuperLink at ``address``; returns the run id.
+
+    What ``flwr run`` does against an explicit address, without its managed local SuperLink.
+    """
+    import hashlib
+
+    from flwr.cli.build import build_fab_from_disk
+    from flwr.common.serde import fab_to_proto, user_config_to_proto
+    from flwr.proto.control_pb2 import StartRunRequest
+    from flwr.supercore.fab import Fab
+
+    fab_bytes = build_fab_from_disk(app_dir)
+    fab = Fab(hashlib.sha256(fab_bytes).hexdigest(), fab_bytes, {})
+    client = _control_client(address, ca)
+    try:
+        request = StartRunRequest(
+            fab=fab_to_proto(fab), override_config=user_config_to_proto(dict(overrides or {})), federation=""
+        )
+        response = client.StartRun(request)
+    finally:
+        client.close()
+    if not response.HasField("run_id"):
+        raise RuntimeError(f"the SuperLink at {address} did not start the run")
+    return int(response.run_id)
+
+
+def register_node(address: str, ca: Path | None, public_key: Path, name: str | None = None) -> int:
+    """Register a SuperNode's public key with a SuperLink started with ``--enable-supernode-auth``."""
+    from flwr.cli.supernode.register import try_load_public_key
+    from flwr.proto.control_pb2 import RegisterNodeRequest
+
+    client = _control_client(address, ca)
+    try:
+        response = client.RegisterNode(
+            RegisterNodeRequest(public_key=try_load_public_key(public_key), name=name)
+        )
+    finally:
+        client.close()
+    return int(response.node_id)
+
+
+def secrets_dir() -> Path:
+    """Where certificates and keys go: ``$FLEETMERGE_FLOWER_SECRETS`` or ``~/.config/fleetmerge/flower``."""
+    return Path(os.environ.get("FLEETMERGE_FLOWER_SECRETS", DEFAULT_SECRETS))

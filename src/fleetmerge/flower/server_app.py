@@ -1,0 +1,290 @@
+"""The fleet's server as a Flower ``ServerApp``: discover robots, pool moments, run rounds, checkpoint.
+
+Every round's global weights and record go to the run directory's :class:`RunStore` under the
+in-process fleet's names (``seed_0/fleet_merge/round_0003``); a restarted ServerApp with the same
+run config resumes after the last checkpointed round. Round ``r``'s robots, seeds and merge are
+those of :func:`fleetmerge.fleet.rounds.run_rounds`, so both give the same weights. The round loop
+itself is Flower's (``Strategy.start``), so that Flower's strategy wrappers (server-side DP) compose
+with it; the sampling, the merge, the server optimiser, the stored names and the records are the
+fleet's.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MessageType, MetricRecord, RecordDict
+from flwr.serverapp import Grid, ServerApp
+from flwr.serverapp.strategy import DifferentialPrivacyServerSideFixedClipping, Strategy
+
+from fleetmerge.fleet.benchmark import Benchmark, FleetData
+from fleetmerge.fleet.phases import method_record
+from fleetmerge.fleet.robot import RoundConfig, derive_seed
+from fleetmerge.fleet.rounds import stored_rounds, totals
+from fleetmerge.fleet.server import ServerOptimiser
+from fleetmerge.fleet.store import RunStore
+from fleetmerge.flower.codec import (
+    as_int,
+    normalizer_to_record,
+    params_to_record,
+    record_to_normalizer,
+    record_to_params,
+)
+from fleetmerge.flower.settings import FlowerSettings
+from fleetmerge.flower.strategy import FleetMergeStrategy
+from fleetmerge.policies import (
+    Normalizer,
+    RecurrentCore,
+    RecurrentPolicy,
+    pool_normalizers,
+    write_text_atomic,
+)
+from fleetmerge.symmetry.spec import Params
+
+log = logging.getLogger(__name__)
+
+PID_FILE = "flower-serverapp.pid"
+
+
+def initial_global(benchmark: Benchmark, seed: int) -> Params:
+    """Round 0's global weights: exactly ``Fleet.new_core("global")`` of the in-process fleet."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(derive_seed(seed, "init", "global"))
+        core = RecurrentCore(benchmark.policy_config())
+    return {k: v.detach().clone() for k, v in core.state_dict().items()}
+
+
+def wait_for_nodes(grid: Grid, count: int, timeout: float) -> list[int]:
+    """Node ids once ``count`` nodes are connected; ``TimeoutError`` after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while len(nodes := sorted(grid.get_node_ids())) < count:
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{len(nodes)} of {count} robots connected within {timeout:.0f} s")
+        time.sleep(0.5)
+    return nodes
+
+
+QUERY_ATTEMPTS = 2
+"""Times the server asks a node that has not answered the first query (a slow or restarted node)."""
+
+
+def ask_nodes(grid: Grid, nodes: list[int], timeout: float, attempts: int = QUERY_ATTEMPTS) -> list[Message]:
+    """Each node's reply to the query, asking again those that did not answer within ``timeout``.
+
+    A node that drops the message (restarted, or its worker lost it) or that is still starting
+    (a simulation's actors on a saturated machine) gets another query and another ``timeout``
+    instead of failing the run. Replies with an error are returned as they are, for the caller.
+    """
+    replies: dict[int, Message] = {}
+    for attempt in range(attempts):
+        waiting = [n for n in nodes if n not in replies]
+        if not waiting:
+            break
+        if attempt:
+            log.warning(
+                "nodes %s did not answer the query within %.0f s: asking them again", waiting, timeout
+            )
+        asks = [Message(RecordDict({"config": ConfigRecord()}), n, MessageType.QUERY) for n in waiting]
+        for reply in grid.send_and_receive(asks, timeout=timeout):
+            replies.setdefault(reply.metadata.src_node_id, reply)
+    return [replies[n] for n in nodes if n in replies]
+
+
+def discover_robots(
+    grid: Grid, settings: FlowerSettings, loss_kind: str, *, wait_for: int | None = None
+) -> tuple[dict[int, int], tuple[Normalizer, Normalizer | None] | None]:
+    """Ask every node which robot it holds and its moments; pool them in robot order.
+
+    With ``wait_for`` (a resumed run) only that many nodes must be connected, and the pooled
+    moments are ``None`` unless every robot answered.
+    """
+    robots = settings.config.robots
+    nodes = wait_for_nodes(grid, wait_for or robots, settings.connect_timeout)
+    replies = ask_nodes(grid, nodes, settings.connect_timeout)
+    robot_of_node: dict[int, int] = {}
+    moments: dict[int, tuple[Normalizer, Normalizer]] = {}
+    for reply in replies:
+        if reply.has_error():
+            raise RuntimeError(f"node {reply.metadata.src_node_id} failed the query: {reply.error.reason}")
+        info = reply.content.config_records["robot"]
+        robot = as_int(info["robot"])
+        if robot in moments or not 0 <= robot < robots:
+            raise ValueError(
+                f"node {reply.metadata.src_node_id} claims robot {robot}: duplicate or out of range"
+            )
+        obs, act = record_to_normalizer("obs", info), record_to_normalizer("act", info)
+        assert obs is not None and act is not None
+        robot_of_node[reply.metadata.src_node_id] = robot
+        moments[robot] = (obs, act)
+    missing = sorted(set(range(robots)) - set(moments))
+    if missing and wait_for is None:
+        raise RuntimeError(
+            f"robots {missing} did not answer the query ({QUERY_ATTEMPTS} tries of "
+            f"{settings.connect_timeout:.0f} s); every robot must join round 1: check that their "
+            "SuperNodes run, or give slow nodes longer with --connect-timeout"
+        )
+    if missing:
+        return robot_of_node, None
+    ordered = [moments[i] for i in range(robots)]
+    obs_norm = pool_normalizers([m[0] for m in ordered])
+    act_norm = pool_normalizers([m[1] for m in ordered]) if loss_kind != "ce_last" else None
+    return robot_of_node, (obs_norm, act_norm)
+
+
+def completed_rounds(store: RunStore, settings: FlowerSettings) -> list[dict[str, Any]]:
+    """Records of the rounds already checkpointed, in order (stops at the first gap), under the
+    in-process fleet's names."""
+    return stored_rounds(
+        store, lambda r: settings.key(settings.method, f"round_{r:04d}"), settings.config.rounds
+    )
+
+
+def fleet_normalizers(
+    grid: Grid, settings: FlowerSettings, store: RunStore, loss_kind: str, *, resumed: bool
+) -> tuple[dict[int, int], tuple[Normalizer, Normalizer | None]]:
+    """Node -> robot map and the pooled normalisers, stored at the first start, reloaded on resume."""
+    name = settings.key(settings.method, "flower_normalizers")
+    saved = store.record(name)
+    wait_for = settings.min_robots if resumed and saved is not None else None
+    robot_of_node, norms = discover_robots(grid, settings, loss_kind, wait_for=wait_for)
+    if saved is not None:
+        obs = record_to_normalizer("obs", saved)
+        assert obs is not None
+        return robot_of_node, (obs, record_to_normalizer("act", saved))
+    assert norms is not None
+    store.save(name, None, normalizer_to_record("obs", norms[0]) | normalizer_to_record("act", norms[1]))
+    return robot_of_node, norms
+
+
+class Evaluator:
+    """Central evaluation of a global model on the benchmark's held-out split."""
+
+    def __init__(self, benchmark: Benchmark, data: FleetData, norms: tuple[Normalizer, Normalizer | None]):
+        self.benchmark, self.data, self.norms = benchmark, data, norms
+
+    def __call__(self, params: Params) -> dict[str, float]:
+        core = RecurrentCore(self.benchmark.policy_config())
+        core.load_state_dict(params)
+        core.eval()
+        policy = RecurrentPolicy(core, *self.norms)
+        return self.benchmark.evaluate(policy, sorted(self.data.task_owner), self.data)
+
+
+class Checkpointer:
+    """Flower's per-round ``evaluate_fn``: evaluate when due, then checkpoint the round."""
+
+    def __init__(
+        self,
+        settings: FlowerSettings,
+        store: RunStore,
+        strategy: FleetMergeStrategy,
+        evaluator: Evaluator | None,
+    ) -> None:
+        self.settings, self.store, self.strategy, self.evaluator = settings, store, strategy, evaluator
+
+    def __call__(self, server_round: int, arrays: ArrayRecord) -> MetricRecord | None:
+        if server_round == 0:
+            return None
+        r = self.strategy.fleet_round(server_round)
+        state = self.strategy.current
+        record = dict(state.record) if state is not None and state.round == r else {}
+        if not record:  # a wrapper (e.g. DP with an error reply) skipped aggregation
+            record = {"round": r, "robots": [], "accepted": [], "rejected": [], "skipped": True}
+            record |= {"comm/bytes_down": 0, "comm/bytes_up": 0, "train/loss": float("nan")}
+        params = record_to_params(arrays)
+        cfg = self.settings.config
+        if self.evaluator is not None and ((r + 1) % cfg.eval_every == 0 or r + 1 == cfg.rounds):
+            record["eval/score_mean"] = float(np.mean(list(self.evaluator(params).values())))
+        record["wall_s"] = time.perf_counter() - state.started if state is not None else 0.0
+        self.store.save(self.settings.key(self.settings.method, f"round_{r:04d}"), params, record)
+        if r:
+            self.store.supersede_round(self.settings.key(self.settings.method, f"round_{r - 1:04d}"))
+        log.info("round %d checkpointed: accepted %s", r, record["accepted"])
+        return MetricRecord({k: v for k, v in record.items() if k.startswith("eval/")})
+
+
+def build_strategy(
+    settings: FlowerSettings,
+    base: FleetMergeStrategy,
+) -> Strategy:
+    """The strategy Flower runs: ``base``, wrapped in server-side DP when ``dp_noise >= 0``."""
+    if settings.dp_noise < 0:
+        return base
+    return DifferentialPrivacyServerSideFixedClipping(
+        base, settings.dp_noise, settings.dp_clip, num_sampled_clients=max(1, len(base.robot_of_node))
+    )
+
+
+def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
+    """The whole run of one seed and method; returns (and stores) its result record."""
+    from fleetmerge.benchmarks.registry import make_benchmark
+
+    out = Path(settings.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(str(os.getpid()), out / PID_FILE)
+    cfg, store = settings.config, RunStore(out)
+    benchmark = make_benchmark(cfg)
+    done = completed_rounds(store, settings)
+    robot_of_node, norms = fleet_normalizers(grid, settings, store, benchmark.loss_kind, resumed=bool(done))
+    if done:
+        params = store.params(settings.key(settings.method, f"round_{len(done) - 1:04d}"))
+        log.info("resuming %s after round %d", settings.method, len(done) - 1)
+    else:
+        params = initial_global(benchmark, settings.seed)
+    round_cfg = RoundConfig(
+        settings.method, cfg.local_steps, cfg.round_train, cfg.round_align, cfg.align_on_robot
+    )
+    server = ServerOptimiser(
+        cfg.server, store, lambda r: settings.key(settings.method, f"server_{r:04d}"), cfg.rounds
+    )
+    server.resume(len(done))
+    base = FleetMergeStrategy(
+        RecurrentCore(benchmark.policy_config()).permutation_spec(), round_cfg, seed=settings.seed,
+        num_robots=cfg.robots, fraction=cfg.fraction, robot_of_node=robot_of_node, normalizers=norms,
+        round_offset=len(done), min_robots=settings.min_robots, fraction_evaluate=settings.fraction_evaluate,
+        server=server,
+    )  # fmt: skip
+    evaluator = Evaluator(benchmark, benchmark.prepare(Path(settings.cache), settings.seed), norms)
+    checkpoint = Checkpointer(settings, store, base, evaluator if settings.central_eval else None)
+    if len(done) < cfg.rounds:
+        result = build_strategy(settings, base).start(
+            grid, params_to_record(params), num_rounds=cfg.rounds - len(done),
+            timeout=settings.round_timeout, evaluate_fn=checkpoint,
+        )  # fmt: skip
+        del result  # the checkpoints are the record of what happened
+    rounds = completed_rounds(store, settings)
+    if rounds:
+        params = store.params(settings.key(settings.method, f"round_{len(rounds) - 1:04d}"))
+    return finish(settings, store, evaluator, params)
+
+
+def finish(settings: FlowerSettings, store: RunStore, evaluator: Evaluator, params: Params) -> dict[str, Any]:
+    """The method's result record (the in-process ``run_iterative`` record), stored."""
+    rounds = completed_rounds(store, settings)
+    comm, wall = totals(rounds)
+    record = method_record(
+        settings.method, evaluator(params), comm, wall, rounds=len(rounds), engine="flower"
+    )
+    store.save(settings.key(settings.method, "flower_result"), params, record)
+    return record
+
+
+def make_server_app(settings: FlowerSettings | None = None) -> ServerApp:
+    """A ``ServerApp``; ``settings=None`` reads them from the run config (deployment)."""
+    app = ServerApp()
+
+    @app.main()
+    def _main(grid: Grid, context: Context) -> None:
+        run_server(grid, settings or FlowerSettings.from_user_config(context.run_config))
+
+    return app
+
+
+app = make_server_app()
+"""The deployment ``ServerApp`` (``fleetmerge.flower.server_app:app``)."""

@@ -1,0 +1,225 @@
+"""FLEET-MERGE (and every fleetmerge merger) as a Flower strategy.
+
+:class:`FleetMergeStrategy` subclasses Flower's ``FedAvg``: node sampling, message construction and
+the round loop (``Strategy.start``) are Flower's; the strategy keeps the broadcast global weights
+as the anchor, samples the same robots the in-process fleet would, gives every robot its own seed,
+and in ``aggregate_train`` turns the replies into :class:`Update`\\ s and calls
+:func:`fleetmerge.fleet.server.merge_updates`, exactly the in-process server step.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from flwr.app import ArrayRecord, ConfigRecord, Message, MessageType, MetricRecord, RecordDict
+from flwr.serverapp import Grid
+from flwr.serverapp.strategy import FedAvg
+
+from fleetmerge.fleet.robot import RoundConfig, Update, derive_seed
+from fleetmerge.fleet.rounds import choose_robots
+from fleetmerge.fleet.server import ALIGN_METRICS, Rejection, ServerOptimiser, merge_updates
+from fleetmerge.flower.codec import (
+    ARRAYS,
+    CONFIG,
+    WEIGHT_KEY,
+    MalformedReply,
+    normalizer_to_record,
+    params_to_record,
+    record_to_params,
+    reply_to_update,
+    round_config_to_record,
+)
+from fleetmerge.policies import Normalizer
+from fleetmerge.symmetry import PermutationSpec
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RoundState:
+    """What the strategy knows about the round in flight (for the ServerApp's checkpoint)."""
+
+    round: int
+    robots: list[int]
+    sent: dict[int, int]
+    """node id -> robot index of every train instruction sent."""
+    started: float
+    record: dict[str, Any] = field(default_factory=dict)
+
+
+class FleetMergeStrategy(FedAvg):
+    """``FedAvg`` whose aggregation is any fleetmerge merger around the current global anchor.
+
+    Args:
+        spec: permutation spec of the policy core (validation and alignment).
+        round_config: what every robot is asked to do (method, local steps, alignment).
+        seed: the fleet run's seed; robot seeds and server seeds derive from it as in-process.
+        num_robots: robots in the fleet (sampling is over robot indices, not node ids).
+        fraction: fraction of robots sampled per round.
+        robot_of_node: node id -> robot index (filled by :func:`discover_robots`).
+        normalizers: the pooled (observation, action) normalisers broadcast to every robot.
+        round_offset: rounds already done before this ``start`` (resume): Flower's round 1 is
+            fleet round ``round_offset``.
+        min_robots: fewest valid updates that make a merge; with fewer the anchor is kept.
+        server: the server optimiser applied to each merge (``None``: the merge is the next anchor).
+    """
+
+    def __init__(
+        self,
+        spec: PermutationSpec,
+        round_config: RoundConfig,
+        *,
+        seed: int,
+        num_robots: int,
+        fraction: float = 1.0,
+        robot_of_node: Mapping[int, int] | None = None,
+        normalizers: tuple[Normalizer, Normalizer | None] | None = None,
+        round_offset: int = 0,
+        min_robots: int = 1,
+        fraction_evaluate: float = 0.0,
+        server: ServerOptimiser | None = None,
+    ) -> None:
+        super().__init__(
+            fraction_train=fraction,
+            fraction_evaluate=fraction_evaluate,
+            min_train_nodes=1,
+            min_evaluate_nodes=1 if fraction_evaluate > 0 else 0,
+            min_available_nodes=1,
+            weighted_by_key=WEIGHT_KEY,
+        )
+        self.spec = spec
+        self.round_config = round_config
+        self.seed = seed
+        self.num_robots = num_robots
+        self.fraction = fraction
+        self.robot_of_node = dict(robot_of_node or {})
+        self.normalizers = normalizers
+        self.round_offset = round_offset
+        self.min_robots = min_robots
+        self.server = server
+        self.anchor: ArrayRecord | None = None
+        self.current: RoundState | None = None
+
+    def fleet_round(self, server_round: int) -> int:
+        """Flower's 1-based ``server_round`` as the fleet's 0-based round index."""
+        return self.round_offset + server_round - 1
+
+    def robot_config(self, r: int, robot: int) -> ConfigRecord:
+        """The ConfigRecord of robot ``robot``'s train instruction in fleet round ``r``."""
+        values: dict[str, Any] = {
+            **round_config_to_record(self.round_config),
+            "server-round": r + 1,
+            "robot": robot,
+            "robot-seed": derive_seed(self.seed, "round", r, robot),
+        }
+        if self.normalizers is not None:
+            values |= normalizer_to_record("obs", self.normalizers[0])
+            values |= normalizer_to_record("act", self.normalizers[1])
+        return ConfigRecord(values)
+
+    def configure_train(
+        self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
+    ) -> Iterable[Message]:
+        """Keep ``arrays`` as the anchor; one instruction per sampled robot that is connected."""
+        r = self.fleet_round(server_round)
+        self.anchor = arrays
+        chosen = choose_robots(self.seed, self.num_robots, self.fraction, r)
+        node_of_robot = {robot: node for node, robot in self.robot_of_node.items()}
+        online = set(grid.get_node_ids())
+        sent = {node_of_robot[i]: i for i in chosen if node_of_robot.get(i) in online}
+        for robot in sorted(set(chosen) - set(sent.values())):
+            log.warning("round %d: robot %d is sampled but not connected; it sits this round out", r, robot)
+        self.current = RoundState(r, chosen, sent, time.perf_counter())
+        messages = []
+        for node, robot in sent.items():
+            record = self.robot_config(r, robot)
+            record.update(config)
+            record["server-round"] = r + 1
+            content = RecordDict({ARRAYS: arrays, CONFIG: record})
+            messages.append(Message(content=content, dst_node_id=node, message_type=MessageType.TRAIN))
+        return messages
+
+    def configure_evaluate(
+        self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
+    ) -> Iterable[Message]:
+        """Flower's evaluation sampling, with the pooled normalisers the robots need."""
+        if self.normalizers is not None:
+            config.update(normalizer_to_record("obs", self.normalizers[0]))
+            config.update(normalizer_to_record("act", self.normalizers[1]))
+        return super().configure_evaluate(server_round, arrays, config, grid)
+
+    def decode_replies(self, replies: Iterable[Message]) -> tuple[list[Update], list[Rejection]]:
+        """Updates from the replies; error replies and unreadable ones become rejections."""
+        updates: list[Update] = []
+        rejected: list[Rejection] = []
+        for reply in replies:
+            node = reply.metadata.src_node_id
+            robot = self.robot_of_node.get(node, -1)
+            try:
+                updates.append(reply_to_update(reply, robot if robot >= 0 else None))
+            except MalformedReply as err:
+                log.warning("dropped reply: %s", err)
+                rejected.append(Rejection(robot, str(err)))
+        return sorted(updates, key=lambda u: u.robot), rejected
+
+    def aggregate_train(
+        self, server_round: int, replies: Iterable[Message]
+    ) -> tuple[ArrayRecord | None, MetricRecord | None]:
+        """Merge the valid updates around the anchor with :func:`merge_updates`."""
+        if self.anchor is None:
+            raise RuntimeError("aggregate_train before configure_train: no anchor")
+        r = self.fleet_round(server_round)
+        replies = list(replies)
+        updates, dropped = self.decode_replies(replies)
+        anchor = record_to_params(self.anchor)
+        result = merge_updates(
+            self.round_config.method, self.spec, anchor, updates, align=self.round_config.align,
+            align_on_robot=self.round_config.align_on_robot, seed=derive_seed(self.seed, "server", r) % 2**31,
+        )  # fmt: skip
+        rejected = dropped + result.rejected
+        enough = len(result.accepted) >= self.min_robots
+        if not enough:
+            log.error(
+                "round %d: %d valid updates, fewer than min_robots=%d; the anchor is kept",
+                r, len(result.accepted), self.min_robots,
+            )  # fmt: skip
+        self._remember(r, replies, updates, result.accepted if enough else [], rejected)
+        metrics = MetricRecord({"accepted": len(result.accepted), "rejected": len(rejected)})
+        if not enough:
+            return self.anchor, metrics
+        params = result.params if self.server is None else self.server.step(r, anchor, result)
+        return params_to_record(params), metrics
+
+    def _remember(
+        self,
+        r: int,
+        replies: list[Message],
+        updates: list[Update],
+        accepted: list[int],
+        rejected: list[Rejection],
+    ) -> None:
+        """The round's record, with the same keys as the in-process fleet's."""
+        size = sum(a.numpy().nbytes for a in self.anchor.values()) if self.anchor is not None else 0
+        state = self.current or RoundState(r, [], {}, time.perf_counter())
+        record: dict[str, Any] = {
+            "round": r,
+            "robots": state.robots,
+            "accepted": accepted,
+            "rejected": [{"robot": x.robot, "reason": x.reason} for x in rejected],
+            "comm/bytes_down": len(state.sent) * size,
+            "comm/bytes_up": sum(not m.has_error() for m in replies) * size,
+            "train/loss": float(np.mean([u.metrics.get("train/loss", np.nan) for u in updates]))
+            if updates
+            else float("nan"),
+        }
+        for key in ALIGN_METRICS:
+            values = [u.metrics[key] for u in updates if key in u.metrics]
+            if values:
+                record[key] = float(np.mean(values))
+        state.record = record
+        self.current = state

@@ -1,0 +1,208 @@
+"""A whole fleet run: every seed and method, checkpointed; the summary, metrics and report on disk.
+
+A run directory holds ``config.json`` (resolved configuration and versions, written first),
+``state/`` (checkpoints and per-step records), and — only once every seed has finished —
+``metrics.jsonl``, ``summary.json``, ``report.md`` and ``plots/``. A directory without
+``summary.json`` is an unfinished run: ``--resume`` continues it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fleetmerge.fleet.benchmark import Benchmark
+from fleetmerge.fleet.config import MERGE_METHODS, FleetConfig
+from fleetmerge.runs.extend import earlier_wall_s, prepare_extension
+from fleetmerge.fleet.phases import (
+    Fleet,
+    UpdateHook,
+    build_fleet,
+    local_result,
+    run_finetune,
+    run_iterative,
+    run_joint,
+    run_local,
+    run_oneshot,
+)
+from fleetmerge.runs.processes import bound_cpu_heap, run_seeds_in_processes, seed_progress
+from fleetmerge.runs.rundir import (
+    RunDirError,
+    config_differences,
+    prepare_run_dir,
+    read_run_config,
+    resolve_device,
+    versions,
+)
+from fleetmerge.fleet.rounds import round_metrics
+from fleetmerge.fleet.seed import Phases, run_methods
+from fleetmerge.fleet.store import RunStore
+from fleetmerge.policies import write_json_atomic, write_text_atomic
+from fleetmerge.symmetry.spec import Params
+
+__all__ = [  # the run-directory helpers live in fleet.rundir; importing them from here still works
+    "RunDirError",
+    "config_differences",
+    "prepare_run_dir",
+    "read_run_config",
+    "resolve_device",
+    "run_fleet",
+    "run_seed",
+    "summarise",
+    "versions",
+    "write_outputs",
+]
+
+
+def run_seed(fleet: Fleet) -> tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, Any]]:
+    """Every method of one seed: results, per-round metrics, barriers."""
+    from fleetmerge.eval.barriers import fleet_barriers
+
+    metrics: list[dict[str, Any]] = []
+
+    def after_iterative(method: str, params: Params, record: dict[str, Any]) -> list[dict[str, Any]]:
+        metrics.extend(round_metrics(fleet, method))
+        if method == "fleet_merge" and fleet.config.finetune_steps > 0:
+            return [run_finetune(fleet, method, params, record["comm_bytes"])]
+        return []
+
+    phases = Phases(
+        local=lambda: run_local(fleet),
+        local_result=lambda locals_: local_result(fleet, locals_),
+        oneshot=lambda method, locals_: run_oneshot(fleet, method, locals_),
+        iterative=lambda method: run_iterative(fleet, method),
+        joint=lambda: run_joint(fleet),
+        after_iterative=after_iterative,
+    )
+    done = run_methods(fleet.config.methods, phases)
+    results, locals_, merged = done.results, done.locals_, done.merged
+    barriers: dict[str, Any] = {}
+    if len(locals_) >= 2:
+        barriers = fleet.store.computed(
+            fleet.key("barriers", "result"), lambda: fleet_barriers(fleet, locals_, merged)
+        )
+    return results, metrics, barriers
+
+
+def summarise(
+    config: FleetConfig, per_seed: dict[int, list[dict[str, Any]]], extra: dict[str, Any]
+) -> dict[str, Any]:
+    """Mean and std over seeds of every method's score, per task, bytes and seconds."""
+    methods: dict[str, Any] = {}
+    names = [r["method"] for r in next(iter(per_seed.values()))]
+    for name in names:
+        rows = [next(r for r in results if r["method"] == name) for results in per_seed.values()]
+        tasks = sorted(rows[0]["per_task"])
+        methods[name] = {
+            "score_mean": float(np.mean([r["score_mean"] for r in rows])),
+            "score_std": float(np.std([r["score_mean"] for r in rows])),
+            "per_task": {t: float(np.mean([r["per_task"][t] for r in rows])) for t in tasks},
+            "per_task_std": {t: float(np.std([r["per_task"][t] for r in rows])) for t in tasks},
+            "comm_bytes": float(np.mean([r["comm_bytes"] for r in rows])),
+            "wall_s": float(np.mean([r["wall_s"] for r in rows])),
+            "per_seed": [r["score_mean"] for r in rows],
+        }
+    return {
+        "benchmark": config.benchmark,
+        "preset": config.preset,
+        "seeds": list(config.seeds),
+        "methods": methods,
+        **extra,
+    }
+
+
+def run_fleet(
+    config: FleetConfig,
+    benchmark: Benchmark,
+    out: Path,
+    *,
+    cache_dir: Path,
+    resume: bool = False,
+    progress: Callable[[str], None] | None = None,
+    update_hook: UpdateHook | None = None,
+    jobs: int = 1,
+    extend: bool = False,
+) -> dict[str, Any]:
+    """Run every seed and method of ``config``; write the run directory; return the summary.
+
+    ``jobs > 1`` runs that many seeds at once, each in its own spawned process writing its own
+    ``state/seed_<s>`` (docs/fleet.md, "Seeds in parallel"); the data of every seed is prepared
+    first, one seed after another, in this process, so no two processes fill the cache at once.
+    ``update_hook`` needs ``jobs == 1`` (it is a callable of this process). ``extend`` continues the
+    run in ``out`` for ``config.rounds`` rounds, more than it ran (:mod:`fleetmerge.runs.extend`).
+    """
+    out = Path(out)
+    bound_cpu_heap()
+    if jobs < 1:
+        raise ValueError(f"jobs must be at least 1, got {jobs}")
+    if jobs > 1 and update_hook is not None:
+        raise ValueError("an update_hook runs in this process only: use jobs=1 with it")
+    if extend:  # a run in out, given more rounds
+        prepare_extension(out, config)
+    prepare_run_dir(out, config, resume or extend)
+    spent = earlier_wall_s(out)  # seconds of the rounds run before an extension (0 without one)
+    device = resolve_device(config.device)
+    store = RunStore(out)
+    start = time.perf_counter()
+    emit = progress or (lambda _: None)
+    parallel = jobs > 1 and len(config.seeds) > 1
+    if parallel:
+        outcomes: dict[int, SeedOutcome] = run_seeds_in_processes(
+            config, benchmark, out, cache_dir, device, jobs, emit, _seed_in_process
+        )
+    else:
+        outcomes = {}
+        for seed in config.seeds:
+            fleet = build_fleet(config, benchmark, seed, cache_dir=cache_dir, store=store, device=device)
+            fleet.progress = emit
+            fleet.update_hook = update_hook
+            outcomes[seed] = (*run_seed(fleet), fleet.pooling_bytes, fleet.param_bytes)
+    per_seed, metrics, barriers = {}, [], {}
+    for seed in config.seeds:  # in the configuration's order, however the seeds were run
+        results, rows, barriers[str(seed)], data_bytes, param_bytes = outcomes[seed]
+        per_seed[seed] = results
+        metrics += rows
+    extra = {
+        "device": str(device),
+        "pooling_bytes": data_bytes,
+        "param_bytes": param_bytes,
+        "barriers": barriers,
+        "wall_s_total": spent + time.perf_counter() - start,
+    }
+    if parallel:  # recorded only when seeds shared the machine
+        extra["jobs"] = min(jobs, len(config.seeds))
+    summary = summarise(config, per_seed, extra)
+    write_outputs(out, summary, metrics)
+    return summary
+
+
+SeedOutcome = tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, Any], int, int]
+"""One seed's results, metric rows, barriers, pooled-data bytes and parameter bytes."""
+
+
+def _seed_in_process(
+    config: FleetConfig, benchmark: Benchmark, seed: int, out: Path, cache_dir: Path, device: str
+) -> SeedOutcome:
+    """One seed of a run, in a worker process (its own ``state/seed_<s>``; nothing else is shared)."""
+    fleet = build_fleet(
+        config, benchmark, seed, cache_dir=cache_dir, store=RunStore(out), device=torch.device(device)
+    )
+    fleet.progress = seed_progress(seed)
+    results, rows, barriers = run_seed(fleet)
+    return results, rows, barriers, fleet.pooling_bytes, fleet.param_bytes
+
+
+def write_outputs(out: Path, summary: dict[str, Any], metrics: list[dict[str, Any]]) -> None:
+    """A finished run's files: ``summary.json``, ``metrics.jsonl``, ``report.md`` and ``plots/``."""
+    from fleetmerge.eval.report import write_report
+
+    rows = "".join(json.dumps(row, sort_keys=True) + "\n" for row in metrics)
+    write_text_atomic(rows, out / "metrics.jsonl")
+    write_report(out, summary, metrics)
+    write_json_atomic(summary, out / "summary.json")  # last: its presence marks a finished run

@@ -1,0 +1,92 @@
+"""A run directory's identity: its ``config.json`` (written first), the versions it records, and the
+checks that a resumed, extended or combined run has the configuration it claims."""
+
+from __future__ import annotations
+
+import json
+import platform
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import fleetmerge
+from fleetmerge.fleet.config import FleetConfig
+from fleetmerge.policies import write_json_atomic
+
+
+class RunDirError(ValueError):
+    """The output directory cannot be used as asked (exists without --resume, or another config)."""
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` picks CUDA when it is available, else the CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError(
+            "--device cuda was asked for but torch sees no CUDA device; use --device cpu or auto"
+        )
+    return torch.device(name)
+
+
+def versions() -> dict[str, str]:
+    import scipy
+
+    return {
+        "fleetmerge": fleetmerge.__version__,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "torch_threads": str(torch.get_num_threads()),
+    }
+
+
+def read_run_config(out: Path) -> FleetConfig:
+    """The configuration a run directory was started with (its ``config.json``).
+
+    Read through ``FleetConfig``, so a run started before a setting existed reads with its default;
+    a setting this version does not know (a newer or an older fleetmerge's) is refused.
+    """
+    config_path = Path(out) / "config.json"
+    if not config_path.exists():
+        raise FileNotFoundError(f"{config_path} does not exist: {out} is not a fleetmerge run directory")
+    try:
+        return FleetConfig.from_json(json.loads(config_path.read_text())["config"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise RunDirError(
+            f"{config_path} is not a configuration this fleetmerge can read ({err}); use the fleetmerge "
+            "version that started it (config.json 'versions')"
+        ) from None
+
+
+def config_differences(a: FleetConfig, b: FleetConfig, ignore: tuple[str, ...] = ()) -> list[str]:
+    """The top-level ``config.json`` settings in which ``a`` and ``b`` differ (sorted), less ``ignore``."""
+    x, y = json.loads(json.dumps(a.to_json())), json.loads(json.dumps(b.to_json()))
+    return sorted(k for k in x.keys() | y.keys() if x.get(k) != y.get(k) and k not in ignore)
+
+
+def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
+    """Create ``out`` with ``config.json``, or check that a resumed run has the same configuration."""
+    config_path = out / "config.json"
+    if config_path.exists():
+        if not resume:
+            raise RunDirError(
+                f"{out} already holds a run; pass --resume to continue it or choose another --out"
+            )
+        try:
+            saved = read_run_config(out)
+        except RunDirError as err:
+            raise RunDirError(f"{err}, or choose another --out") from None
+        diff = config_differences(saved, config)
+        if diff:
+            raise RunDirError(f"{out} was started with a different configuration (differs in {diff})")
+        return
+    if out.exists() and any(out.iterdir()):
+        raise RunDirError(f"{out} exists and is not a fleetmerge run directory; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic({"config": config.to_json(), "versions": versions()}, config_path)
