@@ -199,6 +199,47 @@ def test_seed_processes_end_with_the_run_that_started_them(sig: int, cache: Path
         run.wait()
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_run_ends_with_the_command_that_resumes_it(
+    sig: int, cache: Path, tmp_path: Path
+) -> None:
+    """Ctrl-C (or a scheduler's SIGTERM) ends a run with one line to resume it, not a traceback; that
+    line, run as it is, finishes the run from what was kept."""
+    # Prepare: a run long enough to be caught between its rounds
+    words = ["run", "--benchmark", "digits", "--preset", "smoke", "--methods", "fedavg", "--rounds", "30",
+             "--eval-every", "30", "--cache", str(cache), "--out", str(tmp_path / "run")]  # fmt: skip
+    run = subprocess.Popen([sys.executable, "-m", "fleetmerge.cli.main", *words], stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True,
+                           preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while (
+            time.monotonic() < deadline
+            and not (tmp_path / "run/state/seed_0/fedavg/round_0002.json").exists()
+        ):
+            time.sleep(0.05)
+        # Execute
+        os.kill(run.pid, sig)
+        _, err = run.communicate(timeout=60)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    # Assert: one message, the resume command last, no traceback
+    assert run.returncode == 1
+    assert "Traceback" not in err
+    assert f"fleetmerge run: interrupted; every finished step is kept in {tmp_path / 'run'}" in err
+    command = err.strip().splitlines()[-1].strip()
+    assert command == "fleetmerge " + " ".join([*words, "--resume"])
+    assert not (tmp_path / "run" / "summary.json").exists()
+    resumed = subprocess.run([sys.executable, "-m", "fleetmerge.cli.main", *command.split()[1:]],
+                             capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["methods"]["fedavg"]["per_seed"]
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert sorted(row["round"] for row in rows) == list(range(30))
+
+
 def test_jobs_refuse_an_update_hook_and_a_count_below_one(cache: Path, tmp_path: Path) -> None:
     config = _config(methods=("fedavg",), seeds=(0, 1))
     with pytest.raises(ValueError, match="jobs=1"):

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from fleetmerge.eval.results import paper_comparison
 
@@ -259,3 +261,23 @@ def test_a_gain_of_zero_up_to_rounding_reads_plus_zero() -> None:
     fedavg = {"per_seed": [0.08, 0.2, 0.2]}
     assert float(np.subtract(merged["per_seed"], fedavg["per_seed"]).mean()) < 0  # the float error
     assert _paired_gain(merged, fedavg).startswith("+0.000 ± ")
+
+
+def test_report_and_results_say_which_it_is_a_missing_directory_a_non_run_or_an_unfinished_run(
+    tmp_path: Path,
+) -> None:
+    from fleetmerge.cli.main import main
+
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "unfinished").mkdir()
+    (tmp_path / "unfinished" / "config.json").write_text("{}")
+    for command in (["report"], ["results", "--out", str(tmp_path / "page.md")]):
+        with pytest.raises(
+            SystemExit, match="nope does not exist: give the directory a fleetmerge run wrote"
+        ):
+            main([command[0], str(tmp_path / "nope"), *command[1:]])
+        with pytest.raises(SystemExit, match="empty is not a fleetmerge run directory"):
+            main([command[0], str(tmp_path / "empty"), *command[1:]])
+        hint = r"unfinished has not finished \(no summary.json yet\): run the command that started it again with --resume"
+        with pytest.raises(SystemExit, match=hint):
+            main([command[0], str(tmp_path / "unfinished"), *command[1:]])

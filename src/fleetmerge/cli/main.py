@@ -130,6 +130,28 @@ def progress_bar(
     return bar, progress
 
 
+def resume_command(argv: Sequence[str], out: Path) -> str:
+    """The command that continues the run ``fleetmerge <argv>`` started in ``out``."""
+    words = list(argv) or ["run"]
+    if not any(w == "--out" or w.startswith("--out=") for w in words):
+        words += ["--out", str(out)]
+    if "--resume" not in words and "--extend" not in words:
+        words.append("--resume")
+    return "fleetmerge " + shlex.join(words)
+
+
+def _interrupt_on_sigterm() -> None:
+    """A scheduler's SIGTERM ends a run as Ctrl-C does: with the line that resumes it."""
+    import signal
+    import threading
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, interrupt)
+
+
 def command_run(args: argparse.Namespace) -> int:
     from fleetmerge.eval.report import format_table
     from fleetmerge.runs.processes import SeedProcessError
@@ -137,6 +159,7 @@ def command_run(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     out = args.out or Path("runs") / f"{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+    _interrupt_on_sigterm()
     done = rounds_done(out, config) if args.resume or args.extend else 0
     bar, progress = progress_bar(f"{config.benchmark}/{config.preset}", expected_steps(config), initial=done)
     try:
@@ -165,6 +188,12 @@ def command_run(args: argparse.Namespace) -> int:
             )
     except (RunDirError, SeedProcessError, ValueError, ImportError) as err:
         raise SystemExit(f"fleetmerge run: {err}") from None
+    except KeyboardInterrupt:
+        bar.close()
+        raise SystemExit(
+            f"\nfleetmerge run: interrupted; every finished step is kept in {out}. Continue with:\n"
+            f"  {resume_command(getattr(args, 'argv', ['run']), out)}"
+        ) from None
     finally:
         bar.close()
     print(format_table(summary))
@@ -255,9 +284,12 @@ def command_combine(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv if argv is not None else sys.argv[1:] or ["run"])
+    words = list(argv if argv is not None else sys.argv[1:]) or ["run"]
+    args = parser.parse_args(words)
     if args.command is None:
-        args = parser.parse_args(["run"])
+        words = ["run"]
+        args = parser.parse_args(words)
+    args.argv = words
     logging.basicConfig(
         level=logging.INFO if getattr(args, "verbose", False) else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",

@@ -140,14 +140,32 @@ def write_report(out: Path, summary: Mapping[str, Any], metrics: Sequence[Mappin
     return path
 
 
+def finished_summary(run_dir: Path) -> Path:
+    """``run_dir/summary.json``; ``FileNotFoundError`` says whether the directory is missing, is not a
+    run, or is a run not finished yet (and how to finish it)."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(
+            f"{run_dir} does not exist: give the directory a fleetmerge run wrote (its --out)"
+        )
+    if not (run_dir / "config.json").exists():
+        raise FileNotFoundError(f"{run_dir} is not a fleetmerge run directory (it has no config.json)")
+    summary = run_dir / "summary.json"
+    if not summary.exists():
+        raise FileNotFoundError(f"{run_dir} has not finished (no summary.json yet): {resume_hint(run_dir)}")
+    return summary
+
+
+def resume_hint(run_dir: Path) -> str:
+    """The one way every message says to finish a run."""
+    return (
+        f"run the command that started it again with --resume (`fleetmerge run ... --out {run_dir} --resume`)"
+    )
+
+
 def regenerate_report(run_dir: Path) -> Path:
     """Rewrite the report and plots of a finished run from its ``summary.json`` and ``metrics.jsonl``."""
-    summary_path = run_dir / "summary.json"
-    if not summary_path.exists():
-        raise FileNotFoundError(
-            f"{run_dir} has no summary.json: the run is unfinished (resume it with --resume)"
-        )
-    summary = json.loads(summary_path.read_text())
+    summary = json.loads(finished_summary(run_dir).read_text())
     return write_report(run_dir, summary, read_metrics(run_dir))
 
 

@@ -22,6 +22,7 @@ from fleetmerge.eval.paired import (
 from fleetmerge.eval.report import (
     HEADER,
     barrier_table,
+    finished_summary,
     has_barriers,
     markdown_table,
     per_task_table,
@@ -91,11 +92,7 @@ def paper_comparison(summary: dict[str, Any]) -> list[str]:
 
 
 def _load(run_dir: Path) -> tuple[dict[str, Any], dict[str, Any]]:
-    summary_path = run_dir / "summary.json"
-    if not summary_path.exists():
-        raise FileNotFoundError(
-            f"{run_dir} has no summary.json: finish it with `fleetmerge run --out {run_dir} --resume`"
-        )
+    summary_path = finished_summary(run_dir)
     return json.loads(summary_path.read_text()), json.loads((run_dir / "config.json").read_text())
 
 

@@ -22,7 +22,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from fleetmerge.eval.report import read_metrics
+from fleetmerge.eval.report import read_metrics, resume_hint
 from fleetmerge.fleet.config import FleetConfig
 from fleetmerge.runs.run import (
     RunDirError,
@@ -44,8 +44,7 @@ def _finished(run_dir: Path) -> tuple[FleetConfig, dict[str, Any], dict[str, Any
     summary_path = run_dir / "summary.json"
     if not summary_path.exists():
         raise RunDirError(
-            f"{run_dir} has not finished (no summary.json): finish it with fleetmerge run --out "
-            f"{run_dir} --resume, then combine"
+            f"{run_dir} has not finished (no summary.json yet): {resume_hint(run_dir)}, then combine"
         )
     raw = json.loads((run_dir / "config.json").read_text())
     return config, json.loads(summary_path.read_text()), raw

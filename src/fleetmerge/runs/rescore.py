@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from fleetmerge.eval.report import resume_hint
 from fleetmerge.eval.results import SOLVED, page_header
 from fleetmerge.fleet.benchmark import Benchmark
 from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
@@ -45,7 +46,7 @@ def final_policies(fleet: Fleet, method: str) -> list[tuple[Params, list[str]]]:
     if store.record(key(method, "result")) is None:
         raise ValueError(
             f"{method} of seed {fleet.seed} has not finished in {store.root.parent}: "
-            "finish it with fleetmerge run --out DIR --resume"
+            f"{resume_hint(store.root.parent)}"
         )
     if method == "local":
         out = []
