@@ -233,3 +233,19 @@ def test_benchmark_options_are_typed_and_checked_before_anything_runs(tmp_path) 
     ]
     with pytest.raises(SystemExit, match="fleetmerge run: digits option hidden must be an int, got 'abc'"):
         main(argv)
+
+
+def test_seeds_are_always_a_list_and_num_seeds_a_count(capsys) -> None:  # type: ignore[no-untyped-def]
+    assert _config("--benchmark", "digits", "--seeds", "0").seeds == (0,)  # seed 0, not zero seeds
+    assert _config("--benchmark", "digits", "--seeds", "3").seeds == (3,)
+    assert _config("--benchmark", "digits", "--seeds", "0,4,7").seeds == (0, 4, 7)
+    assert _config("--benchmark", "digits", "--num-seeds", "3").seeds == (0, 1, 2)
+    assert _config("--benchmark", "digits").seeds == (0, 1, 2)  # the preset's
+    for argv, message in (
+        (["--seeds", "a,b"], "--seeds takes seeds separated by commas"),
+        (["--num-seeds", "0"], "--num-seeds takes a count of at least 1"),
+        (["--seeds", "1", "--num-seeds", "2"], "not allowed with argument"),
+    ):
+        with pytest.raises(SystemExit):
+            _config("--benchmark", "digits", *argv)
+        assert message in capsys.readouterr().err

@@ -169,7 +169,7 @@ def _children(pid: int) -> set[int]:
 def test_seed_processes_end_with_the_run_that_started_them(sig: int, cache: Path, tmp_path: Path) -> None:
     # Prepare: a parallel run long enough to be caught while its seeds train
     argv = [sys.executable, "-m", "fleetmerge.cli.main", "run", "--benchmark", "digits", "--preset", "smoke",
-            "--rounds", "400", "--seeds", "2", "--jobs", "2", "--cache", str(cache), "--out", str(tmp_path / "run")]  # fmt: skip
+            "--rounds", "400", "--num-seeds", "2", "--jobs", "2", "--cache", str(cache), "--out", str(tmp_path / "run")]  # fmt: skip
     # the run gets default signal handling even where this test inherited SIGINT ignored (a
     # background job's), as a run started from a terminal has it
     run = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,

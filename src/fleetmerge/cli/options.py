@@ -28,9 +28,23 @@ def csv_list(text: str) -> tuple[str, ...]:
 
 
 def _seeds(text: str) -> tuple[int, ...]:
-    if text.isdigit():
-        return tuple(range(int(text)))
-    return tuple(int(x) for x in csv_list(text))
+    """``--seeds``: always a list (``7`` is seed 7; ``0,4,7`` three seeds)."""
+    try:
+        return tuple(int(x) for x in csv_list(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--seeds takes seeds separated by commas, e.g. 0,1,2; got {text!r}"
+        ) from None
+
+
+def _count(text: str) -> int:
+    try:
+        count = int(text)
+    except ValueError:
+        count = 0
+    if count < 1:
+        raise argparse.ArgumentTypeError(f"--num-seeds takes a count of at least 1, got {text!r}")
+    return count
 
 
 def _option(text: str) -> tuple[str, Any]:
@@ -78,7 +92,11 @@ def _what_to_run(what: argparse._ArgumentGroup) -> None:
         "--robots says otherwise); the same as --option tasks=...",
     )
     what.add_argument("--robots", type=int, help="robots in the fleet (the preset's)")
-    what.add_argument("--seeds", type=_seeds, help="a count (3 = seeds 0,1,2) or a list (0,4,7)")
+    seeds = what.add_mutually_exclusive_group()
+    seeds.add_argument(
+        "--seeds", type=_seeds, help="the seeds, separated by commas: 0,4,7 (7 alone is seed 7)"
+    )
+    seeds.add_argument("--num-seeds", type=_count, help="seeds 0 to N-1 (--num-seeds 3 = --seeds 0,1,2)")
     what.add_argument(
         "--option",
         type=_option,
@@ -257,7 +275,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         "local_steps": args.local_steps,
         "fraction": args.fraction,
         "start": args.start,
-        "seeds": args.seeds,
+        "seeds": args.seeds or (tuple(range(args.num_seeds)) if getattr(args, "num_seeds", None) else None),
         "finetune_steps": args.finetune_steps,
         "joint_steps": getattr(args, "joint_steps", None),
         "eval_every": getattr(args, "eval_every", None),
