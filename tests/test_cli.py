@@ -249,3 +249,11 @@ def test_seeds_are_always_a_list_and_num_seeds_a_count(capsys) -> None:  # type:
         with pytest.raises(SystemExit):
             _config("--benchmark", "digits", *argv)
         assert message in capsys.readouterr().err
+
+
+def test_bare_fleetmerge_prints_its_help_and_how_to_start(capsys) -> None:  # type: ignore[no-untyped-def]
+    from fleetmerge.cli.main import main
+
+    assert main([]) == 0
+    out = capsys.readouterr().out
+    assert "usage: fleetmerge" in out and "start with: fleetmerge run" in out

@@ -284,11 +284,14 @@ def command_combine(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    words = list(argv if argv is not None else sys.argv[1:]) or ["run"]
+    words = list(argv if argv is not None else sys.argv[1:])
     args = parser.parse_args(words)
-    if args.command is None:
-        words = ["run"]
-        args = parser.parse_args(words)
+    if args.command is None:  # bare `fleetmerge`: what it can do, and the command that starts
+        parser.print_help()
+        print(
+            "\nstart with: fleetmerge run   (the built-in default fleet; fleetmerge run --help for options)"
+        )
+        return 0
     args.argv = words
     logging.basicConfig(
         level=logging.INFO if getattr(args, "verbose", False) else logging.WARNING,
