@@ -257,3 +257,16 @@ def test_bare_fleetmerge_prints_its_help_and_how_to_start(capsys) -> None:  # ty
     assert main([]) == 0
     out = capsys.readouterr().out
     assert "usage: fleetmerge" in out and "start with: fleetmerge run" in out
+
+
+def test_a_run_announces_where_it_writes_and_what_it_runs() -> None:
+    from pathlib import Path
+
+    from fleetmerge.cli.main import banner
+
+    text = banner(_config("--benchmark", "digits", "--preset", "smoke", "--seeds", "0,4"), Path("runs/x"))
+    assert text.splitlines()[0] == "fleetmerge run: digits (preset smoke), 3 robots"
+    assert "seeds 0, 4; methods local, fedavg" in text
+    assert "3 rounds x 20 local steps, fraction 1.0, start shared" in text
+    assert "writing to runs/x; --jobs N runs N seeds at once" in text
+    assert "resuming in runs/x; 2 seeds at once" in banner(_config(), Path("runs/x"), resumed=True, jobs=2)

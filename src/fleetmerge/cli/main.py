@@ -93,6 +93,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def banner(config: FleetConfig, out: Path, *, resumed: bool = False, jobs: int = 1) -> str:
+    """What a run is about to do, printed before any work: where it writes, what it runs."""
+    tasks = config.options.get("tasks")
+    fleet = f"{config.robots} robots" + (f" on {tasks}" if tasks else "")
+    schedule = f"{config.rounds} rounds x {config.local_steps} local steps, fraction {config.fraction}"
+    lines = [
+        f"fleetmerge run: {config.benchmark} (preset {config.preset}), {fleet}",
+        f"  seeds {', '.join(map(str, config.seeds))}; methods {', '.join(config.methods)}",
+        f"  iterative merging: {schedule}, start {config.start}",
+        f"  {'resuming in' if resumed else 'writing to'} {out}"
+        + (f"; {jobs} seeds at once" if jobs > 1 else "; --jobs N runs N seeds at once"),
+    ]
+    return "\n".join(lines)
+
+
 def expected_steps(config: FleetConfig) -> int:
     """Progress events one run emits (for the bar's total)."""
     per_seed = 0
@@ -161,6 +176,7 @@ def command_run(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / f"{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
     _interrupt_on_sigterm()
     done = rounds_done(out, config) if args.resume or args.extend else 0
+    print(banner(config, out, resumed=bool(args.resume or args.extend), jobs=args.jobs), file=sys.stderr)
     bar, progress = progress_bar(f"{config.benchmark}/{config.preset}", expected_steps(config), initial=done)
     try:
         if config.benchmark in RL_BENCHMARKS:  # online RL: robots learn from their own environments
