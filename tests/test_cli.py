@@ -270,3 +270,35 @@ def test_a_run_announces_where_it_writes_and_what_it_runs() -> None:
     assert "3 rounds x 20 local steps, fraction 1.0, start shared" in text
     assert "writing to runs/x; --jobs N runs N seeds at once" in text
     assert "resuming in runs/x; 2 seeds at once" in banner(_config(), Path("runs/x"), resumed=True, jobs=2)
+
+
+def test_help_version_and_configuration_errors_need_no_torch() -> None:
+    """`fleetmerge --help`, `--version` and a refused configuration answer without importing torch
+    (it costs seconds): a fresh interpreter runs them and reports what it imported."""
+    import subprocess
+    import sys
+
+    probe = (
+        "import sys\n"
+        "from fleetmerge.cli.main import main\n"
+        "try:\n"
+        "    main(sys.argv[1:])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "print('TORCH' if 'torch' in sys.modules else 'NO-TORCH')\n"
+    )
+    for argv in (
+        ["--help"],
+        ["--version"],
+        ["run", "--help"],
+        ["run", "--benchmark", "nope"],
+        ["run", "--rounds", "-1"],
+    ):
+        done = subprocess.run(
+            [sys.executable, "-c", probe, *argv], capture_output=True, text=True, timeout=60
+        )
+        assert done.stdout.strip().splitlines()[-1] == "NO-TORCH", (
+            argv,
+            done.stdout[-500:],
+            done.stderr[-500:],
+        )

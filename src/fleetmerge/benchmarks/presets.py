@@ -8,9 +8,8 @@ from collections.abc import Mapping
 from dataclasses import replace
 from typing import Any
 
-from fleetmerge.fleet.config import FleetConfig
-from fleetmerge.fleet.robot import TrainConfig
-from fleetmerge.merge import AlignConfig
+from fleetmerge.fleet.config import FleetConfig, TrainConfig
+from fleetmerge.merge.settings import AlignConfig
 
 _TOOLS_DEFAULT: Mapping[str, Any] = {
     "robots": 5,

@@ -12,19 +12,20 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.cli.options import add_cache_option, add_fleet_options, config_from_args, csv_list
-from fleetmerge.data.cache import default_cache
 from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
 
-__all__ = ["DEFAULT_BENCHMARK", "build_parser", "config_from_args", "main", "make_benchmark"]
+__all__ = ["DEFAULT_BENCHMARK", "build_parser", "config_from_args", "main"]
 
 DEFAULT_BENCHMARK = "metaworld"
 """What ``fleetmerge run`` runs with no arguments (a small Meta-World fleet; needs the metaworld extra)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
+    import fleetmerge
+
     parser = argparse.ArgumentParser(prog="fleetmerge", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"fleetmerge {fleetmerge.__version__}")
     sub = parser.add_subparsers(dest="command")
     run = sub.add_parser(
         "run", help=f"run a fleet end to end and compare methods (default: {DEFAULT_BENCHMARK})"
@@ -167,37 +168,53 @@ def _interrupt_on_sigterm() -> None:
         signal.signal(signal.SIGTERM, interrupt)
 
 
+def set_threads(args: argparse.Namespace) -> None:
+    """``--threads``: torch's CPU threads in this process (imports torch, so only when work starts)."""
+    if getattr(args, "threads", None):
+        import torch
+
+        torch.set_num_threads(args.threads)
+
+
 def command_run(args: argparse.Namespace) -> int:
+    config = config_from_args(args)  # before the heavy imports: a refused configuration answers at once
+    set_threads(args)
+    from fleetmerge.benchmarks.registry import make_benchmark
+    from fleetmerge.data.cache import default_cache
     from fleetmerge.eval.report import format_table
     from fleetmerge.runs.processes import SeedProcessError
     from fleetmerge.runs.run import RunDirError, run_fleet
 
-    config = config_from_args(args)
     out = args.out or Path("runs") / f"{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+    rl = config.benchmark in RL_BENCHMARKS  # online RL: robots learn from their own environments
+    for flag, given in (("--jobs", args.jobs != 1), ("--extend", args.extend)):
+        if rl and given:
+            raise SystemExit(f"fleetmerge run: {flag} is for the data benchmarks, not {config.benchmark}")
+    try:  # what can be refused is refused before anything starts
+        if rl:
+            from fleetmerge.fleet.rl.loop import check_config
+
+            check_config(config)
+        else:
+            benchmark = make_benchmark(config)
+    except (ValueError, ImportError) as err:
+        raise SystemExit(f"fleetmerge run: {err}") from None
     _interrupt_on_sigterm()
     done = rounds_done(out, config) if args.resume or args.extend else 0
     print(banner(config, out, resumed=bool(args.resume or args.extend), jobs=args.jobs), file=sys.stderr)
     bar, progress = progress_bar(f"{config.benchmark}/{config.preset}", expected_steps(config), initial=done)
     try:
-        if config.benchmark in RL_BENCHMARKS:  # online RL: robots learn from their own environments
+        if rl:
             from fleetmerge.runs.rl import run_rl_fleet
-
-            for flag, given in (("--jobs", args.jobs != 1), ("--extend", args.extend)):
-                if given:
-                    name = config.benchmark
-                    raise SystemExit(f"fleetmerge run: {flag} is for the data benchmarks, not {name}")
 
             summary = run_rl_fleet(config, out, resume=args.resume, progress=progress)
         else:
-            cache = args.cache or default_cache()
-            benchmark = make_benchmark(config)
-            resume = args.resume
             summary = run_fleet(
                 config,
                 benchmark,
                 out,
-                cache_dir=cache,
-                resume=resume,
+                cache_dir=args.cache or default_cache(),
+                resume=args.resume,
                 progress=progress,
                 jobs=args.jobs,
                 extend=args.extend,
@@ -247,6 +264,8 @@ def command_results(args: argparse.Namespace) -> int:
 
 
 def command_evaluate(args: argparse.Namespace) -> int:
+    from fleetmerge.benchmarks.registry import make_benchmark
+    from fleetmerge.data.cache import default_cache
     from fleetmerge.eval.report import plain_table
     from fleetmerge.runs.processes import SeedProcessError
     from fleetmerge.runs.rescore import HEADER, episodes_label, rescore_run, rows, write_page
@@ -313,16 +332,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.INFO if getattr(args, "verbose", False) else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
-    if getattr(args, "threads", None):
-        import torch
-
-        torch.set_num_threads(args.threads)
+    if args.command != "run":  # run sets them once its configuration is accepted
+        set_threads(args)
     if args.command == "flower":
         from fleetmerge.cli.flower import command_flower
 
         return command_flower(args)
     if args.command == "collect":
         from fleetmerge.cli.collect import command_collect
+        from fleetmerge.data.cache import default_cache
 
         return command_collect(args, args.cache or default_cache())
     commands = {

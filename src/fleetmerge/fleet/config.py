@@ -1,15 +1,15 @@
-"""The fleet run's configuration: one frozen dataclass and its validation (the presets per
+"""The fleet run's configuration: frozen dataclasses (the run, local training, the server optimiser)
+and their validation, importable without torch (the presets per
 benchmark are :mod:`fleetmerge.benchmarks.presets`)."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any
+from typing import Any, Literal
 
-from fleetmerge.fleet.robot import TrainConfig
-from fleetmerge.fleet.server import ServerOptConfig
-from fleetmerge.merge import AlignConfig
+from fleetmerge.merge.settings import AlignConfig
 
 MERGE_METHODS = ("fedavg", "git_rebasin", "fleet_merge")
 METHODS = (
@@ -28,6 +28,131 @@ STARTS = ("shared", "independent")
 
 RL_BENCHMARKS = ("cartpole", "metaworld-rl")
 """Benchmarks run by the online-RL fleet (``fleetmerge.fleet.rl``) instead of behaviour cloning."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Local optimisation settings (a fresh optimiser every local phase, as in FedAvg)."""
+
+    batch_size: int = 64
+    """Windows per gradient step."""
+    lr: float = 1e-3
+    """Learning rate."""
+    weight_decay: float = 0.0
+    """Weight decay (decoupled for AdamW, L2 for SGD)."""
+    grad_clip: float = 1.0
+    """Gradient norm clip (0 disables)."""
+    optimizer: str = "adamw"
+    """``adamw``, or ``sgd`` (plain, the client side of a server optimiser: docs/fleet.md)."""
+
+    def __post_init__(self) -> None:
+        if self.optimizer not in ("adamw", "sgd"):
+            raise ValueError(f"unknown optimizer {self.optimizer!r}; choose adamw or sgd")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr must be a positive number, got {self.lr}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+
+
+SERVER_OPTIMISERS = ("none", "momentum", "adam")
+SERVER_SCHEDULES = ("constant", "cosine")
+
+
+@dataclass(frozen=True)
+class ServerOptConfig:
+    """The server optimiser applied to each round's merge (docs/fleet.md, "Server optimisers").
+
+    The merge's move ``d = merged - anchor`` is a pseudo-gradient step ``-d`` (Reddi et al. 2021,
+    "Adaptive Federated Optimization"):
+
+    - ``none``: the next anchor is the merge (FedAvg, and every merger as published);
+    - ``momentum``: ``m <- momentum * m + d``, ``anchor + lr * m`` (FedAvgM, Hsu et al. 2019;
+      ``lr = 1, momentum = 0`` is ``none``);
+    - ``adam``: Adam on ``-d`` with step ``lr`` and ``(momentum, beta2, eps)`` (FedAdam). With
+      robots that take one plain SGD step per round (``client_opt="sgd"``), this is Adam on the
+      fleet's pooled, sample-weighted gradient (each robot's clipped first): joint training
+      without pooling data.
+
+    ``client_opt`` / ``client_lr`` set the robots' optimiser in the rounds of iterative merging
+    only (``None``: the run's ``train`` settings); local, one-shot, joint and fine-tuning training
+    keep ``train``, so the references stay what they were.
+    """
+
+    name: Literal["none", "momentum", "adam"] = "none"
+    lr: float | None = None
+    """Server step size (``momentum``: a multiple of the merge's move, default 1; ``adam``: Adam's
+    lr, default 1e-3). ``None`` resolves to the optimiser's default at construction."""
+    momentum: float = 0.9
+    """``momentum``'s decay, or Adam's beta1."""
+    beta2: float = 0.99
+    """Adam's second-moment decay."""
+    eps: float = 1e-8
+    """Adam's denominator floor."""
+    client_opt: str | None = None
+    """The robots' optimiser in rounds (``adamw`` or ``sgd``; ``None``: ``train.optimizer``)."""
+    client_lr: float | None = None
+    """The robots' learning rate in rounds (``None``: ``train.lr``)."""
+    schedule: Literal["constant", "cosine"] = "constant"
+    """The server step over the run: ``constant``, or ``cosine`` decay from ``lr`` in round 0 towards
+    0 after the last round (``lr * (1 + cos(pi * r / rounds)) / 2`` in round ``r``)."""
+    lr_after: tuple[tuple[int, float], ...] = ()
+    """Steps down (or up) of the constant schedule: ``((r1, lr1), (r2, lr2), ...)``, from round
+    ``r1`` (0-based) on the step is ``lr1``, from ``r2`` on ``lr2``; rounds increasing. A round's step
+    does not depend on the run's length, so a run given more rounds with a new entry at or after its
+    last round (``fleetmerge run --extend``) is the longer run a fresh start gives."""
+
+    def __post_init__(self) -> None:
+        if self.name not in SERVER_OPTIMISERS:
+            raise ValueError(
+                f"unknown server optimiser {self.name!r}; choose one of {list(SERVER_OPTIMISERS)}"
+            )
+        if self.lr is None:
+            object.__setattr__(self, "lr", 1e-3 if self.name == "adam" else 1.0)
+        if not (math.isfinite(self.step_size) and self.step_size > 0):
+            raise ValueError(f"server lr must be a positive number, got {self.lr}")
+        if not (0.0 <= self.momentum < 1.0 and 0.0 <= self.beta2 < 1.0):
+            raise ValueError(
+                f"server momentum and beta2 must lie in [0, 1), got {self.momentum}, {self.beta2}"
+            )
+        if not self.eps > 0:
+            raise ValueError(f"server eps must be positive, got {self.eps}")
+        if self.schedule not in SERVER_SCHEDULES:
+            raise ValueError(
+                f"unknown server lr schedule {self.schedule!r}; choose one of {list(SERVER_SCHEDULES)}"
+            )
+        steps = tuple((int(r), float(lr)) for r, lr in self.lr_after)  # from JSON: lists
+        object.__setattr__(self, "lr_after", steps)
+        starts = [r for r, _ in steps]
+        if any(r < 0 for r in starts) or starts != sorted(set(starts)):
+            raise ValueError(f"server lr_after rounds must be >= 0 and increasing, got {starts}")
+        if any(not (math.isfinite(lr) and lr > 0) for _, lr in steps):
+            raise ValueError(f"server lr_after steps must be positive numbers, got {[lr for _, lr in steps]}")
+        if steps and self.schedule != "constant":
+            raise ValueError(f"server lr_after steps the constant schedule, not {self.schedule}")
+        if self.client_opt not in (None, "adamw", "sgd"):
+            raise ValueError(f"unknown client optimiser {self.client_opt!r}; choose adamw or sgd")
+        if self.client_lr is not None and not (math.isfinite(self.client_lr) and self.client_lr > 0):
+            raise ValueError(f"client lr must be a positive number, got {self.client_lr}")
+
+    @property
+    def active(self) -> bool:
+        return self.name != "none"
+
+    @property
+    def step_size(self) -> float:
+        """``lr``, resolved (never ``None`` after construction)."""
+        assert self.lr is not None
+        return self.lr
+
+    def lr_scale(self, r: int, rounds: int) -> float:
+        """The multiple of ``lr`` that round ``r`` (0-based) of ``rounds`` uses under ``schedule``
+        (and ``lr_after``)."""
+        if self.schedule == "constant":
+            stepped = next((lr for start, lr in reversed(self.lr_after) if r >= start), None)
+            return 1.0 if stepped is None else stepped / self.step_size
+        if not 0 <= r < rounds:
+            raise ValueError(f"round {r} lies outside a {rounds}-round schedule")
+        return 0.5 * (1.0 + math.cos(math.pi * r / rounds))
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from torch.func import functional_call
 
 from fleetmerge.data import Episode, SequenceWindows, WindowBatch, raw_nbytes, read_episodes
 from fleetmerge.fleet.benchmark import LossKind, RobotDataset, bc_loss
+from fleetmerge.fleet.config import TrainConfig
 from fleetmerge.fleet.methods import aligns_on_robot
 from fleetmerge.merge import AlignConfig, aligned_model, soft_align
 from fleetmerge.policies import Normalizer, RecurrentCore
@@ -31,30 +32,6 @@ def derive_seed(*parts: Any) -> int:
     """A 63-bit seed from any parts (run seed, phase, robot, round): stable across processes."""
     digest = hashlib.sha256(repr(parts).encode()).digest()
     return int.from_bytes(digest[:8], "little") >> 1
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Local optimisation settings (a fresh optimiser every local phase, as in FedAvg)."""
-
-    batch_size: int = 64
-    """Windows per gradient step."""
-    lr: float = 1e-3
-    """Learning rate."""
-    weight_decay: float = 0.0
-    """Weight decay (decoupled for AdamW, L2 for SGD)."""
-    grad_clip: float = 1.0
-    """Gradient norm clip (0 disables)."""
-    optimizer: str = "adamw"
-    """``adamw``, or ``sgd`` (plain, the client side of a server optimiser: docs/fleet.md)."""
-
-    def __post_init__(self) -> None:
-        if self.optimizer not in ("adamw", "sgd"):
-            raise ValueError(f"unknown optimizer {self.optimizer!r}; choose adamw or sgd")
-        if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"lr must be a positive number, got {self.lr}")
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
 
 
 @dataclass(frozen=True)

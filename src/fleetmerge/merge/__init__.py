@@ -1,35 +1,73 @@
 """How models are aligned and combined: plain functions over state dicts.
 
-Every merger has the signature ``merger(spec, models, weights=None, **options) -> MergeResult``.
+Every merger has the signature ``merger(spec, models, weights=None, **options) -> MergeResult``;
+:data:`MERGERS` is the one registry of them.
+
+Names are imported on first use (PEP 562), so that reading the settings
+(``fleetmerge.merge.settings.AlignConfig``) does not import torch: the command line builds its
+options from them, and ``fleetmerge --help`` stays fast.
 """
 
+from __future__ import annotations
+
+import importlib
 from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Any
 
-from fleetmerge.merge.alignment import AlignConfig, Alignment, LossFn, aligned_model, soft_align, start_perms
-from fleetmerge.merge.average import fedavg, interpolate, weighted_average
-from fleetmerge.merge.barrier import BarrierCurve, barrier
-from fleetmerge.merge.fleet_merge import fleet_merge
-from fleetmerge.merge.matching import matching_objective, weight_matching
-from fleetmerge.merge.rebasin import git_rebasin
-from fleetmerge.merge.result import MergeInputError, MergeResult, check_models
-from fleetmerge.merge.sinkhorn import SinkhornWarmStart, sinkhorn, sinkhorn_unrolled
+if TYPE_CHECKING:
+    from fleetmerge.merge.alignment import Alignment, LossFn, aligned_model, soft_align, start_perms
+    from fleetmerge.merge.average import fedavg, interpolate, weighted_average
+    from fleetmerge.merge.barrier import BarrierCurve, barrier
+    from fleetmerge.merge.fleet_merge import fleet_merge
+    from fleetmerge.merge.matching import matching_objective, weight_matching
+    from fleetmerge.merge.rebasin import git_rebasin
+    from fleetmerge.merge.result import MergeInputError, MergeResult, check_models
+    from fleetmerge.merge.settings import AlignConfig
+    from fleetmerge.merge.sinkhorn import SinkhornWarmStart, sinkhorn, sinkhorn_unrolled
 
-Merger = Callable[..., MergeResult]
+    Merger = Callable[..., MergeResult]
+    MERGERS: Mapping[str, Merger]
 
-MERGERS: Mapping[str, Merger] = {
-    "fedavg": fedavg,
-    "git_rebasin": git_rebasin,
-    "fleet_merge": fleet_merge,
+HOMES = {
+    "alignment": ("Alignment", "LossFn", "aligned_model", "soft_align", "start_perms"),
+    "average": ("fedavg", "interpolate", "weighted_average"),
+    "barrier": ("BarrierCurve", "barrier"),
+    "fleet_merge": ("fleet_merge",),
+    "matching": ("matching_objective", "weight_matching"),
+    "rebasin": ("git_rebasin",),
+    "result": ("MergeInputError", "MergeResult", "check_models"),
+    "settings": ("AlignConfig",),
+    "sinkhorn": ("SinkhornWarmStart", "sinkhorn", "sinkhorn_unrolled"),
 }
-"""The one registry: merger name -> function, used at the configuration boundary."""
+"""Module (under ``fleetmerge.merge``) -> the public names it defines."""
+
+_MODULE_OF = {name: module for module, names in HOMES.items() for name in names}
+
+
+def __getattr__(name: str) -> Any:
+    if name == "MERGERS":
+        value: Any = {
+            "fedavg": __getattr__("fedavg"),
+            "git_rebasin": __getattr__("git_rebasin"),
+            "fleet_merge": __getattr__("fleet_merge"),
+        }
+    elif name == "Merger":
+        value = Callable[..., __getattr__("MergeResult")]
+    elif name in _MODULE_OF:
+        value = getattr(importlib.import_module(f"fleetmerge.merge.{_MODULE_OF[name]}"), name)
+    else:
+        raise AttributeError(f"module 'fleetmerge.merge' has no attribute {name!r}")
+    globals()[name] = value
+    return value
 
 
 def get_merger(name: str) -> Merger:
     """The merger called ``name``; an unknown name lists the valid ones."""
+    mergers: Mapping[str, Merger] = __getattr__("MERGERS")
     try:
-        return MERGERS[name]
+        return mergers[name]
     except KeyError:
-        raise ValueError(f"unknown merger {name!r}; choose one of {sorted(MERGERS)}") from None
+        raise ValueError(f"unknown merger {name!r}; choose one of {sorted(mergers)}") from None
 
 
 __all__ = [
