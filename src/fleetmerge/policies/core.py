@@ -128,7 +128,7 @@ def mixture_mode(out: torch.Tensor, components: int) -> torch.Tensor:
 
 
 @contextmanager
-def _plain_cpu_rnn() -> Iterator[None]:
+def plain_cpu_rnn() -> Iterator[None]:
     """Run RNNs without oneDNN: its CPU LSTM costs ~18 ms per call against ~0.15 ms natively for
     one-step acting (measured on this project's 2-core machines), and is no faster for training."""
     previous = torch.backends.mkldnn.enabled
@@ -179,7 +179,7 @@ class RecurrentCore(nn.Module):
     def forward(self, obs: torch.Tensor, state: State | None = None) -> tuple[torch.Tensor, State]:
         if state is None:
             state = self.initial_state(obs.shape[0], obs.device)
-        with _plain_cpu_rnn():
+        with plain_cpu_rnn():
             features, next_state = self.rnn(self.encoder(obs), state)
         out: torch.Tensor = self.head(features)
         return out, next_state

@@ -21,6 +21,7 @@ from torch.nn.utils.rnn import pack_padded_sequence, pad_sequence
 
 from fleetmerge.fleet.rl.actions import ActionHead, Categorical, Gaussian
 from fleetmerge.policies import PolicyConfig, RecurrentCore, State
+from fleetmerge.policies.core import plain_cpu_rnn
 from fleetmerge.symmetry import AxisPerm, PermutationSpec
 
 AgentState = tuple[State, State | None]
@@ -168,7 +169,7 @@ def _final_state(core: RecurrentCore, histories: Sequence[np.ndarray], scale: to
     lengths = torch.tensor([len(s) for s in seqs])
     features = core.encoder(pad_sequence(seqs, batch_first=True))
     packed = pack_padded_sequence(features, lengths, batch_first=True, enforce_sorted=False)
-    with torch.backends.mkldnn.flags(enabled=False):
+    with plain_cpu_rnn():  # not mkldnn.flags: it also sets allow_tf32, which warns on every call
         _, final = core.rnn(packed)
     index = torch.tensor(rows)
     if isinstance(state, tuple) and isinstance(final, tuple):
