@@ -71,9 +71,21 @@ def test_an_interrupted_run_resumes_to_the_same_numbers(cache: Path, tmp_path: P
     assert not (tmp_path / "b" / "summary.json").exists()
     with pytest.raises(RunDirError, match="--resume"):
         run_fleet(config, make_benchmark(config), tmp_path / "b", cache_dir=cache)
-    resumed = run_fleet(config, make_benchmark(config), tmp_path / "b", cache_dir=cache, resume=True)
+    from fleetmerge.cli.main import rounds_done
+
+    events: list[str] = []
+    before = rounds_done(tmp_path / "b", config)
+    resumed = run_fleet(
+        config, make_benchmark(config), tmp_path / "b", cache_dir=cache, resume=True, progress=events.append
+    )
     for name, method in straight["methods"].items():
         assert resumed["methods"][name]["per_task"] == method["per_task"], name
+    # the resumed run's bar starts at the stored rounds and every other step reports: it ends full
+    assert before + len(events) == expected_steps(config)
+    # its total time counts both processes that worked on it
+    processes = json.loads((tmp_path / "b" / "processes.json").read_text())
+    assert [p["finished"] for p in processes] == [False, True]
+    assert resumed["wall_s_total"] == pytest.approx(sum(p["wall_s"] for p in processes))
 
 
 @dataclass

@@ -215,7 +215,8 @@ def run_oneshot(fleet: Fleet, method: str, locals_: list[Params]) -> dict[str, A
     """Merge the independently trained local policies once."""
     name = fleet.key(f"oneshot_{method}", "result")
     done = fleet.store.record(name)
-    if done is not None:
+    if done is not None:  # reused: reported as done all the same, so a resumed run's bar completes
+        fleet.progress(f"one-shot {method}")
         return done
     start = time.perf_counter()
     result, extra = merge_apart(fleet, method, locals_, fleet.robots, "oneshot", fleet.seed)
@@ -304,6 +305,7 @@ def run_joint(fleet: Fleet) -> tuple[Params, dict[str, Any]]:
     name = fleet.key("joint", "result")
     done = fleet.store.record(name)
     if done is not None:
+        fleet.progress("joint")
         return fleet.store.params(name, fleet.device), done
     start = time.perf_counter()
     episodes = [ep for d in fleet.data.robots for ep in read_normalised(d, fleet.obs_norm, fleet.act_norm)]

@@ -24,6 +24,8 @@ from typing import Any
 
 from fleetmerge.eval.report import read_metrics, resume_hint
 from fleetmerge.fleet.config import FleetConfig
+from fleetmerge.fleet.store import RunStore
+from fleetmerge.policies import write_json_atomic
 from fleetmerge.runs.run import (
     RunDirError,
     config_differences,
@@ -32,8 +34,6 @@ from fleetmerge.runs.run import (
     versions,
     write_outputs,
 )
-from fleetmerge.fleet.store import RunStore
-from fleetmerge.policies import write_json_atomic
 
 SOURCE_KEYS = ("engine",)
 """Summary entries the runs must agree on to be combined (which engine ran them: in-process or Flower)."""

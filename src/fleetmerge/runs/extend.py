@@ -23,9 +23,9 @@ from dataclasses import replace
 from pathlib import Path
 
 from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
-from fleetmerge.runs.rundir import RunDirError, config_differences, read_run_config, versions
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies import write_json_atomic
+from fleetmerge.runs.rundir import RunDirError, config_differences, read_run_config, versions
 
 
 def _refusal(saved: FleetConfig, config: FleetConfig) -> str | None:

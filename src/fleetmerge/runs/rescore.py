@@ -29,10 +29,10 @@ from fleetmerge.eval.results import SOLVED, page_header
 from fleetmerge.fleet.benchmark import Benchmark
 from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
 from fleetmerge.fleet.phases import Fleet, build_fleet
-from fleetmerge.runs.processes import run_seeds_in_processes, seed_progress
-from fleetmerge.runs.run import read_run_config, resolve_device
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies.policy import write_json_atomic, write_text_atomic
+from fleetmerge.runs.processes import run_seeds_in_processes, seed_progress
+from fleetmerge.runs.run import read_run_config, resolve_device
 from fleetmerge.symmetry.spec import Params
 
 NOT_KEPT = {f"{m}+finetune": "the fine-tuned copies' weights are not kept" for m in MERGE_METHODS}

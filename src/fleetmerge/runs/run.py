@@ -18,8 +18,7 @@ import numpy as np
 import torch
 
 from fleetmerge.fleet.benchmark import Benchmark
-from fleetmerge.fleet.config import MERGE_METHODS, FleetConfig
-from fleetmerge.runs.extend import earlier_wall_s, prepare_extension
+from fleetmerge.fleet.config import FleetConfig
 from fleetmerge.fleet.phases import (
     Fleet,
     UpdateHook,
@@ -31,19 +30,22 @@ from fleetmerge.fleet.phases import (
     run_local,
     run_oneshot,
 )
-from fleetmerge.runs.processes import bound_cpu_heap, run_seeds_in_processes, seed_progress
-from fleetmerge.runs.rundir import (
-    RunDirError,
-    config_differences,
-    prepare_run_dir,
-    read_run_config,
-    resolve_device,
-    versions,
-)
 from fleetmerge.fleet.rounds import round_metrics
 from fleetmerge.fleet.seed import Phases, run_methods
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies import write_json_atomic, write_text_atomic
+from fleetmerge.runs.extend import earlier_wall_s, prepare_extension
+from fleetmerge.runs.processes import bound_cpu_heap, run_seeds_in_processes, seed_progress
+from fleetmerge.runs.rundir import (
+    RunDirError,
+    config_differences,
+    earlier_processes_s,
+    prepare_run_dir,
+    read_run_config,
+    record_process,
+    resolve_device,
+    versions,
+)
 from fleetmerge.symmetry.spec import Params
 
 __all__ = [  # the run-directory helpers live in fleet.rundir; importing them from here still works
@@ -146,23 +148,18 @@ def run_fleet(
     if extend:  # a run in out, given more rounds
         prepare_extension(out, config)
     prepare_run_dir(out, config, resume or extend)
-    spent = earlier_wall_s(out)  # seconds of the rounds run before an extension (0 without one)
+    before = earlier_processes_s(out)  # every earlier process on this run (None: not recorded)
+    spent = earlier_wall_s(out) if before is None else before
     device = resolve_device(config.device)
-    store = RunStore(out)
     start = time.perf_counter()
-    emit = progress or (lambda _: None)
     parallel = jobs > 1 and len(config.seeds) > 1
-    if parallel:
-        outcomes: dict[int, SeedOutcome] = run_seeds_in_processes(
-            config, benchmark, out, cache_dir, device, jobs, emit, _seed_in_process
-        )
-    else:
-        outcomes = {}
-        for seed in config.seeds:
-            fleet = build_fleet(config, benchmark, seed, cache_dir=cache_dir, store=store, device=device)
-            fleet.progress = emit
-            fleet.update_hook = update_hook
-            outcomes[seed] = (*run_seed(fleet), fleet.pooling_bytes, fleet.param_bytes)
+    finished = False
+    try:
+        outcomes = _run_seeds(config, benchmark, out, cache_dir, device, progress, update_hook, jobs)
+        finished = True
+    finally:
+        elapsed = time.perf_counter() - start
+        record_process(out, elapsed, finished)
     per_seed, metrics, barriers = {}, [], {}
     for seed in config.seeds:  # in the configuration's order, however the seeds were run
         results, rows, barriers[str(seed)], data_bytes, param_bytes = outcomes[seed]
@@ -173,13 +170,37 @@ def run_fleet(
         "pooling_bytes": data_bytes,
         "param_bytes": param_bytes,
         "barriers": barriers,
-        "wall_s_total": spent + time.perf_counter() - start,
+        "wall_s_total": spent + elapsed,
     }
     if parallel:  # recorded only when seeds shared the machine
         extra["jobs"] = min(jobs, len(config.seeds))
     summary = summarise(config, per_seed, extra)
     write_outputs(out, summary, metrics)
     return summary
+
+
+def _run_seeds(
+    config: FleetConfig,
+    benchmark: Benchmark,
+    out: Path,
+    cache_dir: Path,
+    device: torch.device,
+    progress: Callable[[str], None] | None,
+    update_hook: UpdateHook | None,
+    jobs: int,
+) -> dict[int, SeedOutcome]:
+    """Every seed of ``config``: in this process, or ``jobs`` at once in their own processes."""
+    emit = progress or (lambda _: None)
+    if jobs > 1 and len(config.seeds) > 1:
+        return run_seeds_in_processes(config, benchmark, out, cache_dir, device, jobs, emit, _seed_in_process)
+    outcomes = {}
+    store = RunStore(out)
+    for seed in config.seeds:
+        fleet = build_fleet(config, benchmark, seed, cache_dir=cache_dir, store=store, device=device)
+        fleet.progress = emit
+        fleet.update_hook = update_hook
+        outcomes[seed] = (*run_seed(fleet), fleet.pooling_bytes, fleet.param_bytes)
+    return outcomes
 
 
 SeedOutcome = tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, Any], int, int]

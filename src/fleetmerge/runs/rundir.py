@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import platform
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -90,3 +89,24 @@ def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
         raise RunDirError(f"{out} exists and is not a fleetmerge run directory; choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic({"config": config.to_json(), "versions": versions()}, config_path)
+
+
+PROCESSES = "processes.json"
+"""Every process that worked on a run, with its wall seconds (a resumed run counts them all)."""
+
+
+def earlier_processes_s(out: Path) -> float | None:
+    """Wall seconds of the processes that worked on ``out`` before this one; ``None`` for a run
+    started before processes were recorded."""
+    path = Path(out) / PROCESSES
+    if not path.exists():
+        return None
+    return float(sum(p["wall_s"] for p in json.loads(path.read_text())))
+
+
+def record_process(out: Path, wall_s: float, finished: bool) -> None:
+    """Add this process's wall seconds to ``out/processes.json`` (also when it was interrupted)."""
+    path = Path(out) / PROCESSES
+    done = json.loads(path.read_text()) if path.exists() else []
+    done.append({"wall_s": wall_s, "finished": finished})
+    write_json_atomic(done, path)

@@ -170,7 +170,8 @@ def run_oneshot(fleet: RLFleet, method: str, locals_: list[Params]) -> dict[str,
     """Merge the independently learnt local policies once."""
     name = fleet.key(f"oneshot_{method}", "result")
     done = fleet.store.record(name)
-    if done is not None:
+    if done is not None:  # reused: reported as done all the same, so a resumed run's bar completes
+        fleet.progress(f"one-shot {method}")
         return done
     start = time.perf_counter()
     comm = 2 * len(locals_) * fleet.param_bytes
@@ -271,6 +272,7 @@ def run_joint(fleet: RLFleet) -> dict[str, Any]:
     name = fleet.key("joint", "result")
     done = fleet.store.record(name)
     if done is not None:
+        fleet.progress("joint")
         return done
     start = time.perf_counter()
     agent = fleet.new_agent("joint")
