@@ -37,7 +37,7 @@ from fleetmerge.fleet.robot import (
 )
 from fleetmerge.fleet.rounds import Rounds, UpdateHook, run_rounds
 from fleetmerge.fleet.server import ServerResult, screen_updates
-from fleetmerge.fleet.store import RunStore
+from fleetmerge.fleet.store import RunStore, evaluation_settings, fingerprint
 from fleetmerge.merge import MergeResult
 from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy, pool_normalizers
 from fleetmerge.symmetry import PermutationSpec, moved_fraction
@@ -86,7 +86,16 @@ class Fleet:
         return RecurrentPolicy(core, self.obs_norm, self.act_norm)
 
     def evaluate(self, params: Params, tasks: Sequence[str] | None = None) -> dict[str, float]:
-        return self.benchmark.evaluate(self.policy(params), list(tasks or self.tasks), self.data)
+        """The benchmark's scores of ``params`` on ``tasks`` (all by default). Weights this seed has
+        already scored with the same evaluation settings are read back, not scored again: the
+        evaluation is deterministic, and methods that return the same weights (FedAvg, Git Re-Basin
+        and FLEET-MERGE when nothing moves) would otherwise pay for it two or three times."""
+        chosen = list(tasks or self.tasks)
+        name = self.key("evaluations", fingerprint(params, chosen, evaluation_settings(self.benchmark)))
+        record = self.store.computed(
+            name, lambda: {"per_task": self.benchmark.evaluate(self.policy(params), chosen, self.data)}
+        )
+        return dict(record["per_task"])
 
     @cached_property
     def param_bytes(self) -> int:

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -86,3 +88,26 @@ class RunStore:
             raise ValueError(
                 f"checkpoint {path} is unreadable ({err}); delete it and its .json to redo"
             ) from err
+
+
+def fingerprint(params: Mapping[str, torch.Tensor], *parts: Any) -> str:
+    """A short content hash of ``params`` (names, dtypes, shapes, values) and ``parts`` (JSON)."""
+    digest = hashlib.sha256()
+    for name in sorted(params):
+        value = params[name].detach().cpu().contiguous()
+        digest.update(f"{name}:{value.dtype}:{tuple(value.shape)}".encode())
+        digest.update(value.view(torch.uint8).numpy().tobytes() if value.numel() else b"")
+    digest.update(json.dumps(parts, sort_keys=True, default=str).encode())
+    return digest.hexdigest()[:24]
+
+
+def evaluation_settings(benchmark: Any) -> dict[str, Any]:
+    """What decides a benchmark's scores besides the policy: its dataclass settings (a re-scoring with
+    more or other episodes is another evaluation)."""
+    if dataclasses.is_dataclass(benchmark):
+        return {
+            f.name: getattr(benchmark, f.name)
+            for f in dataclasses.fields(benchmark)
+            if f.init and not f.name.startswith("_")
+        }
+    return {"benchmark": type(benchmark).__name__}
