@@ -1,4 +1,7 @@
-"""The README's ten lines: derive a spec, merge five recurrent policies three ways."""
+"""The README's ten lines: derive a spec, merge five recurrent policies three ways.
+
+Runs in about 10 s on one core (fleetmerge's merges use one torch thread unless told otherwise:
+``fleetmerge.threads.set_threads``)."""
 
 import torch
 
@@ -12,4 +15,6 @@ merged = fleet_merge(spec, models).params  # N models at once, each aligned to t
 baseline = fedavg(spec, models).params  # the same signature for every merger
 rebasin = git_rebasin(spec, models)  # .params, .perms (one per model), .info
 policies[0].load_state_dict(merged)
-print(policies[0](torch.zeros(1, 4, 8))[0].shape, rebasin.info["sweeps"], "sweeps")
+actions = policies[0](torch.zeros(1, 4, 8))[0]  # the merged policy runs like any other
+print(f"5 policies merged three ways; the FLEET-MERGE policy's actions for 4 steps: {tuple(actions.shape)}")
+print(f"Git Re-Basin's weight matching converged in {rebasin.info['sweeps']} sweeps")

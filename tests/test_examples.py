@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_quickstart_runs(capsys: pytest.CaptureFixture[str]) -> None:
     runpy.run_path(str(ROOT / "examples" / "quickstart.py"), run_name="__main__")
-    assert "torch.Size([1, 4, 2])" in capsys.readouterr().out
+    assert "actions for 4 steps: (1, 4, 2)" in capsys.readouterr().out
 
 
 def test_readme_shows_the_quickstart_code() -> None:

@@ -12,6 +12,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "fleetmerge"
 
 FLOORS = {
     "symmetry": 0,
+    "threads": 0,
     "merge": 1,
     "policies": 1,
     "data": 2,

@@ -173,7 +173,10 @@ def set_threads(args: argparse.Namespace) -> None:
     if getattr(args, "threads", None):
         import torch
 
+        from fleetmerge.threads import set_threads as library_threads
+
         torch.set_num_threads(args.threads)
+        library_threads(args.threads)  # the merges and run_fleet keep to it too
 
 
 def command_run(args: argparse.Namespace) -> int:

@@ -9,6 +9,7 @@ import torch
 
 from fleetmerge.merge.result import MergeResult, check_models, normalise_weights
 from fleetmerge.symmetry.spec import Params, PermutationSpec, identity_perms
+from fleetmerge.threads import with_cpu_threads
 
 
 def weighted_average(models: Sequence[Mapping[str, torch.Tensor]], weights: Sequence[float]) -> Params:
@@ -36,6 +37,7 @@ def interpolate(a: Mapping[str, torch.Tensor], b: Mapping[str, torch.Tensor], la
     }
 
 
+@with_cpu_threads
 def fedavg(
     spec: PermutationSpec,
     models: Sequence[Mapping[str, torch.Tensor]],

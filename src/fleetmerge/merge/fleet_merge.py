@@ -45,10 +45,12 @@ from fleetmerge.merge.average import weighted_average
 from fleetmerge.merge.rebasin import leave_one_out_mean, merge_many
 from fleetmerge.merge.result import MergeResult, check_models, normalise_weights
 from fleetmerge.symmetry.spec import Params, Perms, PermutationSpec, apply_permutation
+from fleetmerge.threads import with_cpu_threads
 
 log = logging.getLogger(__name__)
 
 
+@with_cpu_threads
 def fleet_merge(
     spec: PermutationSpec,
     models: Sequence[Mapping[str, torch.Tensor]],

@@ -13,6 +13,7 @@ from fleetmerge.merge.average import weighted_average
 from fleetmerge.merge.matching import weight_matching
 from fleetmerge.merge.result import MergeResult, check_models, normalise_weights
 from fleetmerge.symmetry.spec import Params, Perms, PermutationSpec, apply_permutation, identity_perms
+from fleetmerge.threads import with_cpu_threads
 
 
 def leave_one_out_mean(total: Params, model: Mapping[str, torch.Tensor], weight: float) -> Params:
@@ -21,6 +22,7 @@ def leave_one_out_mean(total: Params, model: Mapping[str, torch.Tensor], weight:
     return {k: (v - weight * model[k]) / rest if v.is_floating_point() else v for k, v in total.items()}
 
 
+@with_cpu_threads
 def git_rebasin(
     spec: PermutationSpec,
     models: Sequence[Mapping[str, torch.Tensor]],

@@ -47,6 +47,7 @@ from fleetmerge.runs.rundir import (
     versions,
 )
 from fleetmerge.symmetry.spec import Params
+from fleetmerge.threads import with_cpu_threads
 
 __all__ = [  # the run-directory helpers live in fleet.rundir; importing them from here still works
     "RunDirError",
@@ -119,6 +120,7 @@ def summarise(
     }
 
 
+@with_cpu_threads
 def run_fleet(
     config: FleetConfig,
     benchmark: Benchmark,
