@@ -278,6 +278,9 @@ def test_report_and_results_say_which_it_is_a_missing_directory_a_non_run_or_an_
             main([command[0], str(tmp_path / "nope"), *command[1:]])
         with pytest.raises(SystemExit, match="empty is not a fleetmerge run directory"):
             main([command[0], str(tmp_path / "empty"), *command[1:]])
-        hint = r"unfinished has not finished \(no summary.json yet\): run the command that started it again with --resume"
+        hint = (
+            r"unfinished has not finished \(no summary.json yet\), nor any method of any seed: run the "
+            "command that started it again with --resume"
+        )
         with pytest.raises(SystemExit, match=hint):
             main([command[0], str(tmp_path / "unfinished"), *command[1:]])

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import torch
@@ -21,6 +21,9 @@ CLASSES = 10
 @dataclass
 class DigitsFleet:
     """Each robot holds a non-iid share of the digits; score = per-class test accuracy."""
+
+    score_name: ClassVar[str] = "test accuracy on each digit class (the task), from the held-out split"
+    """What the score is, in the words of the run's table (``fleetmerge.eval.reading``)."""
 
     robots: int = 5
     """Number of robots."""

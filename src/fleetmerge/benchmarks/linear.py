@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 from fleetmerge.data import Episode, dataset_info, write_episodes
 from fleetmerge.envs.linear import LinearSystem, expert_demonstrations, sample_systems, score
@@ -16,6 +16,11 @@ from fleetmerge.policies import PolicyConfig, RecurrentPolicy
 @dataclass
 class LinearFleet:
     """Robot ``i`` holds LQG demonstrations on system ``i``; score = optimal / achieved cost."""
+
+    score_name: ClassVar[str] = (
+        "the LQG expert's cost over the policy's on each robot's system (the expert scores 1)"
+    )
+    """What the score is, in the words of the run's table (``fleetmerge.eval.reading``)."""
 
     robots: int = 4
     """Number of robots (one system each)."""

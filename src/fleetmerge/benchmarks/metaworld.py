@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
@@ -26,6 +26,9 @@ def demo_dir(cache_dir: Path, onehot: bool, seed: int) -> Path:
 @dataclass
 class MetaWorldFleet:
     """Robots hold demonstrations of their task(s); score = success rate per task."""
+
+    score_name: ClassVar[str] = "the success rate of closed-loop episodes on each Meta-World task"
+    """What the score is, in the words of the run's table (``fleetmerge.eval.reading``)."""
 
     robots: int = 5
     """Robots; the tasks are dealt round-robin (robots > tasks gives several robots per task)."""

@@ -22,7 +22,7 @@ import importlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
@@ -98,6 +98,9 @@ def demo_dir(
 @dataclass
 class ToolsFleet:
     """Robot ``i`` holds demonstrations of pair ``i % len(pairs)``; score = success rate per pair."""
+
+    score_name: ClassVar[str] = "the success rate of closed-loop episodes on each (task, tool) pair"
+    """What the score is, in the words of the run's table (``fleetmerge.eval.reading``)."""
 
     robots: int = 2
     """Robots; (task, tool) pairs are dealt round-robin (robots > pairs gives several per pair)."""

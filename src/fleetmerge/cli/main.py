@@ -12,7 +12,14 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from fleetmerge.cli.options import add_cache_option, add_fleet_options, config_from_args, csv_list
+from fleetmerge.cli.options import (
+    add_cache_option,
+    add_fleet_options,
+    config_from_args,
+    csv_list,
+    jobs_option,
+    resolve_jobs,
+)
 from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
 
 __all__ = ["DEFAULT_BENCHMARK", "build_parser", "config_from_args", "main"]
@@ -33,10 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
     machine = add_fleet_options(run)
     machine.add_argument(
         "--jobs",
-        type=int,
-        default=1,
-        help="seeds run at once, each in its own process with --threads threads (default 1; "
-        "--jobs 3 runs a 3-seed run in about half its time on 2 cores; docs/fleet.md)",
+        type=jobs_option,
+        default=None,
+        help="seeds run at once, each in its own process with --threads threads (default auto: as "
+        "many as the seeds and this machine's cores allow; 1 runs them one after another; docs/fleet.md)",
     )
     machine.add_argument(
         "--extend",
@@ -104,7 +111,11 @@ def banner(config: FleetConfig, out: Path, *, resumed: bool = False, jobs: int =
         f"  seeds {', '.join(map(str, config.seeds))}; methods {', '.join(config.methods)}",
         f"  iterative merging: {schedule}, start {config.start}",
         f"  {'resuming in' if resumed else 'writing to'} {out}"
-        + (f"; {jobs} seeds at once" if jobs > 1 else "; --jobs N runs N seeds at once"),
+        + (
+            f"; {jobs} seeds at once"
+            if jobs > 1
+            else "; --jobs N runs N seeds at once" * (len(config.seeds) > 1)
+        ),
     ]
     return "\n".join(lines)
 
@@ -139,7 +150,12 @@ def progress_bar(
 
     bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, initial=initial)
 
+    from fleetmerge.fleet.seed import ScoreLine
+
     def progress(label: str) -> None:
+        if isinstance(label, ScoreLine):  # a method of a seed finished: its score above the bar
+            bar.write(str(label), file=sys.stderr)
+            return
         bar.set_postfix_str(label, refresh=False)
         bar.update(1)
 
@@ -190,7 +206,7 @@ def command_run(args: argparse.Namespace) -> int:
 
     out = args.out or Path("runs") / f"{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
     rl = config.benchmark in RL_BENCHMARKS  # online RL: robots learn from their own environments
-    for flag, given in (("--jobs", args.jobs != 1), ("--extend", args.extend)):
+    for flag, given in (("--jobs", args.jobs not in (None, 1)), ("--extend", args.extend)):
         if rl and given:
             raise SystemExit(f"fleetmerge run: {flag} is for the data benchmarks, not {config.benchmark}")
     try:  # what can be refused is refused before anything starts
@@ -202,9 +218,10 @@ def command_run(args: argparse.Namespace) -> int:
             benchmark = make_benchmark(config)
     except (ValueError, ImportError) as err:
         raise SystemExit(f"fleetmerge run: {err}") from None
+    jobs = 1 if rl else resolve_jobs(args.jobs, len(config.seeds), args.threads or 1)
     _interrupt_on_sigterm()
     done = rounds_done(out, config) if args.resume or args.extend else 0
-    print(banner(config, out, resumed=bool(args.resume or args.extend), jobs=args.jobs), file=sys.stderr)
+    print(banner(config, out, resumed=bool(args.resume or args.extend), jobs=jobs), file=sys.stderr)
     bar, progress = progress_bar(f"{config.benchmark}/{config.preset}", expected_steps(config), initial=done)
     try:
         if rl:
@@ -219,7 +236,7 @@ def command_run(args: argparse.Namespace) -> int:
                 cache_dir=args.cache or default_cache(),
                 resume=args.resume,
                 progress=progress,
-                jobs=args.jobs,
+                jobs=jobs,
                 extend=args.extend,
             )
     except (RunDirError, SeedProcessError, ValueError, ImportError) as err:
@@ -238,24 +255,31 @@ def command_run(args: argparse.Namespace) -> int:
 
 
 def command_report(args: argparse.Namespace) -> int:
-    from fleetmerge.eval.report import regenerate_report
+    from fleetmerge.eval.report import format_table, regenerate_report, write_report
+    from fleetmerge.runs.partial import partial_summary
 
     try:
-        print(regenerate_report(args.run_dir))
-    except FileNotFoundError as err:
+        if (args.run_dir / "summary.json").exists():
+            print(regenerate_report(args.run_dir))
+            return 0
+        summary = partial_summary(args.run_dir)  # an unfinished run: what it has finished
+    except (FileNotFoundError, ValueError) as err:
         raise SystemExit(f"fleetmerge report: {err}") from None
+    print(format_table(summary))
+    print(f"\n{write_report(args.run_dir, summary, [])}")
     return 0
 
 
 def command_results(args: argparse.Namespace) -> int:
     from fleetmerge.eval.report import plain_table
-    from fleetmerge.eval.results import load_runs, overview, write_results
+    from fleetmerge.eval.results import overview, write_results
+    from fleetmerge.runs.partial import load_run
 
     command = "fleetmerge results " + " ".join(str(d) for d in args.run_dirs) + f" --out {args.out}"
     command += f" --title {shlex.quote(args.title)}"
     command += "".join(f" --append {a}" for a in args.append)
     try:
-        runs = load_runs(args.run_dirs)
+        runs = [load_run(run_dir) for run_dir in args.run_dirs]  # an unfinished one marked partial
         page = write_results(args.run_dirs, args.out, args.title, command, args.append, runs)
         header, rows = overview(runs)
     except FileNotFoundError as err:

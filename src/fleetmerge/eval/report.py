@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from fleetmerge.eval.order import ordered
 from fleetmerge.eval.plots import plot_barriers, plot_rounds, plot_scores
+from fleetmerge.eval.reading import reading
 from fleetmerge.policies.policy import write_text_atomic
 
 
@@ -25,9 +27,10 @@ def table_rows(summary: Mapping[str, Any]) -> list[list[str]]:
     rows = []
     for name in ordered(summary["methods"]):
         m = summary["methods"][name]
+        done = m.get("seeds")  # a partial run's method, finished on these seeds only
         rows.append(
             [
-                name,
+                name if done is None else f"{name} ({len(done)} of {len(summary['seeds'])} seeds)",
                 f"{m['score_mean']:.3f} ± {m['score_std']:.3f}",
                 format_bytes(m["comm_bytes"]),
                 f"{m['wall_s']:.1f}",
@@ -48,9 +51,28 @@ def plain_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines)
 
 
-def format_table(summary: Mapping[str, Any]) -> str:
-    """A plain-text table of a run's methods for the terminal."""
-    return plain_table(HEADER, table_rows(summary))
+def partial_note(summary: Mapping[str, Any]) -> list[str]:
+    """What a partial run's table leaves out (nothing for a finished run)."""
+    partial = summary.get("partial")
+    if not partial:
+        return []
+    missing = "; ".join(partial["missing"]) or "nothing"
+    done = partial["seeds"]
+    seeds = f"seed {done[0]} has" if len(done) == 1 else f"seeds {', '.join(map(str, done))} have"
+    return [
+        f"PARTIAL: the run has not finished; this is what {seeds} finished. Still to run: {missing}. "
+        f"To finish it, {partial['resume']}."
+    ]
+
+
+def format_table(summary: Mapping[str, Any], *, explained: bool = True) -> str:
+    """A plain-text table of a run's methods for the terminal, and the lines that say how to read it
+    (:func:`fleetmerge.eval.reading.reading`) unless ``explained`` is false."""
+    table = plain_table(HEADER, table_rows(summary))
+    if not explained:
+        return table
+    notes = [textwrap.fill(line, width=100) for line in [*partial_note(summary), *reading(summary)]]
+    return "\n\n".join([table, *notes])
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -106,10 +128,15 @@ def write_report(out: Path, summary: Mapping[str, Any], metrics: Sequence[Mappin
         f"# fleetmerge run: {summary['benchmark']} ({summary['preset']})",
         "",
         f"Seeds {summary['seeds']}, device {summary.get('device')}, "
-        f"total {summary.get('wall_s_total', 0):.0f} s. "
-        f"Pooling the raw data would send {format_bytes(summary.get('pooling_bytes', 0))}; "
-        f"one policy is {format_bytes(summary.get('param_bytes', 0))}.",
+        f"total {summary.get('wall_s_total', 0):.0f} s."
+        + (
+            f" Pooling the raw data would send {format_bytes(summary['pooling_bytes'])}; "
+            f"one policy is {format_bytes(summary.get('param_bytes', 0))}."
+            if "pooling_bytes" in summary
+            else ""
+        ),
         "",
+        *(line for note in partial_note(summary) for line in (f"**{note}**", "")),
         "## Methods",
         "",
         markdown_table(HEADER, table_rows(summary)),
@@ -117,6 +144,7 @@ def write_report(out: Path, summary: Mapping[str, Any], metrics: Sequence[Mappin
         "± is the population standard deviation over seeds (ddof = 0); `fleetmerge results` adds paired "
         "differences with 95 % intervals.",
         "",
+        *(line for note in reading(summary) for line in (note, "")),
         "![scores](plots/scores.png)",
         "",
         "## Per task (mean ± std over seeds)",

@@ -25,6 +25,7 @@ from fleetmerge.eval.report import (
     finished_summary,
     has_barriers,
     markdown_table,
+    partial_note,
     per_task_table,
     table_rows,
 )
@@ -287,6 +288,7 @@ def write_results(
             f"total {summary.get('wall_s_total', 0):.0f} s.",
             "",
             *_combined_from(config),
+            *(line for note in partial_note(summary) for line in (f"**{note}**", "")),
             markdown_table(HEADER, table_rows(summary)),
             "",
             *paper_comparison(summary),

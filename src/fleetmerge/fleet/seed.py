@@ -15,6 +15,17 @@ from fleetmerge.symmetry.spec import Params
 Record = dict[str, Any]
 
 
+class ScoreLine(str):
+    """A progress event that is a line to print (a method of a seed finished), not a step done."""
+
+
+def score_line(seed: int, record: Record) -> ScoreLine:
+    """``seed 0  fedavg  0.575  (14 s)``: what a finished method of a seed scored."""
+    return ScoreLine(
+        f"seed {seed}  {record['method']:<20} {record['score_mean']:.3f}  ({record['wall_s']:.0f} s)"
+    )
+
+
 @dataclass(frozen=True)
 class Phases:
     """A fleet's phases of one seed."""
@@ -30,6 +41,8 @@ class Phases:
     """One policy trained on what every robot has (the reference)."""
     after_iterative: Callable[[str, Params, Record], list[Record]] = lambda method, params, record: []
     """What the fleet adds after an iterative method (its round metrics, a fine-tuning)."""
+    finished: Callable[[Record], None] = lambda record: None
+    """Told each method's record as it is done (the command line prints its score)."""
 
 
 @dataclass
@@ -44,22 +57,28 @@ def run_methods(methods: Sequence[str], phases: Phases) -> SeedResults:
     """Run ``methods`` of one seed in the fleets' order; returns their records and models."""
     results: list[Record] = []
     merged: dict[str, Params] = {}
+
+    def add(*records: Record) -> None:
+        for record in records:
+            results.append(record)
+            phases.finished(record)
+
     needs_local = "local" in methods or any(m.startswith("oneshot_") for m in methods)
     locals_ = phases.local() if needs_local else []
     if "local" in methods:
-        results.append(phases.local_result(locals_))
+        add(phases.local_result(locals_))
     for method in MERGE_METHODS:
         if f"oneshot_{method}" in methods:
-            results.append(phases.oneshot(method, locals_))
+            add(phases.oneshot(method, locals_))
     for method in MERGE_METHODS:
         if method in methods:
             params, record = phases.iterative(method)
             merged[method] = params
-            results.append(record)
-            results += phases.after_iterative(method, params, record)
+            add(record)
+            add(*phases.after_iterative(method, params, record))
     if "joint" in methods:
         params_joint, record = phases.joint()
         if params_joint is not None:
             merged["joint"] = params_joint
-        results.append(record)
+        add(record)
     return SeedResults(results, locals_, merged)

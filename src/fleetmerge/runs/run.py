@@ -31,7 +31,7 @@ from fleetmerge.fleet.phases import (
     run_oneshot,
 )
 from fleetmerge.fleet.rounds import round_metrics
-from fleetmerge.fleet.seed import Phases, run_methods
+from fleetmerge.fleet.seed import Phases, run_methods, score_line
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies import write_json_atomic, write_text_atomic
 from fleetmerge.runs.extend import earlier_wall_s, prepare_extension
@@ -82,6 +82,7 @@ def run_seed(fleet: Fleet) -> tuple[list[dict[str, Any]], list[dict[str, Any]], 
         iterative=lambda method: run_iterative(fleet, method),
         joint=lambda: run_joint(fleet),
         after_iterative=after_iterative,
+        finished=lambda record: fleet.progress(score_line(fleet.seed, record)),
     )
     done = run_methods(fleet.config.methods, phases)
     results, locals_, merged = done.results, done.locals_, done.merged
@@ -96,11 +97,13 @@ def run_seed(fleet: Fleet) -> tuple[list[dict[str, Any]], list[dict[str, Any]], 
 def summarise(
     config: FleetConfig, per_seed: dict[int, list[dict[str, Any]]], extra: dict[str, Any]
 ) -> dict[str, Any]:
-    """Mean and std over seeds of every method's score, per task, bytes and seconds."""
+    """Mean and std over seeds of every method's score, per task, bytes and seconds (a method finished
+    on only some seeds, in a partial run, over those: its ``seeds`` name them)."""
     methods: dict[str, Any] = {}
-    names = [r["method"] for r in next(iter(per_seed.values()))]
+    names = list(dict.fromkeys(r["method"] for results in per_seed.values() for r in results))
     for name in names:
-        rows = [next(r for r in results if r["method"] == name) for results in per_seed.values()]
+        seeds = [seed for seed, results in per_seed.items() if any(r["method"] == name for r in results)]
+        rows = [next(r for r in per_seed[seed] if r["method"] == name) for seed in seeds]
         tasks = sorted(rows[0]["per_task"])
         methods[name] = {
             "score_mean": float(np.mean([r["score_mean"] for r in rows])),
@@ -111,6 +114,8 @@ def summarise(
             "wall_s": float(np.mean([r["wall_s"] for r in rows])),
             "per_seed": [r["score_mean"] for r in rows],
         }
+        if len(seeds) < len(per_seed):  # a partial run's method, finished on some seeds only
+            methods[name]["seeds"] = seeds
     return {
         "benchmark": config.benchmark,
         "preset": config.preset,
@@ -173,6 +178,8 @@ def run_fleet(
         "param_bytes": param_bytes,
         "barriers": barriers,
         "wall_s_total": spent + elapsed,
+        "start": config.start,
+        "score": getattr(benchmark, "score_name", None),
     }
     if parallel:  # recorded only when seeds shared the machine
         extra["jobs"] = min(jobs, len(config.seeds))

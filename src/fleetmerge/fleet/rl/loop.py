@@ -33,7 +33,7 @@ from fleetmerge.fleet.rl.robot_env import RobotEnv
 from fleetmerge.fleet.rl.rollout import collect, pad_episodes
 from fleetmerge.fleet.robot import Update, derive_seed
 from fleetmerge.fleet.rounds import Rounds, UpdateHook, round_metrics, run_rounds
-from fleetmerge.fleet.seed import Phases, run_methods
+from fleetmerge.fleet.seed import Phases, run_methods, score_line
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.symmetry import PermutationSpec
 from fleetmerge.symmetry.spec import Params
@@ -301,6 +301,7 @@ def run_rl_seed(fleet: RLFleet) -> tuple[list[dict[str, Any]], list[dict[str, An
         iterative=lambda method: run_iterative(fleet, method),
         joint=lambda: (None, run_joint(fleet)),
         after_iterative=after_iterative,
+        finished=lambda record: fleet.progress(score_line(fleet.seed, record)),
     )
     results = run_methods(fleet.config.methods, phases).results
     return results, metrics

@@ -1,0 +1,113 @@
+"""What a newcomer sees (issue 30): a score line as each method of a seed finishes, a table that says
+how to read it, report and results on a run that has not finished, and --jobs chosen from the cores."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from fleetmerge.cli.main import main
+from fleetmerge.cli.options import resolve_jobs, usable_cores
+from fleetmerge.eval.reading import reading
+
+METHODS = "local,oneshot_fedavg,oneshot_fleet_merge,fedavg,fleet_merge,joint"
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, str]:
+    """A real digits run of two seeds (one process), its terminal output and its error stream."""
+    root = tmp_path_factory.mktemp("first")
+    out = root / "run"
+    import contextlib
+    import io
+
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        main(["run", "--benchmark", "digits", "--preset", "smoke", "--methods", METHODS, "--seeds", "0,1",
+              "--rounds", "2", "--jobs", "1", "--cache", str(root / "cache"), "--out", str(out)])  # fmt: skip
+    return out, stdout.getvalue(), stderr.getvalue()
+
+
+def test_each_method_of_each_seed_prints_its_score_as_it_finishes(finished: tuple[Path, str, str]) -> None:
+    out, _, err = finished
+    summary = json.loads((out / "summary.json").read_text())
+    lines = [line for line in err.splitlines() if line.startswith("seed ")]
+    assert len(lines) == 2 * len(METHODS.split(","))
+    for seed_index, seed in enumerate((0, 1)):
+        for method in METHODS.split(","):
+            score = summary["methods"][method]["per_seed"][seed_index]
+            assert any(
+                line.split()[:3] == ["seed", str(seed), method] and f"{score:.3f}" in line for line in lines
+            ), (seed, method)
+
+
+def test_the_table_says_what_the_score_is_and_where_alignment_lifted_a_merge(
+    finished: tuple[Path, str, str],
+) -> None:
+    out, text, _ = finished
+    text = " ".join(text.split())
+    summary = json.loads((out / "summary.json").read_text())
+    m = {name: v["score_mean"] for name, v in summary["methods"].items()}
+    assert "score: test accuracy on each digit class" in text
+    assert f"of joint training's {m['joint']:.3f}" in text
+    if m["oneshot_fleet_merge"] > m["oneshot_fedavg"]:
+        assert f"lifts the merge by {m['oneshot_fleet_merge'] - m['oneshot_fedavg']:+.3f}" in text
+    else:
+        assert "here aligning does not lift it" in text and "docs/results/alignment.md" in text
+    assert (out / "report.md").read_text().count("score: test accuracy") == 1
+
+
+def test_the_reading_names_the_page_where_one_shot_alignment_does_not_pay() -> None:
+    method = {"per_seed": [0.1], "score_mean": 0.1}
+    summary = {
+        "seeds": [0],
+        "start": "shared",
+        "methods": {
+            "oneshot_fedavg": {**method, "score_mean": 0.2},
+            "oneshot_fleet_merge": method,
+            "fedavg": method,
+            "fleet_merge": method,
+            "joint": {**method, "score_mean": 0.4},
+        },
+    }
+    text = " ".join(reading(summary))
+    assert "here aligning does not lift it" in text and "docs/results/alignment.md" in text
+    assert "25% of joint training's 0.400" in text
+    assert "FedAvg, FLEET-MERGE score alike on every seed" in text
+
+
+def test_report_and_results_show_what_an_unfinished_run_has_finished(
+    finished: tuple[Path, str, str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Prepare: the finished run as it stood before seed 1's joint training and the summary
+    run = tmp_path / "cut"
+    shutil.copytree(finished[0], run)
+    for name in ("summary.json", "report.md"):
+        (run / name).unlink()
+    shutil.rmtree(run / "state" / "seed_1" / "joint")
+    # Execute
+    main(["report", str(run)])
+    report = " ".join(capsys.readouterr().out.split())  # the notes are wrapped for the terminal
+    main(["results", str(run), "--out", str(tmp_path / "page.md")])
+    page = (tmp_path / "page.md").read_text()
+    # Assert: every finished method over its seeds, the missing one named, marked partial
+    assert "joint (1 of 2 seeds)" in report and "fedavg (1 of 2 seeds)" not in report
+    assert "PARTIAL: the run has not finished; this is what seeds 0, 1 have finished" in report
+    assert "Still to run: seed 1: joint" in report and f"--out {run} --resume" in report
+    assert "**PARTIAL" in (run / "report.md").read_text() and "**PARTIAL" in page
+    assert not (run / "summary.json").exists()  # still an unfinished run for --resume
+    finished_fedavg = json.loads((finished[0] / "summary.json").read_text())["methods"]["fedavg"]
+    assert f"{finished_fedavg['score_mean']:.3f}" in report
+
+
+def test_jobs_default_to_the_seeds_the_cores_can_hold() -> None:
+    cores = usable_cores()
+    assert resolve_jobs(None, seeds=1) == 1
+    assert resolve_jobs(None, seeds=64) == min(64, cores)
+    assert resolve_jobs(None, seeds=64, threads=cores) == 1
+    assert resolve_jobs(3, seeds=5) == 3
+    with pytest.raises(SystemExit):
+        main(["run", "--benchmark", "digits", "--jobs", "0"])
