@@ -14,7 +14,8 @@ from safetensors.torch import load_file
 
 from fleetmerge.benchmarks.presets import resolve_config
 from fleetmerge.benchmarks.registry import make_benchmark
-from fleetmerge.cli.main import main, rounds_done
+from fleetmerge.cli.main import main
+from fleetmerge.cli.progress import rounds_done
 from fleetmerge.fleet.config import FleetConfig
 from fleetmerge.fleet.server import ServerOptConfig
 from fleetmerge.runs.rescore import rescore_run

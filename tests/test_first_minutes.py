@@ -111,3 +111,21 @@ def test_jobs_default_to_the_seeds_the_cores_can_hold() -> None:
     assert resolve_jobs(3, seeds=5) == 3
     with pytest.raises(SystemExit):
         main(["run", "--benchmark", "digits", "--jobs", "0"])
+
+
+def test_the_bar_weighs_each_event_by_its_training_and_fills_exactly() -> None:
+    from fleetmerge.cli.main import build_parser
+    from fleetmerge.cli.options import config_from_args
+    from fleetmerge.cli.progress import event_work, expected_work
+
+    args = build_parser().parse_args(["run", "--benchmark", "digits", "--preset", "smoke", "--seeds", "0,1"])
+    config = config_from_args(args)
+    labels = [f"local robot {r}" for r in range(config.robots)]
+    labels += [f"one-shot {m.removeprefix('oneshot_')}" for m in config.methods if m.startswith("oneshot_")]
+    labels += [f"{m} round {r + 1}/{config.rounds}" for m in ("fedavg", "git_rebasin", "fleet_merge")
+               for r in range(config.rounds)]  # fmt: skip
+    labels.append("joint")
+    assert 2 * sum(event_work(config, label) for label in labels) == expected_work(config)
+    local, one_round = event_work(config, "local robot 0"), event_work(config, "seed 1: fedavg round 2/3")
+    assert local == config.rounds * config.local_steps and one_round == config.robots * config.local_steps
+    assert event_work(config, "joint") == config.robots * local

@@ -8,9 +8,8 @@ import logging
 import shlex
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 from fleetmerge.cli.options import (
     add_cache_option,
@@ -20,7 +19,8 @@ from fleetmerge.cli.options import (
     jobs_option,
     resolve_jobs,
 )
-from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
+from fleetmerge.cli.progress import progress_bar, run_bar
+from fleetmerge.fleet.config import RL_BENCHMARKS, FleetConfig
 
 __all__ = ["DEFAULT_BENCHMARK", "build_parser", "config_from_args", "main"]
 
@@ -120,48 +120,6 @@ def banner(config: FleetConfig, out: Path, *, resumed: bool = False, jobs: int =
     return "\n".join(lines)
 
 
-def expected_steps(config: FleetConfig) -> int:
-    """Progress events one run emits (for the bar's total)."""
-    per_seed = 0
-    if "local" in config.methods or any(m.startswith("oneshot_") for m in config.methods):
-        per_seed += config.robots
-    per_seed += sum(m.startswith("oneshot_") for m in config.methods)
-    per_seed += config.rounds * sum(m in ("fedavg", "git_rebasin", "fleet_merge") for m in config.methods)
-    per_seed += "joint" in config.methods
-    return per_seed * len(config.seeds)
-
-
-def rounds_done(out: Path, config: FleetConfig) -> int:
-    """The rounds of ``config``'s iterative merges already finished in ``out``: a resumed or extended
-    run does not report them again, so its bar starts there (the other steps report when reused)."""
-    done = 0
-    for seed in config.seeds:
-        for method in (m for m in config.methods if m in MERGE_METHODS):
-            rounds = out / "state" / f"seed_{seed}" / method
-            done += sum((rounds / f"round_{r:04d}.json").exists() for r in range(config.rounds))
-    return done
-
-
-def progress_bar(
-    desc: str, total: int | None = None, unit: str = "step", initial: int = 0
-) -> tuple[Any, Callable[[str], None]]:
-    """A tqdm bar over progress events, and the callback that advances it (labelled by the event)."""
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, initial=initial)
-
-    from fleetmerge.fleet.seed import ScoreLine
-
-    def progress(label: str) -> None:
-        if isinstance(label, ScoreLine):  # a method of a seed finished: its score above the bar
-            bar.write(str(label), file=sys.stderr)
-            return
-        bar.set_postfix_str(label, refresh=False)
-        bar.update(1)
-
-    return bar, progress
-
-
 def resume_command(argv: Sequence[str], out: Path) -> str:
     """The command that continues the run ``fleetmerge <argv>`` started in ``out``."""
     words = list(argv) or ["run"]
@@ -220,9 +178,9 @@ def command_run(args: argparse.Namespace) -> int:
         raise SystemExit(f"fleetmerge run: {err}") from None
     jobs = 1 if rl else resolve_jobs(args.jobs, len(config.seeds), args.threads or 1)
     _interrupt_on_sigterm()
-    done = rounds_done(out, config) if args.resume or args.extend else 0
-    print(banner(config, out, resumed=bool(args.resume or args.extend), jobs=jobs), file=sys.stderr)
-    bar, progress = progress_bar(f"{config.benchmark}/{config.preset}", expected_steps(config), initial=done)
+    resumed = bool(args.resume or args.extend)
+    print(banner(config, out, resumed=resumed, jobs=jobs), file=sys.stderr)
+    bar, progress = run_bar(config, out, resumed)
     try:
         if rl:
             from fleetmerge.runs.rl import run_rl_fleet
