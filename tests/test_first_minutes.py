@@ -129,3 +129,33 @@ def test_the_bar_weighs_each_event_by_its_training_and_fills_exactly() -> None:
     local, one_round = event_work(config, "local robot 0"), event_work(config, "seed 1: fedavg round 2/3")
     assert local == config.rounds * config.local_steps and one_round == config.robots * config.local_steps
     assert event_work(config, "joint") == config.robots * local
+
+
+def test_plots_name_methods_and_paths_in_plain_words() -> None:
+    from fleetmerge.eval.order import label, path_label
+
+    assert label("oneshot_fleet_merge") == "FLEET-MERGE, one-shot" and label("new_method") == "new_method"
+    assert path_label("score/local0-local1/aligned") == "robot 0 to robot 1, aligned"
+    assert path_label("loss/local0-joint") == "robot 0 to joint (pooled data)"
+
+
+def test_the_rounds_plot_draws_every_round_even_when_one_is_scored(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import matplotlib.pyplot as plt
+
+    from fleetmerge.eval import plots
+
+    rows = [{"method": "fedavg", "round": r, "train/loss": 2.0 - r} for r in range(3)]
+    rows[-1]["eval/score_mean"] = 0.5
+    seen: list[list[int]] = []
+    save = plots._save
+
+    def keep(fig: object, path: Path) -> Path:
+        seen.extend(list(line.get_xdata()) for ax in fig.axes for line in ax.get_lines())  # type: ignore[attr-defined]
+        return save(fig, path)
+
+    monkeypatch.setattr(plots, "_save", keep)
+    plots.plot_rounds(rows, tmp_path / "rounds.png")
+    plt.close("all")
+    assert seen == [[1, 2, 3], [3]]  # the loss at every round, the score where it was taken

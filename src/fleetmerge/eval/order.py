@@ -23,3 +23,31 @@ def ordered(methods: Mapping[str, Any]) -> list[str]:
     """Method names in reading order (references first, then one-shot, iterative, joint)."""
     rank = {name: i for i, name in enumerate(ORDER)}
     return sorted(methods, key=lambda name: (rank.get(name, len(ORDER)), name))
+
+
+LABELS = {
+    "local": "local (each robot alone)",
+    "oneshot_fedavg": "FedAvg, one-shot",
+    "oneshot_git_rebasin": "Git Re-Basin, one-shot",
+    "oneshot_fleet_merge": "FLEET-MERGE, one-shot",
+    "fedavg": "FedAvg",
+    "git_rebasin": "Git Re-Basin",
+    "fleet_merge": "FLEET-MERGE",
+    "fleet_merge+finetune": "FLEET-MERGE + fine-tuning",
+    "joint": "joint (pooled data)",
+}
+"""The plain names plots give the methods (tables keep the names the command line takes)."""
+
+
+def label(method: str) -> str:
+    """The plain name of ``method`` (itself when it has none)."""
+    return LABELS.get(method, method)
+
+
+def path_label(name: str) -> str:
+    """A barrier path's plain name: ``loss/local0-local1/aligned`` -> ``robot 0 to robot 1, aligned``."""
+    path = name.split("/", 1)[-1]
+    ends, _, variant = path.partition("/")
+    a, _, b = ends.partition("-")
+    words = [label(end) if not end.startswith("local") else f"robot {end[5:]}" for end in (a, b)]
+    return f"{words[0]} to {words[1]}" + (f", {variant}" if variant else "")
