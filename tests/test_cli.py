@@ -11,31 +11,46 @@ def _config(*argv: str):  # type: ignore[no-untyped-def]
     return config_from_args(build_parser().parse_args(["run", *argv]))
 
 
-def test_no_arguments_runs_the_default_meta_world_fleet_with_three_seeds() -> None:
+def test_no_arguments_runs_the_default_digits_fleet_with_three_seeds() -> None:
     config = _config()
-    assert DEFAULT_BENCHMARK == "metaworld"
+    assert DEFAULT_BENCHMARK == "digits"
+    assert (config.benchmark, config.preset, config.seeds) == ("digits", "default", (0, 1, 2))
+    assert config.robots == 5 and "oneshot_fleet_merge" in config.methods and "joint" in config.methods
+
+
+def test_meta_world_is_one_option_away() -> None:
+    config = _config("--benchmark", "metaworld")
     assert (config.benchmark, config.preset, config.seeds) == ("metaworld", "default", (0, 1, 2))
     assert len(config.options["tasks"].split(",")) == config.robots == 5
 
 
+def test_the_banner_says_how_long_a_measured_preset_takes() -> None:
+    from pathlib import Path
+
+    from fleetmerge.cli.main import banner
+
+    assert "expected: about 5.7 min" in banner(_config(), Path("runs/x"))
+    assert "expected" not in banner(_config("--preset", "smoke"), Path("runs/x"))
+
+
 def test_tasks_pick_one_robot_per_task_unless_robots_is_given() -> None:
-    assert _config("--tasks", "mt10").robots == 10
-    assert _config("--tasks", "reach,push,door-open").robots == 3
-    assert _config("--tasks", "reach,push", "--robots", "4").robots == 4
+    assert _config("--benchmark", "metaworld", "--tasks", "mt10").robots == 10
+    assert _config("--benchmark", "metaworld", "--tasks", "reach,push,door-open").robots == 3
+    assert _config("--benchmark", "metaworld", "--tasks", "reach,push", "--robots", "4").robots == 4
 
 
 def test_mt10_and_mt50_presets_give_one_robot_per_task_of_the_whole_suite() -> None:
     from fleetmerge.envs.metaworld import resolve_tasks
 
     for preset, count in (("mt10", 10), ("mt50", 50)):
-        config = _config("--preset", preset)
+        config = _config("--benchmark", "metaworld", "--preset", preset)
         assert len(resolve_tasks(config.options["tasks"])) == config.robots == count
         assert (config.rounds, config.local_steps, config.fraction) == (40, 50, 1.0)
 
 
 def test_an_unknown_task_lists_the_valid_ones() -> None:
     with pytest.raises(SystemExit, match="bogus.*reach-v3"):
-        _config("--tasks", "reach,bogus")
+        _config("--benchmark", "metaworld", "--tasks", "reach,bogus")
 
 
 def test_other_benchmarks_keep_their_own_defaults() -> None:
@@ -135,7 +150,7 @@ def test_help_groups_the_options_and_lists_every_benchmarks_presets(capsys) -> N
         assert group in text
     for benchmark, presets in PRESETS.items():
         assert f"{benchmark}: {', '.join(presets)}" in text
-    assert "(default: metaworld)" in text
+    assert "(default: digits)" in text
 
 
 def test_alignment_switches_and_the_server_mixing_step() -> None:
@@ -302,3 +317,10 @@ def test_help_version_and_configuration_errors_need_no_torch() -> None:
             done.stdout[-500:],
             done.stderr[-500:],
         )
+
+
+def test_tasks_without_a_benchmark_that_has_them_say_which_to_add() -> None:
+    with pytest.raises(
+        SystemExit, match="--tasks names Meta-World or FLEET-TOOLS tasks, and digits has none"
+    ):
+        _config("--tasks", "mt10")

@@ -44,8 +44,8 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
             "align": AlignConfig(steps=10),
             "options": {"tasks": "reach,drawer-close", "episodes": 4, "eval_episodes": 2, "hidden": 64},
         },
-        # what `fleetmerge run` runs with no arguments: five tasks, one robot each, 3 seeds, a few
-        # minutes on 2 CPU cores (docs/notes/metaworld.md has the measured time)
+        # five tasks, one robot each, 3 seeds (until 2026-12-22 what `fleetmerge run` ran with no
+        # arguments; docs/notes/metaworld.md has its measured time, docs/main-job.md why it no longer is)
         "default": {
             "robots": 5,
             "rounds": 5,
@@ -126,6 +126,7 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
     },
     "digits": {
         "smoke": {"robots": 3, "rounds": 3, "local_steps": 20, "seeds": (0,), "align": AlignConfig(steps=20)},
+        # what `fleetmerge run` runs with no arguments (docs/main-job.md): MEASURED_MINUTES has its time
         "default": {"robots": 5, "rounds": 10, "local_steps": 40, "seeds": (0, 1, 2)},
         "paper": {
             "robots": 10,
@@ -248,6 +249,12 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
         },
     },
 }
+
+
+MEASURED_MINUTES: Mapping[tuple[str, str], float] = {("digits", "default"): 5.7}
+"""Wall minutes of a preset run with its own settings on a quiet 2-core machine (AMD EPYC, fresh
+cache, ``--jobs auto``), measured by ``python perf/main_job.py`` (docs/main-job.md); the banner
+quotes it. Re-measure when a preset's budget changes."""
 
 
 def resolve_config(benchmark: str, preset: str, overrides: Mapping[str, Any]) -> FleetConfig:

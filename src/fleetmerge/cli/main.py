@@ -24,8 +24,10 @@ from fleetmerge.fleet.config import RL_BENCHMARKS, FleetConfig
 
 __all__ = ["DEFAULT_BENCHMARK", "build_parser", "config_from_args", "main"]
 
-DEFAULT_BENCHMARK = "metaworld"
-"""What ``fleetmerge run`` runs with no arguments (a small Meta-World fleet; needs the metaworld extra)."""
+DEFAULT_BENCHMARK = "digits"
+"""What ``fleetmerge run`` runs with no arguments: the fleet that shows in minutes, with no extra
+installed, a merged policy near joint training and alignment lifting a one-shot merge above
+averaging (docs/main-job.md; Meta-World is ``--benchmark metaworld``)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -101,6 +103,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _expected_time(config: FleetConfig) -> list[str]:
+    """The banner's line on how long the preset took where it was measured (none elsewhere)."""
+    from fleetmerge.benchmarks.presets import MEASURED_MINUTES
+
+    minutes = MEASURED_MINUTES.get((config.benchmark, config.preset))
+    if minutes is None:
+        return []
+    return [
+        f"  expected: about {minutes:g} min with the preset's own settings on a quiet 2-core machine "
+        "(perf/main_job.py)"
+    ]
+
+
 def banner(config: FleetConfig, out: Path, *, resumed: bool = False, jobs: int = 1) -> str:
     """What a run is about to do, printed before any work: where it writes, what it runs."""
     tasks = config.options.get("tasks")
@@ -110,6 +125,7 @@ def banner(config: FleetConfig, out: Path, *, resumed: bool = False, jobs: int =
         f"fleetmerge run: {config.benchmark} (preset {config.preset}), {fleet}",
         f"  seeds {', '.join(map(str, config.seeds))}; methods {', '.join(config.methods)}",
         f"  iterative merging: {schedule}, start {config.start}",
+        *_expected_time(config),
         f"  {'resuming in' if resumed else 'writing to'} {out}"
         + (
             f"; {jobs} seeds at once"

@@ -286,6 +286,11 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     }
     try:
         if getattr(args, "tasks", None):
+            if args.benchmark not in ("metaworld", "metaworld-rl", "tools"):
+                raise ValueError(
+                    f"--tasks names Meta-World or FLEET-TOOLS tasks, and {args.benchmark} has none: add "
+                    "--benchmark metaworld (or tools); fleetmerge run's default fleet is digits"
+                )
             overrides["options"]["tasks"] = args.tasks
             if args.robots is None and args.benchmark == "metaworld":
                 from fleetmerge.envs.metaworld import resolve_tasks
