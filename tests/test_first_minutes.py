@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from fleetmerge.cli.jobs import resolve_jobs, usable_cores
 from fleetmerge.cli.main import main
-from fleetmerge.cli.options import resolve_jobs, usable_cores
 from fleetmerge.eval.reading import reading
 
 METHODS = "local,oneshot_fedavg,oneshot_fleet_merge,fedavg,fleet_merge,joint"

@@ -10,14 +10,14 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
+from fleetmerge.cli.jobs import jobs_option, resolve_jobs
 from fleetmerge.cli.options import (
     add_cache_option,
     add_fleet_options,
     config_from_args,
     csv_list,
-    jobs_option,
-    resolve_jobs,
 )
 from fleetmerge.cli.progress import progress_bar, run_bar
 from fleetmerge.fleet.config import RL_BENCHMARKS, FleetConfig
@@ -36,6 +36,28 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fleetmerge", description=__doc__)
     parser.add_argument("--version", action="version", version=f"fleetmerge {fleetmerge.__version__}")
     sub = parser.add_subparsers(dest="command")
+    _add_run_parser(sub)
+    report = sub.add_parser("report", help="regenerate the report and plots of a run (a partial one too)")
+    report.add_argument("run_dir", type=Path)
+    _add_results_parser(sub)
+    _add_evaluate_parser(sub)
+    combine = sub.add_parser(
+        "combine",
+        help="one run from finished runs of one configuration on different seeds (e.g. from two machines)",
+    )
+    combine.add_argument(
+        "run_dirs", type=Path, nargs="+", help="finished runs of one configuration on disjoint seeds"
+    )
+    combine.add_argument("--out", type=Path, required=True, help="the combined run directory (new)")
+    from fleetmerge.cli.collect import add_collect_parser
+    from fleetmerge.cli.flower import add_flower_parser
+
+    add_collect_parser(sub)
+    add_flower_parser(sub, add_fleet_options)
+    return parser
+
+
+def _add_run_parser(sub: Any) -> None:
     run = sub.add_parser(
         "run", help=f"run a fleet end to end and compare methods (default: {DEFAULT_BENCHMARK})"
     )
@@ -54,9 +76,10 @@ def build_parser() -> argparse.ArgumentParser:
         "options repeated; iterative merges, constant server schedule; docs/fleet.md)",
     )
     run.set_defaults(benchmark=DEFAULT_BENCHMARK)
-    report = sub.add_parser("report", help="regenerate the report and plots of a finished run")
-    report.add_argument("run_dir", type=Path)
-    results = sub.add_parser("results", help="write a docs/results page from finished runs")
+
+
+def _add_results_parser(sub: Any) -> None:
+    results = sub.add_parser("results", help="write a docs/results page from runs (unfinished ones marked)")
     results.add_argument("run_dirs", type=Path, nargs="+")
     results.add_argument("--out", type=Path, required=True, help="Markdown file, e.g. docs/results/digits.md")
     results.add_argument("--title", default="fleetmerge results")
@@ -67,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         help="Markdown file appended verbatim (repeatable)",
     )
+
+
+def _add_evaluate_parser(sub: Any) -> None:
     evaluate = sub.add_parser(
         "evaluate",
         help="score a finished run's policies again with more evaluation episodes per task",
@@ -87,20 +113,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--jobs", type=int, default=1, help="seeds evaluated at once, each in its own process (default 1)"
     )
     add_cache_option(evaluate)
-    combine = sub.add_parser(
-        "combine",
-        help="one run from finished runs of one configuration on different seeds (e.g. from two machines)",
-    )
-    combine.add_argument(
-        "run_dirs", type=Path, nargs="+", help="finished runs of one configuration on disjoint seeds"
-    )
-    combine.add_argument("--out", type=Path, required=True, help="the combined run directory (new)")
-    from fleetmerge.cli.collect import add_collect_parser
-    from fleetmerge.cli.flower import add_flower_parser
-
-    add_collect_parser(sub)
-    add_flower_parser(sub, add_fleet_options)
-    return parser
 
 
 def _expected_time(config: FleetConfig) -> list[str]:

@@ -71,8 +71,7 @@ def run_seeds_in_processes(
     module-level function, or a ``functools.partial`` of one."""
     import multiprocessing as mp
     import pickle
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from concurrent.futures.process import BrokenProcessPool
+    from concurrent.futures import ProcessPoolExecutor
 
     try:
         pickle.dumps(benchmark)
@@ -85,7 +84,6 @@ def run_seeds_in_processes(
         benchmark.prepare(cache_dir, seed)
     threads = torch.get_num_threads()
     context = mp.get_context("spawn")
-    outcomes: dict[int, T] = {}
     # a plain queue handed to each worker at its start, not a Manager: a manager's server process
     # would outlive a killed run, and keep the resource tracker alive with it
     events = context.Queue()
@@ -98,30 +96,43 @@ def run_seeds_in_processes(
             pool.submit(work, config, benchmark, seed, out, cache_dir, str(device)): seed
             for seed in config.seeds
         }
-        pending = set(futures)
-        try:
-            while pending:
-                done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-                _drain(events, progress)
-                for future in done:
-                    outcomes[futures[future]] = future.result()  # a worker's error surfaces here
-        except BrokenProcessPool as err:
-            raise SeedProcessError(
-                f"a seed's process died ({err}); on Linux the kernel log (dmesg) says whether it "
-                f"was killed for memory. Every finished step is kept in {out}: run the same "
-                f"command again with fewer --jobs, and --resume for fleetmerge run (each seed's "
-                f"process holds its own datasets)"
-            ) from err
-        except BaseException:
-            # an error, or an interrupt of this process alone (Ctrl-C in a terminal reaches the
-            # workers too): stop the running seeds now instead of waiting for them to finish
-            for future in pending:
-                future.cancel()
-            for process in list(getattr(pool, "_processes", {}).values()):
-                process.terminate()
-            raise
+        outcomes = _collect(pool, futures, events, progress, out)
     _drain(events, progress)  # the workers have exited, so every label they queued has arrived
     events.close()
+    return outcomes
+
+
+def _collect(
+    pool: Any, futures: dict[Any, int], events: Any, progress: Callable[[str], None], out: Path
+) -> dict[int, Any]:
+    """Each seed's outcome as its future finishes, relaying progress labels meanwhile; a dead worker
+    becomes a :class:`SeedProcessError`, an error or interrupt stops the seeds still running."""
+    from concurrent.futures import FIRST_COMPLETED, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    outcomes: dict[int, Any] = {}
+    pending = set(futures)
+    try:
+        while pending:
+            done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            _drain(events, progress)
+            for future in done:
+                outcomes[futures[future]] = future.result()  # a worker's error surfaces here
+    except BrokenProcessPool as err:
+        raise SeedProcessError(
+            f"a seed's process died ({err}); on Linux the kernel log (dmesg) says whether it "
+            f"was killed for memory. Every finished step is kept in {out}: run the same "
+            f"command again with fewer --jobs, and --resume for fleetmerge run (each seed's "
+            f"process holds its own datasets)"
+        ) from err
+    except BaseException:
+        # an error, or an interrupt of this process alone (Ctrl-C in a terminal reaches the
+        # workers too): stop the running seeds now instead of waiting for them to finish
+        for future in pending:
+            future.cancel()
+        for process in list(getattr(pool, "_processes", {}).values()):
+            process.terminate()
+        raise
     return outcomes
 
 

@@ -82,33 +82,10 @@ def rescore_run(
     each seed, beside the run's own score. The data comes from the cache as the run's did.
     """
     run_dir = Path(run_dir)
-    if episodes < 1:
-        raise ValueError(f"episodes must be at least 1, got {episodes}")
-    if first_episode < 0:
-        raise ValueError(f"the first episode must be >= 0, got {first_episode}")
-    config = read_run_config(run_dir)
-    if config.benchmark in RL_BENCHMARKS:
-        raise ValueError(
-            f"{config.benchmark} is an online-RL run; fleetmerge evaluate scores behaviour-cloning runs"
-        )
-    summary_path = run_dir / "summary.json"
-    if not summary_path.exists():
-        raise ValueError(
-            f"{run_dir} has not finished (no summary.json): fleetmerge run --out DIR --resume first"
-        )
-    summary = json.loads(summary_path.read_text())
-    ran = list(summary["methods"])  # the configured methods and the fine-tuning they led to
-    chosen = list(methods or ran)
-    unknown = sorted(set(chosen) - set(ran))
-    if unknown:
-        raise ValueError(f"{run_dir.name} did not run {unknown}; it ran {ran}")
-    skipped = {m: NOT_KEPT[m] for m in chosen if m in NOT_KEPT}
-    chosen = [m for m in chosen if m not in skipped]
+    config, summary, chosen, skipped = _checked(run_dir, episodes, first_episode, methods, jobs)
     run_episodes, benchmark = _rescoring_benchmark(config, make_benchmark, episodes, first_episode)
     device = resolve_device(config.device)
     emit = progress or (lambda _: None)
-    if jobs < 1:
-        raise ValueError(f"jobs must be at least 1, got {jobs}")
     stored_as = episodes_label(episodes, first_episode)
     work = partial(_evaluate_seed, methods=tuple(chosen), episodes=episodes, label=stored_as)
     if jobs > 1 and len(config.seeds) > 1:
@@ -131,6 +108,35 @@ def rescore_run(
     }
     write_json_atomic(result, run_dir / "evaluations" / f"{stored_as}.json")
     return result
+
+
+def _checked(
+    run_dir: Path, episodes: int, first_episode: int, methods: Sequence[str] | None, jobs: int
+) -> tuple[FleetConfig, dict[str, Any], list[str], dict[str, str]]:
+    """What :func:`rescore_run` is asked, refused before anything is scored: the run's configuration
+    and summary, the methods to score and those whose weights a run does not keep."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    if first_episode < 0:
+        raise ValueError(f"the first episode must be >= 0, got {first_episode}")
+    if jobs < 1:
+        raise ValueError(f"jobs must be at least 1, got {jobs}")
+    config = read_run_config(run_dir)
+    if config.benchmark in RL_BENCHMARKS:
+        raise ValueError(
+            f"{config.benchmark} is an online-RL run; fleetmerge evaluate scores behaviour-cloning runs"
+        )
+    summary_path = run_dir / "summary.json"
+    if not summary_path.exists():
+        raise ValueError(f"{run_dir} has not finished (no summary.json yet): {resume_hint(run_dir)}")
+    summary = json.loads(summary_path.read_text())
+    ran = list(summary["methods"])  # the configured methods and the fine-tuning they led to
+    chosen = list(methods or ran)
+    unknown = sorted(set(chosen) - set(ran))
+    if unknown:
+        raise ValueError(f"{run_dir.name} did not run {unknown}; it ran {ran}")
+    skipped = {m: NOT_KEPT[m] for m in chosen if m in NOT_KEPT}
+    return config, summary, [m for m in chosen if m not in skipped], skipped
 
 
 def _rescoring_benchmark(

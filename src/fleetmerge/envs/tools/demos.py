@@ -26,7 +26,6 @@ import multiprocessing
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
@@ -35,13 +34,25 @@ from typing import Any, Literal
 import numpy as np
 
 from .collect import NOISE_CORR, collect_episode
+from .demo_files import (
+    EVAL_SEED_OFFSET,
+    FORMAT,
+    SEEDS_PER_RUN,
+    check_seed,
+    check_task_tool,
+    collection_progress,
+    demo_path,
+    demo_seed,
+    discard_path,
+    eval_seed,
+)
 from .env import CONTROL_DT, ToolsEnv
-from .tasks import RULES_VERSION, TASKS, make_task
-from .toolgen import NUM_INSTANCES
+from .tasks import RULES_VERSION
 
 log = logging.getLogger(__name__)
 
-__all__ = [
+__all__ = [  # the seeds and file names live in demo_files; importing them from here still works
+    "EVAL_SEED_OFFSET",
     "CollectStats",
     "check_task_tool",
     "collect_demos",
@@ -52,75 +63,7 @@ __all__ = [
     "eval_seed",
 ]
 
-SEEDS_PER_RUN = 1_000_000
-MAX_BASE_SEED = 1000
-EVAL_SEED_OFFSET = SEEDS_PER_RUN * MAX_BASE_SEED
-FORMAT = "fleetmerge-tools-demos/1"
-
 PointCloudMode = Literal["sampled", "rendered"]
-
-
-def demo_seed(seed: int, attempt: int) -> int:
-    """Reset seed of the ``attempt``-th expert attempt of a collection with base ``seed``."""
-    _check_seed(seed, attempt)
-    return seed * SEEDS_PER_RUN + attempt
-
-
-def eval_seed(seed: int, episode: int) -> int:
-    """Reset seed of the ``episode``-th evaluation episode with base ``seed`` (never a demo's)."""
-    _check_seed(seed, episode)
-    return EVAL_SEED_OFFSET + seed * SEEDS_PER_RUN + episode
-
-
-def _check_seed(seed: int, index: int) -> None:
-    if not 0 <= seed < MAX_BASE_SEED or not 0 <= index < SEEDS_PER_RUN:
-        raise ValueError(f"seed must be in [0, {MAX_BASE_SEED}) and index in [0, {SEEDS_PER_RUN})")
-
-
-def check_task_tool(task: str, tool_instance: int) -> None:
-    """Raise ``ValueError`` naming the valid tasks / tool instances unless both exist."""
-    if task not in TASKS:
-        raise ValueError(f"unknown FLEET-TOOLS task {task!r}; valid tasks: {', '.join(TASKS)}")
-    if not 0 <= tool_instance < NUM_INSTANCES:
-        raise ValueError(
-            f"tool instance {tool_instance} does not exist for {task} ({make_task(task).tool_class}); "
-            f"valid tool instances: {', '.join(map(str, range(NUM_INSTANCES)))}"
-        )
-
-
-def demo_path(out_dir: str | Path, task: str, tool_instance: int) -> Path:
-    """``out_dir/<task>-tool<k>.hdf5``: where :func:`collect_demos` stores the episodes."""
-    return Path(out_dir) / f"{task}-tool{tool_instance}.hdf5"
-
-
-@contextmanager
-def collection_progress(path: Path, episodes: int, desc: str) -> Iterator[Callable[[bool, str], None]]:
-    """A progress bar over the successes still missing from ``path``; yields the ``on_attempt``
-    callback of :func:`collect_demos`, which also shows the discards and the latest reason.
-    The bar stays hidden when the file already holds ``episodes``."""
-    from tqdm.auto import tqdm
-
-    from fleetmerge.data import dataset_info
-
-    have = min(dataset_info(path).num_episodes, episodes) if path.exists() else 0
-    bar = tqdm(
-        total=episodes, initial=have, desc=desc, unit="demo", disable=have >= episodes, dynamic_ncols=True
-    )
-    discarded = 0
-
-    def tick(ok: bool, reason: str) -> None:
-        nonlocal discarded
-        discarded += not ok
-        bar.set_postfix_str(f"discarded {discarded}" + (f" ({reason[:40]})" if reason else ""), refresh=False)
-        bar.update(int(ok))
-
-    with bar:
-        yield tick
-
-
-def discard_path(path: Path) -> Path:
-    """The JSON record of discarded attempts next to a demonstration file."""
-    return path.with_suffix(".discarded.json")
 
 
 @dataclass(frozen=True)
@@ -237,7 +180,7 @@ def collect_demos(
             "need episodes >= 0, workers >= 1, flush_every >= 1, action_noise >= 0; got "
             f"{episodes}, {workers}, {flush_every}, {action_noise}"
         )
-    _check_seed(seed, 0)
+    check_seed(seed, 0)
     path = demo_path(out_dir, task, tool_instance)
     env_meta = _env_meta(task, tool_instance, seed, point_cloud, num_points, action_noise)
     plan = _resume(path, env_meta, episodes, math.ceil(max_attempts_factor * episodes) + 10)

@@ -165,3 +165,34 @@ class Task(ABC):
     def is_success(self, metrics: dict[str, float]) -> bool:
         """The task's success rule: progress reached 1."""
         return metrics["progress"] >= 1.0
+
+
+# Small helpers the task definitions (tasks.py) build their scenes and waypoints with
+
+
+def box(size: tuple[float, float, float], xyz: tuple[float, float, float]) -> Piece:
+    """A box piece of ``size`` centred at ``xyz`` in its body's frame."""
+    return Piece("box", size, xyz)
+
+
+def at(X_WB: RigidTransform, xyz: tuple[float, float, float]) -> np.ndarray:
+    """The point ``xyz`` of body frame ``B`` in the world."""
+    return X_WB.multiply(np.asarray(xyz, float))
+
+
+def up(p_W: np.ndarray, dz: float) -> np.ndarray:
+    """``p_W`` raised by ``dz`` metres."""
+    return p_W + np.array([0.0, 0.0, dz])
+
+
+def radial_choice(candidates: list[float], p_W: np.ndarray, offset: float = 0.0) -> float:
+    """The candidate yaw closest to ``offset`` plus the direction away from the robot base."""
+    radial = np.arctan2(p_W[1], p_W[0]) + offset
+    return min(candidates, key=lambda a: abs(wrap_angle(a - radial)))
+
+
+def line_waypoints(
+    a: np.ndarray, b: np.ndarray, n: int, R: RotationMatrix, duration: float, label: str
+) -> list[Waypoint]:
+    """``n`` evenly spaced waypoints from ``a`` (excluded) to ``b`` (included)."""
+    return [Waypoint(a + (b - a) * (i / n), R, duration / n, label) for i in range(1, n + 1)]

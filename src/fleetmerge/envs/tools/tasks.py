@@ -27,7 +27,7 @@ from typing import cast
 
 import numpy as np
 from pydrake.geometry import GeometryId, SceneGraph
-from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.math import RigidTransform
 from pydrake.multibody.math import SpatialVelocity
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import (
@@ -39,7 +39,19 @@ from pydrake.multibody.tree import (
 )
 from pydrake.systems.framework import Context
 
-from .task_base import BASE_RGBA, BaseRandomization, Task, Waypoint, tool_down, wrap_angle
+from .task_base import (
+    BASE_RGBA,
+    BaseRandomization,
+    Task,
+    Waypoint,
+    at,
+    box,
+    line_waypoints,
+    radial_choice,
+    tool_down,
+    up,
+    wrap_angle,
+)
 from .toolgen import NUT_SIZE, Piece, ToolSpec
 
 PIN_GOAL = 0.025
@@ -58,32 +70,6 @@ hammer's head and the knife's blade act on the pin and the cut; 4: hammer and kn
 file; cached demonstrations are kept per version, since they were filtered by the rule."""
 
 
-def _box(size: tuple[float, float, float], xyz: tuple[float, float, float]) -> Piece:
-    return Piece("box", size, xyz)
-
-
-def _at(X_WB: RigidTransform, xyz: tuple[float, float, float]) -> np.ndarray:
-    return X_WB.multiply(np.asarray(xyz, float))
-
-
-def _up(p_W: np.ndarray, dz: float) -> np.ndarray:
-    """``p_W`` raised by ``dz`` metres."""
-    return p_W + np.array([0.0, 0.0, dz])
-
-
-def _radial_choice(candidates: list[float], p_W: np.ndarray, offset: float = 0.0) -> float:
-    """The candidate yaw closest to ``offset`` plus the direction away from the robot base."""
-    radial = np.arctan2(p_W[1], p_W[0]) + offset
-    return min(candidates, key=lambda a: abs(wrap_angle(a - radial)))
-
-
-def _line(
-    a: np.ndarray, b: np.ndarray, n: int, R: RotationMatrix, duration: float, label: str
-) -> list[Waypoint]:
-    """``n`` evenly spaced waypoints from ``a`` (excluded) to ``b`` (included)."""
-    return [Waypoint(a + (b - a) * (i / n), R, duration / n, label) for i in range(1, n + 1)]
-
-
 @dataclass
 class HammerTask(Task):
     """Drive a pin down with the hammer's face (strike keyframes)."""
@@ -100,7 +86,7 @@ class HammerTask(Task):
         block = self.add_body(
             plant,
             "hammer_block",
-            (_box((0.06, 0.06, 0.05), (0, 0, 0.025)),),
+            (box((0.06, 0.06, 0.05), (0, 0, 0.025)),),
             1.0,
             rgba=BASE_RGBA,
             static=True,
@@ -148,14 +134,14 @@ class HammerTask(Task):
         X_WB = self.X_WB(plant, context)
         top = self.block_top + self.pin_top
         R = tool_down(
-            _radial_choice(
+            radial_choice(
                 [self.base_yaw(plant, context) + k * np.pi / 2 for k in range(4)], X_WB.translation()
             )
         )
-        above = _at(X_WB, (0, 0, top + 0.07))
-        frames = [Waypoint(_up(above, 0.03), R, 2.0, "approach"), Waypoint(above, R, 0.8, "approach")]
+        above = at(X_WB, (0, 0, top + 0.07))
+        frames = [Waypoint(up(above, 0.03), R, 2.0, "approach"), Waypoint(above, R, 0.8, "approach")]
         for k in range(4):
-            low = _at(X_WB, (0, 0, top - 0.012 * (k + 1) - 0.015))
+            low = at(X_WB, (0, 0, top - 0.012 * (k + 1) - 0.015))
             frames += [
                 Waypoint(low, R, 0.3, "strike"),
                 Waypoint(low, R, 0.25, "press"),
@@ -181,14 +167,14 @@ class SpatulaTask(Task):
         y = 0.5 * self.rail_gap + 0.005
         z = self.slab_top + 0.5 * self.rail_h
         pieces = (
-            _box((0.16, 0.14, self.slab_top), (0, 0, 0.5 * self.slab_top)),
-            _box((0.10, 0.01, self.rail_h), (0, y, z)),
-            _box((0.10, 0.01, self.rail_h), (0, -y, z)),
+            box((0.16, 0.14, self.slab_top), (0, 0, 0.5 * self.slab_top)),
+            box((0.10, 0.01, self.rail_h), (0, y, z)),
+            box((0.10, 0.01, self.rail_h), (0, -y, z)),
         )
         self.stand = self.add_body(plant, "spatula_stand", pieces, 1.0, rgba=BASE_RGBA, static=True)
         self.weld_to_base(plant, self.stand)
         self.object = self.add_body(
-            plant, "cookie", (_box(self.object_size, (0, 0, 0)),), 0.08, model=self.free_objects
+            plant, "cookie", (box(self.object_size, (0, 0, 0)),), 0.08, model=self.free_objects
         )
 
     def filter_collisions(
@@ -220,12 +206,12 @@ class SpatulaTask(Task):
         R = tool_down(self.base_yaw(plant, context))
         z = self.slab_top + 0.5 * self.rail_h
         reach = float(tool.keypoints["tip"][0] - tool.keypoints["head"][0])
-        entry = _at(X_WB, (-(0.5 * self.object_size[0] + reach + 0.012), 0, z))
-        inside = _at(X_WB, (0.0, 0, z))
-        lifted = _at(X_WB, (0.0, 0, z + 0.09))
-        frames = [Waypoint(_up(entry, 0.08), R, 2.0, "approach"), Waypoint(entry, R, 1.0, "approach")]
-        frames += _line(entry, inside, 5, R, 2.0, "slide")
-        frames += _line(inside, lifted, 4, R, 2.0, "lift")
+        entry = at(X_WB, (-(0.5 * self.object_size[0] + reach + 0.012), 0, z))
+        inside = at(X_WB, (0.0, 0, z))
+        lifted = at(X_WB, (0.0, 0, z + 0.09))
+        frames = [Waypoint(up(entry, 0.08), R, 2.0, "approach"), Waypoint(entry, R, 1.0, "approach")]
+        frames += line_waypoints(entry, inside, 5, R, 2.0, "slide")
+        frames += line_waypoints(inside, lifted, 4, R, 2.0, "lift")
         frames.append(Waypoint(lifted, R, 0.5, "hold"))
         return frames
 
@@ -248,7 +234,7 @@ class KnifeTask(Task):
         board = self.add_body(
             plant,
             "board",
-            (_box((0.14, 0.12, self.board), (0, 0, 0.5 * self.board)),),
+            (box((0.14, 0.12, self.board), (0, 0, 0.5 * self.board)),),
             1.0,
             rgba=BASE_RGBA,
             static=True,
@@ -256,11 +242,11 @@ class KnifeTask(Task):
         self.weld_to_base(plant, board)
         zc = self.board + 0.5 * self.height
         offset = 0.5 * (self.tab_x + self.half_x)
-        half = (_box((self.half_x, self.length, self.height), (0, 0, 0)),)
+        half = (box((self.half_x, self.length, self.height), (0, 0, 0)),)
         self.half_a = self.add_body(plant, "half_a", half, 0.1, static=True)
         plant.WeldFrames(board.body_frame(), self.half_a.body_frame(), RigidTransform([-offset, 0, zc]))
         self.tab = self.add_body(
-            plant, "cut_slab", (_box((self.tab_x, self.length, self.height), (0, 0, 0)),), 0.02
+            plant, "cut_slab", (box((self.tab_x, self.length, self.height), (0, 0, 0)),), 0.02
         )
         tab_frame = plant.AddFrame(
             FixedOffsetFrame("cut_slab_rest", board.body_frame(), RigidTransform([0, 0, zc]))
@@ -322,14 +308,14 @@ class KnifeTask(Task):
         """Edge above the cut line (blade along y_B), press down through the object, lift."""
         X_WB = self.X_WB(plant, context)
         yaw = self.base_yaw(plant, context)
-        R = tool_down(_radial_choice([yaw + np.pi / 2, yaw - np.pi / 2], X_WB.translation()))
+        R = tool_down(radial_choice([yaw + np.pi / 2, yaw - np.pi / 2], X_WB.translation()))
         top = self.board + self.height
-        above = _at(X_WB, (0, 0, top + 0.06))
-        touch = _at(X_WB, (0, 0, top + 0.004))
-        deep = _at(X_WB, (0, 0, top - 0.85 * self.height))
-        frames = [Waypoint(_up(above, 0.03), R, 2.0, "approach"), Waypoint(above, R, 0.8, "approach")]
+        above = at(X_WB, (0, 0, top + 0.06))
+        touch = at(X_WB, (0, 0, top + 0.004))
+        deep = at(X_WB, (0, 0, top - 0.85 * self.height))
+        frames = [Waypoint(up(above, 0.03), R, 2.0, "approach"), Waypoint(above, R, 0.8, "approach")]
         frames.append(Waypoint(touch, R, 1.0, "approach"))
-        frames += _line(touch, deep, 3, R, 2.0, "cut")
+        frames += line_waypoints(touch, deep, 3, R, 2.0, "cut")
         frames += [Waypoint(deep, R, 0.8, "hold"), Waypoint(above, R, 1.2, "retreat")]
         return frames
 
@@ -347,10 +333,10 @@ class WrenchTask(Task):
 
     def add_mechanism(self, plant: MultibodyPlant) -> None:
         """A bolt on a block (welded) and a nut on a vertical screw joint."""
-        pieces = (_box((0.05, 0.05, 0.04), (0, 0, 0.02)), Piece("cylinder", (0.008, 0.06), (0, 0, 0.07)))
+        pieces = (box((0.05, 0.05, 0.04), (0, 0, 0.02)), Piece("cylinder", (0.008, 0.06), (0, 0, 0.07)))
         self.bolt = self.add_body(plant, "bolt", pieces, 1.0, rgba=BASE_RGBA, static=True)
         self.weld_to_base(plant, self.bolt)
-        self.nut = self.add_body(plant, "nut", (_box((NUT_SIZE, NUT_SIZE, self.nut_h), (0, 0, 0)),), 0.05)
+        self.nut = self.add_body(plant, "nut", (box((NUT_SIZE, NUT_SIZE, self.nut_h), (0, 0, 0)),), 0.05)
         axis = plant.AddFrame(
             FixedOffsetFrame("nut_axis", self.bolt.body_frame(), RigidTransform([0, 0, self.nut_z]))
         )
@@ -394,12 +380,12 @@ class WrenchTask(Task):
     def keyframes(self, plant: MultibodyPlant, context: Context, tool: ToolSpec) -> list[Waypoint]:
         """Jaw over the nut (aligned with a face), down around it, an arc about the bolt, up."""
         X_WB = self.X_WB(plant, context)
-        centre = _at(X_WB, (0, 0, self.nut_z))
+        centre = at(X_WB, (0, 0, self.nut_z))
         nut_yaw = self.base_yaw(plant, context) + self.joint.get_rotation(context)
         candidates = [nut_yaw + k * np.pi / 2 for k in range(-4, 5)]
-        yaw0 = _radial_choice(candidates, centre, offset=0.5 * self.turn)
-        above = _up(centre, 0.05)
-        frames = [Waypoint(_up(above, 0.03), tool_down(yaw0), 2.0, "approach")]
+        yaw0 = radial_choice(candidates, centre, offset=0.5 * self.turn)
+        above = up(centre, 0.05)
+        frames = [Waypoint(up(above, 0.03), tool_down(yaw0), 2.0, "approach")]
         frames += [
             Waypoint(above, tool_down(yaw0), 0.8, "approach"),
             Waypoint(centre, tool_down(yaw0), 1.0, "engage"),
