@@ -23,7 +23,7 @@ fail() { echo "newcomer check failed: $*" >&2; exit 1; }
 grep -q '^method ' table.txt || fail "no table in the terminal"
 grep -q '^score: ' table.txt || fail "the table does not say what its score is"
 grep -q '^fleetmerge run: ' progress.txt || fail "no banner before the run"
-grep -q '^seed 0 ' progress.txt || fail "no score line as a method finished"
+tr '\r' '\n' <progress.txt | grep -q '^seed 0 ' || fail "no score line as a method finished"
 for f in report.md summary.json plots/scores.png; do
   [ -s "runs/newcomer/$f" ] || fail "runs/newcomer/$f is missing"
 done
