@@ -38,6 +38,25 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def _seconds(clock: str) -> int:
+    parts = [int(x) for x in clock.split(":")]
+    return sum(v * 60**i for i, v in enumerate(reversed(parts)))
+
+
+def eta_spread(stderr: str, wall: float, after: float = 0.1) -> tuple[float, float, int] | None:
+    """The least and greatest total time the bar predicted (elapsed + remaining) once ``after`` of
+    the wall time had passed, and how many refreshes that covers; ``None`` without a bar."""
+    import re
+
+    pattern = re.compile(r"\[(\d+(?::\d+)+)<(\d+(?::\d+)+),")
+    totals = [
+        _seconds(e) + _seconds(r)
+        for e, r in pattern.findall(stderr.replace("\r", "\n"))
+        if _seconds(e) >= after * wall
+    ]
+    return (min(totals), max(totals), len(totals)) if totals else None
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--args", default="", help="arguments to fleetmerge run (default none: the main job)")
@@ -74,6 +93,9 @@ def main() -> int:
             "jobs": summary.get("jobs", 1),
             "scores": {m: round(v["score_mean"], 3) for m, v in summary["methods"].items()},
         }
+        spread = eta_spread(done.stderr, wall)
+        if spread:
+            figures["eta_total_s_min_max"] = [spread[0], spread[1]]
     print(done.stdout)
     print(f"\ncommand:   {figures['command']}")
     print(f"wall:      {wall / 60:.1f} min ({wall:.0f} s)   target <= {args.limit_min:g} min: "
@@ -82,6 +104,10 @@ def main() -> int:
           f"seeds at once: {figures['jobs']}")  # fmt: skip
     print(f"machine:   {figures['cores']} cores, {figures['cpu']}; load {load_before[0]:.2f} before, "
           f"{load_after[0]:.2f} after")  # fmt: skip
+    if spread:
+        low, high, refreshes = spread
+        print(f"ETA:       predicted total, from 10 % of the run on: {low / 60:.1f} to {high / 60:.1f} "
+              f"min over {refreshes} refreshes (actual {wall / 60:.1f} min)")  # fmt: skip
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2) + "\n")
     return 0
