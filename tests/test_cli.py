@@ -324,3 +324,12 @@ def test_tasks_without_a_benchmark_that_has_them_say_which_to_add() -> None:
         SystemExit, match="--tasks names Meta-World or FLEET-TOOLS tasks, and digits has none"
     ):
         _config("--tasks", "mt10")
+
+
+def test_an_option_a_command_does_not_know_is_reported_with_that_commands_usage(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["run", "--bogus"])
+    err = capsys.readouterr().err
+    assert "usage: fleetmerge run" in err and "fleetmerge run: error: unrecognized arguments: --bogus" in err

@@ -8,7 +8,7 @@ import logging
 import shlex
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,12 +30,27 @@ installed, a merged policy near joint training and alignment lifting a one-shot 
 averaging (docs/main-job.md; Meta-World is ``--benchmark metaworld``)."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+class Parser(argparse.ArgumentParser):
+    """The top-level parser, which knows its commands' parsers (so that an option a command does
+    not know is reported with that command's usage, not the top level's)."""
+
+    commands: Mapping[str, argparse.ArgumentParser]
+
+    def parse_args(self, args: Sequence[str] | None = None, namespace: Any = None) -> Any:  # type: ignore[override]
+        parsed, extra = self.parse_known_args(args, namespace)
+        if extra:
+            command = self.commands.get(getattr(parsed, "command", None) or "")
+            (command or self).error(f"unrecognized arguments: {' '.join(extra)}")
+        return parsed
+
+
+def build_parser() -> Parser:
     import fleetmerge
 
-    parser = argparse.ArgumentParser(prog="fleetmerge", description=__doc__)
+    parser = Parser(prog="fleetmerge", description=__doc__)
     parser.add_argument("--version", action="version", version=f"fleetmerge {fleetmerge.__version__}")
     sub = parser.add_subparsers(dest="command")
+    parser.commands = sub.choices
     _add_run_parser(sub)
     report = sub.add_parser("report", help="regenerate the report and plots of a run (a partial one too)")
     report.add_argument("run_dir", type=Path)
