@@ -159,3 +159,26 @@ def test_the_rounds_plot_draws_every_round_even_when_one_is_scored(
     plots.plot_rounds(rows, tmp_path / "rounds.png")
     plt.close("all")
     assert seen == [[1, 2, 3], [3]]  # the loss at every round, the score where it was taken
+
+
+def test_resume_on_a_finished_run_changes_nothing_and_says_so(
+    finished: tuple[Path, str, str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "done"
+    shutil.copytree(finished[0], run)
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    main(["run", "--benchmark", "digits", "--preset", "smoke", "--methods", METHODS, "--seeds", "0,1",
+          "--rounds", "2", "--jobs", "1", "--cache", str(run.parent / "cache"), "--out", str(run),
+          "--resume"])  # fmt: skip
+    captured = capsys.readouterr()
+    assert "has finished; there is nothing to resume and nothing was changed" in captured.err
+    assert captured.out.startswith("method ")
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+
+
+def test_resume_on_a_directory_that_does_not_exist_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match="--resume: .*nope does not exist, so there is no run to continue"):
+        main(
+            ["run", "--benchmark", "digits", "--preset", "smoke", "--out", str(tmp_path / "nope"), "--resume"]
+        )
+    assert not (tmp_path / "nope").exists()

@@ -222,7 +222,14 @@ def command_run(args: argparse.Namespace) -> int:
     jobs = 1 if rl else resolve_jobs(args.jobs, len(config.seeds), args.threads or 1)
     _interrupt_on_sigterm()
     resumed = bool(args.resume or args.extend)
-    print(banner(config, out, resumed=resumed, jobs=jobs), file=sys.stderr)
+    if args.resume and not args.extend and (out / "summary.json").exists():
+        print(
+            f"fleetmerge run: {out} has finished; there is nothing to resume and nothing was changed "
+            "(its table is below; --extend with more --rounds continues it)",
+            file=sys.stderr,
+        )
+    else:
+        print(banner(config, out, resumed=resumed, jobs=jobs), file=sys.stderr)
     bar, progress = run_bar(config, out, resumed)
     try:
         if rl:

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -16,6 +17,7 @@ from fleetmerge.fleet.rl.loop import RLFleet, UpdateHook, check_config, pooling_
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.runs.rl_report import write_rl_report
 from fleetmerge.runs.run import prepare_run_dir, summarise, write_outputs
+from fleetmerge.runs.rundir import run_finished
 
 
 def add_returns(summary: dict[str, Any], per_seed: dict[int, list[dict[str, Any]]]) -> None:
@@ -45,6 +47,8 @@ def run_rl_fleet(
     family, rl = check_config(config)
     out = Path(out)
     prepare_run_dir(out, config, resume)
+    if resume and run_finished(out):  # nothing to resume: the run is left as it is
+        return dict(json.loads((Path(out) / "summary.json").read_text()))
     store = RunStore(out)
     start = time.perf_counter()
     spec = RecurrentActorCritic(family.agent_config(rl)).permutation_spec()

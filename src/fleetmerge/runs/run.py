@@ -44,6 +44,7 @@ from fleetmerge.runs.rundir import (
     read_run_config,
     record_process,
     resolve_device,
+    run_finished,
     versions,
 )
 from fleetmerge.symmetry.spec import Params
@@ -155,6 +156,8 @@ def run_fleet(
     if extend:  # a run in out, given more rounds
         prepare_extension(out, config)
     prepare_run_dir(out, config, resume or extend)
+    if resume and not extend and run_finished(out):  # nothing to resume: the run is left as it is
+        return dict(json.loads((out / "summary.json").read_text()))
     before = earlier_processes_s(out)  # every earlier process on this run (None: not recorded)
     spent = earlier_wall_s(out) if before is None else before
     device = resolve_device(config.device)

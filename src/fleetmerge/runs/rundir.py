@@ -70,8 +70,17 @@ def config_differences(a: FleetConfig, b: FleetConfig, ignore: tuple[str, ...] =
 
 
 def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
-    """Create ``out`` with ``config.json``, or check that a resumed run has the same configuration."""
+    """Create ``out`` with ``config.json``, or check that a resumed run has the same configuration.
+
+    ``resume`` on a directory that does not exist (or is empty) is refused: a mistyped ``--out``
+    would otherwise start the whole run afresh. A directory that holds state but no ``config.json``
+    (state copied in to assemble a run from others) is started there and its steps reused."""
     config_path = out / "config.json"
+    if resume and not config_path.exists() and not (out.exists() and any(out.iterdir())):
+        raise RunDirError(
+            f"--resume: {out} does not exist, so there is no run to continue; check the path, or drop "
+            "--resume to start a run there"
+        )
     if config_path.exists():
         if not resume:
             raise RunDirError(
@@ -93,6 +102,11 @@ def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
 
 PROCESSES = "processes.json"
 """Every process that worked on a run, with its wall seconds (a resumed run counts them all)."""
+
+
+def run_finished(out: Path) -> bool:
+    """Whether ``out`` holds a finished run (its ``summary.json``, written last)."""
+    return (Path(out) / "summary.json").exists()
 
 
 def earlier_processes_s(out: Path) -> float | None:
