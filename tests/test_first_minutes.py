@@ -182,3 +182,21 @@ def test_resume_on_a_directory_that_does_not_exist_is_refused(tmp_path: Path) ->
             ["run", "--benchmark", "digits", "--preset", "smoke", "--out", str(tmp_path / "nope"), "--resume"]
         )
     assert not (tmp_path / "nope").exists()
+
+
+def test_the_bar_measures_its_rate_from_the_first_seed_that_starts_training() -> None:
+    import time
+
+    from fleetmerge.cli.progress import progress_bar
+    from fleetmerge.fleet.seed import STARTED, ScoreLine
+
+    bar, progress = progress_bar("t", total=10, initial=2, work=lambda label: 3)
+    created = bar.start_t
+    time.sleep(0.05)  # preparing the data: no training yet
+    progress(STARTED)
+    assert bar.start_t > created and bar.n == 2  # the clock restarted, the kept steps still count
+    progress(ScoreLine("seed 0  local  0.5  (1 s)"))
+    progress("local robot 0")
+    progress(STARTED)  # a later seed's start changes nothing
+    assert bar.n == 5
+    bar.close()

@@ -23,7 +23,7 @@ from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.cli.progress import expected_steps
 from fleetmerge.data import DatasetError
 from fleetmerge.fleet.robot import TrainConfig, Update
-from fleetmerge.fleet.seed import ScoreLine
+from fleetmerge.fleet.seed import Note, ScoreLine, Started
 from fleetmerge.runs.processes import SeedProcessError, bound_cpu_heap
 from fleetmerge.runs.run import RunDirError, run_fleet
 from tiny import TINY_FLEET
@@ -82,9 +82,9 @@ def test_an_interrupted_run_resumes_to_the_same_numbers(cache: Path, tmp_path: P
     for name, method in straight["methods"].items():
         assert resumed["methods"][name]["per_task"] == method["per_task"], name
     # the resumed run's bar starts at the stored rounds and every other step reports: it ends full
-    steps = [e for e in events if not isinstance(e, ScoreLine)]  # score lines are printed, not counted
+    steps = [e for e in events if not isinstance(e, Note)]  # score lines are printed, not counted
     assert before + len(steps) == expected_steps(config)
-    assert len(events) - len(steps) == len(straight["methods"])  # one score line per method
+    assert sum(isinstance(e, ScoreLine) for e in events) == len(straight["methods"])  # one per method
     # its total time counts both processes that worked on it
     processes = json.loads((tmp_path / "b" / "processes.json").read_text())
     assert [p["finished"] for p in processes] == [False, True]
@@ -130,11 +130,13 @@ def test_seeds_in_parallel_processes_give_the_numbers_of_one_process(cache: Path
     assert two["barriers"] == one["barriers"]
     rows = [json.loads(line) for line in (tmp_path / "two" / "metrics.jsonl").read_text().splitlines()]
     assert [r["seed"] for r in rows] == sorted(r["seed"] for r in rows)  # in the configuration's order
-    steps = [label for label in labels if not isinstance(label, ScoreLine)]
+    steps = [label for label in labels if not isinstance(label, Note)]
     assert len(steps) == expected_steps(config)  # the progress bar's total holds
     assert {label.split(":")[0] for label in steps} == {"seed 0", "seed 1", "seed 2"}
     scores = {label.split()[1] for label in labels if isinstance(label, ScoreLine)}  # relayed as such
-    assert scores == {"0", "1", "2"} and len(labels) - len(steps) == 3 * len(one["methods"])
+    assert scores == {"0", "1", "2"}
+    assert sum(isinstance(label, ScoreLine) for label in labels) == 3 * len(one["methods"])
+    assert sum(isinstance(label, Started) for label in labels) == 3  # each seed says when it starts
 
 
 @dataclass

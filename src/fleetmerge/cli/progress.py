@@ -88,16 +88,28 @@ def progress_bar(
     work: Callable[[str], int] = lambda label: 1,
 ) -> tuple[Any, Callable[[str], None]]:
     """A tqdm bar over progress events, and the callback that advances it by ``work(label)``,
-    labelled by the event; a score line (:class:`fleetmerge.fleet.seed.ScoreLine`) is printed above it."""
+    labelled by the event; a score line (:class:`fleetmerge.fleet.seed.ScoreLine`) is printed above it.
+    The rate, and so the ETA, is measured from the first :class:`~fleetmerge.fleet.seed.Started`
+    event on, so that preparing the data (before any training) does not stretch the estimate."""
     from tqdm import tqdm
 
-    from fleetmerge.fleet.seed import ScoreLine
+    from fleetmerge.fleet.seed import Note, ScoreLine, Started
 
     bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, initial=initial, smoothing=0)
+    started = False
 
     def progress(label: str) -> None:
+        nonlocal started
+        if isinstance(label, Started):  # the first seed's data is ready: the rate counts from here
+            if not started:
+                started = True
+                bar.reset(total=total)  # the clock restarts; the steps already done stay done
+                bar.update(initial)
+            return
         if isinstance(label, ScoreLine):  # a method of a seed finished: its score above the bar
             bar.write(str(label), file=sys.stderr)
+            return
+        if isinstance(label, Note):
             return
         bar.set_postfix_str(label, refresh=False)
         bar.update(work(label))

@@ -15,8 +15,19 @@ from fleetmerge.symmetry.spec import Params
 Record = dict[str, Any]
 
 
-class ScoreLine(str):
-    """A progress event that is a line to print (a method of a seed finished), not a step done."""
+class Note(str):
+    """A progress event that is not a step done: the bar does not count it."""
+
+
+class ScoreLine(Note):
+    """A line to print: a method of a seed finished, and its score."""
+
+
+class Started(Note):
+    """A seed's training starts (its data is ready): the bar's rate is measured from the first one."""
+
+
+STARTED = Started("started")
 
 
 def score_line(seed: int, record: Record) -> ScoreLine:

@@ -160,12 +160,12 @@ def _start_seed_process(events: Any, parent: int, threads: int) -> None:
 
 def seed_progress(seed: int) -> Callable[[str], None]:
     """In a seed process of :func:`run_seeds_in_processes`: report a progress label of ``seed``."""
-    from fleetmerge.fleet.seed import ScoreLine
+    from fleetmerge.fleet.seed import Note
 
     events = _EVENTS
 
-    def put(label: str) -> None:  # a score line names its seed already
-        events.put(label if isinstance(label, ScoreLine) else f"seed {seed}: {label}")
+    def put(label: str) -> None:  # a note (a score line names its seed already) keeps its type
+        events.put(label if isinstance(label, Note) else f"seed {seed}: {label}")
 
     return put
 

@@ -31,7 +31,7 @@ from fleetmerge.fleet.phases import (
     run_oneshot,
 )
 from fleetmerge.fleet.rounds import round_metrics
-from fleetmerge.fleet.seed import Phases, run_methods, score_line
+from fleetmerge.fleet.seed import STARTED, Phases, run_methods, score_line
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies import write_json_atomic, write_text_atomic
 from fleetmerge.runs.extend import earlier_wall_s, prepare_extension
@@ -85,6 +85,7 @@ def run_seed(fleet: Fleet) -> tuple[list[dict[str, Any]], list[dict[str, Any]], 
         after_iterative=after_iterative,
         finished=lambda record: fleet.progress(score_line(fleet.seed, record)),
     )
+    fleet.progress(STARTED)
     done = run_methods(fleet.config.methods, phases)
     results, locals_, merged = done.results, done.locals_, done.merged
     barriers: dict[str, Any] = {}
