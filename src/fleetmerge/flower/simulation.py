@@ -20,7 +20,7 @@ from fleetmerge.fleet.config import MERGE_METHODS, FleetConfig
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.flower.settings import FlowerSettings
 from fleetmerge.policies import RecurrentCore
-from fleetmerge.runs.run import prepare_run_dir, resolve_device, summarise, write_outputs
+from fleetmerge.runs.run import prepare_run_dir, resolve_device, summarise, what_was_run, write_outputs
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +104,7 @@ def simulate_fleet(
         "param_bytes": sum(v.numel() * v.element_size() for v in core.state_dict().values()),
         "barriers": {str(seed): {} for seed in config.seeds},
         "wall_s_total": time.perf_counter() - start,
+        **what_was_run(config, benchmark),
     }
     summary = summarise(config, per_seed, extra)
     write_outputs(out, summary, metrics)

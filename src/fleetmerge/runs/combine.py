@@ -139,6 +139,7 @@ def combine_runs(run_dirs: Sequence[Path], out: Path) -> dict[str, Any]:
         "barriers": barriers,
         "wall_s_total": sum(float(s["wall_s_total"] or 0.0) for s in sources),
         "combined_from": [{"run": s["run"], "seeds": s["seeds"]} for s in sources],
+        **{key: first[key] for key in ("start", "score") if key in first},  # what_was_run's words
     }
     summary = summarise(config, per_seed, extra)
     write_outputs(out, summary, metrics)

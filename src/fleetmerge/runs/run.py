@@ -60,6 +60,7 @@ __all__ = [  # the run-directory helpers live in fleet.rundir; importing them fr
     "run_seed",
     "summarise",
     "versions",
+    "what_was_run",
     "write_outputs",
 ]
 
@@ -128,6 +129,12 @@ def summarise(
 
 
 @with_cpu_threads
+def what_was_run(config: FleetConfig, benchmark: Benchmark) -> dict[str, Any]:
+    """The summary's words on what a run compared (its start, and what its score is), shared by every
+    way of running a fleet (in process, on Flower), which ``fleetmerge.eval.reading`` explains."""
+    return {"start": config.start, "score": getattr(benchmark, "score_name", None)}
+
+
 def run_fleet(
     config: FleetConfig,
     benchmark: Benchmark,
@@ -182,8 +189,7 @@ def run_fleet(
         "param_bytes": param_bytes,
         "barriers": barriers,
         "wall_s_total": spent + elapsed,
-        "start": config.start,
-        "score": getattr(benchmark, "score_name", None),
+        **what_was_run(config, benchmark),
     }
     if parallel:  # recorded only when seeds shared the machine
         extra["jobs"] = min(jobs, len(config.seeds))
