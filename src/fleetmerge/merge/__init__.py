@@ -11,6 +11,8 @@ options from them, and ``fleetmerge --help`` stays fast.
 from __future__ import annotations
 
 import importlib
+import sys
+import types
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
@@ -42,6 +44,24 @@ HOMES = {
 """Module (under ``fleetmerge.merge``) -> the public names it defines."""
 
 _MODULE_OF = {name: module for module, names in HOMES.items() for name in names}
+
+SHADOWED = frozenset(module for module, names in HOMES.items() if module in names)
+"""Functions named as the module that defines them (``fleet_merge``, ``sinkhorn``, ``barrier``)."""
+
+
+class _Package(types.ModuleType):
+    """``fleetmerge.merge`` itself. Importing a submodule sets it as an attribute of its package, so
+    once anything had imported ``fleetmerge.merge.sinkhorn``, ``from fleetmerge.merge import
+    sinkhorn`` gave the module, not the function (the lazy names above are looked up only when
+    missing). The package keeps the function under such a name, as its eager imports once did."""
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in SHADOWED and isinstance(value, types.ModuleType):
+            value = getattr(value, name)  # the function the package exports, not its module
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
 
 
 def __getattr__(name: str) -> Any:
