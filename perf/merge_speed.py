@@ -64,6 +64,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from torch import nn
 
+from fleetmerge.cli.jobs import usable_cores
 from fleetmerge.merge import (
     AlignConfig,
     LossFn,
@@ -154,14 +155,6 @@ class GridOptions:
 # --------------------------------------------------------------------------- environment
 
 
-def num_cores() -> int:
-    """CPU cores this process may run on (the affinity mask, not the host's count)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
 def cpu_model() -> str:
     """The CPU's model name from ``/proc/cpuinfo`` (``platform.processor()`` elsewhere)."""
     try:
@@ -217,7 +210,7 @@ def environment(threads: int) -> dict[str, Any]:
         "align_config": asdict(AlignConfig()),
         "torch": torch.__version__,
         "threads": threads,
-        "cores": num_cores(),
+        "cores": usable_cores(),
         "cpu": cpu_model(),
         "python": platform.python_version(),
         "platform": platform.platform(),
@@ -750,7 +743,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--ns", type=int, nargs="+", help=f"fleet sizes (default {FULL_NS})")
     parser.add_argument("--hs", type=int, nargs="+", help=f"LSTM hidden sizes (default {FULL_HS})")
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
-    parser.add_argument("--threads", type=int, default=num_cores(), help="torch threads (default: cores)")
+    parser.add_argument("--threads", type=int, default=usable_cores(), help="torch threads (default: cores)")
     parser.add_argument("--repeats", type=int, default=3, help="fresh-process runs per cheap row, best kept")
     parser.add_argument(
         "--repeat-budget", type=float, default=20.0, help="repeat while runs total < this (s)"

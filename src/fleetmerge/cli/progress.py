@@ -17,20 +17,34 @@ from typing import Any
 
 from fleetmerge.fleet.config import MERGE_METHODS, FleetConfig
 
-__all__ = ["event_work", "expected_steps", "expected_work", "progress_bar", "rounds_done", "run_bar"]
+__all__ = [
+    "event_work",
+    "expected_steps",
+    "expected_work",
+    "progress_bar",
+    "rounds_done",
+    "run_bar",
+    "seed_events",
+]
 
 _SEED = re.compile(r"^seed \d+: ")
 
 
+def seed_events(config: FleetConfig) -> list[str]:
+    """The progress labels one seed of a run emits, in order (score lines and notes aside)."""
+    methods = config.methods
+    events = []
+    if "local" in methods or any(m.startswith("oneshot_") for m in methods):
+        events += [f"local robot {r}" for r in range(config.robots)]
+    events += [f"one-shot {m.removeprefix('oneshot_')}" for m in methods if m.startswith("oneshot_")]
+    for method in (m for m in methods if m in MERGE_METHODS):
+        events += [f"{method} round {r + 1}/{config.rounds}" for r in range(config.rounds)]
+    return events + ["joint"] * ("joint" in methods)
+
+
 def expected_steps(config: FleetConfig) -> int:
-    """Progress events one run emits (score lines aside)."""
-    per_seed = 0
-    if "local" in config.methods or any(m.startswith("oneshot_") for m in config.methods):
-        per_seed += config.robots
-    per_seed += sum(m.startswith("oneshot_") for m in config.methods)
-    per_seed += config.rounds * sum(m in MERGE_METHODS for m in config.methods)
-    per_seed += "joint" in config.methods
-    return per_seed * len(config.seeds)
+    """Progress events one run emits (score lines and notes aside)."""
+    return len(seed_events(config)) * len(config.seeds)
 
 
 def round_work(config: FleetConfig) -> int:
@@ -57,16 +71,7 @@ def event_work(config: FleetConfig, label: str) -> int:
 
 def expected_work(config: FleetConfig) -> int:
     """The bar's total: every event of the run weighed by :func:`event_work`."""
-    per_seed = 0
-    if "local" in config.methods or any(m.startswith("oneshot_") for m in config.methods):
-        per_seed += config.robots * event_work(config, "local robot 0")
-    per_seed += sum(
-        event_work(config, f"one-shot {m[8:]}") for m in config.methods if m.startswith("oneshot_")
-    )
-    per_seed += config.rounds * round_work(config) * sum(m in MERGE_METHODS for m in config.methods)
-    if "joint" in config.methods:
-        per_seed += event_work(config, "joint")
-    return per_seed * len(config.seeds)
+    return sum(event_work(config, label) for label in seed_events(config)) * len(config.seeds)
 
 
 def rounds_done(out: Path, config: FleetConfig) -> int:
