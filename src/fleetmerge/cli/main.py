@@ -204,6 +204,7 @@ def command_run(args: argparse.Namespace) -> int:
     from fleetmerge.eval.report import format_table
     from fleetmerge.runs.processes import SeedProcessError
     from fleetmerge.runs.run import RunDirError, run_fleet
+    from fleetmerge.runs.rundir import run_finished
 
     out = args.out or Path("runs") / f"{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
     rl = config.benchmark in RL_BENCHMARKS  # online RL: robots learn from their own environments
@@ -222,7 +223,7 @@ def command_run(args: argparse.Namespace) -> int:
     jobs = 1 if rl else resolve_jobs(args.jobs, len(config.seeds), args.threads or 1)
     _interrupt_on_sigterm()
     resumed = bool(args.resume or args.extend)
-    if args.resume and not args.extend and (out / "summary.json").exists():
+    if args.resume and not args.extend and run_finished(out):  # run_fleet leaves it as it is
         print(
             f"fleetmerge run: {out} has finished; there is nothing to resume and nothing was changed "
             "(its table is below; --extend with more --rounds continues it)",
