@@ -2,6 +2,8 @@
 # Install fleetmerge with its test and simulator extras into ./.venv, then lint, type-check and test.
 # Usage: bash scripts/test.sh            (fast tier; CI=true also runs the slow tier)
 #        FLEETMERGE_TEST_TIER=all bash scripts/test.sh
+#        FLEETMERGE_TEST_WORKERS=0 bash scripts/test.sh   (fast tier in one process; default: a
+#                                                      pytest worker per core, at most 4)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -35,7 +37,11 @@ run_pytest() {
   fi
   return "$rc"
 }
-run_pytest no -q -m "not slow" --timeout=900
+# One pytest worker process per usable core (at most 4; FLEETMERGE_TEST_WORKERS=0 runs in this
+# process): each test runs on one torch thread (tests/conftest.py), so two workers use a 2-core
+# machine as two seeds' processes do, and the fast tier takes about half its one-process time.
+workers=${FLEETMERGE_TEST_WORKERS:-$(python -c 'import os; print(min(4, len(os.sched_getaffinity(0))))')}
+run_pytest no -q -m "not slow" --timeout=900 -n "$workers"
 if [ "$tier" = "all" ]; then
   run_pytest yes -q -m "slow" --timeout=1800
 fi

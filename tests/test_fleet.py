@@ -187,9 +187,10 @@ def _children(pid: int) -> set[int]:
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process trees from /proc")
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_seed_processes_end_with_the_run_that_started_them(sig: int, cache: Path, tmp_path: Path) -> None:
-    # Prepare: a parallel run long enough to be caught while its seeds train
+    # Prepare: a parallel run long enough to be caught while its seeds train (the first robot's local
+    # model, 800 of each seed's ~12 000 steps, is on disk well before the run ends)
     argv = [sys.executable, "-m", "fleetmerge.cli.main", "run", "--benchmark", "digits", "--preset", "smoke",
-            "--rounds", "400", "--num-seeds", "2", "--jobs", "2", "--cache", str(cache), "--out", str(tmp_path / "run")]  # fmt: skip
+            "--rounds", "40", "--num-seeds", "2", "--jobs", "2", "--cache", str(cache), "--out", str(tmp_path / "run")]  # fmt: skip
     # the run gets default signal handling even where this test inherited SIGINT ignored (a
     # background job's), as a run started from a terminal has it
     run = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -226,8 +227,8 @@ def test_an_interrupted_run_ends_with_the_command_that_resumes_it(
     """Ctrl-C (or a scheduler's SIGTERM) ends a run with one line to resume it, not a traceback; that
     line, run as it is, finishes the run from what was kept."""
     # Prepare: a run long enough to be caught between its rounds
-    words = ["run", "--benchmark", "digits", "--preset", "smoke", "--methods", "fedavg", "--rounds", "30",
-             "--eval-every", "30", "--cache", str(cache), "--out", str(tmp_path / "run")]  # fmt: skip
+    words = ["run", "--benchmark", "digits", "--preset", "smoke", "--methods", "fedavg", "--rounds", "12",
+             "--eval-every", "12", "--cache", str(cache), "--out", str(tmp_path / "run")]  # fmt: skip
     run = subprocess.Popen([sys.executable, "-m", "fleetmerge.cli.main", *words], stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True,
                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
@@ -257,7 +258,7 @@ def test_an_interrupted_run_ends_with_the_command_that_resumes_it(
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["methods"]["fedavg"]["per_seed"]
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert sorted(row["round"] for row in rows) == list(range(30))
+    assert sorted(row["round"] for row in rows) == list(range(12))
 
 
 def test_jobs_refuse_an_update_hook_and_a_count_below_one(cache: Path, tmp_path: Path) -> None:
