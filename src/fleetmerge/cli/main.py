@@ -4,6 +4,7 @@ runs on different seeds, ``collect`` demonstrations, ``flower`` for Flower."""
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import shlex
 import sys
@@ -49,6 +50,11 @@ def build_parser() -> Parser:
 
     parser = Parser(prog="fleetmerge", description=__doc__)
     parser.add_argument("--version", action="version", version=f"fleetmerge {fleetmerge.__version__}")
+    parser.add_argument(
+        "--debug",
+        action="store_true",
+        help="on a failure, show Python's traceback instead of one line (anywhere on the command line)",
+    )
     sub = parser.add_subparsers(dest="command")
     parser.commands = sub.choices
     _add_run_parser(sub)
@@ -201,6 +207,7 @@ def command_run(args: argparse.Namespace) -> int:
     set_threads(args)
     from fleetmerge.benchmarks.registry import make_benchmark
     from fleetmerge.data.cache import default_cache
+    from fleetmerge.data.episodes import DatasetError
     from fleetmerge.eval.report import format_table
     from fleetmerge.runs.processes import SeedProcessError
     from fleetmerge.runs.run import RunDirError, run_fleet
@@ -223,13 +230,8 @@ def command_run(args: argparse.Namespace) -> int:
     jobs = 1 if rl else resolve_jobs(args.jobs, len(config.seeds), args.threads or 1)
     _interrupt_on_sigterm()
     resumed = bool(args.resume or args.extend)
-    if args.resume and not args.extend and run_finished(out):  # run_fleet leaves it as it is
-        print(
-            f"fleetmerge run: {out} has finished; there is nothing to resume and nothing was changed "
-            "(its table is below; --extend with more --rounds continues it)",
-            file=sys.stderr,
-        )
-    else:
+    finished = args.resume and not args.extend and run_finished(out)  # run_fleet leaves it as it is
+    if not finished:
         print(banner(config, out, resumed=resumed, jobs=jobs), file=sys.stderr)
     bar, progress = run_bar(config, out, resumed)
     try:
@@ -250,6 +252,12 @@ def command_run(args: argparse.Namespace) -> int:
             )
     except (RunDirError, SeedProcessError, ValueError, ImportError) as err:
         raise SystemExit(f"fleetmerge run: {err}") from None
+    except (OSError, DatasetError) as err:  # bad data, a full or read-only disk: what finished is kept
+        bar.close()
+        resume = ""
+        if (out / "config.json").exists():
+            resume = f"\n  then continue with: {resume_command(getattr(args, 'argv', ['run']), out)}"
+        raise SystemExit(f"fleetmerge run: {describe_error(err)}{resume}") from None
     except KeyboardInterrupt:
         bar.close()
         raise SystemExit(
@@ -258,6 +266,12 @@ def command_run(args: argparse.Namespace) -> int:
         ) from None
     finally:
         bar.close()
+    if finished:  # said once run_fleet has found the run to be this configuration's
+        print(
+            f"fleetmerge run: {out} has finished; there is nothing to resume and nothing was changed "
+            "(its table is below; --extend with more --rounds continues it)",
+            file=sys.stderr,
+        )
     print(format_table(summary))
     print(f"\nreport: {out / 'report.md'}   summary: {out / 'summary.json'}")
     return 0
@@ -353,9 +367,69 @@ def command_combine(args: argparse.Namespace) -> int:
     return 0
 
 
+EXPECTED = (
+    ("fleetmerge.data.episodes", "DatasetError"),
+    ("fleetmerge.runs.rundir", "RunDirError"),
+    ("fleetmerge.runs.processes", "SeedProcessError"),
+    ("fleetmerge.merge.result", "MergeInputError"),
+)
+"""The project's errors that describe a bad input (module, class): one line, no traceback."""
+
+
+def expected_error(err: BaseException) -> bool:
+    """Whether ``err`` is a failure a user can fix from its message (bad data, run files, disk)."""
+    if isinstance(err, OSError | UnicodeDecodeError | json.JSONDecodeError):
+        return True
+    kinds = [getattr(sys.modules[m], name) for m, name in EXPECTED if m in sys.modules]
+    return isinstance(err, tuple(kinds))
+
+
+def describe_error(err: BaseException) -> str:
+    """``err`` as one line that says what is wrong and what to do."""
+    import errno
+
+    if not isinstance(err, OSError) or err.errno is None:
+        return str(err)
+    where = err.filename if err.filename is not None else "a file"
+    if err.errno == errno.ENOSPC:
+        return (
+            f"no space left on the device while writing {where}: free some space or choose another "
+            "--out or --cache (a run keeps every finished step: --resume continues it)"
+        )
+    if err.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return (
+            f"cannot write {where} ({err.strerror}): choose a writable --out or --cache, or fix the "
+            "directory's permissions"
+        )
+    if err.errno in (errno.ENOTDIR, errno.EEXIST, errno.EISDIR):
+        return (
+            f"{where}: {err.strerror}: --out and --cache must be directories (or paths that do not exist yet)"
+        )
+    return f"{where}: {err.strerror}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    """``fleetmerge``: an expected failure prints one line and exits 1 (its traceback with ``--debug``)."""
     words = list(argv if argv is not None else sys.argv[1:])
+    debug = "--debug" in words
+    words = [w for w in words if w != "--debug"]
+    try:
+        return _main(words)
+    except SystemExit as stop:  # a command's own one-line refusal: --debug shows what caused it
+        if debug and isinstance(stop.__context__, Exception):
+            raise stop.__context__ from None
+        raise
+    except Exception as err:
+        if debug or not expected_error(err):
+            raise
+        command = next((f" {w}" for w in words if not w.startswith("-")), "")
+        print(f"fleetmerge{command}: {describe_error(err)}", file=sys.stderr)
+        print("  (add --debug to see where it happened)", file=sys.stderr)
+        return 1
+
+
+def _main(words: list[str]) -> int:
+    parser = build_parser()
     args = parser.parse_args(words)
     if args.command is None:  # bare `fleetmerge`: what it can do, and the command that starts
         parser.print_help()

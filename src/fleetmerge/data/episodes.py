@@ -90,72 +90,81 @@ def _same_optional(a: np.ndarray | None, b: np.ndarray | None) -> bool:
 # ----------------------------------------------------------------------------- validation
 
 
-def validate_episodes(episodes: Sequence[Episode]) -> None:
+def validate_episodes(episodes: Sequence[Episode], *, names: Sequence[str] | None = None) -> None:
     """Raise ``ValueError`` naming the episode and key unless every episode is well formed.
 
     Well formed: ``T >= 1`` steps shared by every obs key, actions and rewards; finite values;
     numeric arrays; float actions ``(T, action_dim)``; JSON-serialisable attrs; and the same obs
-    keys, per-step obs shapes and ``action_dim`` in every episode.
+    keys, per-step obs shapes and ``action_dim`` in every episode. ``names`` says where each
+    episode lives in the messages (a file's reader passes ``"<file>: data/demo_3"``); by default
+    ``"episode <i>"``.
     """
     if len(episodes) == 0:
         raise ValueError("no episodes given: pass at least one Episode")
-    for i, episode in enumerate(episodes):
-        _validate_episode(i, episode)
-        _check_same_signature(i, episode, episodes[0])
+    where = list(names) if names is not None else [f"episode {i}" for i in range(len(episodes))]
+    if len(where) != len(episodes):
+        raise ValueError(f"{len(where)} names for {len(episodes)} episodes: give one name per episode")
+    for name, episode in zip(where, episodes, strict=True):
+        _validate_episode(name, episode)
+        _check_same_signature(name, episode, where[0], episodes[0])
 
 
-def _validate_episode(i: int, ep: Episode) -> None:
-    actions = _check_array(i, "actions", ep.actions, kinds="f")
+def _validate_episode(where: str, ep: Episode) -> None:
+    actions = _check_array(where, "actions", ep.actions, kinds="f")
     if actions.ndim != 2 or actions.shape[0] < 1:
-        raise ValueError(f"episode {i}: actions must be (T, action_dim) with T >= 1, got {actions.shape}")
+        raise ValueError(f"{where}: actions must be (T, action_dim) with T >= 1, got {actions.shape}")
     steps = actions.shape[0]
     if not ep.obs:
-        raise ValueError(f"episode {i}: obs is empty; give at least one observation key")
+        raise ValueError(f"{where}: obs is empty; give at least one observation key")
     for key, value in ep.obs.items():
         if not isinstance(key, str) or not key or "/" in key or key == ".":
-            raise ValueError(f"episode {i}: obs key {key!r} must be a non-empty str without '/'")
-        _check_steps(i, f"obs[{key!r}]", _check_array(i, f"obs[{key!r}]", value, "biuf"), steps)
+            raise ValueError(f"{where}: obs key {key!r} must be a non-empty str without '/'")
+        _check_steps(where, f"obs[{key!r}]", _check_array(where, f"obs[{key!r}]", value, "biuf"), steps)
     if ep.rewards is not None:
-        rewards = _check_array(i, "rewards", ep.rewards, kinds="biuf")
+        rewards = _check_array(where, "rewards", ep.rewards, kinds="biuf")
         if rewards.ndim != 1:
-            raise ValueError(f"episode {i}: rewards must be (T,), got {rewards.shape}")
-        _check_steps(i, "rewards", rewards, steps)
-    attrs_json(ep.attrs, where=f"episode {i}: attrs")
+            raise ValueError(f"{where}: rewards must be (T,), got {rewards.shape}")
+        _check_steps(where, "rewards", rewards, steps)
+    attrs_json(ep.attrs, where=f"{where}: attrs")
 
 
-def _check_array(i: int, name: str, value: object, kinds: str) -> np.ndarray:
+def _check_array(where: str, name: str, value: object, kinds: str) -> np.ndarray:
     if not isinstance(value, np.ndarray):
-        raise ValueError(f"episode {i}: {name} is {type(value).__name__}; pass an np.ndarray")
+        raise ValueError(f"{where}: {name} is {type(value).__name__}; pass an np.ndarray")
     if value.dtype.kind not in kinds:
-        raise ValueError(f"episode {i}: {name} has dtype {value.dtype}; expected kind in {kinds!r}")
+        wanted = "floating point" if kinds == "f" else "numeric (bool, int or float)"
+        raise ValueError(
+            f"{where}: {name} has dtype {value.dtype} but must be {wanted}; convert it (for example "
+            "with .astype(np.float32)) before writing"
+        )
     if value.dtype.kind == "f" and not np.isfinite(value).all():
-        raise ValueError(f"episode {i}: {name} contains NaN or inf; clean or drop this episode")
+        raise ValueError(f"{where}: {name} contains NaN or inf; clean or drop this episode")
     return value
 
 
-def _check_steps(i: int, name: str, value: np.ndarray, steps: int) -> None:
+def _check_steps(where: str, name: str, value: np.ndarray, steps: int) -> None:
     if value.ndim < 1 or value.shape[0] != steps:
         raise ValueError(
-            f"episode {i}: {name} has shape {value.shape} but actions have T={steps} steps; "
+            f"{where}: {name} has shape {value.shape} but actions have T={steps} steps; "
             "every array of an episode must have the same leading length T"
         )
 
 
-def _check_same_signature(i: int, ep: Episode, ref: Episode) -> None:
+def _check_same_signature(where: str, ep: Episode, ref_where: str, ref: Episode) -> None:
     if ep.obs.keys() != ref.obs.keys():
         raise ValueError(
-            f"episode {i}: obs keys {sorted(ep.obs)} differ from episode 0's {sorted(ref.obs)}; "
+            f"{where}: obs keys {sorted(ep.obs)} differ from {ref_where}'s {sorted(ref.obs)}; "
             "every episode of a dataset must have the same obs keys"
         )
     for key, value in ep.obs.items():
         if value.shape[1:] != ref.obs[key].shape[1:]:
             raise ValueError(
-                f"episode {i}: obs[{key!r}] has per-step shape {value.shape[1:]} but episode 0 "
+                f"{where}: obs[{key!r}] has per-step shape {value.shape[1:]} but {ref_where} "
                 f"has {ref.obs[key].shape[1:]}; per-step shapes must match across episodes"
             )
     if ep.actions.shape[1] != ref.actions.shape[1]:
         raise ValueError(
-            f"episode {i}: action_dim {ep.actions.shape[1]} differs from episode 0's {ref.actions.shape[1]}"
+            f"{where}: action_dim {ep.actions.shape[1]} differs from {ref_where}'s {ref.actions.shape[1]}"
         )
 
 

@@ -172,16 +172,24 @@ def _fsync(path: Path) -> None:
 def read_episodes(path: str | Path, *, obs_keys: Sequence[str] | None = None) -> list[Episode]:
     """Read every episode of ``path`` in demo order; ``obs_keys`` selects a subset of keys.
 
-    Raises ``DatasetError`` when the file is missing, not HDF5, truncated, lacks the layout,
-    or lacks a requested obs key.
+    Raises ``DatasetError`` when the file is missing, not HDF5, truncated, lacks the layout, or
+    lacks a requested obs key, and when an episode is not one :func:`validate_episodes` accepts
+    (non-finite values, no steps, non-float actions, a width other than the first demo's): the
+    message names the file, the demo and the key.
     """
     path = Path(path)
     with _open(path) as f:
         data = _data_group(path, f)
         try:
-            return [_read_demo(path, name, group, obs_keys) for _, name, group in _demos(data)]
+            named = [(name, _read_demo(path, name, group, obs_keys)) for _, name, group in _demos(data)]
         except (OSError, KeyError) as err:
             raise DatasetError(f"{path} is corrupt ({err}): {_FIX}") from err
+    episodes = [episode for _, episode in named]
+    try:  # what a writer checks, checked again on read: values, lengths, dtypes, one signature
+        validate_episodes(episodes, names=[f"{path}: data/{name}" for name, _ in named])
+    except ValueError as err:
+        raise DatasetError(f"{err}; or replace the file: {_FIX}") from None
+    return episodes
 
 
 def dataset_info(path: str | Path) -> DatasetInfo:

@@ -42,6 +42,8 @@ def reading(summary: Mapping[str, Any]) -> list[str]:
         )
     lines += _one_shot(mean)
     lines += _shared_start(summary, methods, iterative)
+    for seed, notes in summary.get("data_notes", {}).items():  # what the data checks changed
+        lines += [f"Seed {seed}: {note}." for note in notes]
     return lines
 
 

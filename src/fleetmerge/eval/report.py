@@ -193,8 +193,23 @@ def resume_hint(run_dir: Path) -> str:
 
 def regenerate_report(run_dir: Path) -> Path:
     """Rewrite the report and plots of a finished run from its ``summary.json`` and ``metrics.jsonl``."""
-    summary = json.loads(finished_summary(run_dir).read_text())
-    return write_report(run_dir, summary, read_metrics(run_dir))
+    path = finished_summary(run_dir)
+    try:
+        summary, rows = json.loads(path.read_text()), read_metrics(run_dir)
+    except ValueError as err:  # not JSON, or not text at all
+        raise ValueError(
+            f"{path} or {path.with_name('metrics.jsonl')} is damaged, not readable JSON ({err}): "
+            "restore it from a copy, or run the fleet again into a new --out"
+        ) from None
+    methods = summary.get("methods") if isinstance(summary, dict) else None
+    if not isinstance(methods, dict) or not all(
+        isinstance(m, dict) and "score_mean" in m for m in methods.values()
+    ):
+        raise ValueError(
+            f"{path} is not a summary that fleetmerge wrote (no 'methods' table with scores): restore "
+            "it from a copy, or run the fleet again into a new --out"
+        )
+    return write_report(run_dir, summary, rows)
 
 
 def read_metrics(run_dir: Path) -> list[dict[str, Any]]:

@@ -20,13 +20,14 @@ import numpy as np
 import torch
 
 from fleetmerge.data import dataset_info
-from fleetmerge.fleet.benchmark import Benchmark, FleetData
+from fleetmerge.fleet.benchmark import Benchmark, FleetData, RobotDataset
 from fleetmerge.fleet.config import FleetConfig
 from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, merge_models
 from fleetmerge.fleet.robot import (
     Robot,
     RoundConfig,
     Update,
+    check_fleet_data,
     derive_seed,
     fixed_batch_loss,
     local_moments,
@@ -39,7 +40,8 @@ from fleetmerge.fleet.rounds import Rounds, UpdateHook, run_rounds
 from fleetmerge.fleet.server import ServerResult, screen_updates
 from fleetmerge.fleet.store import RunStore, evaluation_settings, fingerprint
 from fleetmerge.merge import MergeResult
-from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy, pool_normalizers
+from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy
+from fleetmerge.policies.normalizer import OUTLIER_RATIO, pool_screened
 from fleetmerge.symmetry import PermutationSpec, moved_fraction
 from fleetmerge.symmetry.spec import Params
 
@@ -62,6 +64,8 @@ class Fleet:
     seed: int
     device: torch.device
     store: RunStore
+    notes: list[str] = field(default_factory=list)
+    """What the data checks changed, for the summary (a robot left out of the pooled moments)."""
     progress: Progress = field(default=lambda _: None)
     update_hook: UpdateHook | None = None
 
@@ -118,9 +122,15 @@ def build_fleet(
 ) -> Fleet:
     """Prepare the data, pool the normalisation moments fleet-wide, load every robot."""
     data = benchmark.prepare(cache_dir, seed)
+    check_fleet_data(data.robots, benchmark.policy_config(), benchmark.loss_kind)
     moments = [local_moments(d) for d in data.robots]
-    obs_norm = pool_normalizers([m[0] for m in moments])
-    act_norm = pool_normalizers([m[1] for m in moments]) if benchmark.loss_kind != "ce_last" else None
+    notes: list[str] = []
+    obs_norm = pooled_moments("observation", [m[0] for m in moments], data.robots, notes)
+    act_norm = (
+        pooled_moments("action", [m[1] for m in moments], data.robots, notes)
+        if benchmark.loss_kind != "ce_last"
+        else None
+    )
     robots = [
         make_robot(
             d.robot,
@@ -133,7 +143,27 @@ def build_fleet(
         for d in data.robots
     ]
     spec = RecurrentCore(benchmark.policy_config()).permutation_spec()
-    return Fleet(config, benchmark, data, robots, obs_norm, act_norm, spec, seed, device, store)
+    return Fleet(config, benchmark, data, robots, obs_norm, act_norm, spec, seed, device, store, notes)
+
+
+def pooled_moments(
+    what: str, parts: list[Normalizer], robots: Sequence[RobotDataset], notes: list[str]
+) -> Normalizer:
+    """The fleet's pooled moments of ``what``, without a robot whose data is out of all scale.
+
+    Each robot left out is named in ``notes`` (and logged): it still trains, normalised with the
+    others' moments, but its outliers no longer set every robot's normalisation (docs/data.md).
+    """
+    pooled, odd = pool_screened(parts)
+    for i in odd:
+        note = (
+            f"robot {robots[i].robot}'s {what}s are out of scale with the other robots' (root-mean-square "
+            f"over {OUTLIER_RATIO:g}x theirs on some feature, or not finite): the fleet's {what} "
+            f"normalisation is pooled without them; check {robots[i].path}"
+        )
+        log.warning(note)
+        notes.append(note)
+    return pooled
 
 
 def method_record(

@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -18,12 +18,20 @@ import numpy as np
 import torch
 from torch.func import functional_call
 
-from fleetmerge.data import Episode, SequenceWindows, WindowBatch, raw_nbytes, read_episodes
+from fleetmerge.data import (
+    DatasetError,
+    Episode,
+    SequenceWindows,
+    WindowBatch,
+    dataset_info,
+    raw_nbytes,
+    read_episodes,
+)
 from fleetmerge.fleet.benchmark import LossKind, RobotDataset, bc_loss
 from fleetmerge.fleet.config import TrainConfig
 from fleetmerge.fleet.methods import aligns_on_robot
 from fleetmerge.merge import AlignConfig, aligned_model, soft_align
-from fleetmerge.policies import Normalizer, RecurrentCore
+from fleetmerge.policies import Normalizer, PolicyConfig, RecurrentCore
 from fleetmerge.symmetry import PermutationSpec, moved_fraction
 from fleetmerge.symmetry.spec import Params
 
@@ -86,9 +94,45 @@ class Robot:
         return bc_loss(outputs, batch.actions, batch.mask, self.loss_kind)
 
 
+def robot_episodes(dataset: RobotDataset) -> list[Episode]:
+    """A robot's episodes, once its file is known to be this robot's.
+
+    A file that records another robot (``env_meta["robot"]``, as every built-in benchmark writes)
+    is refused with ``DatasetError``: it was copied or moved into this robot's place, and training
+    on it would silently give this robot another's skills. Files that record no robot are read.
+    """
+    recorded = dataset_info(dataset.path).env_meta.get("robot")
+    if recorded is not None and recorded != dataset.robot:
+        raise DatasetError(
+            f"{dataset.path} records robot {recorded}, but it is read as robot {dataset.robot}'s data: "
+            f"it was copied or moved from robot {recorded}'s place; put robot {dataset.robot}'s own "
+            "file there, or delete it so that the run generates it again"
+        )
+    return read_episodes(dataset.path)
+
+
+def check_fleet_data(datasets: Sequence[RobotDataset], policy: PolicyConfig, loss_kind: LossKind) -> None:
+    """Refuse, naming the file, a robot whose observations or actions do not fit the fleet's policy.
+
+    Every robot's flattened observation must be ``policy.obs_dim`` wide; actions must be
+    ``policy.action_dim`` wide (one class label for a classification fleet).
+    """
+    actions = 1 if loss_kind == "ce_last" else policy.action_dim
+    for d in datasets:
+        info = dataset_info(d.path)
+        width = sum(math.prod(shape) for shape in info.obs_shapes.values())
+        if (width, info.action_dim) != (policy.obs_dim, actions):
+            raise DatasetError(
+                f"{d.path} (robot {d.robot}) holds observations {width} wide and actions {info.action_dim} "
+                f"wide, but the fleet's policy reads observations {policy.obs_dim} wide and actions "
+                f"{actions} wide: every robot's data must have the benchmark's widths; regenerate "
+                "this file (delete it and run again) or give the benchmark options that fit it"
+            )
+
+
 def local_moments(dataset: RobotDataset) -> tuple[Normalizer, Normalizer]:
     """A robot's observation and action moments (what it shares for fleet-wide normalisation)."""
-    episodes = read_episodes(dataset.path)
+    episodes = robot_episodes(dataset)
     obs = np.concatenate([_flat_obs(ep) for ep in episodes])
     actions = np.concatenate([ep.actions for ep in episodes])
     return Normalizer.fit(obs), Normalizer.fit(actions)
@@ -111,7 +155,7 @@ def read_normalised(
             obs={"state": norm(_flat_obs(ep), obs_norm)},
             actions=ep.actions if act_norm is None else norm(ep.actions, act_norm),
         )
-        for ep in read_episodes(dataset.path)
+        for ep in robot_episodes(dataset)
     ]
 
 

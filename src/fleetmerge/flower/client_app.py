@@ -23,7 +23,15 @@ from flwr.app import ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
 from fleetmerge.fleet.benchmark import Benchmark, RobotDataset
-from fleetmerge.fleet.robot import Robot, derive_seed, local_moments, make_robot, read_normalised, robot_step
+from fleetmerge.fleet.robot import (
+    Robot,
+    check_fleet_data,
+    derive_seed,
+    local_moments,
+    make_robot,
+    read_normalised,
+    robot_step,
+)
 from fleetmerge.flower.codec import (
     ARRAYS,
     CONFIG,
@@ -95,6 +103,7 @@ def load_robot(data: NodeData, config: ConfigRecord, device: torch.device) -> Ro
 def query(msg: Message, context: Context, settings: FlowerSettings | None) -> Message:
     """The robot's index and its local normalisation moments (count, mean, var)."""
     data = node_data(context, settings)
+    check_fleet_data([data.dataset], data.benchmark.policy_config(), data.benchmark.loss_kind)
     obs, act = local_moments(data.dataset)
     values: dict[str, Any] = {"robot": data.robot, "num-samples": int(obs.count)}
     values |= normalizer_to_record("obs", obs) | normalizer_to_record("act", act)

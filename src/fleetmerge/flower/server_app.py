@@ -42,9 +42,9 @@ from fleetmerge.policies import (
     Normalizer,
     RecurrentCore,
     RecurrentPolicy,
-    pool_normalizers,
     write_text_atomic,
 )
+from fleetmerge.policies.normalizer import pool_screened
 from fleetmerge.symmetry.spec import Params
 
 log = logging.getLogger(__name__)
@@ -132,9 +132,23 @@ def discover_robots(
     if missing:
         return robot_of_node, None
     ordered = [moments[i] for i in range(robots)]
-    obs_norm = pool_normalizers([m[0] for m in ordered])
-    act_norm = pool_normalizers([m[1] for m in ordered]) if loss_kind != "ce_last" else None
+    obs_norm = _screened("observation", [m[0] for m in ordered])
+    act_norm = _screened("action", [m[1] for m in ordered]) if loss_kind != "ce_last" else None
     return robot_of_node, (obs_norm, act_norm)
+
+
+def _screened(what: str, parts: list[Normalizer]) -> Normalizer:
+    """The robots' pooled moments without those out of all scale, as the in-process fleet pools."""
+    pooled, odd = pool_screened(parts)
+    for robot in odd:
+        log.warning(
+            "robot %d's %ss are out of scale with the other robots': the fleet's %s normalisation "
+            "is pooled without them",
+            robot,
+            what,
+            what,
+        )
+    return pooled
 
 
 def completed_rounds(store: RunStore, settings: FlowerSettings) -> list[dict[str, Any]]:

@@ -21,6 +21,7 @@ from fleetmerge.fleet.store import RunStore
 from fleetmerge.flower.settings import FlowerSettings
 from fleetmerge.policies import RecurrentCore
 from fleetmerge.runs.run import prepare_run_dir, resolve_device, summarise, what_was_run, write_outputs
+from fleetmerge.runs.rundir import run_dir_lock
 
 log = logging.getLogger(__name__)
 
@@ -84,28 +85,29 @@ def simulate_fleet(
     """
     methods = check_methods(config)
     out = Path(out)
-    prepare_run_dir(out, config, resume)
-    store, start = RunStore(out), time.perf_counter()
-    per_seed: dict[int, list[dict[str, Any]]] = {}
-    metrics: list[dict[str, Any]] = []
-    for seed in config.seeds:
-        per_seed[seed] = []
-        for method in methods:
-            settings = FlowerSettings(config, seed, method, str(out), str(cache_dir), **options)
-            per_seed[seed].append(simulate_one(settings))
-            metrics += round_rows(store, settings)
-            (progress or (lambda _: None))(f"{method} seed {seed}")
-    data = benchmark.prepare(cache_dir, config.seeds[-1])
-    core = RecurrentCore(benchmark.policy_config())
-    extra: dict[str, Any] = {
-        "device": str(resolve_device(config.device)),
-        "engine": "flower",
-        "pooling_bytes": sum(dataset_info(d.path).raw_nbytes for d in data.robots),
-        "param_bytes": sum(v.numel() * v.element_size() for v in core.state_dict().values()),
-        "barriers": {str(seed): {} for seed in config.seeds},
-        "wall_s_total": time.perf_counter() - start,
-        **what_was_run(config, benchmark),
-    }
-    summary = summarise(config, per_seed, extra)
-    write_outputs(out, summary, metrics)
-    return summary
+    with run_dir_lock(out, create=not resume):  # one process per run directory
+        prepare_run_dir(out, config, resume)
+        store, start = RunStore(out), time.perf_counter()
+        per_seed: dict[int, list[dict[str, Any]]] = {}
+        metrics: list[dict[str, Any]] = []
+        for seed in config.seeds:
+            per_seed[seed] = []
+            for method in methods:
+                settings = FlowerSettings(config, seed, method, str(out), str(cache_dir), **options)
+                per_seed[seed].append(simulate_one(settings))
+                metrics += round_rows(store, settings)
+                (progress or (lambda _: None))(f"{method} seed {seed}")
+        data = benchmark.prepare(cache_dir, config.seeds[-1])
+        core = RecurrentCore(benchmark.policy_config())
+        extra: dict[str, Any] = {
+            "device": str(resolve_device(config.device)),
+            "engine": "flower",
+            "pooling_bytes": sum(dataset_info(d.path).raw_nbytes for d in data.robots),
+            "param_bytes": sum(v.numel() * v.element_size() for v in core.state_dict().values()),
+            "barriers": {str(seed): {} for seed in config.seeds},
+            "wall_s_total": time.perf_counter() - start,
+            **what_was_run(config, benchmark),
+        }
+        summary = summarise(config, per_seed, extra)
+        write_outputs(out, summary, metrics)
+        return summary

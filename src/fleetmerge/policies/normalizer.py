@@ -77,3 +77,43 @@ def pool_normalizers(parts: Sequence[Normalizer]) -> Normalizer:
     mean = (weights * means).sum(0)
     var = ((weights * second).sum(0) - mean**2).clamp_min(0)
     return Normalizer(mean.float(), var.float(), total, parts[0].eps)
+
+
+OUTLIER_RATIO = 1e3
+"""How many times the others' scale a part's root-mean-square may be before it is left out of the
+pooled moments (:func:`pool_screened`)."""
+
+
+def outlying_parts(parts: Sequence[Normalizer], ratio: float = OUTLIER_RATIO) -> list[int]:
+    """Indices of the parts whose moments the others' cannot explain (empty below three parts).
+
+    Part ``i`` is outlying when, on some feature, its root-mean-square ``sqrt(var_i + mean_i²)``
+    exceeds ``ratio`` times the other parts' pooled root-mean-square on that feature, floored at
+    the median of the others' per-feature root-mean-squares (so a feature the others never use,
+    such as a one-hot task flag, is measured against the data's typical scale, not against 0).
+    With fewer than three parts there is no majority to compare against, so none is outlying.
+    """
+    if len(parts) < 3:
+        return []
+    odd = []
+    for i, part in enumerate(parts):
+        others = pool_normalizers([p for j, p in enumerate(parts) if j != i])
+        rms_others = (others.var.double() + others.mean.double() ** 2).sqrt()
+        floor = max(float(rms_others.median()), part.eps)
+        rms = (part.var.double() + part.mean.double() ** 2).sqrt()
+        if not bool(torch.isfinite(rms).all()) or bool((rms > ratio * rms_others.clamp_min(floor)).any()):
+            odd.append(i)
+    return odd
+
+
+def pool_screened(parts: Sequence[Normalizer], ratio: float = OUTLIER_RATIO) -> tuple[Normalizer, list[int]]:
+    """The pooled moments of the parts that are not outlying, and the indices left out.
+
+    One robot's outliers (an observation of 1e30 in one file) would otherwise set every robot's
+    normalisation; the caller records which parts were left out. When more than half the parts
+    would be left out, nothing is: the data has no majority scale, and every part is pooled.
+    """
+    odd = outlying_parts(parts, ratio)
+    if not odd or 2 * len(odd) > len(parts):
+        return pool_normalizers(parts), []
+    return pool_normalizers([p for i, p in enumerate(parts) if i not in odd]), odd

@@ -13,11 +13,13 @@ import numpy as np
 
 from fleetmerge.fleet.config import FleetConfig
 from fleetmerge.fleet.rl.agent import RecurrentActorCritic
+from fleetmerge.fleet.rl.config import RLConfig
+from fleetmerge.fleet.rl.family import EnvFamily
 from fleetmerge.fleet.rl.loop import RLFleet, UpdateHook, check_config, pooling_bytes, run_rl_seed
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.runs.rl_report import write_rl_report
 from fleetmerge.runs.run import prepare_run_dir, summarise, write_outputs
-from fleetmerge.runs.rundir import run_finished
+from fleetmerge.runs.rundir import run_dir_lock, run_finished
 
 
 def add_returns(summary: dict[str, Any], per_seed: dict[int, list[dict[str, Any]]]) -> None:
@@ -46,6 +48,20 @@ def run_rl_fleet(
     """Run every seed and method of an RL ``config``; write the run directory; return the summary."""
     family, rl = check_config(config)
     out = Path(out)
+    with run_dir_lock(out, create=not resume):  # one process per run directory
+        return _run_locked(config, family, rl, out, resume, progress, update_hook)
+
+
+def _run_locked(
+    config: FleetConfig,
+    family: EnvFamily,
+    rl: RLConfig,
+    out: Path,
+    resume: bool,
+    progress: Callable[[str], None] | None,
+    update_hook: UpdateHook | None,
+) -> dict[str, Any]:
+    """:func:`run_rl_fleet` in its locked run directory."""
     prepare_run_dir(out, config, resume)
     if resume and run_finished(out):  # nothing to resume: the run is left as it is
         return dict(json.loads((Path(out) / "summary.json").read_text()))

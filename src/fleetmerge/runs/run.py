@@ -44,6 +44,7 @@ from fleetmerge.runs.rundir import (
     read_run_config,
     record_process,
     resolve_device,
+    run_dir_lock,
     run_finished,
     versions,
 )
@@ -163,9 +164,23 @@ def run_fleet(
         raise ValueError("an update_hook runs in this process only: use jobs=1 with it")
     if extend:  # a run in out, given more rounds
         prepare_extension(out, config)
-    prepare_run_dir(out, config, resume or extend)
-    if resume and not extend and run_finished(out):  # nothing to resume: the run is left as it is
-        return dict(json.loads((out / "summary.json").read_text()))
+    with run_dir_lock(out, create=not (resume or extend)):  # one process per run directory
+        prepare_run_dir(out, config, resume or extend)
+        if resume and not extend and run_finished(out):  # nothing to resume: the run is left as it is
+            return dict(json.loads((out / "summary.json").read_text()))
+        return _run_prepared(config, benchmark, out, cache_dir, progress, update_hook, jobs)
+
+
+def _run_prepared(
+    config: FleetConfig,
+    benchmark: Benchmark,
+    out: Path,
+    cache_dir: Path,
+    progress: Callable[[str], None] | None,
+    update_hook: UpdateHook | None,
+    jobs: int,
+) -> dict[str, Any]:
+    """:func:`run_fleet` in its prepared (and locked) run directory."""
     before = earlier_processes_s(out)  # every earlier process on this run (None: not recorded)
     spent = earlier_wall_s(out) if before is None else before
     device = resolve_device(config.device)
@@ -178,11 +193,13 @@ def run_fleet(
     finally:
         elapsed = time.perf_counter() - start
         record_process(out, elapsed, finished)
-    per_seed, metrics, barriers = {}, [], {}
+    per_seed, metrics, barriers, notes = {}, [], {}, {}
     for seed in config.seeds:  # in the configuration's order, however the seeds were run
-        results, rows, barriers[str(seed)], data_bytes, param_bytes = outcomes[seed]
+        results, rows, barriers[str(seed)], data_bytes, param_bytes, seed_notes = outcomes[seed]
         per_seed[seed] = results
         metrics += rows
+        if seed_notes:
+            notes[str(seed)] = seed_notes
     extra = {
         "device": str(device),
         "pooling_bytes": data_bytes,
@@ -193,6 +210,8 @@ def run_fleet(
     }
     if parallel:  # recorded only when seeds shared the machine
         extra["jobs"] = min(jobs, len(config.seeds))
+    if notes:  # what the data checks changed (a robot left out of the pooled moments), by seed
+        extra["data_notes"] = notes
     summary = summarise(config, per_seed, extra)
     write_outputs(out, summary, metrics)
     return summary
@@ -218,12 +237,12 @@ def _run_seeds(
         fleet = build_fleet(config, benchmark, seed, cache_dir=cache_dir, store=store, device=device)
         fleet.progress = emit
         fleet.update_hook = update_hook
-        outcomes[seed] = (*run_seed(fleet), fleet.pooling_bytes, fleet.param_bytes)
+        outcomes[seed] = (*run_seed(fleet), fleet.pooling_bytes, fleet.param_bytes, fleet.notes)
     return outcomes
 
 
-SeedOutcome = tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, Any], int, int]
-"""One seed's results, metric rows, barriers, pooled-data bytes and parameter bytes."""
+SeedOutcome = tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, Any], int, int, list[str]]
+"""One seed's results, metric rows, barriers, pooled-data bytes, parameter bytes and data notes."""
 
 
 def _seed_in_process(
@@ -235,7 +254,7 @@ def _seed_in_process(
     )
     fleet.progress = seed_progress(seed)
     results, rows, barriers = run_seed(fleet)
-    return results, rows, barriers, fleet.pooling_bytes, fleet.param_bytes
+    return results, rows, barriers, fleet.pooling_bytes, fleet.param_bytes, fleet.notes
 
 
 def write_outputs(out: Path, summary: dict[str, Any], metrics: list[dict[str, Any]]) -> None:

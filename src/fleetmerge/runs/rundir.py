@@ -3,8 +3,11 @@ checks that a resumed, extended or combined run has the configuration it claims.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import platform
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -76,7 +79,9 @@ def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
     would otherwise start the whole run afresh. A directory that holds state but no ``config.json``
     (state copied in to assemble a run from others) is started there and its steps reused."""
     config_path = out / "config.json"
-    if resume and not config_path.exists() and not (out.exists() and any(out.iterdir())):
+    if out.exists() and not out.is_dir():
+        raise RunDirError(f"{out} is a file, not a run directory: choose another --out")
+    if resume and not config_path.exists() and not _holds_anything(out):
         raise RunDirError(
             f"--resume: {out} does not exist, so there is no run to continue; check the path, or drop "
             "--resume to start a run there"
@@ -94,10 +99,61 @@ def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
         if diff:
             raise RunDirError(f"{out} was started with a different configuration (differs in {diff})")
         return
-    if out.exists() and any(out.iterdir()):
+    if _holds_anything(out):
         raise RunDirError(f"{out} exists and is not a fleetmerge run directory; choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic({"config": config.to_json(), "versions": versions()}, config_path)
+
+
+LOCK = ".lock"
+"""The file in a run directory that the process running it holds locked (:func:`run_dir_lock`)."""
+
+
+def _holds_anything(out: Path) -> bool:
+    """Whether ``out`` is a directory with anything in it but its lock file."""
+    return out.is_dir() and any(p.name != LOCK for p in out.iterdir())
+
+
+@contextlib.contextmanager
+def run_dir_lock(out: Path, *, create: bool) -> Iterator[None]:
+    """Hold ``out``'s lock while the body runs, so that two processes never run in one directory.
+
+    ``create`` makes ``out`` first (a new run); without it a directory that does not exist is not
+    locked (there is nothing to run in, and the run's own checks refuse it). The lock is the
+    operating system's (``flock``): it ends with the process however that ends, so a killed run
+    never leaves its directory locked. Where ``flock`` does not exist (Windows) nothing is locked.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RunDirError(f"{out} is a file, not a run directory: choose another --out")
+    if create:
+        out.mkdir(parents=True, exist_ok=True)
+    elif not out.is_dir():
+        yield
+        return
+    with open(out / LOCK, "a+") as handle:
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            raise RunDirError(
+                f"{out} is in use by {holder}: two runs cannot share one directory; wait for it to "
+                "end (then --resume continues it) or choose another --out"
+            ) from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"fleetmerge process {os.getpid()}\n")
+        handle.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
 PROCESSES = "processes.json"

@@ -1,0 +1,224 @@
+"""Issue 31: bad data and bad run files get one clear error that names the place, and one robot's
+outliers cannot set the whole fleet's normalisation. Each test reproduces a defect first found by
+probing the linear and digits fleets with broken files."""
+
+from __future__ import annotations
+
+import errno
+import json
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from fleetmerge.benchmarks.presets import resolve_config
+from fleetmerge.benchmarks.registry import make_benchmark
+from fleetmerge.cli.main import describe_error, expected_error, main
+from fleetmerge.data import DatasetError, Episode, read_episodes, write_episodes
+from fleetmerge.fleet.benchmark import RobotDataset
+from fleetmerge.fleet.phases import build_fleet
+from fleetmerge.fleet.robot import check_fleet_data, local_moments, robot_episodes
+from fleetmerge.fleet.store import RunStore
+from fleetmerge.policies import Normalizer, PolicyConfig
+from fleetmerge.policies.normalizer import outlying_parts, pool_normalizers, pool_screened
+from fleetmerge.runs.rundir import run_dir_lock
+
+
+def _episodes(n: int = 5, width: int = 3, steps: int = 4) -> list[Episode]:
+    rng = np.random.default_rng(0)
+    return [
+        Episode(
+            obs={"state": rng.normal(size=(steps, width)).astype(np.float32)},
+            actions=rng.normal(size=(steps, 2)).astype(np.float32),
+        )
+        for _ in range(n)
+    ]
+
+
+def _robot_file(path: Path, robot: int = 1, **kw: int) -> Path:
+    write_episodes(path, _episodes(**kw), env_meta={"benchmark": "test", "robot": robot})
+    return path
+
+
+def _replace(path: Path, key: str, value: np.ndarray) -> None:
+    """Overwrite one dataset of a written file, as a damaged or hand-edited file would hold it."""
+    with h5py.File(path, "r+") as f:
+        del f[key]
+        f[key] = value
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "words"),
+    [
+        ("data/demo_3/obs/state", np.array([[0, 0, 0], [0, np.nan, 0], [0, 0, 0], [0, 0, 0]], np.float32),
+         ["data/demo_3", "obs['state']", "NaN or inf"]),
+        ("data/demo_2/actions", np.zeros((0, 2), np.float32), ["data/demo_2", "T >= 1"]),
+        ("data/demo_4/obs/state", np.zeros((4, 5), np.float32), ["data/demo_4", "per-step shape (5,)", "data/demo_0"]),
+        ("data/demo_1/actions", np.zeros((4, 2), np.int64), ["data/demo_1", "int64", "floating point"]),
+    ],
+)  # fmt: skip
+def test_reading_a_damaged_file_names_the_file_the_demo_and_the_key(
+    tmp_path: Path, key: str, value: np.ndarray, words: list[str]
+) -> None:
+    # Prepare: robot 1's file with one damaged demo (before: NaN read as "episode 0", the others
+    # were accepted or ended in numpy tracebacks)
+    path = _robot_file(tmp_path / "robot_1.hdf5")
+    _replace(path, key, value)
+    if key.endswith("demo_2/actions"):  # a demo of no steps: its observations have none either
+        _replace(path, "data/demo_2/obs/state", np.zeros((0, 3), np.float32))
+        _replace(path, "data/demo_2/dones", np.zeros(0, np.uint8))
+    # Execute
+    with pytest.raises(DatasetError) as caught:
+        read_episodes(path)
+    # Assert
+    message = str(caught.value)
+    assert message.startswith(f"{path}: ")
+    for word in words:
+        assert word in message, (word, message)
+
+
+def test_a_file_copied_from_another_robots_place_is_refused(tmp_path: Path) -> None:
+    # Prepare: robot 0's file, put where robot 1's belongs
+    path = _robot_file(tmp_path / "robot_1.hdf5", robot=0)
+    # Execute / Assert
+    with pytest.raises(DatasetError, match="records robot 0, but it is read as robot 1's data"):
+        robot_episodes(RobotDataset(1, path, ()))
+    assert len(robot_episodes(RobotDataset(0, path, ()))) == 5  # the robot it records reads it
+
+
+def test_a_robot_of_another_width_is_refused_naming_its_file(tmp_path: Path) -> None:
+    good = RobotDataset(0, _robot_file(tmp_path / "robot_0.hdf5", robot=0), ())
+    wide = RobotDataset(1, _robot_file(tmp_path / "robot_1.hdf5", robot=1, width=5), ())
+    policy = PolicyConfig(3, 2)
+    check_fleet_data([good], policy, "mse")
+    with pytest.raises(DatasetError, match=r"robot_1.hdf5 \(robot 1\) holds observations 5 wide"):
+        check_fleet_data([good, wide], policy, "mse")
+
+
+def _fit(scale: float, seed: int, outlier: float | None = None, width: int = 3) -> Normalizer:
+    x = np.random.default_rng(seed).normal(size=(200, width)) * scale
+    if outlier is not None:
+        x[7, 1] = outlier
+    return Normalizer.fit(x)
+
+
+def test_one_robots_outliers_are_left_out_of_the_pooled_moments() -> None:
+    parts = [_fit(1.0, 0), _fit(1.0, 1, outlier=1e30), _fit(1.0, 2)]
+    pooled, odd = pool_screened(parts)
+    assert odd == [1]
+    clean = pool_normalizers([parts[0], parts[2]])
+    assert torch.equal(pooled.mean, clean.mean) and torch.equal(pooled.var, clean.var)
+    pair, none = pool_screened(parts[:2])  # two robots: no majority to measure against
+    assert none == [] and torch.equal(pair.mean, pool_normalizers(parts[:2]).mean)
+
+
+def test_robots_that_differ_within_reason_are_pooled_as_they_are() -> None:
+    # a robot whose data is 10x wider, and a feature only one robot uses (a one-hot task flag)
+    flag = Normalizer(torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 1.0, 0.0]), 200)
+    parts = [_fit(1.0, 0), _fit(10.0, 1), _fit(1.0, 2), flag]
+    assert outlying_parts(parts) == []
+    assert pool_screened(parts)[1] == []
+
+
+def test_a_fleet_with_one_robots_observation_at_1e30_pools_the_others_and_records_it(tmp_path: Path) -> None:
+    # Prepare: the linear smoke fleet's data, one observation of robot 1 set to 1e30 (before: the
+    # run exited 0 with every robot's local score wrecked by the pooled normaliser)
+    config = resolve_config("linear", "smoke", {"options": {"episodes": 8, "eval_episodes": 4}})
+    benchmark = make_benchmark(config)
+    data = benchmark.prepare(tmp_path / "cache", 0)
+    path = data.robots[1].path
+    episodes = read_episodes(path)
+    state = episodes[0].obs["state"].copy()
+    state[2, 0] = 1e30
+    episodes[0] = Episode(obs={"state": state}, actions=episodes[0].actions, attrs=episodes[0].attrs)
+    with h5py.File(path) as f:
+        meta = json.loads(f["data"].attrs["env_args"])
+    write_episodes(path, episodes, env_meta=meta)
+    # Execute
+    fleet = build_fleet(
+        config, benchmark, 0, cache_dir=tmp_path / "cache", store=RunStore(tmp_path / "run"), device=torch.device("cpu")
+    )  # fmt: skip
+    # Assert: the others' moments, and a note naming the robot and its file
+    clean = pool_normalizers([local_moments(data.robots[i])[0] for i in (0, 2)])
+    assert torch.equal(fleet.obs_norm.mean, clean.mean) and torch.equal(fleet.obs_norm.var, clean.var)
+    assert (
+        len(fleet.notes) == 1 and "robot 1's observations" in fleet.notes[0] and str(path) in fleet.notes[0]
+    )
+
+
+def _fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
+    """The error line of a refused command (it must exit non-zero without a traceback)."""
+    try:
+        code = main(argv)
+    except SystemExit as stop:
+        code = stop.code if isinstance(stop.code, int) else 1
+        if isinstance(stop.code, str):
+            print(stop.code, file=sys.stderr)
+    assert code not in (0, None)
+    return capsys.readouterr().err
+
+
+def test_an_out_that_is_a_file_or_cannot_be_written_gets_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = ["run", "--benchmark", "linear", "--preset", "smoke", "--cache", str(tmp_path / "cache")]
+    (tmp_path / "file").write_text("x")
+    assert "is a file, not a run directory" in _fails([*run, "--out", str(tmp_path / "file")], capsys)
+    err = _fails([*run, "--out", "/sys/fleetmerge-test/run"], capsys)  # not writable, even by root
+    assert "cannot write /sys/fleetmerge-test (Operation not permitted)" in err
+
+
+def test_two_runs_cannot_share_one_out(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    run = ["run", "--benchmark", "linear", "--preset", "smoke", "--cache", str(tmp_path / "cache")]
+    with run_dir_lock(out, create=True):  # another process would hold it so while it runs
+        err = _fails([*run, "--out", str(out)], capsys)
+    assert f"{out} is in use by fleetmerge process" in err and "choose another --out" in err
+    assert not (out / "config.json").exists()  # refused before anything was written
+
+
+@pytest.mark.parametrize("text", ["{not json", '{"methods": 3}', "\udcff"])
+def test_report_on_a_damaged_summary_says_so_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str
+) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text("{}")  # a run directory; only its summary is damaged
+    (run / "summary.json").write_bytes(text.encode(errors="surrogateescape"))
+    err = _fails(["report", str(run)], capsys)
+    assert f"{run / 'summary.json'}" in err and "restore it from a copy" in err
+
+
+def test_a_damaged_cached_file_ends_the_run_with_its_name_and_the_resume_command(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Prepare: the run's cached data, one file truncated (before: a DatasetError traceback)
+    config = resolve_config("linear", "smoke", {})
+    data = make_benchmark(config).prepare(tmp_path / "cache", 0)
+    path = data.robots[0].path
+    path.write_bytes(path.read_bytes()[:100])
+    out = tmp_path / "run"
+    # Execute
+    err = _fails(["run", "--benchmark", "linear", "--preset", "smoke", "--cache", str(tmp_path / "cache"),
+                  "--out", str(out)], capsys)  # fmt: skip
+    # Assert
+    assert str(path) in err and "truncated or corrupt" in err
+    assert err.strip().splitlines()[-1].strip().endswith("--resume")
+
+
+def test_expected_errors_are_one_line_and_the_rest_keep_their_traceback() -> None:
+    full = OSError(errno.ENOSPC, "No space left on device", "/data/run/state/x.safetensors")
+    assert "no space left on the device while writing /data/run/state/x.safetensors" in describe_error(full)
+    assert "--resume continues it" in describe_error(full)
+    assert expected_error(full) and expected_error(DatasetError("x"))
+    assert not expected_error(KeyError("a bug")) and not expected_error(ZeroDivisionError())
+
+
+def test_debug_shows_the_traceback_of_what_was_refused(tmp_path: Path) -> None:
+    argv = ["run", "--benchmark", "linear", "--preset", "smoke", "--cache", str(tmp_path / "cache"),
+            "--out", "/sys/fleetmerge-test/run"]  # fmt: skip
+    with pytest.raises(PermissionError):
+        main([*argv, "--debug"])
