@@ -325,6 +325,45 @@ def test_a_malformed_update_is_rejected_and_the_round_goes_on(
     assert summary["methods"]["fedavg"]["score_mean"] > 0.1
 
 
+@pytest.mark.parametrize("attack", ["1e30", "claims", "twice"])
+def test_what_a_bad_robot_sends_is_refused_by_default_and_the_honest_robots_merge(
+    attack: str, cache: Path, tmp_path: Path
+) -> None:
+    """Issue 31: an update of 1e30, a claim of 10^15 samples and a reply delivered twice were each
+    merged (the first two made that robot's weights the global model); no option is needed now."""
+    config = _config(methods=("fedavg",))
+
+    def attacker(method: str, r: int, updates: list[Update]) -> list[Update]:
+        bad = updates[1]
+        if attack == "1e30":
+            updates[1] = Update(bad.robot, {k: torch.full_like(v, 1e30) for k, v in bad.params.items()},
+                                bad.num_samples, bad.metrics)  # fmt: skip
+        elif attack == "claims":
+            updates[1] = Update(bad.robot, bad.params, 10**15, bad.metrics)
+        else:
+            updates.append(updates[1])
+        return updates
+
+    summary = run_fleet(
+        config, make_benchmark(config), tmp_path / "run", cache_dir=cache, update_hook=attacker
+    )
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    accepted = [0, 1, 2] if attack == "twice" else [0, 2]
+    assert all(row["accepted"] == accepted and [x["robot"] for x in row["rejected"]] == [1] for row in rows)
+    reason = rows[0]["rejected"][0]["reason"]
+    words = {"1e30": "over 100x the round's median", "claims": "claims 1000000000000000 samples but holds",
+             "twice": "a second update in one round"}  # fmt: skip
+    assert words[attack] in reason
+
+    # the fleet goes on exactly as if the bad update had never arrived (the duplicate: as if it
+    # had arrived once)
+    def silent(method: str, r: int, updates: list[Update]) -> list[Update]:
+        return updates if attack == "twice" else [u for u in updates if u.robot != 1]
+
+    clean = run_fleet(config, make_benchmark(config), tmp_path / "clean", cache_dir=cache, update_hook=silent)
+    assert summary["methods"]["fedavg"]["per_task"] == clean["methods"]["fedavg"]["per_task"]
+
+
 def test_a_corrupt_dataset_names_the_file_and_leaves_no_finished_run(cache: Path, tmp_path: Path) -> None:
     config = _config(methods=("fedavg",), options={"alpha": 0.5})
     private = tmp_path / "cache"

@@ -238,3 +238,39 @@ def test_the_reply_codec_round_trips_an_update(core: RecurrentCore) -> None:
     updates, rejected = strategy.decode_replies([reply])
     assert not rejected and updates[0].robot == 2 and updates[0].num_samples == 17
     assert all(torch.equal(updates[0].params[k], anchor[k]) for k in anchor)
+
+
+def test_the_server_refuses_what_bad_nodes_send_and_merges_the_honest_rest(core: RecurrentCore) -> None:
+    """Issue 31: a self-reported 10^15 examples, an update of 1e30, a reply delivered twice and a node
+    outside the robot mapping were each merged; the defaults refuse all four, with the reason."""
+    # Prepare: six nodes answered the query with 10 samples each; node 106 is then unknown
+    nodes = {100 + i: i - 1 for i in range(1, 7)}
+    strategy = FleetMergeStrategy(
+        core.permutation_spec(), RoundConfig("fedavg", 3), seed=7, num_robots=6, robot_of_node=nodes,
+        known_samples=dict.fromkeys(range(6), 10),
+    )  # fmt: skip
+    anchor = _anchor(core)
+    messages = strategy.configure_train(1, params_to_record(anchor), ConfigRecord(), FakeGrid(nodes))
+    sent = {m.metadata.dst_node_id: m for m in messages}
+    del strategy.robot_of_node[106]
+    moved = {i: {k: v + i for k, v in anchor.items()} for i in (1, 2, 3)}
+    replies = [
+        _reply(sent[101], moved[1], 0, 10),
+        _reply(sent[102], moved[3], 1, 10),
+        _reply(sent[103], moved[2], 2, 10),
+        _reply(sent[104], {k: torch.full_like(v, 1e30) for k, v in anchor.items()}, 3, 10),
+        _reply(sent[105], moved[3], 4, 10**15),
+        _reply(sent[101], moved[1], 0, 10),  # delivered twice
+        _reply(sent[106], moved[3], 0, 10),  # claims to be robot 0
+    ]
+    # Execute
+    arrays, metrics = strategy.aggregate_train(1, replies)
+    # Assert: the mean of the three honest robots (anchor + 2), four refusals with their reasons
+    assert arrays is not None and metrics is not None and metrics["rejected"] == 4
+    merged = record_to_params(arrays)
+    assert all(torch.allclose(merged[k], anchor[k] + 2) for k in anchor)
+    assert strategy.current is not None
+    reasons = " | ".join(x["reason"] for x in strategy.current.record["rejected"])
+    for words in ("node 106 holds none of the fleet's robots", "robot 3: moved",
+                  "robot 4: claims 1000000000000000 samples but holds 10", "robot 0: a second update"):  # fmt: skip
+        assert words in reasons, words

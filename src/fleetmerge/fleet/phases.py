@@ -311,13 +311,16 @@ class BCRounds(Rounds[Fleet]):
             for i in chosen
         ]
 
+    def known_samples(self) -> dict[int, int]:
+        return {robot.robot: robot.num_samples for robot in self.fleet.robots}
+
     def merge_apart(
         self, r: int, global_params: Params, updates: list[Update], seed: int
     ) -> tuple[ServerResult, int] | None:
         if not self.apart(r):
             return None
         fleet = self.fleet
-        good, rejected = screen_updates(fleet.spec, global_params, updates)
+        good, rejected = screen_updates(fleet.spec, global_params, updates, self.known_samples())
         if not good:
             kept = {k: v.clone() for k, v in global_params.items()}
             return ServerResult(kept, [], rejected, {"skipped": True}), 0

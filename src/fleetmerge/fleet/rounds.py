@@ -12,7 +12,7 @@ its records add, how it scores a policy, and what robot state a resumed run must
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Generic, Protocol, TypeVar
 
@@ -97,6 +97,11 @@ class Rounds(Generic[F]):
     def describe(self, updates: list[Update]) -> dict[str, Any]:
         """What this fleet's round record adds (losses, returns, environment steps)."""
         return {}
+
+    def known_samples(self) -> Mapping[int, int] | None:
+        """Robot -> the sample count the server knows it holds (an update claiming more is refused);
+        ``None`` (the default): the fleet's counts vary by round, so none is checked."""
+        return None
 
     def scores(self, params: Params) -> dict[str, Any]:
         """The evaluation fields of a round record (``eval/score_mean`` and the fleet's own)."""
@@ -199,6 +204,7 @@ def one_round(
             method, fleet.spec, global_params, updates, align=cfg.align,
             align_on_robot=cfg.align_on_robot, seed=server_seed,
             anchor_mode="leave_one_out" if cfg.round_anchor == "fresh" else "anchor",
+            known_samples=rounds.known_samples(),
         )  # fmt: skip
         params = server.step(r, global_params, result)
     record = round_record(r, chosen, updates, result, fleet.param_bytes)

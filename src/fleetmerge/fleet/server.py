@@ -12,6 +12,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+import numpy as np
 import torch
 
 from fleetmerge.fleet.config import ServerOptConfig
@@ -82,19 +83,81 @@ def validate_update(spec: PermutationSpec, anchor: Mapping[str, torch.Tensor], u
     return None
 
 
+ABSURD_RATIO = 100.0
+"""How many times the round's median distance from the anchor an update may move before the
+server refuses it (:func:`screen_updates`; three updates or more)."""
+
+
 def screen_updates(
-    spec: PermutationSpec, anchor: Mapping[str, torch.Tensor], updates: Sequence[Update]
+    spec: PermutationSpec,
+    anchor: Mapping[str, torch.Tensor],
+    updates: Sequence[Update],
+    known_samples: Mapping[int, int] | None = None,
 ) -> tuple[list[Update], list[Rejection]]:
-    """The updates that can be merged with ``anchor``, and the others refused (each reason logged)."""
+    """The updates that can be merged with ``anchor``, and the others refused (each reason logged).
+
+    Refused without any option, in process and on Flower alike:
+
+    - an update that does not fit the anchor (keys, shapes, dtypes) or is not finite;
+    - a robot's second update of the round (the first is kept; a reply delivered twice must not
+      count twice);
+    - a sample count above what the server knows the robot holds (``known_samples``: its count of
+      samples, as the robot reported it with its normalisation moments before round 1); an honest
+      robot reports exactly that count, and its count weights its update in the average;
+    - with three updates or more, an update whose distance from the anchor is over
+      :data:`ABSURD_RATIO` times the median distance of the round's valid updates (an update of
+      1e30, or one scaled up to dominate the average).
+    """
     good, rejected = [], []
+    seen: set[int] = set()
     for update in updates:
         reason = validate_update(spec, anchor, update)
+        known = None if known_samples is None else known_samples.get(update.robot)
+        if reason is None and update.robot in seen:
+            reason = f"robot {update.robot}: a second update in one round; only its first is merged"
+        if reason is None and known is not None and update.num_samples > known:
+            reason = (
+                f"robot {update.robot}: claims {update.num_samples} samples but holds {known}; its "
+                "update would outweigh the fleet's"
+            )
+        seen.add(update.robot)
         if reason is None:
             good.append(update)
         else:
-            log.warning("rejected update: %s", reason)
             rejected.append(Rejection(update.robot, reason))
-    return good, rejected
+    good, far = _within_scale(anchor, good)
+    rejected += far
+    for rejection in rejected:
+        log.warning("rejected update: %s", rejection.reason)
+    return good, sorted(rejected, key=lambda x: x.robot)
+
+
+def _within_scale(
+    anchor: Mapping[str, torch.Tensor], updates: list[Update]
+) -> tuple[list[Update], list[Rejection]]:
+    """The updates that moved at most :data:`ABSURD_RATIO` times the round's median distance."""
+    if len(updates) < 3:
+        return updates, []
+    distance = [
+        float(sum(((u.params[k].double() - anchor[k].double()) ** 2).sum() for k in anchor)) ** 0.5
+        for u in updates
+    ]
+    median = float(np.median(distance))
+    if median <= 0:
+        return updates, []
+    kept, far = [], []
+    for update, d in zip(updates, distance, strict=True):
+        if d > ABSURD_RATIO * median:
+            far.append(
+                Rejection(
+                    update.robot,
+                    f"robot {update.robot}: moved {d:.3g} from the anchor, over {ABSURD_RATIO:g}x the "
+                    f"round's median {median:.3g}",
+                )
+            )
+        else:
+            kept.append(update)
+    return kept, far
 
 
 def merge_updates(
@@ -107,6 +170,7 @@ def merge_updates(
     align_on_robot: bool = True,
     anchor_mode: Literal["anchor", "leave_one_out"] = "anchor",
     seed: int = 0,
+    known_samples: Mapping[int, int] | None = None,
 ) -> ServerResult:
     """Merge the valid updates; an invalid one is rejected with a logged reason, the rest go on.
 
@@ -114,9 +178,10 @@ def merge_updates(
     anchor on their own data, so the server takes the sample-weighted average. Without it, the
     server runs data-free FLEET-MERGE around the anchor (``anchor_mode="anchor"``) or each update
     around the mean of the others (``"leave_one_out"``, a fresh anchor). ``git_rebasin`` merges the updates by
-    MergeMany weight matching; ``fedavg`` averages.
+    MergeMany weight matching; ``fedavg`` averages. What is screened out first:
+    :func:`screen_updates`.
     """
-    good, rejected = screen_updates(spec, anchor, updates)
+    good, rejected = screen_updates(spec, anchor, updates, known_samples)
     if not good:
         return ServerResult({k: v.clone() for k, v in anchor.items()}, [], rejected, {"skipped": True})
     models = [u.params for u in good]

@@ -98,8 +98,11 @@ def ask_nodes(grid: Grid, nodes: list[int], timeout: float, attempts: int = QUER
 
 def discover_robots(
     grid: Grid, settings: FlowerSettings, loss_kind: str, *, wait_for: int | None = None
-) -> tuple[dict[int, int], tuple[Normalizer, Normalizer | None] | None]:
+) -> tuple[dict[int, int], tuple[Normalizer, Normalizer | None] | None, dict[int, int]]:
     """Ask every node which robot it holds and its moments; pool them in robot order.
+
+    Returns the node -> robot map, the pooled moments and each robot's sample count as it reported
+    it (the server refuses an update that later claims more: ``fleet.server.screen_updates``).
 
     With ``wait_for`` (a resumed run) only that many nodes must be connected, and the pooled
     moments are ``None`` unless every robot answered.
@@ -129,12 +132,13 @@ def discover_robots(
             f"{settings.connect_timeout:.0f} s); every robot must join round 1: check that their "
             "SuperNodes run, or give slow nodes longer with --connect-timeout"
         )
+    samples = {robot: obs.count for robot, (obs, _) in moments.items()}
     if missing:
-        return robot_of_node, None
+        return robot_of_node, None, samples
     ordered = [moments[i] for i in range(robots)]
     obs_norm = _screened("observation", [m[0] for m in ordered])
     act_norm = _screened("action", [m[1] for m in ordered]) if loss_kind != "ce_last" else None
-    return robot_of_node, (obs_norm, act_norm)
+    return robot_of_node, (obs_norm, act_norm), samples
 
 
 def _screened(what: str, parts: list[Normalizer]) -> Normalizer:
@@ -161,19 +165,20 @@ def completed_rounds(store: RunStore, settings: FlowerSettings) -> list[dict[str
 
 def fleet_normalizers(
     grid: Grid, settings: FlowerSettings, store: RunStore, loss_kind: str, *, resumed: bool
-) -> tuple[dict[int, int], tuple[Normalizer, Normalizer | None]]:
-    """Node -> robot map and the pooled normalisers, stored at the first start, reloaded on resume."""
+) -> tuple[dict[int, int], tuple[Normalizer, Normalizer | None], dict[int, int]]:
+    """Node -> robot map, the pooled normalisers (stored at the first start, reloaded on resume) and
+    each connected robot's sample count."""
     name = settings.key(settings.method, "flower_normalizers")
     saved = store.record(name)
     wait_for = settings.min_robots if resumed and saved is not None else None
-    robot_of_node, norms = discover_robots(grid, settings, loss_kind, wait_for=wait_for)
+    robot_of_node, norms, samples = discover_robots(grid, settings, loss_kind, wait_for=wait_for)
     if saved is not None:
         obs = record_to_normalizer("obs", saved)
         assert obs is not None
-        return robot_of_node, (obs, record_to_normalizer("act", saved))
+        return robot_of_node, (obs, record_to_normalizer("act", saved)), samples
     assert norms is not None
     store.save(name, None, normalizer_to_record("obs", norms[0]) | normalizer_to_record("act", norms[1]))
-    return robot_of_node, norms
+    return robot_of_node, norms, samples
 
 
 class Evaluator:
@@ -245,7 +250,9 @@ def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
     cfg, store = settings.config, RunStore(out)
     benchmark = make_benchmark(cfg)
     done = completed_rounds(store, settings)
-    robot_of_node, norms = fleet_normalizers(grid, settings, store, benchmark.loss_kind, resumed=bool(done))
+    robot_of_node, norms, samples = fleet_normalizers(
+        grid, settings, store, benchmark.loss_kind, resumed=bool(done)
+    )
     if done:
         params = store.params(settings.key(settings.method, f"round_{len(done) - 1:04d}"))
         log.info("resuming %s after round %d", settings.method, len(done) - 1)
@@ -262,7 +269,7 @@ def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
         RecurrentCore(benchmark.policy_config()).permutation_spec(), round_cfg, seed=settings.seed,
         num_robots=cfg.robots, fraction=cfg.fraction, robot_of_node=robot_of_node, normalizers=norms,
         round_offset=len(done), min_robots=settings.min_robots, fraction_evaluate=settings.fraction_evaluate,
-        server=server,
+        server=server, known_samples=samples,
     )  # fmt: skip
     evaluator = Evaluator(benchmark, benchmark.prepare(Path(settings.cache), settings.seed), norms)
     checkpoint = Checkpointer(settings, store, base, evaluator if settings.central_eval else None)

@@ -67,6 +67,8 @@ class FleetMergeStrategy(FedAvg):
             fleet round ``round_offset``.
         min_robots: fewest valid updates that make a merge; with fewer the anchor is kept.
         server: the server optimiser applied to each merge (``None``: the merge is the next anchor).
+        known_samples: robot -> the sample count it reported before round 1; an update claiming more
+            is refused (``fleet.server.screen_updates``).
     """
 
     def __init__(
@@ -83,6 +85,7 @@ class FleetMergeStrategy(FedAvg):
         min_robots: int = 1,
         fraction_evaluate: float = 0.0,
         server: ServerOptimiser | None = None,
+        known_samples: Mapping[int, int] | None = None,
     ) -> None:
         super().__init__(
             fraction_train=fraction,
@@ -102,6 +105,7 @@ class FleetMergeStrategy(FedAvg):
         self.round_offset = round_offset
         self.min_robots = min_robots
         self.server = server
+        self.known_samples = dict(known_samples) if known_samples is not None else None
         self.anchor: ArrayRecord | None = None
         self.current: RoundState | None = None
 
@@ -160,6 +164,11 @@ class FleetMergeStrategy(FedAvg):
         for reply in replies:
             node = reply.metadata.src_node_id
             robot = self.robot_of_node.get(node, -1)
+            if robot < 0 and self.robot_of_node:  # a node the fleet's query never mapped to a robot
+                reason = f"node {node} holds none of the fleet's robots (it did not answer the query)"
+                log.warning("dropped reply: %s", reason)
+                rejected.append(Rejection(robot, reason))
+                continue
             try:
                 updates.append(reply_to_update(reply, robot if robot >= 0 else None))
             except MalformedReply as err:
@@ -180,6 +189,7 @@ class FleetMergeStrategy(FedAvg):
         result = merge_updates(
             self.round_config.method, self.spec, anchor, updates, align=self.round_config.align,
             align_on_robot=self.round_config.align_on_robot, seed=derive_seed(self.seed, "server", r) % 2**31,
+            known_samples=self.known_samples,
         )  # fmt: skip
         rejected = dropped + result.rejected
         enough = len(result.accepted) >= self.min_robots
