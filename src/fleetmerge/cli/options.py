@@ -10,6 +10,7 @@ from typing import Any
 
 from fleetmerge.benchmarks.presets import PRESETS, resolve_config
 from fleetmerge.fleet.config import METHODS, RL_BENCHMARKS, FleetConfig
+from fleetmerge.merge.settings import AGGREGATION_RULES
 
 
 def add_cache_option(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
@@ -203,7 +204,20 @@ def _alignment(align: argparse._ArgumentGroup) -> None:
 
 
 def _server_optimiser(server: argparse._ArgumentGroup) -> None:
-    """The server's step on each merge (FedAvgM, FedAdam)."""
+    """The server's step on each merge (FedAvgM, FedAdam), and how it combines and screens updates."""
+    server.add_argument(
+        "--aggregate",
+        choices=AGGREGATION_RULES,
+        help="how the server combines a round's aligned updates: mean (sample-weighted, the default), "
+        "median, trimmed (mean without the 20%% largest and smallest) or clip (each update bounded by "
+        "the round's median norm); docs/fleet.md, 'Bad updates'",
+    )
+    server.add_argument(
+        "--no-screen",
+        action="store_true",
+        help="switch off the server's default screens (a robot's second update, an inflated sample "
+        "count, an update over 100x the round's median); only to measure what they defend against",
+    )
     server.add_argument(
         "--server-opt",
         choices=["none", "momentum", "adam"],
@@ -329,6 +343,10 @@ def _with_alignment_switches(config: FleetConfig, args: argparse.Namespace) -> F
         config = replace(config, align=replace(config.align, **given))
     if getattr(args, "round_anchor", None) is not None:
         config = replace(config, round_anchor=args.round_anchor)
+    if getattr(args, "aggregate", None) is not None:
+        config = replace(config, aggregate=args.aggregate)
+    if getattr(args, "no_screen", False):
+        config = replace(config, screen=False)
     return config
 
 

@@ -9,7 +9,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Literal
 
-from fleetmerge.merge.settings import AlignConfig
+from fleetmerge.merge.settings import AGGREGATION_RULES, AlignConfig
 
 MERGE_METHODS = ("fedavg", "git_rebasin", "fleet_merge")
 METHODS = (
@@ -202,6 +202,15 @@ class FleetConfig:
     False): ``broadcast``, the round's global model that every robot started from; ``fresh``, each
     update to the mean of the round's other updates (leave-one-out, as in MergeMany), so that an
     anchor that went stale while the robots trained long is not the reference."""
+    aggregate: str = "mean"
+    """How the server combines a round's (aligned) updates: ``mean`` (sample-weighted, every merger's
+    own), ``median``, ``trimmed`` or ``clip`` (``fleetmerge.merge.robust``; docs/fleet.md)."""
+    screen: bool = True
+    """The default defences: the server's screens of a round's updates (a robot's second update, a
+    sample count above what the robot holds, an update out of all scale;
+    ``fleet.server.screen_updates``) and the pooled normaliser's (a robot out of all scale is left
+    out). Off only to measure what they defend against; malformed and non-finite updates are
+    refused always."""
     eval_every: int = 5
     """Evaluate the global model of iterative methods every this many rounds (and at the end)."""
     barrier_points: int = 11
@@ -243,6 +252,14 @@ class FleetConfig:
             raise ValueError(
                 "--round-anchor fresh aligns the round's updates to each other on the server: it needs "
                 "--align-objective weights (a robot sees only the broadcast model, not the others' updates)"
+            )
+        if self.aggregate not in AGGREGATION_RULES:
+            raise ValueError(
+                f"unknown aggregation {self.aggregate!r}; choose one of {list(AGGREGATION_RULES)}"
+            )
+        if self.aggregate != "mean" and not self.align.hard:
+            raise ValueError(
+                f"--aggregate {self.aggregate} combines hard-aligned models unit by unit: drop --soft-merge"
             )
         if self.eval_every < 1:
             raise ValueError(f"eval_every must be >= 1, got {self.eval_every}")

@@ -41,7 +41,7 @@ from fleetmerge.fleet.server import ServerResult, screen_updates
 from fleetmerge.fleet.store import RunStore, evaluation_settings, fingerprint
 from fleetmerge.merge import MergeResult
 from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy
-from fleetmerge.policies.normalizer import OUTLIER_RATIO, pool_screened
+from fleetmerge.policies.normalizer import OUTLIER_RATIO, pool_normalizers, pool_screened
 from fleetmerge.symmetry import PermutationSpec, moved_fraction
 from fleetmerge.symmetry.spec import Params
 
@@ -125,9 +125,9 @@ def build_fleet(
     check_fleet_data(data.robots, benchmark.policy_config(), benchmark.loss_kind)
     moments = [local_moments(d) for d in data.robots]
     notes: list[str] = []
-    obs_norm = pooled_moments("observation", [m[0] for m in moments], data.robots, notes)
+    obs_norm = pooled_moments("observation", [m[0] for m in moments], data.robots, notes, config.screen)
     act_norm = (
-        pooled_moments("action", [m[1] for m in moments], data.robots, notes)
+        pooled_moments("action", [m[1] for m in moments], data.robots, notes, config.screen)
         if benchmark.loss_kind != "ce_last"
         else None
     )
@@ -147,14 +147,19 @@ def build_fleet(
 
 
 def pooled_moments(
-    what: str, parts: list[Normalizer], robots: Sequence[RobotDataset], notes: list[str]
+    what: str,
+    parts: list[Normalizer],
+    robots: Sequence[RobotDataset],
+    notes: list[str],
+    screen: bool = True,
 ) -> Normalizer:
     """The fleet's pooled moments of ``what``, without a robot whose data is out of all scale.
 
     Each robot left out is named in ``notes`` (and logged): it still trains, normalised with the
     others' moments, but its outliers no longer set every robot's normalisation (docs/data.md).
+    ``screen`` False (``FleetConfig.screen``) pools every robot, to measure what this defends.
     """
-    pooled, odd = pool_screened(parts)
+    pooled, odd = pool_screened(parts) if screen else (pool_normalizers(parts), [])
     for i in odd:
         note = (
             f"robot {robots[i].robot}'s {what}s are out of scale with the other robots' (root-mean-square "
@@ -320,7 +325,9 @@ class BCRounds(Rounds[Fleet]):
         if not self.apart(r):
             return None
         fleet = self.fleet
-        good, rejected = screen_updates(fleet.spec, global_params, updates, self.known_samples())
+        good, rejected = screen_updates(
+            fleet.spec, global_params, updates, self.known_samples(), screen=fleet.config.screen
+        )
         if not good:
             kept = {k: v.clone() for k, v in global_params.items()}
             return ServerResult(kept, [], rejected, {"skipped": True}), 0

@@ -20,6 +20,7 @@ from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, merge_models
 from fleetmerge.fleet.robot import Update
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.merge import AlignConfig, MergeInputError, check_models, fedavg
+from fleetmerge.merge.robust import aligned_models, robust_average
 from fleetmerge.symmetry import PermutationSpec
 from fleetmerge.symmetry.spec import Params
 
@@ -69,6 +70,9 @@ def round_record(
         values = [u.metrics[key] for u in updates if key in u.metrics]
         if values:
             record[key] = sum(values) / len(values)
+    for key, value in result.info.get("aggregate", {}).items():  # a robust rule's own figures
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            record[f"aggregate/{key}"] = value
     return record
 
 
@@ -93,10 +97,13 @@ def screen_updates(
     anchor: Mapping[str, torch.Tensor],
     updates: Sequence[Update],
     known_samples: Mapping[int, int] | None = None,
+    *,
+    screen: bool = True,
 ) -> tuple[list[Update], list[Rejection]]:
     """The updates that can be merged with ``anchor``, and the others refused (each reason logged).
 
-    Refused without any option, in process and on Flower alike:
+    Refused without any option, in process and on Flower alike (all but the first only while
+    ``screen``, which is off only to measure what the screens defend against):
 
     - an update that does not fit the anchor (keys, shapes, dtypes) or is not finite;
     - a robot's second update of the round (the first is kept; a reply delivered twice must not
@@ -113,9 +120,11 @@ def screen_updates(
     for update in updates:
         reason = validate_update(spec, anchor, update)
         known = None if known_samples is None else known_samples.get(update.robot)
-        if reason is None and update.robot in seen:
+        if not screen:
+            pass
+        elif reason is None and update.robot in seen:
             reason = f"robot {update.robot}: a second update in one round; only its first is merged"
-        if reason is None and known is not None and update.num_samples > known:
+        elif reason is None and known is not None and update.num_samples > known:
             reason = (
                 f"robot {update.robot}: claims {update.num_samples} samples but holds {known}; its "
                 "update would outweigh the fleet's"
@@ -125,8 +134,9 @@ def screen_updates(
             good.append(update)
         else:
             rejected.append(Rejection(update.robot, reason))
-    good, far = _within_scale(anchor, good)
-    rejected += far
+    if screen:
+        good, far = _within_scale(anchor, good)
+        rejected += far
     for rejection in rejected:
         log.warning("rejected update: %s", rejection.reason)
     return good, sorted(rejected, key=lambda x: x.robot)
@@ -171,6 +181,8 @@ def merge_updates(
     anchor_mode: Literal["anchor", "leave_one_out"] = "anchor",
     seed: int = 0,
     known_samples: Mapping[int, int] | None = None,
+    aggregate: str = "mean",
+    screen: bool = True,
 ) -> ServerResult:
     """Merge the valid updates; an invalid one is rejected with a logged reason, the rest go on.
 
@@ -179,9 +191,10 @@ def merge_updates(
     server runs data-free FLEET-MERGE around the anchor (``anchor_mode="anchor"``) or each update
     around the mean of the others (``"leave_one_out"``, a fresh anchor). ``git_rebasin`` merges the updates by
     MergeMany weight matching; ``fedavg`` averages. What is screened out first:
-    :func:`screen_updates`.
+    :func:`screen_updates`. ``aggregate`` other than ``mean`` combines the aligned updates by that
+    rule instead of the merger's weighted mean (``fleetmerge.merge.robust``).
     """
-    good, rejected = screen_updates(spec, anchor, updates, known_samples)
+    good, rejected = screen_updates(spec, anchor, updates, known_samples, screen=screen)
     if not good:
         return ServerResult({k: v.clone() for k, v in anchor.items()}, [], rejected, {"skipped": True})
     models = [u.params for u in good]
@@ -192,7 +205,12 @@ def merge_updates(
         centre = anchor if anchor_mode == "anchor" else None
         context = MergeContext(seed=seed, align=align, anchor=centre, anchor_mode=anchor_mode)
         result = merge_models(method, spec, models, weights, context)
-    return ServerResult(result.params, [u.robot for u in good], rejected, {"merge": result.info})
+    info: dict[str, Any] = {"merge": result.info}
+    params = result.params
+    if aggregate != "mean":  # align as the merger did, then combine by the robust rule
+        aligned = aligned_models(spec, models, result)
+        params, info["aggregate"] = robust_average(aligned, weights, rule=aggregate, anchor=anchor)
+    return ServerResult(params, [u.robot for u in good], rejected, info)
 
 
 ServerState = dict[str, torch.Tensor]

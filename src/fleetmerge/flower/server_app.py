@@ -269,7 +269,7 @@ def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
         RecurrentCore(benchmark.policy_config()).permutation_spec(), round_cfg, seed=settings.seed,
         num_robots=cfg.robots, fraction=cfg.fraction, robot_of_node=robot_of_node, normalizers=norms,
         round_offset=len(done), min_robots=settings.min_robots, fraction_evaluate=settings.fraction_evaluate,
-        server=server, known_samples=samples,
+        server=server, known_samples=samples, aggregate=cfg.aggregate, screen=cfg.screen,
     )  # fmt: skip
     evaluator = Evaluator(benchmark, benchmark.prepare(Path(settings.cache), settings.seed), norms)
     checkpoint = Checkpointer(settings, store, base, evaluator if settings.central_eval else None)

@@ -69,6 +69,8 @@ class FleetMergeStrategy(FedAvg):
         server: the server optimiser applied to each merge (``None``: the merge is the next anchor).
         known_samples: robot -> the sample count it reported before round 1; an update claiming more
             is refused (``fleet.server.screen_updates``).
+        aggregate: how the aligned updates are combined (``FleetConfig.aggregate``).
+        screen: the default screens of updates (``FleetConfig.screen``).
     """
 
     def __init__(
@@ -86,6 +88,8 @@ class FleetMergeStrategy(FedAvg):
         fraction_evaluate: float = 0.0,
         server: ServerOptimiser | None = None,
         known_samples: Mapping[int, int] | None = None,
+        aggregate: str = "mean",
+        screen: bool = True,
     ) -> None:
         super().__init__(
             fraction_train=fraction,
@@ -106,6 +110,8 @@ class FleetMergeStrategy(FedAvg):
         self.min_robots = min_robots
         self.server = server
         self.known_samples = dict(known_samples) if known_samples is not None else None
+        self.aggregate = aggregate
+        self.screen = screen
         self.anchor: ArrayRecord | None = None
         self.current: RoundState | None = None
 
@@ -189,7 +195,7 @@ class FleetMergeStrategy(FedAvg):
         result = merge_updates(
             self.round_config.method, self.spec, anchor, updates, align=self.round_config.align,
             align_on_robot=self.round_config.align_on_robot, seed=derive_seed(self.seed, "server", r) % 2**31,
-            known_samples=self.known_samples,
+            known_samples=self.known_samples, aggregate=self.aggregate, screen=self.screen,
         )  # fmt: skip
         rejected = dropped + result.rejected
         enough = len(result.accepted) >= self.min_robots

@@ -24,6 +24,7 @@ if TYPE_CHECKING:
     from fleetmerge.merge.matching import matching_objective, weight_matching
     from fleetmerge.merge.rebasin import git_rebasin
     from fleetmerge.merge.result import MergeInputError, MergeResult, check_models
+    from fleetmerge.merge.robust import aligned_models, robust_average
     from fleetmerge.merge.settings import AlignConfig
     from fleetmerge.merge.sinkhorn import SinkhornWarmStart, sinkhorn, sinkhorn_unrolled
 
@@ -38,6 +39,7 @@ HOMES = {
     "matching": ("matching_objective", "weight_matching"),
     "rebasin": ("git_rebasin",),
     "result": ("MergeInputError", "MergeResult", "check_models"),
+    "robust": ("aligned_models", "robust_average"),
     "settings": ("AlignConfig",),
     "sinkhorn": ("SinkhornWarmStart", "sinkhorn", "sinkhorn_unrolled"),
 }
@@ -101,6 +103,7 @@ __all__ = [
     "Merger",
     "SinkhornWarmStart",
     "aligned_model",
+    "aligned_models",
     "barrier",
     "check_models",
     "fedavg",
@@ -109,6 +112,7 @@ __all__ = [
     "git_rebasin",
     "interpolate",
     "matching_objective",
+    "robust_average",
     "sinkhorn",
     "sinkhorn_unrolled",
     "soft_align",

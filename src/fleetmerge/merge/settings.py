@@ -6,6 +6,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+AGGREGATION_RULES = ("mean", "median", "trimmed", "clip")
+"""How a merge combines its aligned models (``fleetmerge.merge.robust``): the sample-weighted mean,
+the coordinate-wise median, the trimmed mean, or the mean of updates clipped to the median norm."""
+
 
 @dataclass(frozen=True)
 class AlignConfig:

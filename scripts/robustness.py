@@ -1,0 +1,299 @@
+"""Issue 31's robustness grid: a fleet of five robots where one (then two) is faulty, every
+aggregator with and without the default defences, and the page that reports it.
+
+    python scripts/robustness.py run  --root /tmp/robust            # the grid (docs/robustness-plan.md)
+    python scripts/robustness.py page --root /tmp/robust --out docs/results/robustness.md
+
+``run`` writes one ordinary fleetmerge run directory per cell, ``<root>/<attack>-<bad>/<aggregate>-
+<screen>/seed_<s>``, with the cell's ``attack.json`` beside its ``config.json``; it skips cells
+that have finished, so an interrupted grid continues where it stopped. ``--jobs`` cells run at
+once, each in its own process on one torch thread. ``page`` reads only those run directories.
+
+Attacks (the faulty robots are 1, and 1 and 3):
+
+- ``none``: the clean fleet;
+- ``1e30``: every weight of the update set to 1e30;
+- ``flip``: the update's change from the broadcast model sign-flipped (anchor - delta);
+- ``random``: random weights, each tensor drawn with the broadcast tensor's standard deviation;
+- ``claims``: the robot's honest update, reported with 10^15 samples;
+- ``labels``: the robot trains honestly on its data with every label shifted by one class;
+- ``outliers``: one observation of the robot's file set to 1e30 (the pooled normaliser's case).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import shutil
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+ATTACKS = ("none", "1e30", "flip", "random", "claims", "labels", "outliers")
+AGGREGATES = ("mean", "median", "trimmed", "clip")
+BAD = {1: (1,), 2: (1, 3)}
+SEEDS = (0, 1, 2)
+PRESET = ("digits", "default")
+METHODS = ("fedavg",)
+
+
+def cells(seeds: tuple[int, ...]) -> list[dict[str, Any]]:
+    """Every cell of the grid: the clean fleet, then one bad robot, then two."""
+    out = [{"attack": "none", "bad": 0, "aggregate": a, "screen": True, "seed": s}
+           for a in AGGREGATES for s in seeds]  # fmt: skip
+    for bad in (1, 2):
+        for attack in ATTACKS[1:]:
+            for aggregate in AGGREGATES:
+                for screen in (True, False):
+                    cell = {"attack": attack, "bad": bad, "aggregate": aggregate, "screen": screen}
+                    out += [{**cell, "seed": s} for s in seeds]
+    return out
+
+
+def cell_dir(root: Path, cell: dict[str, Any]) -> Path:
+    screen = "screened" if cell["screen"] else "unscreened"
+    return root / f"{cell['attack']}-{cell['bad']}" / f"{cell['aggregate']}-{screen}" / f"seed_{cell['seed']}"
+
+
+def _poison(cache: Path, robots: tuple[int, ...], attack: str, data: Any) -> None:
+    """Rewrite the faulty robots' files in ``cache`` (labels shifted, or one observation of 1e30)."""
+    from fleetmerge.data import Episode, dataset_info, read_episodes, write_episodes
+
+    for robot in robots:
+        path = data.robots[robot].path
+        meta = dataset_info(path).env_meta
+        episodes = read_episodes(path)
+        if attack == "labels":
+            episodes = [Episode(ep.obs, (ep.actions + 1) % 10, ep.rewards, ep.attrs) for ep in episodes]
+        else:
+            state = episodes[0].obs["state"].copy()
+            state[1, 0] = 1e30
+            episodes[0] = Episode(
+                {"state": state}, episodes[0].actions, episodes[0].rewards, episodes[0].attrs
+            )
+        write_episodes(path, episodes, env_meta=meta)
+
+
+def _hook(attack: str, robots: tuple[int, ...], out: Path, seed: int) -> Any:
+    """The update hook that makes ``robots`` send ``attack``'s updates (None: the data attacks).
+
+    ``flip`` needs the model the robots started from: the run's checkpoint of the previous round
+    (on disk from round 1 on), so the flipping robots send honest updates in round 0.
+    """
+    import torch
+
+    from fleetmerge.fleet.robot import Update
+    from fleetmerge.fleet.store import RunStore
+
+    if attack in ("none", "labels", "outliers"):
+        return None
+
+    def hook(method: str, r: int, updates: list[Update]) -> list[Update]:
+        if attack == "flip" and r == 0:
+            return updates
+        anchor = RunStore(out).params(f"seed_{seed}/{method}/round_{r - 1:04d}") if attack == "flip" else {}
+        sent = []
+        for u in updates:
+            if u.robot not in robots:
+                sent.append(u)
+                continue
+            if attack == "1e30":
+                params = {k: torch.full_like(v, 1e30) for k, v in u.params.items()}
+            elif attack == "flip":
+                params = {k: 2 * anchor[k] - v for k, v in u.params.items()}
+            elif attack == "random":
+                g = torch.Generator().manual_seed(1000 * r + u.robot)
+                params = {k: torch.randn(v.shape, generator=g) * float(v.std()) for k, v in u.params.items()}
+            else:  # claims
+                params = u.params
+            sent.append(Update(u.robot, params, 10**15 if attack == "claims" else u.num_samples, u.metrics))
+        return sent
+
+    return hook
+
+
+def run_cell(root: Path, cache: Path, cell: dict[str, Any]) -> tuple[dict[str, Any], float]:
+    """One cell as an ordinary run directory (skipped when finished)."""
+    import torch
+
+    torch.set_num_threads(1)
+    from fleetmerge.benchmarks.presets import resolve_config
+    from fleetmerge.benchmarks.registry import make_benchmark
+    from fleetmerge.runs.run import run_fleet
+
+    out = cell_dir(root, cell)
+    if (out / "summary.json").exists():
+        return cell, 0.0
+    config = resolve_config(*PRESET, {"methods": METHODS, "seeds": (cell["seed"],)})
+    config = replace(config, aggregate=cell["aggregate"], screen=cell["screen"])
+    benchmark = make_benchmark(config)
+    robots = BAD.get(cell["bad"], ())
+    if cell["attack"] in ("labels", "outliers"):  # a private copy of the data, poisoned
+        private = out.parent / f".cache_seed_{cell['seed']}"
+        if not private.exists():
+            shutil.copytree(cache, private.with_suffix(".tmp"), dirs_exist_ok=True)
+            _poison(
+                private.with_suffix(".tmp"),
+                robots,
+                cell["attack"],
+                benchmark.prepare(private.with_suffix(".tmp"), cell["seed"]),
+            )
+            private.with_suffix(".tmp").rename(private)
+        cache = private
+    start = time.perf_counter()
+    resume = (out / "config.json").exists()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    run_fleet(
+        config,
+        benchmark,
+        out,
+        cache_dir=cache,
+        resume=resume,
+        update_hook=_hook(cell["attack"], robots, out, cell["seed"]),
+    )
+    (out / "attack.json").write_text(json.dumps({**cell, "faulty_robots": list(robots)}, indent=2) + "\n")
+    return cell, time.perf_counter() - start
+
+
+def command_run(args: argparse.Namespace) -> int:
+    from fleetmerge.benchmarks.presets import resolve_config
+    from fleetmerge.benchmarks.registry import make_benchmark
+
+    root, cache = args.root, args.root / "cache"
+    seeds = tuple(args.seeds)
+    config = resolve_config(*PRESET, {"methods": METHODS, "seeds": seeds})
+    benchmark = make_benchmark(config)
+    for seed in seeds:  # the clean data of every seed, once, before any process reads it
+        benchmark.prepare(cache, seed)
+    todo = [c for c in cells(seeds) if not (cell_dir(root, c) / "summary.json").exists()]
+    print(f"{len(todo)} of {len(cells(seeds))} cells to run, {args.jobs} at once", file=sys.stderr)
+    start = time.perf_counter()
+    with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
+        for i, (cell, wall) in enumerate(pool.imap_unordered(_run_star, [(root, cache, c) for c in todo])):
+            done = time.perf_counter() - start
+            print(f"[{i + 1}/{len(todo)}] {cell} {wall:.0f} s (elapsed {done / 60:.1f} min)", file=sys.stderr)
+    return 0
+
+
+def _run_star(job: tuple[Path, Path, dict[str, Any]]) -> tuple[dict[str, Any], float]:
+    return run_cell(*job)
+
+
+# ----------------------------------------------------------------------------- the page
+
+
+def command_page(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from fleetmerge.eval.paired import paired_difference
+
+    scores: dict[tuple[str, int, str, bool], dict[int, float]] = {}
+    refused: dict[tuple[str, int, str, bool], int] = {}
+    walls = []
+    for attack_file in sorted(args.root.glob("*/*/seed_*/attack.json")):
+        cell = json.loads(attack_file.read_text())
+        summary = json.loads((attack_file.parent / "summary.json").read_text())
+        key = (cell["attack"], cell["bad"], cell["aggregate"], cell["screen"])
+        scores.setdefault(key, {})[cell["seed"]] = float(summary["methods"]["fedavg"]["score_mean"])
+        walls.append(float(summary.get("wall_s_total", 0.0)))
+        rows = [json.loads(x) for x in (attack_file.parent / "metrics.jsonl").read_text().splitlines() if x]
+        refused[key] = refused.get(key, 0) + sum(len(row.get("rejected", [])) for row in rows)
+    clean = scores.get(("none", 0, "mean", True), {})
+    if not clean:
+        raise SystemExit(f"{args.root} has no finished clean cell (none-0/mean-screened)")
+    seeds = sorted(clean)
+    base = float(np.mean([clean[s] for s in seeds]))
+    lines = [
+        "# Robustness: one bad robot of five, then two (issue 31)",
+        "",
+        f"Generated by `python scripts/robustness.py page --root ROOT --out {args.out}` from the run",
+        "directories of `python scripts/robustness.py run --root ROOT` (the grid and its reasons:",
+        "`docs/robustness-plan.md`, written before any run). Do not edit by hand.",
+        "",
+        f"Fleet: digits `default` preset (5 robots, 10 rounds x 40 local steps), FedAvg rounds from a "
+        f"shared start, seeds {', '.join(map(str, seeds))} (evaluation seeds; nothing was tuned on them: "
+        "every threshold was set before the grid ran). Score: balanced test accuracy of the final global "
+        f"model. Clean fleet (mean, defences on): **{base:.3f}**. {len(walls)} runs, "
+        f"{sum(walls) / 60:.0f} CPU-minutes in all.",
+        "",
+        "Each cell: mean score over the seeds ± sample std (ddof 1), and its ratio to the clean fleet's "
+        "mean. *defences on* is the default (`screen`: the server's update screens and the pooled "
+        "normaliser's); *off* is `--no-screen`. The target is ≥ 0.9 × clean with the defaults (mean, "
+        "defences on) and one bad robot.",
+        "",
+    ]
+    for bad in (1, 2):
+        lines += [f"## {bad} bad robot{'s' if bad > 1 else ''} of 5", "",
+                  "| attack | " + " | ".join(f"{a}, on | {a}, off" for a in AGGREGATES) + " |",
+                  "|---|" + "---|" * (2 * len(AGGREGATES))]  # fmt: skip
+        for attack in ATTACKS[1:]:
+            row = [attack]
+            for aggregate in AGGREGATES:
+                for screen in (True, False):
+                    got = scores.get((attack, bad, aggregate, screen), {})
+                    if sorted(got) != seeds:
+                        row.append(f"({len(got)}/{len(seeds)} seeds)")
+                        continue
+                    values = [got[s] for s in seeds]
+                    mean, std = float(np.mean(values)), float(np.std(values, ddof=1))
+                    row.append(f"{mean:.3f} ± {std:.3f} ({mean / base:.2f}×)")
+            lines.append("| " + " | ".join(row) + " |")
+        lines.append("")
+    lines += ["## The defaults against the clean fleet, paired by seed", "",
+              "Paired difference (attacked − clean, defaults: mean with defences on), mean and 95 % t "
+              "interval over the seeds.", "",
+              "| attack | bad robots | attacked | difference | 95 % CI | ≥ 0.9 × clean |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+    for bad in (1, 2):
+        for attack in ATTACKS[1:]:
+            got = scores.get((attack, bad, "mean", True), {})
+            if sorted(got) != seeds:
+                continue
+            diff = paired_difference([got[s] for s in seeds], [clean[s] for s in seeds])
+            mean = float(np.mean([got[s] for s in seeds]))
+            lines.append(f"| {attack} | {bad} | {mean:.3f} | {diff.mean:+.3f} | [{diff.low:+.3f}, "
+                         f"{diff.high:+.3f}] | {'yes' if mean >= 0.9 * base else 'no'} |")  # fmt: skip
+    lines.append("")
+    robust = {a: scores.get(("none", 0, a, True), {}) for a in AGGREGATES}
+    lines += ["## What a robust rule costs on the clean fleet", "",
+              "| aggregate | clean score | difference to mean | 95 % CI |", "|---|---|---|---|"]  # fmt: skip
+    for aggregate, got in robust.items():
+        if sorted(got) != seeds:
+            continue
+        diff = paired_difference([got[s] for s in seeds], [clean[s] for s in seeds])
+        lines.append(f"| {aggregate} | {np.mean([got[s] for s in seeds]):.3f} | {diff.mean:+.3f} | "
+                     f"[{diff.low:+.3f}, {diff.high:+.3f}] |")  # fmt: skip
+    clean_refused = sum(n for key, n in refused.items() if key[0] == "none")
+    lines += ["", "## Updates the screens refused", "",
+              f"On the clean fleet: {clean_refused} (every aggregator, every seed). With the defences on, "
+              "updates refused over the 10 rounds of all seeds (each faulty robot sends one a round):", "",
+              "| attack | 1 bad robot | 2 bad robots |", "|---|---|---|"]  # fmt: skip
+    for attack in ATTACKS[1:]:
+        counts = [refused.get((attack, bad, "mean", True)) for bad in (1, 2)]
+        lines.append(f"| {attack} | " + " | ".join("–" if c is None else str(c) for c in counts) + " |")
+    page = "\n".join(lines) + "\n"
+    print(page)
+    if args.out is not None:
+        args.out.write_text(page)
+    return 0
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run (or continue) the grid")
+    run.add_argument("--root", type=Path, required=True)
+    run.add_argument("--jobs", type=int, default=2)
+    run.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
+    page = sub.add_parser("page", help="write the results page from the grid's run directories")
+    page.add_argument("--root", type=Path, required=True)
+    page.add_argument("--out", type=Path)
+    args = parser.parse_args()
+    return command_run(args) if args.command == "run" else command_page(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,82 @@
+"""Robust aggregation (issue 31): median, trimmed mean and norm clipping after alignment, by hand."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from fleetmerge.benchmarks.presets import resolve_config
+from fleetmerge.fleet.robot import Update
+from fleetmerge.fleet.server import merge_updates
+from fleetmerge.merge import fedavg, git_rebasin
+from fleetmerge.merge.robust import aligned_models, robust_average
+from fleetmerge.policies import PolicyConfig, RecurrentCore
+from fleetmerge.symmetry import apply_permutation, random_perms
+
+
+def _models(values: list[float]) -> list[dict[str, torch.Tensor]]:
+    return [{"w": torch.full((2, 3), v), "steps": torch.tensor([7])} for v in values]
+
+
+def test_the_median_and_the_trimmed_mean_ignore_one_model_of_1e30() -> None:
+    models = _models([1.0, 2.0, 3.0, 4.0, 1e30])
+    median, _ = robust_average(models, rule="median")
+    trimmed, info = robust_average(models, rule="trimmed", trim=0.2)
+    mean, _ = robust_average(models, [1, 1, 1, 1, 1], rule="mean")
+    assert torch.equal(median["w"], torch.full((2, 3), 3.0))
+    assert torch.equal(trimmed["w"], torch.full((2, 3), 3.0)) and info["trimmed_each_side"] == 1
+    assert mean["w"][0, 0] > 1e29  # the mean is what one bad model moves
+    assert torch.equal(median["steps"], torch.tensor([7]))  # non-float tensors from the first model
+    even, _ = robust_average(_models([1.0, 2.0, 4.0, 1e30]), rule="median")
+    assert torch.equal(even["w"], torch.full((2, 3), 3.0))  # the mean of the two middle values
+
+
+def test_clipping_bounds_each_update_by_the_rounds_median_norm() -> None:
+    anchor = {"w": torch.zeros(4)}
+    models = [{"w": torch.tensor([1.0, 0, 0, 0])}, {"w": torch.tensor([0, 1.0, 0, 0])},
+              {"w": torch.tensor([0, 0, 1.0, 0])}, {"w": torch.tensor([0, 0, 0, 100.0])}]  # fmt: skip
+    clipped, info = robust_average(models, rule="clip", anchor=anchor)
+    assert info["bound"] == pytest.approx(1.0) and info["clipped"] == 1
+    assert torch.allclose(clipped["w"], torch.full((4,), 0.25))
+    with pytest.raises(ValueError, match="needs the anchor"):
+        robust_average(models, rule="clip")
+    with pytest.raises(ValueError, match="unknown aggregation rule 'mode'"):
+        robust_average(models, rule="mode")
+
+
+def test_alignment_comes_first_so_the_median_of_permuted_copies_is_the_model() -> None:
+    # Prepare: five hidden-unit permutations of one model, and one copy of 1e30
+    torch.manual_seed(0)
+    core = RecurrentCore(PolicyConfig(3, 2, encoder=(6,), hidden=5))
+    spec, model = core.permutation_spec(), core.state_dict()
+    g = torch.Generator().manual_seed(1)
+    copies = [apply_permutation(spec, random_perms(spec, g), model) for _ in range(5)]
+    # Execute: align with Git Re-Basin, then the coordinate-wise median
+    result = git_rebasin(spec, copies)
+    aligned = aligned_models(spec, copies, result)
+    median, _ = robust_average(aligned, rule="median")
+    # Assert: the aligned copies are one model, so their median is it (averaging unaligned is not)
+    for key in model:
+        assert torch.allclose(median[key], aligned[0][key], atol=1e-6)
+    naive, _ = robust_average(copies, rule="median")
+    assert max(float((naive[k] - median[k]).abs().max()) for k in model) > 1e-2
+
+
+def test_merge_updates_combines_the_aligned_updates_by_the_rule() -> None:
+    core = RecurrentCore(PolicyConfig(3, 2, encoder=(4,), hidden=5))
+    spec, anchor = core.permutation_spec(), core.state_dict()
+    honest = [Update(i, {k: v + 0.01 * (i + 1) for k, v in anchor.items()}, 10) for i in range(4)]
+    flipped = Update(4, {k: v - 50 * 0.01 for k, v in anchor.items()}, 10)  # sign-flipped and scaled
+    mean = merge_updates("fedavg", spec, anchor, [*honest, flipped])
+    median = merge_updates("fedavg", spec, anchor, [*honest, flipped], aggregate="median")
+    assert median.accepted == [0, 1, 2, 3, 4] and median.info["aggregate"]["rule"] == "median"
+    key = next(iter(anchor))
+    assert torch.allclose(median.params[key], anchor[key] + 0.02)  # the middle of -0.5, .01, .02, .03, .04
+    assert torch.allclose(mean.params[key], fedavg(spec, [u.params for u in [*honest, flipped]]).params[key])
+    assert float((mean.params[key] - anchor[key]).mean()) < 0  # the flip drags the mean backwards
+
+
+def test_the_aggregation_is_a_checked_setting() -> None:
+    assert resolve_config("digits", "smoke", {}).aggregate == "mean"
+    with pytest.raises(ValueError, match="unknown aggregation 'mode'"):
+        resolve_config("digits", "smoke", {"aggregate": "mode"})
