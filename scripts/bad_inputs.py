@@ -168,6 +168,7 @@ def main() -> int:
                 code, err = fleetmerge(*argv)
             wall = time.perf_counter() - start
             lines = [line.strip() for line in err.replace("\r", "\n").splitlines() if line.strip()]
+            lines = [line[line.index("WARNING") :] if "WARNING" in line else line for line in lines]
             said = [line for line in lines if "%|" not in line and not line.startswith(BANNER)]
             said = [line for line in said[:-3] if line.startswith("WARNING")] + said[-3:]
             rows.append((what, code, "Traceback" in err, said, wall))

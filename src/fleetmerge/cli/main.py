@@ -205,6 +205,8 @@ def set_threads(args: argparse.Namespace) -> None:
 def command_run(args: argparse.Namespace) -> int:
     config = config_from_args(args)  # before the heavy imports: a refused configuration answers at once
     set_threads(args)
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
     from fleetmerge.benchmarks.registry import make_benchmark
     from fleetmerge.data.cache import default_cache
     from fleetmerge.data.episodes import DatasetError
@@ -235,21 +237,22 @@ def command_run(args: argparse.Namespace) -> int:
         print(banner(config, out, resumed=resumed, jobs=jobs), file=sys.stderr)
     bar, progress = run_bar(config, out, resumed)
     try:
-        if rl:
-            from fleetmerge.runs.rl import run_rl_fleet
+        with logging_redirect_tqdm():  # a warning prints on its own line above the bar, not inside it
+            if rl:
+                from fleetmerge.runs.rl import run_rl_fleet
 
-            summary = run_rl_fleet(config, out, resume=args.resume, progress=progress)
-        else:
-            summary = run_fleet(
-                config,
-                benchmark,
-                out,
-                cache_dir=args.cache or default_cache(),
-                resume=args.resume,
-                progress=progress,
-                jobs=jobs,
-                extend=args.extend,
-            )
+                summary = run_rl_fleet(config, out, resume=args.resume, progress=progress)
+            else:
+                summary = run_fleet(
+                    config,
+                    benchmark,
+                    out,
+                    cache_dir=args.cache or default_cache(),
+                    resume=args.resume,
+                    progress=progress,
+                    jobs=jobs,
+                    extend=args.extend,
+                )
     except (RunDirError, SeedProcessError, ValueError, ImportError) as err:
         raise SystemExit(f"fleetmerge run: {err}") from None
     except (OSError, DatasetError) as err:  # bad data, a full or read-only disk: what finished is kept
