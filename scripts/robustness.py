@@ -216,8 +216,9 @@ def command_page(args: argparse.Namespace) -> int:
         f"Fleet: digits `default` preset (5 robots, 10 rounds x 40 local steps), FedAvg rounds from a "
         f"shared start, seeds {', '.join(map(str, seeds))} (evaluation seeds; nothing was tuned on them: "
         "every threshold was set before the grid ran). Score: balanced test accuracy of the final global "
-        f"model. Clean fleet (mean, defences on): **{base:.3f}**. {len(walls)} runs, "
-        f"{sum(walls) / 60:.0f} CPU-minutes in all.",
+        f"model. Clean fleet (mean, defences on): **{base:.3f}**. {len(walls)} of the plan's "
+        f"{len(cells(SEEDS))} runs have finished ({sum(walls) / 60:.0f} minutes of one core in all); "
+        "a cell with fewer than three seeds says how many it has.",
         "",
         "Each cell: mean score over the seeds ± sample std (ddof 1), and its ratio to the clean fleet's "
         "mean. *defences on* is the default (`screen`: the server's update screens and the pooled "
