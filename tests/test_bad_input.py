@@ -16,7 +16,8 @@ import torch
 
 from fleetmerge.benchmarks.presets import resolve_config
 from fleetmerge.benchmarks.registry import make_benchmark
-from fleetmerge.cli.main import describe_error, expected_error, main
+from fleetmerge.cli.errors import describe_error, expected_error
+from fleetmerge.cli.main import main
 from fleetmerge.data import DatasetError, Episode, read_episodes, write_episodes
 from fleetmerge.fleet.benchmark import RobotDataset
 from fleetmerge.fleet.phases import build_fleet

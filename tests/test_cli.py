@@ -27,7 +27,7 @@ def test_meta_world_is_one_option_away() -> None:
 def test_the_banner_says_how_long_a_measured_preset_takes() -> None:
     from pathlib import Path
 
-    from fleetmerge.cli.main import banner
+    from fleetmerge.cli.run import banner
 
     assert "expected: about 5.7 min" in banner(_config(), Path("runs/x"))
     assert "expected" not in banner(_config("--preset", "smoke"), Path("runs/x"))
@@ -277,7 +277,7 @@ def test_bare_fleetmerge_prints_its_help_and_how_to_start(capsys) -> None:  # ty
 def test_a_run_announces_where_it_writes_and_what_it_runs() -> None:
     from pathlib import Path
 
-    from fleetmerge.cli.main import banner
+    from fleetmerge.cli.run import banner
 
     text = banner(_config("--benchmark", "digits", "--preset", "smoke", "--seeds", "0,4"), Path("runs/x"))
     assert text.splitlines()[0] == "fleetmerge run: digits (preset smoke), 3 robots"

@@ -1,10 +1,11 @@
-"""``--jobs``: how many seeds run at once, each in its own process (torch-free, for the parser)."""
+"""``--jobs`` and ``--threads``: how many seeds run at once, each in its own process, and on how many
+torch threads (torch-free to import, for the parser)."""
 
 from __future__ import annotations
 
 import argparse
 
-__all__ = ["jobs_option", "resolve_jobs", "usable_cores"]
+__all__ = ["jobs_option", "resolve_jobs", "set_threads", "usable_cores"]
 
 
 def jobs_option(text: str) -> int | None:
@@ -36,3 +37,14 @@ def resolve_jobs(jobs: int | None, seeds: int, threads: int = 1) -> int:
     if jobs is not None:
         return jobs
     return max(1, min(seeds, usable_cores() // max(1, threads)))
+
+
+def set_threads(args: argparse.Namespace) -> None:
+    """``--threads``: torch's CPU threads in this process (imports torch, so only when work starts)."""
+    if getattr(args, "threads", None):
+        import torch
+
+        from fleetmerge.threads import set_threads as library_threads
+
+        torch.set_num_threads(args.threads)
+        library_threads(args.threads)  # the merges and run_fleet keep to it too

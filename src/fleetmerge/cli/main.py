@@ -4,24 +4,23 @@ runs on different seeds, ``collect`` demonstrations, ``flower`` for Flower."""
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import shlex
 import sys
-import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from fleetmerge.cli.jobs import jobs_option, resolve_jobs
+from fleetmerge.cli.errors import describe_error, expected_error
+from fleetmerge.cli.jobs import jobs_option, set_threads
 from fleetmerge.cli.options import (
     add_cache_option,
     add_fleet_options,
     config_from_args,
     csv_list,
 )
-from fleetmerge.cli.progress import progress_bar, run_bar
-from fleetmerge.fleet.config import RL_BENCHMARKS, FleetConfig
+from fleetmerge.cli.progress import progress_bar
+from fleetmerge.cli.run import command_run
 
 __all__ = ["DEFAULT_BENCHMARK", "build_parser", "config_from_args", "main"]
 
@@ -136,150 +135,6 @@ def _add_evaluate_parser(sub: Any) -> None:
     add_cache_option(evaluate)
 
 
-def _expected_time(config: FleetConfig) -> list[str]:
-    """The banner's line on how long the preset took where it was measured (none elsewhere)."""
-    from fleetmerge.benchmarks.presets import MEASURED_MINUTES
-
-    minutes = MEASURED_MINUTES.get((config.benchmark, config.preset))
-    if minutes is None:
-        return []
-    return [
-        f"  expected: about {minutes:g} min with the preset's own settings on a quiet 2-core machine "
-        "(perf/main_job.py)"
-    ]
-
-
-def banner(config: FleetConfig, out: Path, *, resumed: bool = False, jobs: int = 1) -> str:
-    """What a run is about to do, printed before any work: where it writes, what it runs."""
-    tasks = config.options.get("tasks")
-    fleet = f"{config.robots} robots" + (f" on {tasks}" if tasks else "")
-    schedule = f"{config.rounds} rounds x {config.local_steps} local steps, fraction {config.fraction}"
-    lines = [
-        f"fleetmerge run: {config.benchmark} (preset {config.preset}), {fleet}",
-        f"  seeds {', '.join(map(str, config.seeds))}; methods {', '.join(config.methods)}",
-        f"  iterative merging: {schedule}, start {config.start}",
-        *_expected_time(config),
-        f"  {'resuming in' if resumed else 'writing to'} {out}"
-        + (
-            f"; {jobs} seeds at once"
-            if jobs > 1
-            else "; --jobs N runs N seeds at once" * (len(config.seeds) > 1)
-        ),
-    ]
-    return "\n".join(lines)
-
-
-def resume_command(argv: Sequence[str], out: Path) -> str:
-    """The command that continues the run ``fleetmerge <argv>`` started in ``out``."""
-    words = list(argv) or ["run"]
-    if not any(w == "--out" or w.startswith("--out=") for w in words):
-        words += ["--out", str(out)]
-    if "--resume" not in words and "--extend" not in words:
-        words.append("--resume")
-    return "fleetmerge " + shlex.join(words)
-
-
-def _interrupt_on_sigterm() -> None:
-    """A scheduler's SIGTERM ends a run as Ctrl-C does: with the line that resumes it."""
-    import signal
-    import threading
-
-    def interrupt(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt
-
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, interrupt)
-
-
-def set_threads(args: argparse.Namespace) -> None:
-    """``--threads``: torch's CPU threads in this process (imports torch, so only when work starts)."""
-    if getattr(args, "threads", None):
-        import torch
-
-        from fleetmerge.threads import set_threads as library_threads
-
-        torch.set_num_threads(args.threads)
-        library_threads(args.threads)  # the merges and run_fleet keep to it too
-
-
-def command_run(args: argparse.Namespace) -> int:
-    config = config_from_args(args)  # before the heavy imports: a refused configuration answers at once
-    set_threads(args)
-    from tqdm.contrib.logging import logging_redirect_tqdm
-
-    from fleetmerge.benchmarks.registry import make_benchmark
-    from fleetmerge.data.cache import default_cache
-    from fleetmerge.data.episodes import DatasetError
-    from fleetmerge.eval.report import format_table
-    from fleetmerge.runs.processes import SeedProcessError
-    from fleetmerge.runs.run import RunDirError, run_fleet
-    from fleetmerge.runs.rundir import run_finished
-
-    out = args.out or Path("runs") / f"{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
-    rl = config.benchmark in RL_BENCHMARKS  # online RL: robots learn from their own environments
-    for flag, given in (("--jobs", args.jobs not in (None, 1)), ("--extend", args.extend)):
-        if rl and given:
-            raise SystemExit(f"fleetmerge run: {flag} is for the data benchmarks, not {config.benchmark}")
-    try:  # what can be refused is refused before anything starts
-        if rl:
-            from fleetmerge.fleet.rl.loop import check_config
-
-            check_config(config)
-        else:
-            benchmark = make_benchmark(config)
-    except (ValueError, ImportError) as err:
-        raise SystemExit(f"fleetmerge run: {err}") from None
-    jobs = 1 if rl else resolve_jobs(args.jobs, len(config.seeds), args.threads or 1)
-    _interrupt_on_sigterm()
-    resumed = bool(args.resume or args.extend)
-    finished = args.resume and not args.extend and run_finished(out)  # run_fleet leaves it as it is
-    if not finished:
-        print(banner(config, out, resumed=resumed, jobs=jobs), file=sys.stderr)
-    bar, progress = run_bar(config, out, resumed)
-    try:
-        with logging_redirect_tqdm():  # a warning prints on its own line above the bar, not inside it
-            if rl:
-                from fleetmerge.runs.rl import run_rl_fleet
-
-                summary = run_rl_fleet(config, out, resume=args.resume, progress=progress)
-            else:
-                summary = run_fleet(
-                    config,
-                    benchmark,
-                    out,
-                    cache_dir=args.cache or default_cache(),
-                    resume=args.resume,
-                    progress=progress,
-                    jobs=jobs,
-                    extend=args.extend,
-                )
-    except (RunDirError, SeedProcessError, ValueError, ImportError) as err:
-        raise SystemExit(f"fleetmerge run: {err}") from None
-    except (OSError, DatasetError) as err:  # bad data, a full or read-only disk: what finished is kept
-        bar.close()
-        resume = ""
-        if (out / "config.json").exists():
-            resume = f"\n  then continue with: {resume_command(getattr(args, 'argv', ['run']), out)}"
-        raise SystemExit(f"fleetmerge run: {describe_error(err)}{resume}") from None
-    except KeyboardInterrupt:
-        bar.close()
-        raise SystemExit(
-            f"\nfleetmerge run: interrupted; every finished step is kept in {out}. Continue with:\n"
-            f"  {resume_command(getattr(args, 'argv', ['run']), out)}"
-        ) from None
-    finally:
-        bar.close()
-    if finished:  # said once run_fleet has found the run to be this configuration's
-        print(
-            f"fleetmerge run: {out} has finished; there is nothing to resume and nothing was changed "
-            "(its table is below; --extend with more --rounds continues it)",
-            file=sys.stderr,
-        )
-    print(format_table(summary))
-    print(f"\nreport: {out / 'report.md'}   summary: {out / 'summary.json'}")
-    return 0
-
-
 def command_report(args: argparse.Namespace) -> int:
     from fleetmerge.eval.report import format_table, regenerate_report, write_report
     from fleetmerge.runs.partial import partial_summary
@@ -368,47 +223,6 @@ def command_combine(args: argparse.Namespace) -> int:
     print(f"\nseeds {summary['seeds']}   report: {args.out / 'report.md'}", end="   ")
     print(f"summary: {args.out / 'summary.json'}")
     return 0
-
-
-EXPECTED = (
-    ("fleetmerge.data.episodes", "DatasetError"),
-    ("fleetmerge.runs.rundir", "RunDirError"),
-    ("fleetmerge.runs.processes", "SeedProcessError"),
-    ("fleetmerge.merge.result", "MergeInputError"),
-)
-"""The project's errors that describe a bad input (module, class): one line, no traceback."""
-
-
-def expected_error(err: BaseException) -> bool:
-    """Whether ``err`` is a failure a user can fix from its message (bad data, run files, disk)."""
-    if isinstance(err, OSError | UnicodeDecodeError | json.JSONDecodeError):
-        return True
-    kinds = [getattr(sys.modules[m], name) for m, name in EXPECTED if m in sys.modules]
-    return isinstance(err, tuple(kinds))
-
-
-def describe_error(err: BaseException) -> str:
-    """``err`` as one line that says what is wrong and what to do."""
-    import errno
-
-    if not isinstance(err, OSError) or err.errno is None:
-        return str(err)
-    where = err.filename if err.filename is not None else "a file"
-    if err.errno == errno.ENOSPC:
-        return (
-            f"no space left on the device while writing {where}: free some space or choose another "
-            "--out or --cache (a run keeps every finished step: --resume continues it)"
-        )
-    if err.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
-        return (
-            f"cannot write {where} ({err.strerror}): choose a writable --out or --cache, or fix the "
-            "directory's permissions"
-        )
-    if err.errno in (errno.ENOTDIR, errno.EEXIST, errno.EISDIR):
-        return (
-            f"{where}: {err.strerror}: --out and --cache must be directories (or paths that do not exist yet)"
-        )
-    return f"{where}: {err.strerror}"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
