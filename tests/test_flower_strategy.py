@@ -274,3 +274,21 @@ def test_the_server_refuses_what_bad_nodes_send_and_merges_the_honest_rest(core:
     for words in ("node 106 holds none of the fleet's robots", "robot 3: moved",
                   "robot 4: claims 1000000000000000 samples but holds 10", "robot 0: a second update"):  # fmt: skip
         assert words in reasons, words
+
+
+def test_a_robust_rule_runs_on_flower_and_its_round_record_says_what_it_did(core: RecurrentCore) -> None:
+    strategy = FleetMergeStrategy(
+        core.permutation_spec(), RoundConfig("fedavg", 3), seed=7, num_robots=3,
+        robot_of_node={101: 0, 102: 1, 103: 2}, aggregate="clip",
+    )  # fmt: skip
+    anchor = _anchor(core)
+    sent = _round(strategy, anchor)
+    moved = {i: {k: v + i for k, v in anchor.items()} for i in (1, 2, 30)}
+    replies = [_reply(sent[101], moved[1], 0, 10), _reply(sent[102], moved[2], 1, 10),
+               _reply(sent[103], moved[30], 2, 10)]  # fmt: skip
+    arrays, _ = strategy.aggregate_train(1, replies)
+    assert arrays is not None and strategy.current is not None
+    record = strategy.current.record  # norms 1, 2 and 30 (x the model's size): 30 is clipped to 2
+    assert record["aggregate/clipped"] == 1 and record["accepted"] == [0, 1, 2]
+    merged = record_to_params(arrays)
+    assert all(torch.allclose(merged[k], anchor[k] + 5 / 3, atol=1e-5) for k in anchor)

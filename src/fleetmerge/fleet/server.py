@@ -70,10 +70,16 @@ def round_record(
         values = [u.metrics[key] for u in updates if key in u.metrics]
         if values:
             record[key] = sum(values) / len(values)
-    for key, value in result.info.get("aggregate", {}).items():  # a robust rule's own figures
-        if isinstance(value, int | float) and not isinstance(value, bool):
-            record[f"aggregate/{key}"] = value
-    return record
+    return record | aggregate_metrics(result.info)
+
+
+def aggregate_metrics(info: Mapping[str, Any]) -> dict[str, Any]:
+    """A robust aggregation rule's own figures from a merge's ``info`` (``aggregate/clipped``, ...)."""
+    return {
+        f"aggregate/{key}": value
+        for key, value in info.get("aggregate", {}).items()
+        if isinstance(value, int | float) and not isinstance(value, bool)
+    }
 
 
 def validate_update(spec: PermutationSpec, anchor: Mapping[str, torch.Tensor], update: Update) -> str | None:

@@ -22,7 +22,13 @@ from flwr.serverapp.strategy import FedAvg
 
 from fleetmerge.fleet.robot import RoundConfig, Update, derive_seed
 from fleetmerge.fleet.rounds import choose_robots
-from fleetmerge.fleet.server import ALIGN_METRICS, Rejection, ServerOptimiser, merge_updates
+from fleetmerge.fleet.server import (
+    ALIGN_METRICS,
+    Rejection,
+    ServerOptimiser,
+    aggregate_metrics,
+    merge_updates,
+)
 from fleetmerge.flower.codec import (
     ARRAYS,
     CONFIG,
@@ -204,7 +210,7 @@ class FleetMergeStrategy(FedAvg):
                 "round %d: %d valid updates, fewer than min_robots=%d; the anchor is kept",
                 r, len(result.accepted), self.min_robots,
             )  # fmt: skip
-        self._remember(r, replies, updates, result.accepted if enough else [], rejected)
+        self._remember(r, replies, updates, result.accepted if enough else [], rejected, result.info)
         metrics = MetricRecord({"accepted": len(result.accepted), "rejected": len(rejected)})
         if not enough:
             return self.anchor, metrics
@@ -218,6 +224,7 @@ class FleetMergeStrategy(FedAvg):
         updates: list[Update],
         accepted: list[int],
         rejected: list[Rejection],
+        info: Mapping[str, Any],
     ) -> None:
         """The round's record, with the same keys as the in-process fleet's."""
         size = sum(a.numpy().nbytes for a in self.anchor.values()) if self.anchor is not None else 0
@@ -237,5 +244,5 @@ class FleetMergeStrategy(FedAvg):
             values = [u.metrics[key] for u in updates if key in u.metrics]
             if values:
                 record[key] = float(np.mean(values))
-        state.record = record
+        state.record = record | aggregate_metrics(info)
         self.current = state
