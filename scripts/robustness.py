@@ -257,7 +257,7 @@ def command_page(args: argparse.Namespace) -> int:
             mean = float(np.mean([got[s] for s in seeds]))
             lines.append(f"| {attack} | {bad} | {mean:.3f} | {diff.mean:+.3f} | [{diff.low:+.3f}, "
                          f"{diff.high:+.3f}] | {'yes' if mean >= 0.9 * base else 'no'} |")  # fmt: skip
-    lines.append("")
+    lines += ["", *verdicts(scores, seeds, base), ""]
     robust = {a: scores.get(("none", 0, a, True), {}) for a in AGGREGATES}
     lines += ["## What a robust rule costs on the clean fleet", "",
               "| aggregate | clean score | difference to mean | 95 % CI |", "|---|---|---|---|"]  # fmt: skip
@@ -273,13 +273,42 @@ def command_page(args: argparse.Namespace) -> int:
               "updates refused over the 10 rounds of all seeds (each faulty robot sends one a round):", "",
               "| attack | 1 bad robot | 2 bad robots |", "|---|---|---|"]  # fmt: skip
     for attack in ATTACKS[1:]:
-        counts = [refused.get((attack, bad, "mean", True)) for bad in (1, 2)]
-        lines.append(f"| {attack} | " + " | ".join("–" if c is None else str(c) for c in counts) + " |")
+        cells_ = []
+        for bad in (1, 2):
+            key = (attack, bad, "mean", True)
+            count, ran = refused.get(key), len(scores.get(key, {}))
+            partial = f" ({ran} of {len(seeds)} seeds)" if 0 < ran < len(seeds) else ""
+            cells_.append("–" if count is None else f"{count}{partial}")
+        lines.append(f"| {attack} | " + " | ".join(cells_) + " |")
     page = "\n".join(lines) + "\n"
     print(page)
     if args.out is not None:
         args.out.write_text(page)
     return 0
+
+
+def verdicts(
+    scores: dict[tuple[str, int, str, bool], dict[int, float]], seeds: list[int], base: float
+) -> list[str]:
+    """One sentence per aggregator (defences on, one bad robot): which attacks it holds at 0.9 x clean."""
+    import numpy as np
+
+    out = []
+    for aggregate in AGGREGATES:
+        held, lost = [], []
+        for attack in ATTACKS[1:]:
+            got = scores.get((attack, 1, aggregate, True), {})
+            if sorted(got) != seeds:
+                continue
+            mean = float(np.mean([got[s] for s in seeds]))
+            (held if mean >= 0.9 * base else lost).append(f"{attack} ({mean / base:.2f}×)")
+        if held or lost:
+            missed = ", ".join(lost) or "none of them"
+            out.append(
+                f"- `{aggregate}`, defences on, one bad robot: holds ≥ 0.9 × clean against "
+                f"{', '.join(held) or 'no attack'}; falls below it against {missed}."
+            )
+    return out
 
 
 def main() -> int:
