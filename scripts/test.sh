@@ -40,7 +40,7 @@ run_pytest() {
 # One pytest worker process per usable core (at most 4; FLEETMERGE_TEST_WORKERS=0 runs in this
 # process): each test runs on one torch thread (tests/conftest.py), so two workers use a 2-core
 # machine as two seeds' processes do, and the fast tier takes about half its one-process time.
-workers=${FLEETMERGE_TEST_WORKERS:-$(python -c 'import os; print(min(4, len(os.sched_getaffinity(0))))')}
+workers=${FLEETMERGE_TEST_WORKERS:-$(python -c 'import os; n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(); print(min(4, n or 1))')}
 run_pytest no -q -m "not slow" --timeout=900 -n "$workers"
 if [ "$tier" = "all" ]; then
   run_pytest yes -q -m "slow" --timeout=1800
