@@ -21,7 +21,7 @@ from fleetmerge.cli.main import main
 from fleetmerge.data import DatasetError, Episode, read_episodes, write_episodes
 from fleetmerge.fleet.benchmark import RobotDataset
 from fleetmerge.fleet.phases import build_fleet
-from fleetmerge.fleet.robot import check_fleet_data, local_moments, robot_episodes
+from fleetmerge.fleet.robot import check_fleet_data, local_moments
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies import Normalizer, PolicyConfig
 from fleetmerge.policies.normalizer import outlying_parts, pool_normalizers, pool_screened
@@ -85,9 +85,10 @@ def test_a_file_copied_from_another_robots_place_is_refused(tmp_path: Path) -> N
     # Prepare: robot 0's file, put where robot 1's belongs
     path = _robot_file(tmp_path / "robot_1.hdf5", robot=0)
     # Execute / Assert
+    policy = PolicyConfig(3, 2)
     with pytest.raises(DatasetError, match="records robot 0, but it is read as robot 1's data"):
-        robot_episodes(RobotDataset(1, path, ()))
-    assert len(robot_episodes(RobotDataset(0, path, ()))) == 5  # the robot it records reads it
+        check_fleet_data([RobotDataset(1, path, ())], policy, "mse")
+    check_fleet_data([RobotDataset(0, path, ())], policy, "mse")  # the robot it records takes it
 
 
 def test_a_robot_of_another_width_is_refused_naming_its_file(tmp_path: Path) -> None:
@@ -145,9 +146,7 @@ def test_a_fleet_with_one_robots_observation_at_1e30_pools_the_others_and_record
     # Assert: the others' moments, and a note naming the robot and its file
     clean = pool_normalizers([local_moments(data.robots[i])[0] for i in (0, 2)])
     assert torch.equal(fleet.obs_norm.mean, clean.mean) and torch.equal(fleet.obs_norm.var, clean.var)
-    assert (
-        len(fleet.notes) == 1 and "robot 1's observations" in fleet.notes[0] and str(path) in fleet.notes[0]
-    )
+    assert len(fleet.notes) == 1 and fleet.notes[0].startswith(f"robot 1 ({path}): its observations are out")
 
 
 def _fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from fleetmerge.data import dataset_info
-from fleetmerge.fleet.benchmark import Benchmark, FleetData, RobotDataset
+from fleetmerge.fleet.benchmark import Benchmark, FleetData
 from fleetmerge.fleet.config import FleetConfig
 from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, merge_models
 from fleetmerge.fleet.robot import (
@@ -41,7 +41,7 @@ from fleetmerge.fleet.server import ServerResult, screen_updates
 from fleetmerge.fleet.store import RunStore, evaluation_settings, fingerprint
 from fleetmerge.merge import MergeResult
 from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy
-from fleetmerge.policies.normalizer import OUTLIER_RATIO, pool_normalizers, pool_screened
+from fleetmerge.policies.normalizer import pool_fleet_moments
 from fleetmerge.symmetry import PermutationSpec, moved_fraction
 from fleetmerge.symmetry.spec import Params
 
@@ -124,13 +124,14 @@ def build_fleet(
     data = benchmark.prepare(cache_dir, seed)
     check_fleet_data(data.robots, benchmark.policy_config(), benchmark.loss_kind)
     moments = [local_moments(d) for d in data.robots]
-    notes: list[str] = []
-    obs_norm = pooled_moments("observation", [m[0] for m in moments], data.robots, notes, config.screen)
-    act_norm = (
-        pooled_moments("action", [m[1] for m in moments], data.robots, notes, config.screen)
-        if benchmark.loss_kind != "ce_last"
-        else None
-    )
+    labels = [f"robot {d.robot} ({d.path})" for d in data.robots]
+    obs_norm, notes = pool_fleet_moments("observation", [m[0] for m in moments], labels, screen=config.screen)
+    act_norm = None
+    if benchmark.loss_kind != "ce_last":
+        act_norm, act_notes = pool_fleet_moments(
+            "action", [m[1] for m in moments], labels, screen=config.screen
+        )
+        notes += act_notes
     robots = [
         make_robot(
             d.robot,
@@ -144,31 +145,6 @@ def build_fleet(
     ]
     spec = RecurrentCore(benchmark.policy_config()).permutation_spec()
     return Fleet(config, benchmark, data, robots, obs_norm, act_norm, spec, seed, device, store, notes)
-
-
-def pooled_moments(
-    what: str,
-    parts: list[Normalizer],
-    robots: Sequence[RobotDataset],
-    notes: list[str],
-    screen: bool = True,
-) -> Normalizer:
-    """The fleet's pooled moments of ``what``, without a robot whose data is out of all scale.
-
-    Each robot left out is named in ``notes`` (and logged): it still trains, normalised with the
-    others' moments, but its outliers no longer set every robot's normalisation (docs/data.md).
-    ``screen`` False (``FleetConfig.screen``) pools every robot, to measure what this defends.
-    """
-    pooled, odd = pool_screened(parts) if screen else (pool_normalizers(parts), [])
-    for i in odd:
-        note = (
-            f"robot {robots[i].robot}'s {what}s are out of scale with the other robots' (root-mean-square "
-            f"over {OUTLIER_RATIO:g}x theirs on some feature, or not finite): the fleet's {what} "
-            f"normalisation is pooled without them; check {robots[i].path}"
-        )
-        log.warning(note)
-        notes.append(note)
-    return pooled
 
 
 def method_record(

@@ -94,32 +94,25 @@ class Robot:
         return bc_loss(outputs, batch.actions, batch.mask, self.loss_kind)
 
 
-def robot_episodes(dataset: RobotDataset) -> list[Episode]:
-    """A robot's episodes, once its file is known to be this robot's.
+def check_fleet_data(datasets: Sequence[RobotDataset], policy: PolicyConfig, loss_kind: LossKind) -> None:
+    """Refuse, naming the file, a robot file that is another robot's or does not fit the policy.
 
     A file that records another robot (``env_meta["robot"]``, as every built-in benchmark writes)
-    is refused with ``DatasetError``: it was copied or moved into this robot's place, and training
-    on it would silently give this robot another's skills. Files that record no robot are read.
-    """
-    recorded = dataset_info(dataset.path).env_meta.get("robot")
-    if recorded is not None and recorded != dataset.robot:
-        raise DatasetError(
-            f"{dataset.path} records robot {recorded}, but it is read as robot {dataset.robot}'s data: "
-            f"it was copied or moved from robot {recorded}'s place; put robot {dataset.robot}'s own "
-            "file there, or delete it so that the run generates it again"
-        )
-    return read_episodes(dataset.path)
-
-
-def check_fleet_data(datasets: Sequence[RobotDataset], policy: PolicyConfig, loss_kind: LossKind) -> None:
-    """Refuse, naming the file, a robot whose observations or actions do not fit the fleet's policy.
-
-    Every robot's flattened observation must be ``policy.obs_dim`` wide; actions must be
-    ``policy.action_dim`` wide (one class label for a classification fleet).
+    was copied or moved into this robot's place: training on it would silently give this robot
+    another's skills (files that record no robot are taken as they are). Every robot's flattened
+    observation must be ``policy.obs_dim`` wide; actions ``policy.action_dim`` wide (one class
+    label for a classification fleet). Reads each file's metadata only.
     """
     actions = 1 if loss_kind == "ce_last" else policy.action_dim
     for d in datasets:
         info = dataset_info(d.path)
+        recorded = info.env_meta.get("robot")
+        if recorded is not None and recorded != d.robot:
+            raise DatasetError(
+                f"{d.path} records robot {recorded}, but it is read as robot {d.robot}'s data: it was "
+                f"copied or moved from robot {recorded}'s place; put robot {d.robot}'s own file there, "
+                "or delete it so that the run generates it again"
+            )
         width = sum(math.prod(shape) for shape in info.obs_shapes.values())
         if (width, info.action_dim) != (policy.obs_dim, actions):
             raise DatasetError(
@@ -132,7 +125,7 @@ def check_fleet_data(datasets: Sequence[RobotDataset], policy: PolicyConfig, los
 
 def local_moments(dataset: RobotDataset) -> tuple[Normalizer, Normalizer]:
     """A robot's observation and action moments (what it shares for fleet-wide normalisation)."""
-    episodes = robot_episodes(dataset)
+    episodes = read_episodes(dataset.path)
     obs = np.concatenate([_flat_obs(ep) for ep in episodes])
     actions = np.concatenate([ep.actions for ep in episodes])
     return Normalizer.fit(obs), Normalizer.fit(actions)
@@ -155,7 +148,7 @@ def read_normalised(
             obs={"state": norm(_flat_obs(ep), obs_norm)},
             actions=ep.actions if act_norm is None else norm(ep.actions, act_norm),
         )
-        for ep in robot_episodes(dataset)
+        for ep in read_episodes(dataset.path)
     ]
 
 

@@ -125,16 +125,8 @@ def screen_updates(
     seen: set[int] = set()
     for update in updates:
         reason = validate_update(spec, anchor, update)
-        known = None if known_samples is None else known_samples.get(update.robot)
-        if not screen:
-            pass
-        elif reason is None and update.robot in seen:
-            reason = f"robot {update.robot}: a second update in one round; only its first is merged"
-        elif reason is None and known is not None and update.num_samples > known:
-            reason = (
-                f"robot {update.robot}: claims {update.num_samples} samples but holds {known}; its "
-                "update would outweigh the fleet's"
-            )
+        if reason is None and screen:
+            reason = _claim_refused(update, seen, known_samples)
         seen.add(update.robot)
         if reason is None:
             good.append(update)
@@ -146,6 +138,20 @@ def screen_updates(
     for rejection in rejected:
         log.warning("rejected update: %s", rejection.reason)
     return good, sorted(rejected, key=lambda x: x.robot)
+
+
+def _claim_refused(update: Update, seen: set[int], known_samples: Mapping[int, int] | None) -> str | None:
+    """Why ``update`` is refused for what it claims (a second update, more samples than the robot
+    holds), or ``None``."""
+    if update.robot in seen:
+        return f"robot {update.robot}: a second update in one round; only its first is merged"
+    known = None if known_samples is None else known_samples.get(update.robot)
+    if known is not None and update.num_samples > known:
+        return (
+            f"robot {update.robot}: claims {update.num_samples} samples but holds {known}; its "
+            "update would outweigh the fleet's"
+        )
+    return None
 
 
 def _within_scale(

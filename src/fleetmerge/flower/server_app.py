@@ -44,7 +44,7 @@ from fleetmerge.policies import (
     RecurrentPolicy,
     write_text_atomic,
 )
-from fleetmerge.policies.normalizer import pool_screened
+from fleetmerge.policies.normalizer import pool_fleet_moments
 from fleetmerge.symmetry.spec import Params
 
 log = logging.getLogger(__name__)
@@ -136,23 +136,12 @@ def discover_robots(
     if missing:
         return robot_of_node, None, samples
     ordered = [moments[i] for i in range(robots)]
-    obs_norm = _screened("observation", [m[0] for m in ordered])
-    act_norm = _screened("action", [m[1] for m in ordered]) if loss_kind != "ce_last" else None
+    labels, screen = [f"robot {i}" for i in range(robots)], settings.config.screen
+    obs_norm, _ = pool_fleet_moments("observation", [m[0] for m in ordered], labels, screen=screen)
+    act_norm = None
+    if loss_kind != "ce_last":
+        act_norm, _ = pool_fleet_moments("action", [m[1] for m in ordered], labels, screen=screen)
     return robot_of_node, (obs_norm, act_norm), samples
-
-
-def _screened(what: str, parts: list[Normalizer]) -> Normalizer:
-    """The robots' pooled moments without those out of all scale, as the in-process fleet pools."""
-    pooled, odd = pool_screened(parts)
-    for robot in odd:
-        log.warning(
-            "robot %d's %ss are out of scale with the other robots': the fleet's %s normalisation "
-            "is pooled without them",
-            robot,
-            what,
-            what,
-        )
-    return pooled
 
 
 def completed_rounds(store: RunStore, settings: FlowerSettings) -> list[dict[str, Any]]:

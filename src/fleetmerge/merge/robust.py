@@ -28,8 +28,6 @@ from fleetmerge.merge.result import MergeResult, normalise_weights
 from fleetmerge.merge.settings import AGGREGATION_RULES
 from fleetmerge.symmetry.spec import Params, PermutationSpec, apply_permutation
 
-RULES = AGGREGATION_RULES
-
 
 def aligned_models(
     spec: PermutationSpec, models: Sequence[Mapping[str, torch.Tensor]], result: MergeResult
@@ -53,8 +51,8 @@ def robust_average(
     ``clip`` needs ``anchor``; ``trimmed`` takes ``trim`` in ``[0, 0.5)``. Non-float tensors come
     from the first model.
     """
-    if rule not in RULES:
-        raise ValueError(f"unknown aggregation rule {rule!r}; choose one of {list(RULES)}")
+    if rule not in AGGREGATION_RULES:
+        raise ValueError(f"unknown aggregation rule {rule!r}; choose one of {list(AGGREGATION_RULES)}")
     if not models:
         raise ValueError("no models to aggregate")
     w = normalise_weights(weights, len(models))

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -117,3 +120,24 @@ def pool_screened(parts: Sequence[Normalizer], ratio: float = OUTLIER_RATIO) -> 
     if not odd or 2 * len(odd) > len(parts):
         return pool_normalizers(parts), []
     return pool_normalizers([p for i, p in enumerate(parts) if i not in odd]), odd
+
+
+def pool_fleet_moments(
+    what: str, parts: Sequence[Normalizer], labels: Sequence[str], *, screen: bool = True
+) -> tuple[Normalizer, list[str]]:
+    """A fleet's pooled moments of ``what`` (``observation``, ``action``), and a note per robot left
+    out, each also logged; ``labels[i]`` names part ``i``'s robot (and its file where known).
+
+    The in-process fleet and the Flower server pool through here alike. ``screen`` False (the
+    fleet's ``--no-screen``) pools every part, to measure what the screen defends against.
+    """
+    pooled, odd = pool_screened(parts) if screen else (pool_normalizers(parts), [])
+    notes = [
+        f"{labels[i]}: its {what}s are out of scale with the other robots' (root-mean-square over "
+        f"{OUTLIER_RATIO:g}x theirs on some feature, or not finite), so the fleet's {what} "
+        "normalisation is pooled without them"
+        for i in odd
+    ]
+    for note in notes:
+        log.warning(note)
+    return pooled, notes

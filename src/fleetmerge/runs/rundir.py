@@ -79,8 +79,7 @@ def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
     would otherwise start the whole run afresh. A directory that holds state but no ``config.json``
     (state copied in to assemble a run from others) is started there and its steps reused."""
     config_path = out / "config.json"
-    if out.exists() and not out.is_dir():
-        raise RunDirError(f"{out} is a file, not a run directory: choose another --out")
+    _refuse_a_file(out)
     if resume and not config_path.exists() and not _holds_anything(out):
         raise RunDirError(
             f"--resume: {out} does not exist, so there is no run to continue; check the path, or drop "
@@ -109,6 +108,11 @@ LOCK = ".lock"
 """The file in a run directory that the process running it holds locked (:func:`run_dir_lock`)."""
 
 
+def _refuse_a_file(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise RunDirError(f"{out} is a file, not a run directory: choose another --out")
+
+
 def _holds_anything(out: Path) -> bool:
     """Whether ``out`` is a directory with anything in it but its lock file."""
     return out.is_dir() and any(p.name != LOCK for p in out.iterdir())
@@ -129,8 +133,7 @@ def run_dir_lock(out: Path, *, create: bool) -> Iterator[None]:
         yield
         return
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise RunDirError(f"{out} is a file, not a run directory: choose another --out")
+    _refuse_a_file(out)
     if create:
         out.mkdir(parents=True, exist_ok=True)
     elif not out.is_dir():
