@@ -218,12 +218,17 @@ def command_page(args: argparse.Namespace) -> int:
         "every threshold was set before the grid ran). Score: balanced test accuracy of the final global "
         f"model. Clean fleet (mean, defences on): **{base:.3f}**. {len(walls)} of the plan's "
         f"{len(cells(SEEDS))} runs have finished ({sum(walls) / 60:.0f} minutes of one core in all); "
-        "a cell with fewer than three seeds says how many it has.",
+        "a cell with fewer seeds than the clean fleet says how many it has.",
         "",
         "Each cell: mean score over the seeds ± sample std (ddof 1), and its ratio to the clean fleet's "
         "mean. *defences on* is the default (`screen`: the server's update screens and the pooled "
         "normaliser's); *off* is `--no-screen`. The target is ≥ 0.9 × clean with the defaults (mean, "
         "defences on) and one bad robot.",
+        "",
+        f"**Seeds.** {len(seeds)} seeds, as issue 31 asks, but fewer than the 5 the project asks of any "
+        "page that compares two methods: the paired differences and 95 % t intervals below (sample std, "
+        "ddof 1) are reported as they are, and a comparison between aggregators is not settled until "
+        "seeds 3 and 4 have run (`run --seeds 3 4` adds them; the page then pairs over all five).",
         "",
     ]
     for bad in (1, 2):
