@@ -168,7 +168,12 @@ def command_run(args: argparse.Namespace) -> int:
     benchmark = make_benchmark(config)
     for seed in seeds:  # the clean data of every seed, once, before any process reads it
         benchmark.prepare(cache, seed)
-    todo = [c for c in cells(seeds) if not (cell_dir(root, c) / "summary.json").exists()]
+    wanted = {"on": (True,), "off": (False,), "both": (True, False)}[args.defences]
+    todo = [
+        c
+        for c in cells(seeds)
+        if (c["screen"] in wanted or c["attack"] == "none") and not (cell_dir(root, c) / "summary.json").exists()
+    ]
     print(f"{len(todo)} of {len(cells(seeds))} cells to run, {args.jobs} at once", file=sys.stderr)
     start = time.perf_counter()
     with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
@@ -323,6 +328,8 @@ def main() -> int:
     run.add_argument("--root", type=Path, required=True)
     run.add_argument("--jobs", type=int, default=2)
     run.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
+    run.add_argument("--defences", choices=("on", "off", "both"), default="both",
+                     help="run only the cells with the defences on (or off); the clean fleet always")  # fmt: skip
     page = sub.add_parser("page", help="write the results page from the grid's run directories")
     page.add_argument("--root", type=Path, required=True)
     page.add_argument("--out", type=Path)

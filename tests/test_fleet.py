@@ -185,7 +185,8 @@ def _children(pid: int) -> set[int]:
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process trees from /proc")
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+# SIGINT (Ctrl-C) in the fast tier; SIGTERM, the same path through another signal, in the slow one
+@pytest.mark.parametrize("sig", [pytest.param(signal.SIGTERM, marks=pytest.mark.slow), signal.SIGINT])
 def test_seed_processes_end_with_the_run_that_started_them(sig: int, cache: Path, tmp_path: Path) -> None:
     # Prepare: a parallel run long enough to be caught while its seeds train (the first robot's local
     # model, 800 of each seed's ~12 000 steps, is on disk well before the run ends)
@@ -220,7 +221,7 @@ def test_seed_processes_end_with_the_run_that_started_them(sig: int, cache: Path
         run.wait()
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("sig", [signal.SIGINT, pytest.param(signal.SIGTERM, marks=pytest.mark.slow)])
 def test_an_interrupted_run_ends_with_the_command_that_resumes_it(
     sig: int, cache: Path, tmp_path: Path
 ) -> None:
