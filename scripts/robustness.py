@@ -172,7 +172,8 @@ def command_run(args: argparse.Namespace) -> int:
     todo = [
         c
         for c in cells(seeds)
-        if (c["screen"] in wanted or c["attack"] == "none") and not (cell_dir(root, c) / "summary.json").exists()
+        if (c["screen"] in wanted or c["attack"] == "none")
+        and not (cell_dir(root, c) / "summary.json").exists()
     ]
     print(f"{len(todo)} of {len(cells(seeds))} cells to run, {args.jobs} at once", file=sys.stderr)
     start = time.perf_counter()
@@ -329,7 +330,7 @@ def main() -> int:
     run.add_argument("--jobs", type=int, default=2)
     run.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     run.add_argument("--defences", choices=("on", "off", "both"), default="both",
-                     help="run only the cells with the defences on (or off); the clean fleet always")  # fmt: skip
+                     help="only the cells with the defences on (or off); the clean fleet always")  # fmt: skip
     page = sub.add_parser("page", help="write the results page from the grid's run directories")
     page.add_argument("--root", type=Path, required=True)
     page.add_argument("--out", type=Path)
