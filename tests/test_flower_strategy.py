@@ -292,3 +292,21 @@ def test_a_robust_rule_runs_on_flower_and_its_round_record_says_what_it_did(core
     assert record["aggregate/clipped"] == 1 and record["accepted"] == [0, 1, 2]
     merged = record_to_params(arrays)
     assert all(torch.allclose(merged[k], anchor[k] + 5 / 3, atol=1e-5) for k in anchor)
+
+
+def test_the_update_bound_runs_on_flower_and_its_round_record_names_the_robot(core: RecurrentCore) -> None:
+    strategy = FleetMergeStrategy(
+        core.permutation_spec(), RoundConfig("fedavg", 3), seed=7, num_robots=3,
+        robot_of_node={101: 0, 102: 1, 103: 2},
+    )  # fmt: skip
+    anchor = _anchor(core)
+    sent = _round(strategy, anchor)
+    moved = {i: {k: v + i for k, v in anchor.items()} for i in (1, 2, 50)}
+    replies = [_reply(sent[101], moved[1], 0, 10), _reply(sent[102], moved[2], 1, 10),
+               _reply(sent[103], moved[50], 2, 10)]  # fmt: skip
+    arrays, _ = strategy.aggregate_train(1, replies)
+    assert arrays is not None and strategy.current is not None
+    record = strategy.current.record  # distances 1, 2 and 50 (x the model's size): 50 is scaled to 20
+    assert [x["robot"] for x in record["bounded"]] == [2] and record["accepted"] == [0, 1, 2]
+    merged = record_to_params(arrays)
+    assert all(torch.allclose(merged[k], anchor[k] + 23 / 3, atol=1e-4) for k in anchor)

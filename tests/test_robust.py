@@ -7,7 +7,7 @@ import torch
 
 from fleetmerge.benchmarks.presets import resolve_config
 from fleetmerge.fleet.robot import Update
-from fleetmerge.fleet.server import merge_updates
+from fleetmerge.fleet.server import merge_updates, screen_updates
 from fleetmerge.merge import fedavg, git_rebasin
 from fleetmerge.merge.robust import aligned_models, robust_average
 from fleetmerge.policies import PolicyConfig, RecurrentCore
@@ -66,12 +66,13 @@ def test_merge_updates_combines_the_aligned_updates_by_the_rule() -> None:
     core = RecurrentCore(PolicyConfig(3, 2, encoder=(4,), hidden=5))
     spec, anchor = core.permutation_spec(), core.state_dict()
     honest = [Update(i, {k: v + 0.01 * (i + 1) for k, v in anchor.items()}, 10) for i in range(4)]
-    flipped = Update(4, {k: v - 50 * 0.01 for k, v in anchor.items()}, 10)  # sign-flipped and scaled
+    # sign-flipped and scaled, within the screens' bound (10x the round's median distance, 0.03)
+    flipped = Update(4, {k: v - 20 * 0.01 for k, v in anchor.items()}, 10)
     mean = merge_updates("fedavg", spec, anchor, [*honest, flipped])
     median = merge_updates("fedavg", spec, anchor, [*honest, flipped], aggregate="median")
     assert median.accepted == [0, 1, 2, 3, 4] and median.info["aggregate"]["rule"] == "median"
     key = next(iter(anchor))
-    assert torch.allclose(median.params[key], anchor[key] + 0.02)  # the middle of -0.5, .01, .02, .03, .04
+    assert torch.allclose(median.params[key], anchor[key] + 0.02)  # the middle of -0.2, .01, .02, .03, .04
     assert torch.allclose(mean.params[key], fedavg(spec, [u.params for u in [*honest, flipped]]).params[key])
     assert float((mean.params[key] - anchor[key]).mean()) < 0  # the flip drags the mean backwards
 
@@ -80,3 +81,54 @@ def test_the_aggregation_is_a_checked_setting() -> None:
     assert resolve_config("digits", "smoke", {}).aggregate == "mean"
     with pytest.raises(ValueError, match="unknown aggregation 'mode'"):
         resolve_config("digits", "smoke", {"aggregate": "mode"})
+
+
+def _fleet_round(core: RecurrentCore) -> tuple[dict[str, torch.Tensor], list[Update]]:
+    """An anchor and four honest updates that moved 0.01-0.04 from it in every weight."""
+    anchor = core.state_dict()
+    return anchor, [Update(i, {k: v + 0.01 * (i + 1) for k, v in anchor.items()}, 10) for i in range(4)]
+
+
+def test_an_update_far_beyond_the_round_is_scaled_back_to_the_bound_and_the_rest_pass_untouched() -> None:
+    """Issue 31: random weights passed every screen (they are not 100x farther than an honest update)
+    and the mean took them in; the default bound scales such an update back to 10x the round's median."""
+    core = RecurrentCore(PolicyConfig(3, 2, encoder=(4,), hidden=5))
+    spec, (anchor, honest) = core.permutation_spec(), _fleet_round(core)
+    g = torch.Generator().manual_seed(0)
+    noise = Update(4, {k: torch.randn(v.shape, generator=g) for k, v in anchor.items()}, 10)
+    screened = screen_updates(spec, anchor, [*honest, noise])
+    assert [u.robot for u in screened.good] == [0, 1, 2, 3, 4] and screened.rejected == []
+    assert [x.robot for x in screened.bounded] == [4]
+    assert "over 10x the round's median" in screened.bounded[0].reason
+    for sent, kept in zip(honest, screened.good[:4], strict=True):
+        assert all(torch.equal(sent.params[k], kept.params[k]) for k in anchor)
+
+    def distance(params: dict[str, torch.Tensor]) -> float:
+        return float(sum(((params[k] - anchor[k]) ** 2).sum() for k in anchor)) ** 0.5
+
+    median = distance(honest[2].params)  # the middle of the five distances (0.01 ... 0.04, noise)
+    assert distance(screened.good[4].params) == pytest.approx(10 * median, rel=1e-5)
+    moved = {k: screened.good[4].params[k] - anchor[k] for k in anchor}  # along the noise's own direction
+    sent = {k: noise.params[k] - anchor[k] for k in anchor}
+    cos = sum(float((moved[k] * sent[k]).sum()) for k in anchor) / (
+        distance(screened.good[4].params) * distance(noise.params)
+    )
+    assert cos == pytest.approx(1.0, abs=1e-5)
+    # the bound is part of the screens: off with them, or on its own with bound=0
+    assert screen_updates(spec, anchor, [*honest, noise], screen=False).bounded == []
+    assert screen_updates(spec, anchor, [*honest, noise], bound=0).bounded == []
+
+
+def test_an_honest_round_within_the_bound_merges_bit_for_bit_as_without_it() -> None:
+    core = RecurrentCore(PolicyConfig(3, 2, encoder=(4,), hidden=5))
+    spec, (anchor, honest) = core.permutation_spec(), _fleet_round(core)
+    bounded = merge_updates("fedavg", spec, anchor, honest)
+    unbounded = merge_updates("fedavg", spec, anchor, honest, bound=0)
+    assert bounded.bounded == [] and all(torch.equal(bounded.params[k], unbounded.params[k]) for k in anchor)
+
+
+def test_the_update_bound_is_a_checked_setting() -> None:
+    assert resolve_config("digits", "smoke", {}).update_bound == 10.0
+    for bad in (0.5, -1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="update_bound must be 0"):
+            resolve_config("digits", "smoke", {"update_bound": bad})

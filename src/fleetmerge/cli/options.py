@@ -219,6 +219,13 @@ def _server_optimiser(server: argparse._ArgumentGroup) -> None:
         "count, an update over 100x the round's median); only to measure what they defend against",
     )
     server.add_argument(
+        "--update-bound",
+        type=float,
+        metavar="K",
+        help="scale an update that moved over K times the round's median distance from the global "
+        "model back to that distance (default 10; 0 switches the bound off)",
+    )
+    server.add_argument(
         "--server-opt",
         choices=["none", "momentum", "adam"],
         help="server optimiser on each merge: none (default), momentum (FedAvgM) or adam (FedAdam); "
@@ -347,6 +354,8 @@ def _with_alignment_switches(config: FleetConfig, args: argparse.Namespace) -> F
         config = replace(config, aggregate=args.aggregate)
     if getattr(args, "no_screen", False):
         config = replace(config, screen=False)
+    if getattr(args, "update_bound", None) is not None:
+        config = replace(config, update_bound=args.update_bound)
     return config
 
 

@@ -27,6 +27,11 @@ STARTS = ("shared", "independent")
 """Where the robots start iterative merging (``FleetConfig.start``)."""
 
 RL_BENCHMARKS = ("cartpole", "metaworld-rl")
+
+UPDATE_BOUND = 10.0
+"""The default bound on an update's distance from the anchor, in multiples of the round's median
+distance (``fleet.server.screen_updates`` scales a farther update back to it). Chosen on validation
+seeds, never on reported ones: ``docs/robustness-plan.md``, 'The update bound'."""
 """Benchmarks run by the online-RL fleet (``fleetmerge.fleet.rl``) instead of behaviour cloning."""
 
 
@@ -211,6 +216,9 @@ class FleetConfig:
     ``fleet.server.screen_updates``) and the pooled normaliser's (a robot out of all scale is left
     out). Off only to measure what they defend against; malformed and non-finite updates are
     refused always."""
+    update_bound: float = UPDATE_BOUND
+    """Part of the screens: an update that moved over this many times the round's median distance
+    from the anchor is scaled back to it (0: no bound; ``fleet.server.screen_updates``)."""
     eval_every: int = 5
     """Evaluate the global model of iterative methods every this many rounds (and at the end)."""
     barrier_points: int = 11
@@ -260,6 +268,11 @@ class FleetConfig:
         if self.aggregate != "mean" and not self.align.hard:
             raise ValueError(
                 f"--aggregate {self.aggregate} combines hard-aligned models unit by unit: drop --soft-merge"
+            )
+        if not (self.update_bound == 0 or self.update_bound >= 1) or not math.isfinite(self.update_bound):
+            raise ValueError(
+                "update_bound must be 0 (off) or a finite ratio >= 1 to the round's median, "
+                f"got {self.update_bound}"
             )
         if self.eval_every < 1:
             raise ValueError(f"eval_every must be >= 1, got {self.eval_every}")

@@ -301,9 +301,16 @@ class BCRounds(Rounds[Fleet]):
         if not self.apart(r):
             return None
         fleet = self.fleet
-        good, rejected = screen_updates(
-            fleet.spec, global_params, updates, self.known_samples(), screen=fleet.config.screen
+        cfg = fleet.config
+        screened = screen_updates(
+            fleet.spec,
+            global_params,
+            updates,
+            self.known_samples(),
+            screen=cfg.screen,
+            bound=cfg.update_bound,
         )
+        good, rejected = screened.good, screened.rejected
         if not good:
             kept = {k: v.clone() for k, v in global_params.items()}
             return ServerResult(kept, [], rejected, {"skipped": True}), 0
@@ -313,7 +320,7 @@ class BCRounds(Rounds[Fleet]):
         info: dict[str, Any] = {"merge": merged.info}
         if merged.perms:  # Git Re-Basin and FLEET-MERGE: how far the alignment moved the robots' units
             info["moved_fraction"] = float(np.mean([moved_fraction(p) for p in merged.perms]))
-        return ServerResult(merged.params, [u.robot for u in good], rejected, info), extra
+        return ServerResult(merged.params, [u.robot for u in good], rejected, info, screened.bounded), extra
 
     def describe(self, updates: list[Update]) -> dict[str, Any]:
         return {"train/loss": float(np.mean([u.metrics.get("train/loss", np.nan) for u in updates]))}

@@ -205,6 +205,7 @@ def one_round(
             align_on_robot=cfg.align_on_robot, seed=server_seed,
             anchor_mode="leave_one_out" if cfg.round_anchor == "fresh" else "anchor",
             known_samples=rounds.known_samples(), aggregate=cfg.aggregate, screen=cfg.screen,
+            bound=cfg.update_bound,
         )  # fmt: skip
         params = server.step(r, global_params, result)
     record = round_record(r, chosen, updates, result, fleet.param_bytes)

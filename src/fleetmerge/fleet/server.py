@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
 import torch
 
-from fleetmerge.fleet.config import ServerOptConfig
+from fleetmerge.fleet.config import UPDATE_BOUND, ServerOptConfig
 from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, merge_models
 from fleetmerge.fleet.robot import Update
 from fleetmerge.fleet.store import RunStore
@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class Rejection:
-    """An update the server refused, and why."""
+    """An update the server refused (or, in ``ServerResult.bounded``, scaled down), and why."""
 
     robot: int
     reason: str
@@ -41,6 +41,8 @@ class ServerResult:
     accepted: list[int]
     rejected: list[Rejection]
     info: dict[str, Any] = field(default_factory=dict)
+    bounded: list[Rejection] = field(default_factory=list)
+    """Accepted updates the server scaled down to the round's bound (:func:`screen_updates`)."""
 
 
 ALIGN_METRICS = (
@@ -70,7 +72,12 @@ def round_record(
         values = [u.metrics[key] for u in updates if key in u.metrics]
         if values:
             record[key] = sum(values) / len(values)
-    return record | aggregate_metrics(result.info)
+    return record | bounded_record(result.bounded) | aggregate_metrics(result.info)
+
+
+def bounded_record(bounded: Sequence[Rejection]) -> dict[str, Any]:
+    """The round record's ``bounded`` entry (robot and reason per scaled-down update), if any."""
+    return {"bounded": [{"robot": x.robot, "reason": x.reason} for x in bounded]} if bounded else {}
 
 
 def aggregate_metrics(info: Mapping[str, Any]) -> dict[str, Any]:
@@ -98,6 +105,15 @@ ABSURD_RATIO = 100.0
 server refuses it (:func:`screen_updates`; three updates or more)."""
 
 
+@dataclass
+class Screened:
+    """A round's updates after :func:`screen_updates`: those to merge (some scaled down), the refused."""
+
+    good: list[Update]
+    rejected: list[Rejection]
+    bounded: list[Rejection] = field(default_factory=list)
+
+
 def screen_updates(
     spec: PermutationSpec,
     anchor: Mapping[str, torch.Tensor],
@@ -105,7 +121,8 @@ def screen_updates(
     known_samples: Mapping[int, int] | None = None,
     *,
     screen: bool = True,
-) -> tuple[list[Update], list[Rejection]]:
+    bound: float = UPDATE_BOUND,
+) -> Screened:
     """The updates that can be merged with ``anchor``, and the others refused (each reason logged).
 
     Refused without any option, in process and on Flower alike (all but the first only while
@@ -120,6 +137,12 @@ def screen_updates(
     - with three updates or more, an update whose distance from the anchor is over
       :data:`ABSURD_RATIO` times the median distance of the round's valid updates (an update of
       1e30, or one scaled up to dominate the average).
+
+    Bounded (while ``screen``, and ``bound`` > 0): with three kept updates or more, one that moved
+    over ``bound`` times their median distance from the anchor is scaled back to that distance
+    along its own direction (``Screened.bounded`` says which and why). Random weights or a long
+    step the wrong way then weigh no more than ``bound`` honest updates; an honest fleet's updates
+    stay within a few times their median (``docs/robustness-plan.md``), so it merges as before.
     """
     good, rejected = [], []
     seen: set[int] = set()
@@ -132,12 +155,15 @@ def screen_updates(
             good.append(update)
         else:
             rejected.append(Rejection(update.robot, reason))
+    bounded: list[Rejection] = []
     if screen:
-        good, far = _within_scale(anchor, good)
+        good, far, bounded = _scale_screens(anchor, good, bound)
         rejected += far
     for rejection in rejected:
         log.warning("rejected update: %s", rejection.reason)
-    return good, sorted(rejected, key=lambda x: x.robot)
+    for note in bounded:
+        log.warning("bounded update: %s", note.reason)
+    return Screened(good, sorted(rejected, key=lambda x: x.robot), bounded)
 
 
 def _claim_refused(update: Update, seen: set[int], known_samples: Mapping[int, int] | None) -> str | None:
@@ -154,32 +180,48 @@ def _claim_refused(update: Update, seen: set[int], known_samples: Mapping[int, i
     return None
 
 
-def _within_scale(
-    anchor: Mapping[str, torch.Tensor], updates: list[Update]
-) -> tuple[list[Update], list[Rejection]]:
-    """The updates that moved at most :data:`ABSURD_RATIO` times the round's median distance."""
+def _distance(anchor: Mapping[str, torch.Tensor], params: Mapping[str, torch.Tensor]) -> float:
+    return float(sum(((params[k].double() - anchor[k].double()) ** 2).sum() for k in anchor)) ** 0.5
+
+
+def _scale_screens(
+    anchor: Mapping[str, torch.Tensor], updates: list[Update], bound: float
+) -> tuple[list[Update], list[Rejection], list[Rejection]]:
+    """The updates within :data:`ABSURD_RATIO` times the round's median distance (the others
+    refused), those over ``bound`` times the kept ones' median scaled back to it, and which were."""
     if len(updates) < 3:
-        return updates, []
-    distance = [
-        float(sum(((u.params[k].double() - anchor[k].double()) ** 2).sum() for k in anchor)) ** 0.5
-        for u in updates
-    ]
+        return updates, [], []
+    distance = [_distance(anchor, u.params) for u in updates]
     median = float(np.median(distance))
     if median <= 0:
-        return updates, []
+        return updates, [], []
     kept, far = [], []
     for update, d in zip(updates, distance, strict=True):
         if d > ABSURD_RATIO * median:
-            far.append(
-                Rejection(
-                    update.robot,
-                    f"robot {update.robot}: moved {d:.3g} from the anchor, over {ABSURD_RATIO:g}x the "
-                    f"round's median {median:.3g}",
-                )
-            )
+            reason = f"moved {d:.3g} from the anchor, over {ABSURD_RATIO:g}x the round's median {median:.3g}"
+            far.append(Rejection(update.robot, f"robot {update.robot}: {reason}"))
         else:
-            kept.append(update)
-    return kept, far
+            kept.append((update, d))
+    if bound <= 0 or len(kept) < 3:
+        return [u for u, _ in kept], far, []
+    median = float(np.median([d for _, d in kept]))
+    out, bounded = [], []
+    for update, d in kept:
+        if median <= 0 or d <= bound * median:
+            out.append(update)
+            continue
+        scale = bound * median / d
+        params = {
+            k: (anchor[k] + (v - anchor[k]) * scale).to(v.dtype) if torch.is_floating_point(v) else v
+            for k, v in update.params.items()
+        }
+        out.append(replace(update, params=params))
+        reason = (
+            f"moved {d:.3g} from the anchor, over {bound:g}x the round's median {median:.3g}; scaled "
+            f"down to {bound * median:.3g}"
+        )
+        bounded.append(Rejection(update.robot, f"robot {update.robot}: {reason}"))
+    return out, far, bounded
 
 
 def merge_updates(
@@ -195,6 +237,7 @@ def merge_updates(
     known_samples: Mapping[int, int] | None = None,
     aggregate: str = "mean",
     screen: bool = True,
+    bound: float = UPDATE_BOUND,
 ) -> ServerResult:
     """Merge the valid updates; an invalid one is rejected with a logged reason, the rest go on.
 
@@ -206,7 +249,8 @@ def merge_updates(
     :func:`screen_updates`. ``aggregate`` other than ``mean`` combines the aligned updates by that
     rule instead of the merger's weighted mean (``fleetmerge.merge.robust``).
     """
-    good, rejected = screen_updates(spec, anchor, updates, known_samples, screen=screen)
+    screened = screen_updates(spec, anchor, updates, known_samples, screen=screen, bound=bound)
+    good, rejected = screened.good, screened.rejected
     if not good:
         return ServerResult({k: v.clone() for k, v in anchor.items()}, [], rejected, {"skipped": True})
     models = [u.params for u in good]
@@ -222,7 +266,7 @@ def merge_updates(
     if aggregate != "mean":  # align as the merger did, then combine by the robust rule
         aligned = aligned_models(spec, models, result)
         params, info["aggregate"] = robust_average(aligned, weights, rule=aggregate, anchor=anchor)
-    return ServerResult(params, [u.robot for u in good], rejected, info)
+    return ServerResult(params, [u.robot for u in good], rejected, info, screened.bounded)
 
 
 ServerState = dict[str, torch.Tensor]

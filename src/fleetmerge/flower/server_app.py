@@ -259,6 +259,7 @@ def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
         num_robots=cfg.robots, fraction=cfg.fraction, robot_of_node=robot_of_node, normalizers=norms,
         round_offset=len(done), min_robots=settings.min_robots, fraction_evaluate=settings.fraction_evaluate,
         server=server, known_samples=samples, aggregate=cfg.aggregate, screen=cfg.screen,
+        bound=cfg.update_bound,
     )  # fmt: skip
     evaluator = Evaluator(benchmark, benchmark.prepare(Path(settings.cache), settings.seed), norms)
     checkpoint = Checkpointer(settings, store, base, evaluator if settings.central_eval else None)

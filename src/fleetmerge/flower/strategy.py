@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,6 +20,7 @@ from flwr.app import ArrayRecord, ConfigRecord, Message, MessageType, MetricReco
 from flwr.serverapp import Grid
 from flwr.serverapp.strategy import FedAvg
 
+from fleetmerge.fleet.config import UPDATE_BOUND
 from fleetmerge.fleet.robot import RoundConfig, Update, derive_seed
 from fleetmerge.fleet.rounds import choose_robots
 from fleetmerge.fleet.server import (
@@ -27,6 +28,7 @@ from fleetmerge.fleet.server import (
     Rejection,
     ServerOptimiser,
     aggregate_metrics,
+    bounded_record,
     merge_updates,
 )
 from fleetmerge.flower.codec import (
@@ -77,6 +79,7 @@ class FleetMergeStrategy(FedAvg):
             is refused (``fleet.server.screen_updates``).
         aggregate: how the aligned updates are combined (``FleetConfig.aggregate``).
         screen: the default screens of updates (``FleetConfig.screen``).
+        bound: the screens' bound on an update's distance (``FleetConfig.update_bound``).
     """
 
     def __init__(
@@ -96,6 +99,7 @@ class FleetMergeStrategy(FedAvg):
         known_samples: Mapping[int, int] | None = None,
         aggregate: str = "mean",
         screen: bool = True,
+        bound: float = UPDATE_BOUND,
     ) -> None:
         super().__init__(
             fraction_train=fraction,
@@ -118,6 +122,7 @@ class FleetMergeStrategy(FedAvg):
         self.known_samples = dict(known_samples) if known_samples is not None else None
         self.aggregate = aggregate
         self.screen = screen
+        self.bound = bound
         self.anchor: ArrayRecord | None = None
         self.current: RoundState | None = None
 
@@ -202,6 +207,7 @@ class FleetMergeStrategy(FedAvg):
             self.round_config.method, self.spec, anchor, updates, align=self.round_config.align,
             align_on_robot=self.round_config.align_on_robot, seed=derive_seed(self.seed, "server", r) % 2**31,
             known_samples=self.known_samples, aggregate=self.aggregate, screen=self.screen,
+            bound=self.bound,
         )  # fmt: skip
         rejected = dropped + result.rejected
         enough = len(result.accepted) >= self.min_robots
@@ -210,7 +216,8 @@ class FleetMergeStrategy(FedAvg):
                 "round %d: %d valid updates, fewer than min_robots=%d; the anchor is kept",
                 r, len(result.accepted), self.min_robots,
             )  # fmt: skip
-        self._remember(r, replies, updates, result.accepted if enough else [], rejected, result.info)
+        self._remember(r, replies, updates, result.accepted if enough else [], rejected, result.info,
+                       result.bounded if enough else [])  # fmt: skip
         metrics = MetricRecord({"accepted": len(result.accepted), "rejected": len(rejected)})
         if not enough:
             return self.anchor, metrics
@@ -225,6 +232,7 @@ class FleetMergeStrategy(FedAvg):
         accepted: list[int],
         rejected: list[Rejection],
         info: Mapping[str, Any],
+        bounded: Sequence[Rejection] = (),
     ) -> None:
         """The round's record, with the same keys as the in-process fleet's."""
         size = sum(a.numpy().nbytes for a in self.anchor.values()) if self.anchor is not None else 0
@@ -244,5 +252,5 @@ class FleetMergeStrategy(FedAvg):
             values = [u.metrics[key] for u in updates if key in u.metrics]
             if values:
                 record[key] = float(np.mean(values))
-        state.record = record | aggregate_metrics(info)
+        state.record = record | bounded_record(bounded) | aggregate_metrics(info)
         self.current = state
