@@ -108,6 +108,7 @@ def test_an_update_far_beyond_the_round_is_scaled_back_to_the_bound_and_the_rest
 
     median = distance(honest[2].params)  # the middle of the five distances (0.01 ... 0.04, noise)
     assert distance(screened.good[4].params) == pytest.approx(10 * median, rel=1e-5)
+    assert screened.max_ratio == pytest.approx(distance(noise.params) / median, rel=1e-5)
     moved = {k: screened.good[4].params[k] - anchor[k] for k in anchor}  # along the noise's own direction
     sent = {k: noise.params[k] - anchor[k] for k in anchor}
     cos = sum(float((moved[k] * sent[k]).sum()) for k in anchor) / (
@@ -125,6 +126,7 @@ def test_an_honest_round_within_the_bound_merges_bit_for_bit_as_without_it() -> 
     bounded = merge_updates("fedavg", spec, anchor, honest)
     unbounded = merge_updates("fedavg", spec, anchor, honest, bound=0)
     assert bounded.bounded == [] and all(torch.equal(bounded.params[k], unbounded.params[k]) for k in anchor)
+    assert bounded.max_ratio == pytest.approx(0.04 / 0.025, rel=1e-4)  # the farthest, in the round's medians
 
 
 def test_the_update_bound_is_a_checked_setting() -> None:

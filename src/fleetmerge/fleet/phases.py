@@ -320,7 +320,9 @@ class BCRounds(Rounds[Fleet]):
         info: dict[str, Any] = {"merge": merged.info}
         if merged.perms:  # Git Re-Basin and FLEET-MERGE: how far the alignment moved the robots' units
             info["moved_fraction"] = float(np.mean([moved_fraction(p) for p in merged.perms]))
-        return ServerResult(merged.params, [u.robot for u in good], rejected, info, screened.bounded), extra
+        return ServerResult(
+            merged.params, [u.robot for u in good], rejected, info, screened.bounded, screened.max_ratio
+        ), extra
 
     def describe(self, updates: list[Update]) -> dict[str, Any]:
         return {"train/loss": float(np.mean([u.metrics.get("train/loss", np.nan) for u in updates]))}

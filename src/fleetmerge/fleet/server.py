@@ -43,6 +43,9 @@ class ServerResult:
     info: dict[str, Any] = field(default_factory=dict)
     bounded: list[Rejection] = field(default_factory=list)
     """Accepted updates the server scaled down to the round's bound (:func:`screen_updates`)."""
+    max_ratio: float | None = None
+    """The farthest kept update's distance from the anchor over the round's median (``None``: not
+    screened, or fewer than three updates)."""
 
 
 ALIGN_METRICS = (
@@ -72,12 +75,19 @@ def round_record(
         values = [u.metrics[key] for u in updates if key in u.metrics]
         if values:
             record[key] = sum(values) / len(values)
-    return record | bounded_record(result.bounded) | aggregate_metrics(result.info)
+    return record | screen_record(result.bounded, result.max_ratio) | aggregate_metrics(result.info)
 
 
-def bounded_record(bounded: Sequence[Rejection]) -> dict[str, Any]:
-    """The round record's ``bounded`` entry (robot and reason per scaled-down update), if any."""
-    return {"bounded": [{"robot": x.robot, "reason": x.reason} for x in bounded]} if bounded else {}
+def screen_record(bounded: Sequence[Rejection], max_ratio: float | None) -> dict[str, Any]:
+    """The round record's entries from the scale screens: ``bounded`` (robot and reason per
+    scaled-down update), if any, and ``screen/max_ratio`` (the farthest update in medians), if
+    measured."""
+    out: dict[str, Any] = {}
+    if bounded:
+        out["bounded"] = [{"robot": x.robot, "reason": x.reason} for x in bounded]
+    if max_ratio is not None:
+        out["screen/max_ratio"] = max_ratio
+    return out
 
 
 def aggregate_metrics(info: Mapping[str, Any]) -> dict[str, Any]:
@@ -112,6 +122,8 @@ class Screened:
     good: list[Update]
     rejected: list[Rejection]
     bounded: list[Rejection] = field(default_factory=list)
+    max_ratio: float | None = None
+    """The farthest kept update's distance from the anchor, in medians of the round (before bounding)."""
 
 
 def screen_updates(
@@ -156,14 +168,15 @@ def screen_updates(
         else:
             rejected.append(Rejection(update.robot, reason))
     bounded: list[Rejection] = []
+    max_ratio = None
     if screen:
-        good, far, bounded = _scale_screens(anchor, good, bound)
+        good, far, bounded, max_ratio = _scale_screens(anchor, good, bound)
         rejected += far
     for rejection in rejected:
         log.warning("rejected update: %s", rejection.reason)
     for note in bounded:
         log.warning("bounded update: %s", note.reason)
-    return Screened(good, sorted(rejected, key=lambda x: x.robot), bounded)
+    return Screened(good, sorted(rejected, key=lambda x: x.robot), bounded, max_ratio)
 
 
 def _claim_refused(update: Update, seen: set[int], known_samples: Mapping[int, int] | None) -> str | None:
@@ -186,15 +199,16 @@ def _distance(anchor: Mapping[str, torch.Tensor], params: Mapping[str, torch.Ten
 
 def _scale_screens(
     anchor: Mapping[str, torch.Tensor], updates: list[Update], bound: float
-) -> tuple[list[Update], list[Rejection], list[Rejection]]:
+) -> tuple[list[Update], list[Rejection], list[Rejection], float | None]:
     """The updates within :data:`ABSURD_RATIO` times the round's median distance (the others
-    refused), those over ``bound`` times the kept ones' median scaled back to it, and which were."""
+    refused), those over ``bound`` times the kept ones' median scaled back to it, which were, and
+    the farthest kept one's distance in those medians."""
     if len(updates) < 3:
-        return updates, [], []
+        return updates, [], [], None
     distance = [_distance(anchor, u.params) for u in updates]
     median = float(np.median(distance))
     if median <= 0:
-        return updates, [], []
+        return updates, [], [], None
     kept, far = [], []
     for update, d in zip(updates, distance, strict=True):
         if d > ABSURD_RATIO * median:
@@ -202,9 +216,12 @@ def _scale_screens(
             far.append(Rejection(update.robot, f"robot {update.robot}: {reason}"))
         else:
             kept.append((update, d))
-    if bound <= 0 or len(kept) < 3:
-        return [u for u, _ in kept], far, []
+    if len(kept) < 3:
+        return [u for u, _ in kept], far, [], None
     median = float(np.median([d for _, d in kept]))
+    max_ratio = max(d for _, d in kept) / median if median > 0 else None
+    if bound <= 0:
+        return [u for u, _ in kept], far, [], max_ratio
     out, bounded = [], []
     for update, d in kept:
         if median <= 0 or d <= bound * median:
@@ -221,7 +238,7 @@ def _scale_screens(
             f"down to {bound * median:.3g}"
         )
         bounded.append(Rejection(update.robot, f"robot {update.robot}: {reason}"))
-    return out, far, bounded
+    return out, far, bounded, max_ratio
 
 
 def merge_updates(
@@ -266,7 +283,7 @@ def merge_updates(
     if aggregate != "mean":  # align as the merger did, then combine by the robust rule
         aligned = aligned_models(spec, models, result)
         params, info["aggregate"] = robust_average(aligned, weights, rule=aggregate, anchor=anchor)
-    return ServerResult(params, [u.robot for u in good], rejected, info, screened.bounded)
+    return ServerResult(params, [u.robot for u in good], rejected, info, screened.bounded, screened.max_ratio)
 
 
 ServerState = dict[str, torch.Tensor]

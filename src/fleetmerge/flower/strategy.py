@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,8 +28,8 @@ from fleetmerge.fleet.server import (
     Rejection,
     ServerOptimiser,
     aggregate_metrics,
-    bounded_record,
     merge_updates,
+    screen_record,
 )
 from fleetmerge.flower.codec import (
     ARRAYS,
@@ -216,8 +216,8 @@ class FleetMergeStrategy(FedAvg):
                 "round %d: %d valid updates, fewer than min_robots=%d; the anchor is kept",
                 r, len(result.accepted), self.min_robots,
             )  # fmt: skip
-        self._remember(r, replies, updates, result.accepted if enough else [], rejected, result.info,
-                       result.bounded if enough else [])  # fmt: skip
+        screens = screen_record(result.bounded, result.max_ratio) if enough else {}
+        self._remember(r, replies, updates, result.accepted if enough else [], rejected, result.info, screens)
         metrics = MetricRecord({"accepted": len(result.accepted), "rejected": len(rejected)})
         if not enough:
             return self.anchor, metrics
@@ -232,7 +232,7 @@ class FleetMergeStrategy(FedAvg):
         accepted: list[int],
         rejected: list[Rejection],
         info: Mapping[str, Any],
-        bounded: Sequence[Rejection] = (),
+        screens: Mapping[str, Any] | None = None,
     ) -> None:
         """The round's record, with the same keys as the in-process fleet's."""
         size = sum(a.numpy().nbytes for a in self.anchor.values()) if self.anchor is not None else 0
@@ -252,5 +252,5 @@ class FleetMergeStrategy(FedAvg):
             values = [u.metrics[key] for u in updates if key in u.metrics]
             if values:
                 record[key] = float(np.mean(values))
-        state.record = record | bounded_record(bounded) | aggregate_metrics(info)
+        state.record = record | dict(screens or {}) | aggregate_metrics(info)
         self.current = state
