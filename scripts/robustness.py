@@ -53,8 +53,25 @@ def cells(seeds: tuple[int, ...]) -> list[dict[str, Any]]:
     return out
 
 
+VALIDATION_SEEDS = (100, 101, 102)
+BOUNDS = (3.0, 5.0, 10.0, 20.0)
+"""Candidate update bounds, chosen between on the validation seeds (docs/robustness-plan.md)."""
+
+
+def validation_cells(seeds: tuple[int, ...] = VALIDATION_SEEDS) -> list[dict[str, Any]]:
+    """The runs that choose the update bound: the clean fleet without and with the tightest bound,
+    then random and flip updates from one robot under each candidate."""
+    base = {"bad": 0, "aggregate": "mean", "screen": True}
+    out = [{**base, "attack": "none", "bound": b, "seed": s} for b in (0.0, BOUNDS[0]) for s in seeds]
+    for attack in ("random", "flip"):
+        out += [{**base, "attack": attack, "bad": 1, "bound": b, "seed": s} for b in BOUNDS for s in seeds]
+    return out
+
+
 def cell_dir(root: Path, cell: dict[str, Any]) -> Path:
     screen = "screened" if cell["screen"] else "unscreened"
+    if "bound" in cell:
+        screen += f"-bound{cell['bound']:g}"
     return root / f"{cell['attack']}-{cell['bad']}" / f"{cell['aggregate']}-{screen}" / f"seed_{cell['seed']}"
 
 
@@ -129,6 +146,8 @@ def run_cell(root: Path, cache: Path, cell: dict[str, Any]) -> tuple[dict[str, A
         return cell, 0.0
     config = resolve_config(*PRESET, {"methods": METHODS, "seeds": (cell["seed"],)})
     config = replace(config, aggregate=cell["aggregate"], screen=cell["screen"])
+    if "bound" in cell:
+        config = replace(config, update_bound=cell["bound"])
     benchmark = make_benchmark(config)
     robots = BAD.get(cell["bad"], ())
     if cell["attack"] in ("labels", "outliers"):  # a private copy of the data, poisoned
@@ -185,7 +204,150 @@ def command_run(args: argparse.Namespace) -> int:
 
 
 def _run_star(job: tuple[Path, Path, dict[str, Any]]) -> tuple[dict[str, Any], float]:
+    if job[2].get("benchmark") == "metaworld":
+        return run_metaworld_clean(job[0] / "metaworld-clean", job[1])
     return run_cell(*job)
+
+
+def run_metaworld_clean(out: Path, cache: Path) -> tuple[dict[str, Any], float]:
+    """Meta-World's five-task fleet, clean, FedAvg, validation seed 100: how far honest robots of
+    different tasks move in the round's medians (``screen/max_ratio``)."""
+    import torch
+
+    torch.set_num_threads(1)
+    from fleetmerge.benchmarks.presets import resolve_config
+    from fleetmerge.benchmarks.registry import make_benchmark
+    from fleetmerge.runs.run import run_fleet
+
+    cell = {"benchmark": "metaworld", "seed": VALIDATION_SEEDS[0]}
+    if (out / "summary.json").exists():
+        return cell, 0.0
+    config = resolve_config("metaworld", "default", {"methods": METHODS, "seeds": (VALIDATION_SEEDS[0],)})
+    start = time.perf_counter()
+    run_fleet(config, make_benchmark(config), out, cache_dir=cache.parent / "cache-metaworld",
+              resume=(out / "config.json").exists())  # fmt: skip
+    return cell, time.perf_counter() - start
+
+
+def command_validate(args: argparse.Namespace) -> int:
+    """The update bound's validation runs (docs/robustness-plan.md, 'The update bound')."""
+    from fleetmerge.benchmarks.presets import resolve_config
+    from fleetmerge.benchmarks.registry import make_benchmark
+
+    root, cache = args.root, args.root / "cache"
+    config = resolve_config(*PRESET, {"methods": METHODS, "seeds": VALIDATION_SEEDS})
+    benchmark = make_benchmark(config)
+    for seed in VALIDATION_SEEDS:
+        benchmark.prepare(cache, seed)
+    todo: list[dict[str, Any]] = [
+        c for c in validation_cells() if not (cell_dir(root, c) / "summary.json").exists()
+    ]
+    if not (root / "metaworld-clean" / "summary.json").exists():
+        todo.insert(0, {"benchmark": "metaworld", "seed": VALIDATION_SEEDS[0]})
+    print(f"{len(todo)} validation runs, {args.jobs} at once", file=sys.stderr)
+    start = time.perf_counter()
+    with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
+        for i, (cell, wall) in enumerate(pool.imap_unordered(_run_star, [(root, cache, c) for c in todo])):
+            done = time.perf_counter() - start
+            print(f"[{i + 1}/{len(todo)}] {cell} {wall:.0f} s (elapsed {done / 60:.1f} min)", file=sys.stderr)
+    return 0
+
+
+def _max_ratios(run: Path) -> list[float]:
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x]
+    return [float(row["screen/max_ratio"]) for row in rows if "screen/max_ratio" in row]
+
+
+def command_validate_page(args: argparse.Namespace) -> int:
+    """The validation runs' table and the bound the plan's rule picks from them."""
+    import numpy as np
+
+    seeds = list(VALIDATION_SEEDS)
+    scores: dict[tuple[str, float], dict[int, float]] = {}
+    ratios: list[float] = []
+    bounded: dict[tuple[str, float], int] = {}
+    for cell in validation_cells():
+        run = cell_dir(args.root, cell)
+        if not (run / "summary.json").exists():
+            continue
+        summary = json.loads((run / "summary.json").read_text())
+        key = (cell["attack"], cell["bound"])
+        scores.setdefault(key, {})[cell["seed"]] = float(summary["methods"]["fedavg"]["score_mean"])
+        rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x]
+        bounded[key] = bounded.get(key, 0) + sum(len(row.get("bounded", [])) for row in rows)
+        if cell["attack"] == "none":
+            ratios += _max_ratios(run)
+    world = args.root / "metaworld-clean"
+    world_ratios = _max_ratios(world) if (world / "summary.json").exists() else []
+    clean = scores.get(("none", 0.0), {})
+    if sorted(clean) != seeds:
+        raise SystemExit(f"{args.root}: the clean validation runs (no bound) have not all finished")
+    base = float(np.mean(list(clean.values())))
+    honest = max(ratios + world_ratios) if ratios or world_ratios else float("nan")
+    lines = [
+        "# The update bound, chosen on validation seeds (issue 31)",
+        "",
+        f"Generated by `python scripts/robustness.py validate-page --root ROOT --out {args.out}` from the "
+        "runs of `python scripts/robustness.py validate --root ROOT` (the plan and its rule: "
+        "`docs/robustness-plan.md`, 'The update bound', written before these runs). Do not edit by hand.",
+        "",
+        f"Digits `default` fleet, FedAvg, the mean with the screens on, validation seeds "
+        f"{', '.join(map(str, seeds))} (no results page reports them). Clean score without the bound: "
+        f"**{base:.3f}**. Each cell: mean over the seeds ± sample std (ddof 1), its ratio to clean, and "
+        "how many updates the bound scaled back over all rounds and seeds.",
+        "",
+        "| attack (robot 1 of 5) | " + " | ".join(f"K = {b:g}" for b in BOUNDS) + " |",
+        "|---|" + "---|" * len(BOUNDS),
+    ]
+    passing = []
+    for attack in ("random", "flip"):
+        row = [attack]
+        for b in BOUNDS:
+            got = scores.get((attack, b), {})
+            if sorted(got) != seeds:
+                row.append(f"({len(got)}/{len(seeds)} seeds)")
+                continue
+            mean, std = float(np.mean(list(got.values()))), float(np.std(list(got.values()), ddof=1))
+            row.append(f"{mean:.3f} ± {std:.3f} ({mean / base:.2f}×; {bounded[(attack, b)]} bounded)")
+        lines.append("| " + " | ".join(row) + " |")
+    for b in BOUNDS:
+        means = [scores.get((a, b), {}) for a in ("random", "flip")]
+        if all(sorted(m) == seeds for m in means) and all(
+            np.mean(list(m.values())) >= 0.9 * base for m in means
+        ):
+            passing.append(b)
+    tight = scores.get(("none", BOUNDS[0]), {})
+    lines += [
+        "",
+        f"Clean fleet with K = {BOUNDS[0]:g}: "
+        + (
+            f"{np.mean(list(tight.values())):.3f}, {bounded[('none', BOUNDS[0])]} updates bounded"
+            if sorted(tight) == seeds
+            else "not finished"
+        )
+        + ".",
+        "Farthest honest update in any round, in the round's medians (`screen/max_ratio`): digits "
+        + (f"{max(ratios):.2f}" if ratios else "not recorded")
+        + f"; Meta-World's five-task fleet (seed {VALIDATION_SEEDS[0]}) "
+        + (f"{max(world_ratios):.2f}." if world_ratios else "not finished."),
+        "",
+    ]
+    allowed = [b for b in passing if b > honest]
+    if allowed:
+        lines.append(
+            f"**The rule picks K = {max(allowed):g}**: the largest candidate that keeps ≥ 0.9 × clean "
+            f"against random and flip and lies above every honest update's ratio ({honest:.2f})."
+        )
+    else:
+        lines.append(
+            "**No candidate meets the rule** (≥ 0.9 × clean against random and flip, above every honest "
+            f"ratio {honest:.2f}); K stays 10 and the target is not met."
+        )
+    page = "\n".join(lines) + "\n"
+    print(page)
+    if args.out is not None:
+        args.out.write_text(page)
+    return 0
 
 
 # ----------------------------------------------------------------------------- the page
@@ -331,11 +493,19 @@ def main() -> int:
     run.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     run.add_argument("--defences", choices=("on", "off", "both"), default="both",
                      help="only the cells with the defences on (or off); the clean fleet always")  # fmt: skip
+    validate = sub.add_parser("validate", help="the runs that choose the update bound (validation seeds)")
+    validate.add_argument("--root", type=Path, required=True)
+    validate.add_argument("--jobs", type=int, default=2)
+    vpage = sub.add_parser("validate-page", help="the validation runs' table and the bound they pick")
+    vpage.add_argument("--root", type=Path, required=True)
+    vpage.add_argument("--out", type=Path)
     page = sub.add_parser("page", help="write the results page from the grid's run directories")
     page.add_argument("--root", type=Path, required=True)
     page.add_argument("--out", type=Path)
     args = parser.parse_args()
-    return command_run(args) if args.command == "run" else command_page(args)
+    commands = {"run": command_run, "page": command_page, "validate": command_validate,
+                "validate-page": command_validate_page}  # fmt: skip
+    return commands[args.command](args)
 
 
 if __name__ == "__main__":
