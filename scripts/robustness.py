@@ -204,29 +204,25 @@ def command_run(args: argparse.Namespace) -> int:
 
 
 def _run_star(job: tuple[Path, Path, dict[str, Any]]) -> tuple[dict[str, Any], float]:
-    if job[2].get("benchmark") == "metaworld":
-        return run_metaworld_clean(job[0] / "metaworld-clean", job[1])
     return run_cell(*job)
 
 
-def run_metaworld_clean(out: Path, cache: Path) -> tuple[dict[str, Any], float]:
-    """Meta-World's five-task fleet, clean, FedAvg, validation seed 100: how far honest robots of
-    different tasks move in the round's medians (``screen/max_ratio``)."""
-    import torch
+def run_metaworld_clean(out: Path, cache: Path) -> float:
+    """Meta-World's five-task fleet, clean, FedAvg, validation seed 100, through the command line
+    (its demonstrations are collected by worker processes): how far honest robots of different tasks
+    move in the round's medians (``screen/max_ratio``)."""
+    import subprocess
 
-    torch.set_num_threads(1)
-    from fleetmerge.benchmarks.presets import resolve_config
-    from fleetmerge.benchmarks.registry import make_benchmark
-    from fleetmerge.runs.run import run_fleet
-
-    cell = {"benchmark": "metaworld", "seed": VALIDATION_SEEDS[0]}
     if (out / "summary.json").exists():
-        return cell, 0.0
-    config = resolve_config("metaworld", "default", {"methods": METHODS, "seeds": (VALIDATION_SEEDS[0],)})
+        return 0.0
+    argv = [sys.executable, "-m", "fleetmerge.cli.main", "run", "--benchmark", "metaworld",
+            "--preset", "default", "--methods", "fedavg", "--seeds", str(VALIDATION_SEEDS[0]),
+            "--cache", str(cache), "--out", str(out)]  # fmt: skip
+    if (out / "config.json").exists():
+        argv.append("--resume")
     start = time.perf_counter()
-    run_fleet(config, make_benchmark(config), out, cache_dir=cache.parent / "cache-metaworld",
-              resume=(out / "config.json").exists())  # fmt: skip
-    return cell, time.perf_counter() - start
+    subprocess.run(argv, check=True)
+    return time.perf_counter() - start
 
 
 def command_validate(args: argparse.Namespace) -> int:
@@ -239,17 +235,15 @@ def command_validate(args: argparse.Namespace) -> int:
     benchmark = make_benchmark(config)
     for seed in VALIDATION_SEEDS:
         benchmark.prepare(cache, seed)
-    todo: list[dict[str, Any]] = [
-        c for c in validation_cells() if not (cell_dir(root, c) / "summary.json").exists()
-    ]
-    if not (root / "metaworld-clean" / "summary.json").exists():
-        todo.insert(0, {"benchmark": "metaworld", "seed": VALIDATION_SEEDS[0]})
+    todo = [c for c in validation_cells() if not (cell_dir(root, c) / "summary.json").exists()]
     print(f"{len(todo)} validation runs, {args.jobs} at once", file=sys.stderr)
     start = time.perf_counter()
     with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
         for i, (cell, wall) in enumerate(pool.imap_unordered(_run_star, [(root, cache, c) for c in todo])):
             done = time.perf_counter() - start
             print(f"[{i + 1}/{len(todo)}] {cell} {wall:.0f} s (elapsed {done / 60:.1f} min)", file=sys.stderr)
+    wall = run_metaworld_clean(root / "metaworld-clean", root / "cache-metaworld")
+    print(f"Meta-World's five-task fleet, clean: {wall:.0f} s", file=sys.stderr)
     return 0
 
 
