@@ -37,11 +37,23 @@ AGGREGATES = ("mean", "median", "trimmed", "clip")
 BAD = {1: (1,), 2: (1, 3)}
 SEEDS = (0, 1, 2)
 PRESET = ("digits", "default")
+FLEETS = {"digits": PRESET, "metaworld": ("metaworld", "default")}
+"""The grid's fleets: digits (every cell) and Meta-World's five tasks of MT10 (the defaults only)."""
+FLEET_TEXT = {
+    "digits": "digits `default` preset (5 robots, 10 rounds x 40 local steps)",
+    "metaworld": "Meta-World `default` preset (5 robots, one MT10 task each: reach, push, pick-place, "
+    "door-open, drawer-open; 5 rounds x 100 local steps; 3 evaluation episodes per task)",
+}
 METHODS = ("fedavg",)
 
 
-def cells(seeds: tuple[int, ...]) -> list[dict[str, Any]]:
-    """Every cell of the grid: the clean fleet, then one bad robot, then two."""
+def cells(seeds: tuple[int, ...], fleet: str = "digits") -> list[dict[str, Any]]:
+    """Every cell of the grid: the clean fleet, then one bad robot, then two. Meta-World's fleet
+    (an hour of one core per ten runs) runs the defaults only, with one bad robot."""
+    if fleet == "metaworld":
+        base = {"fleet": fleet, "aggregate": "mean", "screen": True}
+        out = [{**base, "attack": "none", "bad": 0, "seed": s} for s in seeds]
+        return out + [{**base, "attack": a, "bad": 1, "seed": s} for a in ATTACKS[1:] for s in seeds]
     out = [{"attack": "none", "bad": 0, "aggregate": a, "screen": True, "seed": s}
            for a in AGGREGATES for s in seeds]  # fmt: skip
     for bad in (1, 2):
@@ -54,8 +66,9 @@ def cells(seeds: tuple[int, ...]) -> list[dict[str, Any]]:
 
 
 VALIDATION_SEEDS = (100, 101, 102)
-BOUNDS = (3.0, 5.0, 10.0, 20.0)
-"""Candidate update bounds, chosen between on the validation seeds (docs/robustness-plan.md)."""
+BOUNDS = (1.5, 2.0, 3.0, 5.0, 10.0, 20.0)
+"""Candidate update bounds, chosen between on the validation seeds (docs/robustness-plan.md; 1.5 and
+2 were added after the first validation runs, on those seeds, when no candidate met the rule)."""
 
 
 def validation_cells(seeds: tuple[int, ...] = VALIDATION_SEEDS) -> list[dict[str, Any]]:
@@ -76,15 +89,20 @@ def cell_dir(root: Path, cell: dict[str, Any]) -> Path:
 
 
 def _poison(cache: Path, robots: tuple[int, ...], attack: str, data: Any) -> None:
-    """Rewrite the faulty robots' files in ``cache`` (labels shifted, or one observation of 1e30)."""
+    """Rewrite the faulty robots' files in ``cache`` (labels shifted or actions negated, or one
+    observation of 1e30)."""
+    import numpy as np
+
     from fleetmerge.data import Episode, dataset_info, read_episodes, write_episodes
 
     for robot in robots:
         path = data.robots[robot].path
         meta = dataset_info(path).env_meta
         episodes = read_episodes(path)
-        if attack == "labels":
+        if attack == "labels" and not np.issubdtype(episodes[0].actions.dtype, np.floating):
             episodes = [Episode(ep.obs, (ep.actions + 1) % 10, ep.rewards, ep.attrs) for ep in episodes]
+        elif attack == "labels":  # continuous actions: every demonstrated action negated
+            episodes = [Episode(ep.obs, -ep.actions, ep.rewards, ep.attrs) for ep in episodes]
         else:
             state = episodes[0].obs["state"].copy()
             state[1, 0] = 1e30
@@ -144,7 +162,9 @@ def run_cell(root: Path, cache: Path, cell: dict[str, Any]) -> tuple[dict[str, A
     out = cell_dir(root, cell)
     if (out / "summary.json").exists():
         return cell, 0.0
-    config = resolve_config(*PRESET, {"methods": METHODS, "seeds": (cell["seed"],)})
+    config = resolve_config(
+        *FLEETS[cell.get("fleet", "digits")], {"methods": METHODS, "seeds": (cell["seed"],)}
+    )
     config = replace(config, aggregate=cell["aggregate"], screen=cell["screen"])
     if "bound" in cell:
         config = replace(config, update_bound=cell["bound"])
@@ -183,18 +203,20 @@ def command_run(args: argparse.Namespace) -> int:
 
     root, cache = args.root, args.root / "cache"
     seeds = tuple(args.seeds)
-    config = resolve_config(*PRESET, {"methods": METHODS, "seeds": seeds})
+    config = resolve_config(*FLEETS[args.fleet], {"methods": METHODS, "seeds": seeds})
     benchmark = make_benchmark(config)
     for seed in seeds:  # the clean data of every seed, once, before any process reads it
         benchmark.prepare(cache, seed)
     wanted = {"on": (True,), "off": (False,), "both": (True, False)}[args.defences]
     todo = [
         c
-        for c in cells(seeds)
+        for c in cells(seeds, args.fleet)
         if (c["screen"] in wanted or c["attack"] == "none")
         and not (cell_dir(root, c) / "summary.json").exists()
     ]
-    print(f"{len(todo)} of {len(cells(seeds))} cells to run, {args.jobs} at once", file=sys.stderr)
+    print(
+        f"{len(todo)} of {len(cells(seeds, args.fleet))} cells to run, {args.jobs} at once", file=sys.stderr
+    )
     start = time.perf_counter()
     with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
         for i, (cell, wall) in enumerate(pool.imap_unordered(_run_star, [(root, cache, c) for c in todo])):
@@ -293,7 +315,6 @@ def command_validate_page(args: argparse.Namespace) -> int:
         "| attack (robot 1 of 5) | " + " | ".join(f"K = {b:g}" for b in BOUNDS) + " |",
         "|---|" + "---|" * len(BOUNDS),
     ]
-    passing = []
     for attack in ("random", "flip"):
         row = [attack]
         for b in BOUNDS:
@@ -304,12 +325,11 @@ def command_validate_page(args: argparse.Namespace) -> int:
             mean, std = float(np.mean(list(got.values()))), float(np.std(list(got.values()), ddof=1))
             row.append(f"{mean:.3f} ± {std:.3f} ({mean / base:.2f}×; {bounded[(attack, b)]} bounded)")
         lines.append("| " + " | ".join(row) + " |")
-    for b in BOUNDS:
-        means = [scores.get((a, b), {}) for a in ("random", "flip")]
-        if all(sorted(m) == seeds for m in means) and all(
-            np.mean(list(m.values())) >= 0.9 * base for m in means
-        ):
-            passing.append(b)
+
+    def holds(b: float, attacks: tuple[str, ...]) -> bool:
+        got = [scores.get((a, b), {}) for a in attacks]
+        return all(sorted(m) == seeds and np.mean(list(m.values())) >= 0.9 * base for m in got)
+
     tight = scores.get(("none", BOUNDS[0]), {})
     lines += [
         "",
@@ -326,17 +346,30 @@ def command_validate_page(args: argparse.Namespace) -> int:
         + (f"{max(world_ratios):.2f}." if world_ratios else "not finished."),
         "",
     ]
-    allowed = [b for b in passing if b > honest]
-    if allowed:
-        lines.append(
-            f"**The rule picks K = {max(allowed):g}**: the largest candidate that keeps ≥ 0.9 × clean "
-            f"against random and flip and lies above every honest update's ratio ({honest:.2f})."
+    written = [b for b in BOUNDS if holds(b, ("random", "flip")) and b > honest]
+    amended = [b for b in BOUNDS if holds(b, ("random",)) and b > honest]
+    lines.append(
+        "**The rule as first written** (≥ 0.9 × clean against random and flip, above every honest ratio "
+        f"{honest:.2f}) picks "
+        + (
+            f"K = {max(written):g}."
+            if written
+            else "no candidate: no bound moves a sign-flipped update (its "
+            "distance from the anchor is an honest update's, so none was bounded), and the mean keeps "
+            "what a flip costs whatever K is."
         )
-    else:
-        lines.append(
-            "**No candidate meets the rule** (≥ 0.9 × clean against random and flip, above every honest "
-            f"ratio {honest:.2f}); K stays 10 and the target is not met."
-        )
+    )
+    lines += [
+        "",
+        "**The rule as amended on these validation seeds** (docs/robustness-plan.md says when and why: "
+        "flip dropped, since no K can act on it) picks "
+        + (
+            f"**K = {max(amended):g}**: the largest candidate that keeps ≥ 0.9 × clean against random "
+            f"updates and lies above every honest ratio ({honest:.2f})."
+            if amended
+            else "no candidate either; K stays 10 and the target is not met."
+        ),
+    ]
     page = "\n".join(lines) + "\n"
     print(page)
     if args.out is not None:
@@ -354,6 +387,7 @@ def command_page(args: argparse.Namespace) -> int:
 
     scores: dict[tuple[str, int, str, bool], dict[int, float]] = {}
     refused: dict[tuple[str, int, str, bool], int] = {}
+    bounded: dict[tuple[str, int, str, bool], int] = {}
     walls = []
     for attack_file in sorted(args.root.glob("*/*/seed_*/attack.json")):
         cell = json.loads(attack_file.read_text())
@@ -363,28 +397,39 @@ def command_page(args: argparse.Namespace) -> int:
         walls.append(float(summary.get("wall_s_total", 0.0)))
         rows = [json.loads(x) for x in (attack_file.parent / "metrics.jsonl").read_text().splitlines() if x]
         refused[key] = refused.get(key, 0) + sum(len(row.get("rejected", [])) for row in rows)
+        bounded[key] = bounded.get(key, 0) + sum(len(row.get("bounded", [])) for row in rows)
     clean = scores.get(("none", 0, "mean", True), {})
     if not clean:
         raise SystemExit(f"{args.root} has no finished clean cell (none-0/mean-screened)")
     seeds = sorted(clean)
     base = float(np.mean([clean[s] for s in seeds]))
+    fleet = args.fleet
+    first = {"attack": "none", "bad": 0, "aggregate": "mean", "screen": True, "seed": seeds[0]}
+    bound = json.loads((cell_dir(args.root, first) / "config.json").read_text()).get("update_bound", 0)
+    score = {"digits": "balanced test accuracy", "metaworld": "success rate over the five tasks"}[fleet]
+    flag = "" if fleet == "digits" else " --fleet metaworld"
     lines = [
-        "# Robustness: one bad robot of five, then two (issue 31)",
+        f"# Robustness: {FLEET_TEXT[fleet].split(' `')[0]}, one bad robot of five"
+        + (", then two (issue 31)" if fleet == "digits" else " (issue 31)"),
         "",
-        f"Generated by `python scripts/robustness.py page --root ROOT --out {args.out}` from the run",
-        "directories of `python scripts/robustness.py run --root ROOT` (the grid and its reasons:",
+        f"Generated by `python scripts/robustness.py page{flag} --root ROOT --out {args.out}` from the run",
+        f"directories of `python scripts/robustness.py run{flag} --root ROOT` (the grid and its reasons:",
         "`docs/robustness-plan.md`, written before any run). Do not edit by hand.",
         "",
-        f"Fleet: digits `default` preset (5 robots, 10 rounds x 40 local steps), FedAvg rounds from a "
+        f"Fleet: {FLEET_TEXT[fleet]}, FedAvg rounds from a "
         f"shared start, seeds {', '.join(map(str, seeds))} (evaluation seeds; nothing was tuned on them: "
-        "every threshold was set before the grid ran). Score: balanced test accuracy of the final global "
-        f"model. Clean fleet (mean, defences on): **{base:.3f}**. {len(walls)} of the plan's "
-        f"{len(cells(SEEDS))} runs have finished ({sum(walls) / 60:.0f} minutes of one core in all); "
-        "a cell with fewer seeds than the clean fleet says how many it has.",
+        "every threshold was set before the grid ran, the update bound on validation seeds). Score: "
+        f"{score} of the final global model. Clean fleet (mean, defences on): **{base:.3f}**. "
+        f"{len(walls)} of the plan's {len(cells(SEEDS, fleet))} runs have finished ({sum(walls) / 60:.0f} "
+        "minutes of one core in all); a cell with fewer seeds than the clean fleet says how many it has.",
+        "",
+        "*Defences on* is the default: the screens (a second update, an inflated sample count, an update "
+        "over 100 × the round's median distance refused"
+        + (f", one over {bound:g} × it scaled back: the update bound" if bound else ", no update bound")
+        + ") and the pooled normaliser's screen.",
         "",
         "Each cell: mean score over the seeds ± sample std (ddof 1), and its ratio to the clean fleet's "
-        "mean. *defences on* is the default (`screen`: the server's update screens and the pooled "
-        "normaliser's); *off* is `--no-screen`. The target is ≥ 0.9 × clean with the defaults (mean, "
+        "mean; *off* is `--no-screen`. The target is ≥ 0.9 × clean with the defaults (mean, "
         "defences on) and one bad robot.",
         "",
         f"**Seeds.** {len(seeds)} seeds, as issue 31 asks, but fewer than the 5 the project asks of any "
@@ -393,21 +438,22 @@ def command_page(args: argparse.Namespace) -> int:
         "seeds 3 and 4 have run (`run --seeds 3 4` adds them; the page then pairs over all five).",
         "",
     ]
-    for bad in (1, 2):
+    planned = {(c["attack"], c["bad"], c["aggregate"], c["screen"]) for c in cells(SEEDS, fleet)}
+    for bad in sorted({key[1] for key in planned if key[1]}):
+        columns = [(a, on) for a in AGGREGATES for on in (True, False) if (ATTACKS[1], bad, a, on) in planned]
         lines += [f"## {bad} bad robot{'s' if bad > 1 else ''} of 5", "",
-                  "| attack | " + " | ".join(f"{a}, on | {a}, off" for a in AGGREGATES) + " |",
-                  "|---|" + "---|" * (2 * len(AGGREGATES))]  # fmt: skip
+                  "| attack | " + " | ".join(f"{a}, {'on' if on else 'off'}" for a, on in columns) + " |",
+                  "|---|" + "---|" * len(columns)]  # fmt: skip
         for attack in ATTACKS[1:]:
             row = [attack]
-            for aggregate in AGGREGATES:
-                for screen in (True, False):
-                    got = scores.get((attack, bad, aggregate, screen), {})
-                    if sorted(got) != seeds:
-                        row.append(f"({len(got)}/{len(seeds)} seeds)")
-                        continue
-                    values = [got[s] for s in seeds]
-                    mean, std = float(np.mean(values)), float(np.std(values, ddof=1))
-                    row.append(f"{mean:.3f} ± {std:.3f} ({mean / base:.2f}×)")
+            for aggregate, screen in columns:
+                got = scores.get((attack, bad, aggregate, screen), {})
+                if sorted(got) != seeds:
+                    row.append(f"({len(got)}/{len(seeds)} seeds)")
+                    continue
+                values = [got[s] for s in seeds]
+                mean, std = float(np.mean(values)), float(np.std(values, ddof=1))
+                row.append(f"{mean:.3f} ± {std:.3f} ({mean / base:.2f}×)")
             lines.append("| " + " | ".join(row) + " |")
         lines.append("")
     lines += ["## The defaults against the clean fleet, paired by seed", "",
@@ -435,17 +481,21 @@ def command_page(args: argparse.Namespace) -> int:
         lines.append(f"| {aggregate} | {np.mean([got[s] for s in seeds]):.3f} | {diff.mean:+.3f} | "
                      f"[{diff.low:+.3f}, {diff.high:+.3f}] |")  # fmt: skip
     clean_refused = sum(n for key, n in refused.items() if key[0] == "none")
-    lines += ["", "## Updates the screens refused", "",
-              f"On the clean fleet: {clean_refused} (every aggregator, every seed). With the defences on, "
-              "updates refused over the 10 rounds of all seeds (each faulty robot sends one a round):", "",
-              "| attack | 1 bad robot | 2 bad robots |", "|---|---|---|"]  # fmt: skip
+    clean_bounded = sum(n for key, n in bounded.items() if key[0] == "none")
+    bads = sorted({key[1] for key in planned if key[1]})
+    lines += ["", "## Updates the screens refused and bounded", "",
+              f"On the clean fleet: {clean_refused} refused, {clean_bounded} bounded (every aggregator, "
+              "every seed). With the defaults (mean, defences on), updates refused / bounded over all "
+              "rounds of all seeds (each faulty robot sends one a round):", "",
+              "| attack | " + " | ".join(f"{b} bad robot{'s' if b > 1 else ''}" for b in bads) + " |",
+              "|---|" + "---|" * len(bads)]  # fmt: skip
     for attack in ATTACKS[1:]:
         cells_ = []
-        for bad in (1, 2):
+        for bad in bads:
             key = (attack, bad, "mean", True)
-            count, ran = refused.get(key), len(scores.get(key, {}))
+            ran = len(scores.get(key, {}))
             partial = f" ({ran} of {len(seeds)} seeds)" if 0 < ran < len(seeds) else ""
-            cells_.append("–" if count is None else f"{count}{partial}")
+            cells_.append("–" if not ran else f"{refused.get(key, 0)} / {bounded.get(key, 0)}{partial}")
         lines.append(f"| {attack} | " + " | ".join(cells_) + " |")
     page = "\n".join(lines) + "\n"
     print(page)
@@ -485,6 +535,7 @@ def main() -> int:
     run.add_argument("--root", type=Path, required=True)
     run.add_argument("--jobs", type=int, default=2)
     run.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
+    run.add_argument("--fleet", choices=tuple(FLEETS), default="digits")
     run.add_argument("--defences", choices=("on", "off", "both"), default="both",
                      help="only the cells with the defences on (or off); the clean fleet always")  # fmt: skip
     validate = sub.add_parser("validate", help="the runs that choose the update bound (validation seeds)")
@@ -495,6 +546,7 @@ def main() -> int:
     vpage.add_argument("--out", type=Path)
     page = sub.add_parser("page", help="write the results page from the grid's run directories")
     page.add_argument("--root", type=Path, required=True)
+    page.add_argument("--fleet", choices=tuple(FLEETS), default="digits")
     page.add_argument("--out", type=Path)
     args = parser.parse_args()
     commands = {"run": command_run, "page": command_page, "validate": command_validate,
