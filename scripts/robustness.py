@@ -42,8 +42,11 @@ FLEETS = {"digits": PRESET, "metaworld": ("metaworld", "default")}
 FLEET_TEXT = {
     "digits": "digits `default` preset (5 robots, 10 rounds x 40 local steps)",
     "metaworld": "Meta-World `default` preset (5 robots, one MT10 task each: reach, push, pick-place, "
-    "door-open, drawer-open; 5 rounds x 100 local steps; 3 evaluation episodes per task)",
+    "door-open, drawer-open; 5 rounds x 100 local steps; 10 evaluation episodes per task)",
 }
+FLEET_OPTIONS = {"metaworld": {"eval_episodes": 10}}
+"""Options over the preset's: the five-task fleet's 3 evaluation episodes per task score in steps of
+1/15, too coarse to tell 0.9 x clean from clean."""
 METHODS = ("fedavg",)
 
 
@@ -166,6 +169,9 @@ def run_cell(root: Path, cache: Path, cell: dict[str, Any]) -> tuple[dict[str, A
         *FLEETS[cell.get("fleet", "digits")], {"methods": METHODS, "seeds": (cell["seed"],)}
     )
     config = replace(config, aggregate=cell["aggregate"], screen=cell["screen"])
+    extra = FLEET_OPTIONS.get(cell.get("fleet", "digits"))
+    if extra:
+        config = replace(config, options={**config.options, **extra})
     if "bound" in cell:
         config = replace(config, update_bound=cell["bound"])
     benchmark = make_benchmark(config)

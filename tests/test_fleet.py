@@ -369,7 +369,7 @@ def test_random_weights_from_one_robot_are_bounded_by_default_and_cost_less_than
     cache: Path, tmp_path: Path
 ) -> None:
     """Issue 31: random weights pass the screens that refuse 1e30; the default bound scales them back
-    to 10x the round's median distance, says so in each round's record, and the fleet keeps more of
+    to 2x the round's median distance, says so in each round's record, and the fleet keeps more of
     its score than with the bound off."""
 
     def attacker(method: str, r: int, updates: list[Update]) -> list[Update]:
@@ -380,7 +380,7 @@ def test_random_weights_from_one_robot_are_bounded_by_default_and_cost_less_than
         return updates
 
     scores = {}
-    for bound in (10.0, 0.0):
+    for bound in (2.0, 0.0):
         config = _config(methods=("fedavg",), update_bound=bound)
         out = tmp_path / f"bound_{bound:g}"
         summary = run_fleet(config, make_benchmark(config), out, cache_dir=cache, update_hook=attacker)
@@ -388,11 +388,11 @@ def test_random_weights_from_one_robot_are_bounded_by_default_and_cost_less_than
         assert all(row["accepted"] == [0, 1, 2] and row["rejected"] == [] for row in rows)
         if bound:
             assert all([x["robot"] for x in row["bounded"]] == [1] for row in rows)
-            assert "over 10x the round's median" in rows[0]["bounded"][0]["reason"]
+            assert "over 2x the round's median" in rows[0]["bounded"][0]["reason"]
         else:
             assert all("bounded" not in row for row in rows)
         scores[bound] = summary["methods"]["fedavg"]["score_mean"]
-    assert scores[10.0] > scores[0.0]
+    assert scores[2.0] > scores[0.0]
 
 
 def test_a_corrupt_dataset_names_the_file_and_leaves_no_finished_run(cache: Path, tmp_path: Path) -> None:

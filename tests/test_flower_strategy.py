@@ -306,7 +306,7 @@ def test_the_update_bound_runs_on_flower_and_its_round_record_names_the_robot(co
                _reply(sent[103], moved[50], 2, 10)]  # fmt: skip
     arrays, _ = strategy.aggregate_train(1, replies)
     assert arrays is not None and strategy.current is not None
-    record = strategy.current.record  # distances 1, 2 and 50 (x the model's size): 50 is scaled to 20
+    record = strategy.current.record  # distances 1, 2 and 50 (x the model's size): 50 is scaled to 4
     assert [x["robot"] for x in record["bounded"]] == [2] and record["accepted"] == [0, 1, 2]
     merged = record_to_params(arrays)
-    assert all(torch.allclose(merged[k], anchor[k] + 23 / 3, atol=1e-4) for k in anchor)
+    assert all(torch.allclose(merged[k], anchor[k] + 7 / 3, atol=1e-4) for k in anchor)

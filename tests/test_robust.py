@@ -66,10 +66,10 @@ def test_merge_updates_combines_the_aligned_updates_by_the_rule() -> None:
     core = RecurrentCore(PolicyConfig(3, 2, encoder=(4,), hidden=5))
     spec, anchor = core.permutation_spec(), core.state_dict()
     honest = [Update(i, {k: v + 0.01 * (i + 1) for k, v in anchor.items()}, 10) for i in range(4)]
-    # sign-flipped and scaled, within the screens' bound (10x the round's median distance, 0.03)
+    # sign-flipped and scaled; the screens' update bound off, to see what the rules alone do
     flipped = Update(4, {k: v - 20 * 0.01 for k, v in anchor.items()}, 10)
-    mean = merge_updates("fedavg", spec, anchor, [*honest, flipped])
-    median = merge_updates("fedavg", spec, anchor, [*honest, flipped], aggregate="median")
+    mean = merge_updates("fedavg", spec, anchor, [*honest, flipped], bound=0)
+    median = merge_updates("fedavg", spec, anchor, [*honest, flipped], aggregate="median", bound=0)
     assert median.accepted == [0, 1, 2, 3, 4] and median.info["aggregate"]["rule"] == "median"
     key = next(iter(anchor))
     assert torch.allclose(median.params[key], anchor[key] + 0.02)  # the middle of -0.2, .01, .02, .03, .04
@@ -91,7 +91,7 @@ def _fleet_round(core: RecurrentCore) -> tuple[dict[str, torch.Tensor], list[Upd
 
 def test_an_update_far_beyond_the_round_is_scaled_back_to_the_bound_and_the_rest_pass_untouched() -> None:
     """Issue 31: random weights passed every screen (they are not 100x farther than an honest update)
-    and the mean took them in; the default bound scales such an update back to 10x the round's median."""
+    and the mean took them in; the default bound scales such an update back to 2x the round's median."""
     core = RecurrentCore(PolicyConfig(3, 2, encoder=(4,), hidden=5))
     spec, (anchor, honest) = core.permutation_spec(), _fleet_round(core)
     g = torch.Generator().manual_seed(0)
@@ -99,7 +99,7 @@ def test_an_update_far_beyond_the_round_is_scaled_back_to_the_bound_and_the_rest
     screened = screen_updates(spec, anchor, [*honest, noise])
     assert [u.robot for u in screened.good] == [0, 1, 2, 3, 4] and screened.rejected == []
     assert [x.robot for x in screened.bounded] == [4]
-    assert "over 10x the round's median" in screened.bounded[0].reason
+    assert "over 2x the round's median" in screened.bounded[0].reason
     for sent, kept in zip(honest, screened.good[:4], strict=True):
         assert all(torch.equal(sent.params[k], kept.params[k]) for k in anchor)
 
@@ -107,7 +107,7 @@ def test_an_update_far_beyond_the_round_is_scaled_back_to_the_bound_and_the_rest
         return float(sum(((params[k] - anchor[k]) ** 2).sum() for k in anchor)) ** 0.5
 
     median = distance(honest[2].params)  # the middle of the five distances (0.01 ... 0.04, noise)
-    assert distance(screened.good[4].params) == pytest.approx(10 * median, rel=1e-5)
+    assert distance(screened.good[4].params) == pytest.approx(2 * median, rel=1e-5)
     assert screened.max_ratio == pytest.approx(distance(noise.params) / median, rel=1e-5)
     moved = {k: screened.good[4].params[k] - anchor[k] for k in anchor}  # along the noise's own direction
     sent = {k: noise.params[k] - anchor[k] for k in anchor}
@@ -130,7 +130,7 @@ def test_an_honest_round_within_the_bound_merges_bit_for_bit_as_without_it() -> 
 
 
 def test_the_update_bound_is_a_checked_setting() -> None:
-    assert resolve_config("digits", "smoke", {}).update_bound == 10.0
+    assert resolve_config("digits", "smoke", {}).update_bound == 2.0
     for bad in (0.5, -1.0, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="update_bound must be 0"):
             resolve_config("digits", "smoke", {"update_bound": bad})

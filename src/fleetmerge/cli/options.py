@@ -223,7 +223,7 @@ def _server_optimiser(server: argparse._ArgumentGroup) -> None:
         type=float,
         metavar="K",
         help="scale an update that moved over K times the round's median distance from the global "
-        "model back to that distance (default 10; 0 switches the bound off)",
+        "model back to that distance (default 2; 0 switches the bound off)",
     )
     server.add_argument(
         "--server-opt",

@@ -28,10 +28,13 @@ STARTS = ("shared", "independent")
 
 RL_BENCHMARKS = ("cartpole", "metaworld-rl")
 
-UPDATE_BOUND = 10.0
+UPDATE_BOUND = 2.0
 """The default bound on an update's distance from the anchor, in multiples of the round's median
 distance (``fleet.server.screen_updates`` scales a farther update back to it). Chosen on validation
-seeds, never on reported ones: ``docs/robustness-plan.md``, 'The update bound'."""
+seeds, never on reported ones (``docs/robustness-plan.md``, 'The update bound';
+``docs/results/robustness-validation.md``): the largest candidate that kept a digits fleet at 0.9 x
+its clean score with one robot of five sending random weights, above the farthest honest update
+seen on digits and Meta-World (1.13 and 1.10 x the round's median)."""
 """Benchmarks run by the online-RL fleet (``fleetmerge.fleet.rl``) instead of behaviour cloning."""
 
 

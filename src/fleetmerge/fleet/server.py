@@ -153,8 +153,9 @@ def screen_updates(
     Bounded (while ``screen``, and ``bound`` > 0): with three kept updates or more, one that moved
     over ``bound`` times their median distance from the anchor is scaled back to that distance
     along its own direction (``Screened.bounded`` says which and why). Random weights or a long
-    step the wrong way then weigh no more than ``bound`` honest updates; an honest fleet's updates
-    stay within a few times their median (``docs/robustness-plan.md``), so it merges as before.
+    step the wrong way then weigh no more than ``bound`` honest updates. An honest fleet's updates
+    stay close to their median (at most 1.13 x on digits and Meta-World; ``screen/max_ratio`` in
+    each round's record), so it merges as it would without the bound.
     """
     good, rejected = [], []
     seen: set[int] = set()
