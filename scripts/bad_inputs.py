@@ -127,6 +127,7 @@ def cases(finished: Path) -> list[Case]:
         ("`--seeds 0,0`", lambda w, c: into(w / "run", c, "--seeds", "0,0")),
         ("`--seeds=-1`", lambda w, c: into(w / "run", c, "--seeds=-1")),
         ("`--option hidden=abc`", lambda w, c: into(w / "run", c, "--option", "hidden=abc")),
+        ("`--update-bound 0.5`", lambda w, c: into(w / "run", c, "--update-bound", "0.5")),
         ("`--option hiden=64` (unknown key)", lambda w, c: into(w / "run", c, "--option", "hiden=64")),
         ("a mistyped flag (`--round 3`)", lambda w, c: into(w / "run", c, "--round", "3")),
         ("`report` on a directory that does not exist", lambda w, c: ["report", str(w / "nope")]),

@@ -132,5 +132,5 @@ def test_an_honest_round_within_the_bound_merges_bit_for_bit_as_without_it() -> 
 def test_the_update_bound_is_a_checked_setting() -> None:
     assert resolve_config("digits", "smoke", {}).update_bound == 2.0
     for bad in (0.5, -1.0, float("inf"), float("nan")):
-        with pytest.raises(ValueError, match="update_bound must be 0"):
+        with pytest.raises(ValueError, match=r"update_bound \(--update-bound\) must be 0"):
             resolve_config("digits", "smoke", {"update_bound": bad})

@@ -274,8 +274,8 @@ class FleetConfig:
             )
         if not (self.update_bound == 0 or self.update_bound >= 1) or not math.isfinite(self.update_bound):
             raise ValueError(
-                "update_bound must be 0 (off) or a finite ratio >= 1 to the round's median, "
-                f"got {self.update_bound}"
+                "update_bound (--update-bound) must be 0 (off) or a finite ratio >= 1 to the round's "
+                f"median distance, got {self.update_bound}"
             )
         if self.eval_every < 1:
             raise ValueError(f"eval_every must be >= 1, got {self.eval_every}")
