@@ -394,6 +394,7 @@ def command_page(args: argparse.Namespace) -> int:
     scores: dict[tuple[str, int, str, bool], dict[int, float]] = {}
     refused: dict[tuple[str, int, str, bool], int] = {}
     bounded: dict[tuple[str, int, str, bool], int] = {}
+    honest: list[float] = []
     walls = []
     for attack_file in sorted(args.root.glob("*/*/seed_*/attack.json")):
         cell = json.loads(attack_file.read_text())
@@ -404,6 +405,8 @@ def command_page(args: argparse.Namespace) -> int:
         rows = [json.loads(x) for x in (attack_file.parent / "metrics.jsonl").read_text().splitlines() if x]
         refused[key] = refused.get(key, 0) + sum(len(row.get("rejected", [])) for row in rows)
         bounded[key] = bounded.get(key, 0) + sum(len(row.get("bounded", [])) for row in rows)
+        if cell["attack"] == "none":
+            honest += [float(row["screen/max_ratio"]) for row in rows if "screen/max_ratio" in row]
     clean = scores.get(("none", 0, "mean", True), {})
     if not clean:
         raise SystemExit(f"{args.root} has no finished clean cell (none-0/mean-screened)")
@@ -411,7 +414,8 @@ def command_page(args: argparse.Namespace) -> int:
     base = float(np.mean([clean[s] for s in seeds]))
     fleet = args.fleet
     first = {"attack": "none", "bad": 0, "aggregate": "mean", "screen": True, "seed": seeds[0]}
-    bound = json.loads((cell_dir(args.root, first) / "config.json").read_text()).get("update_bound", 0)
+    saved = json.loads((cell_dir(args.root, first) / "config.json").read_text())
+    bound = saved.get("config", saved).get("update_bound", 0)
     score = {"digits": "balanced test accuracy", "metaworld": "success rate over the five tasks"}[fleet]
     flag = "" if fleet == "digits" else " --fleet metaworld"
     lines = [
@@ -441,7 +445,12 @@ def command_page(args: argparse.Namespace) -> int:
         f"**Seeds.** {len(seeds)} seeds, as issue 31 asks, but fewer than the 5 the project asks of any "
         "page that compares two methods: the paired differences and 95 % t intervals below (sample std, "
         "ddof 1) are reported as they are, and a comparison between aggregators is not settled until "
-        "seeds 3 and 4 have run (`run --seeds 3 4` adds them; the page then pairs over all five).",
+        "seeds 3 and 4 have run (`run --seeds 3 4` adds them; the page then pairs over all five)."
+        if fleet == "digits"
+        else f"**Seeds and cuts.** {len(seeds)} seeds, as issue 31 asks; each attack is paired by seed with "
+        "the clean fleet (95 % t intervals, sample std, ddof 1). Only the defaults run on this fleet: "
+        "the other aggregators, the defences off and two bad robots were cut for time before any run "
+        "(`docs/robustness-plan.md`), and are on the digits page.",
         "",
     ]
     planned = {(c["attack"], c["bad"], c["aggregate"], c["screen"]) for c in cells(SEEDS, fleet)}
@@ -477,10 +486,12 @@ def command_page(args: argparse.Namespace) -> int:
             lines.append(f"| {attack} | {bad} | {mean:.3f} | {diff.mean:+.3f} | [{diff.low:+.3f}, "
                          f"{diff.high:+.3f}] | {'yes' if mean >= 0.9 * base else 'no'} |")  # fmt: skip
     lines += ["", *verdicts(scores, seeds, base), ""]
-    robust = {a: scores.get(("none", 0, a, True), {}) for a in AGGREGATES}
-    lines += ["## What a robust rule costs on the clean fleet", "",
-              "| aggregate | clean score | difference to mean | 95 % CI |", "|---|---|---|---|"]  # fmt: skip
-    for aggregate, got in robust.items():
+    robust = {a: scores.get(("none", 0, a, True), {}) for a in AGGREGATES if ("none", 0, a, True) in planned}
+    if len(robust) > 1:
+        lines += ["## What a robust rule costs on the clean fleet", "",
+                  "| aggregate | clean score | difference to mean | 95 % CI |",
+                  "|---|---|---|---|"]  # fmt: skip
+    for aggregate, got in robust.items() if len(robust) > 1 else ():
         if sorted(got) != seeds:
             continue
         diff = paired_difference([got[s] for s in seeds], [clean[s] for s in seeds])
@@ -491,7 +502,10 @@ def command_page(args: argparse.Namespace) -> int:
     bads = sorted({key[1] for key in planned if key[1]})
     lines += ["", "## Updates the screens refused and bounded", "",
               f"On the clean fleet: {clean_refused} refused, {clean_bounded} bounded (every aggregator, "
-              "every seed). With the defaults (mean, defences on), updates refused / bounded over all "
+              "every seed)"
+              + (f"; its farthest update of any round moved {max(honest):.2f} × the round's median distance"
+                 if honest else "")
+              + ". With the defaults (mean, defences on), updates refused / bounded over all "
               "rounds of all seeds (each faulty robot sends one a round):", "",
               "| attack | " + " | ".join(f"{b} bad robot{'s' if b > 1 else ''}" for b in bads) + " |",
               "|---|" + "---|" * len(bads)]  # fmt: skip
