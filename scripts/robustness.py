@@ -94,18 +94,16 @@ def cell_dir(root: Path, cell: dict[str, Any]) -> Path:
 def _poison(cache: Path, robots: tuple[int, ...], attack: str, data: Any) -> None:
     """Rewrite the faulty robots' files in ``cache`` (labels shifted or actions negated, or one
     observation of 1e30)."""
-    import numpy as np
-
     from fleetmerge.data import Episode, dataset_info, read_episodes, write_episodes
 
     for robot in robots:
         path = data.robots[robot].path
         meta = dataset_info(path).env_meta
         episodes = read_episodes(path)
-        if attack == "labels" and not np.issubdtype(episodes[0].actions.dtype, np.floating):
-            episodes = [Episode(ep.obs, (ep.actions + 1) % 10, ep.rewards, ep.attrs) for ep in episodes]
-        elif attack == "labels":  # continuous actions: every demonstrated action negated
+        if attack == "labels" and meta.get("benchmark") == "metaworld":  # every action negated
             episodes = [Episode(ep.obs, -ep.actions, ep.rewards, ep.attrs) for ep in episodes]
+        elif attack == "labels":  # digits' class labels (stored as floats) shifted by one class
+            episodes = [Episode(ep.obs, (ep.actions + 1) % 10, ep.rewards, ep.attrs) for ep in episodes]
         else:
             state = episodes[0].obs["state"].copy()
             state[1, 0] = 1e30
@@ -218,6 +216,7 @@ def command_run(args: argparse.Namespace) -> int:
         c
         for c in cells(seeds, args.fleet)
         if (c["screen"] in wanted or c["attack"] == "none")
+        and (not args.aggregates or c["aggregate"] in args.aggregates)
         and not (cell_dir(root, c) / "summary.json").exists()
     ]
     print(
@@ -556,6 +555,7 @@ def main() -> int:
     run.add_argument("--jobs", type=int, default=2)
     run.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     run.add_argument("--fleet", choices=tuple(FLEETS), default="digits")
+    run.add_argument("--aggregates", nargs="+", choices=AGGREGATES, help="only these aggregators' cells")
     run.add_argument("--defences", choices=("on", "off", "both"), default="both",
                      help="only the cells with the defences on (or off); the clean fleet always")  # fmt: skip
     validate = sub.add_parser("validate", help="the runs that choose the update bound (validation seeds)")
