@@ -485,6 +485,8 @@ def command_page(args: argparse.Namespace) -> int:
             lines.append(f"| {attack} | {bad} | {mean:.3f} | {diff.mean:+.3f} | [{diff.low:+.3f}, "
                          f"{diff.high:+.3f}] | {'yes' if mean >= 0.9 * base else 'no'} |")  # fmt: skip
     lines += ["", *verdicts(scores, seeds, base), ""]
+    if fleet != "digits":
+        lines += absent_robot(scores, seeds, clean)
     robust = {a: scores.get(("none", 0, a, True), {}) for a in AGGREGATES if ("none", 0, a, True) in planned}
     if len(robust) > 1:
         lines += ["## What a robust rule costs on the clean fleet", "",
@@ -521,6 +523,43 @@ def command_page(args: argparse.Namespace) -> int:
     if args.out is not None:
         args.out.write_text(page)
     return 0
+
+
+def absent_robot(scores: dict[tuple[str, int, str, bool], dict[int, float]], seeds: list[int],
+                 clean: dict[int, float]) -> list[str]:  # fmt: skip
+    """Each attack against the fleet without the faulty robot's updates: where every robot holds its
+    own task, a robot that sends nothing useful takes its task's skill with it, whatever the server
+    does. The 1e30 cells are that fleet (refused in every round, the robot merges as if absent)."""
+    import numpy as np
+
+    from fleetmerge.eval.paired import paired_difference
+
+    absent = scores.get(("1e30", 1, "mean", True), {})
+    if sorted(absent) != seeds:
+        return []
+    gone = paired_difference([absent[s] for s in seeds], [clean[s] for s in seeds])
+    lines = [
+        "## Against the fleet without the faulty robot",
+        "",
+        "Every robot of this fleet holds its own task, so a robot whose updates carry nothing useful "
+        "takes its task's skill with it whatever the server does: the most a defence can keep is the "
+        "fleet of the other four. The `1e30` cells are that fleet (robot 1's update is refused in every "
+        f"round, so the others merge as if it were absent; its data still counts in the pooled "
+        f"normaliser): {np.mean(list(absent.values())):.3f}, "
+        f"{gone.mean:+.3f} [{gone.low:+.3f}, {gone.high:+.3f}] against the clean fleet. Each attack "
+        "against it, paired by seed (95 % t interval):",
+        "",
+        "| attack | attacked | difference to robot 1 absent | 95 % CI |",
+        "|---|---|---|---|",
+    ]
+    for attack in ATTACKS[2:]:
+        got = scores.get((attack, 1, "mean", True), {})
+        if sorted(got) != seeds:
+            continue
+        diff = paired_difference([got[s] for s in seeds], [absent[s] for s in seeds])
+        lines.append(f"| {attack} | {np.mean(list(got.values())):.3f} | {diff.mean:+.3f} | "
+                     f"[{diff.low:+.3f}, {diff.high:+.3f}] |")  # fmt: skip
+    return [*lines, ""]
 
 
 def verdicts(
