@@ -222,12 +222,17 @@ def command_run(args: argparse.Namespace) -> int:
     print(
         f"{len(todo)} of {len(cells(seeds, args.fleet))} cells to run, {args.jobs} at once", file=sys.stderr
     )
+    run_cells(root, cache, todo, args.jobs)
+    return 0
+
+
+def run_cells(root: Path, cache: Path, todo: list[dict[str, Any]], jobs: int) -> None:
+    """``todo``'s cells, ``jobs`` at once, each in its own process; a line as each finishes."""
     start = time.perf_counter()
-    with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
+    with multiprocessing.get_context("spawn").Pool(jobs) as pool:
         for i, (cell, wall) in enumerate(pool.imap_unordered(_run_star, [(root, cache, c) for c in todo])):
             done = time.perf_counter() - start
             print(f"[{i + 1}/{len(todo)}] {cell} {wall:.0f} s (elapsed {done / 60:.1f} min)", file=sys.stderr)
-    return 0
 
 
 def _run_star(job: tuple[Path, Path, dict[str, Any]]) -> tuple[dict[str, Any], float]:
@@ -264,11 +269,7 @@ def command_validate(args: argparse.Namespace) -> int:
         benchmark.prepare(cache, seed)
     todo = [c for c in validation_cells() if not (cell_dir(root, c) / "summary.json").exists()]
     print(f"{len(todo)} validation runs, {args.jobs} at once", file=sys.stderr)
-    start = time.perf_counter()
-    with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
-        for i, (cell, wall) in enumerate(pool.imap_unordered(_run_star, [(root, cache, c) for c in todo])):
-            done = time.perf_counter() - start
-            print(f"[{i + 1}/{len(todo)}] {cell} {wall:.0f} s (elapsed {done / 60:.1f} min)", file=sys.stderr)
+    run_cells(root, cache, todo, args.jobs)
     wall = run_metaworld_clean(root / "metaworld-clean", root / "cache-metaworld")
     print(f"Meta-World's five-task fleet, clean: {wall:.0f} s", file=sys.stderr)
     return 0
@@ -405,7 +406,7 @@ def command_page(args: argparse.Namespace) -> int:
         refused[key] = refused.get(key, 0) + sum(len(row.get("rejected", [])) for row in rows)
         bounded[key] = bounded.get(key, 0) + sum(len(row.get("bounded", [])) for row in rows)
         if cell["attack"] == "none":
-            honest += [float(row["screen/max_ratio"]) for row in rows if "screen/max_ratio" in row]
+            honest += _max_ratios(attack_file.parent)
     clean = scores.get(("none", 0, "mean", True), {})
     if not clean:
         raise SystemExit(f"{args.root} has no finished clean cell (none-0/mean-screened)")

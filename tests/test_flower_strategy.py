@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -276,37 +277,33 @@ def test_the_server_refuses_what_bad_nodes_send_and_merges_the_honest_rest(core:
         assert words in reasons, words
 
 
-def test_a_robust_rule_runs_on_flower_and_its_round_record_says_what_it_did(core: RecurrentCore) -> None:
+def _three_robots_moved(
+    core: RecurrentCore, moves: tuple[float, float, float], **options: Any
+) -> tuple[dict[str, torch.Tensor], dict[str, Any], dict[str, torch.Tensor]]:
+    """One round of three robots whose updates moved every weight by ``moves`` from the anchor: the
+    merged weights, the round's record, and the anchor."""
     strategy = FleetMergeStrategy(
         core.permutation_spec(), RoundConfig("fedavg", 3), seed=7, num_robots=3,
-        robot_of_node={101: 0, 102: 1, 103: 2}, aggregate="clip",
+        robot_of_node={101: 0, 102: 1, 103: 2}, **options,
     )  # fmt: skip
     anchor = _anchor(core)
     sent = _round(strategy, anchor)
-    moved = {i: {k: v + i for k, v in anchor.items()} for i in (1, 2, 30)}
-    replies = [_reply(sent[101], moved[1], 0, 10), _reply(sent[102], moved[2], 1, 10),
-               _reply(sent[103], moved[30], 2, 10)]  # fmt: skip
+    replies = [_reply(sent[node], {k: v + move for k, v in anchor.items()}, robot, 10)
+               for robot, (node, move) in enumerate(zip((101, 102, 103), moves, strict=True))]  # fmt: skip
     arrays, _ = strategy.aggregate_train(1, replies)
     assert arrays is not None and strategy.current is not None
-    record = strategy.current.record  # norms 1, 2 and 30 (x the model's size): 30 is clipped to 2
+    return record_to_params(arrays), strategy.current.record, anchor
+
+
+def test_a_robust_rule_runs_on_flower_and_its_round_record_says_what_it_did(core: RecurrentCore) -> None:
+    # norms 1, 2 and 30 (x the model's size): the bound scales 30 to 4, then clip takes it to 2
+    merged, record, anchor = _three_robots_moved(core, (1, 2, 30), aggregate="clip")
     assert record["aggregate/clipped"] == 1 and record["accepted"] == [0, 1, 2]
-    merged = record_to_params(arrays)
     assert all(torch.allclose(merged[k], anchor[k] + 5 / 3, atol=1e-5) for k in anchor)
 
 
 def test_the_update_bound_runs_on_flower_and_its_round_record_names_the_robot(core: RecurrentCore) -> None:
-    strategy = FleetMergeStrategy(
-        core.permutation_spec(), RoundConfig("fedavg", 3), seed=7, num_robots=3,
-        robot_of_node={101: 0, 102: 1, 103: 2},
-    )  # fmt: skip
-    anchor = _anchor(core)
-    sent = _round(strategy, anchor)
-    moved = {i: {k: v + i for k, v in anchor.items()} for i in (1, 2, 50)}
-    replies = [_reply(sent[101], moved[1], 0, 10), _reply(sent[102], moved[2], 1, 10),
-               _reply(sent[103], moved[50], 2, 10)]  # fmt: skip
-    arrays, _ = strategy.aggregate_train(1, replies)
-    assert arrays is not None and strategy.current is not None
-    record = strategy.current.record  # distances 1, 2 and 50 (x the model's size): 50 is scaled to 4
+    # distances 1, 2 and 50 (x the model's size): 50 is scaled to 4, 2x the median
+    merged, record, anchor = _three_robots_moved(core, (1, 2, 50))
     assert [x["robot"] for x in record["bounded"]] == [2] and record["accepted"] == [0, 1, 2]
-    merged = record_to_params(arrays)
     assert all(torch.allclose(merged[k], anchor[k] + 7 / 3, atol=1e-4) for k in anchor)

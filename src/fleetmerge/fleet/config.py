@@ -27,6 +27,7 @@ STARTS = ("shared", "independent")
 """Where the robots start iterative merging (``FleetConfig.start``)."""
 
 RL_BENCHMARKS = ("cartpole", "metaworld-rl")
+"""Benchmarks run by the online-RL fleet (``fleetmerge.fleet.rl``) instead of behaviour cloning."""
 
 UPDATE_BOUND = 2.0
 """The default bound on an update's distance from the anchor, in multiples of the round's median
@@ -35,7 +36,6 @@ seeds, never on reported ones (``docs/robustness-plan.md``, 'The update bound';
 ``docs/results/robustness-validation.md``): the largest candidate that kept a digits fleet at 0.9 x
 its clean score with one robot of five sending random weights, above the farthest honest update
 seen on digits and Meta-World (1.13 and 1.10 x the round's median)."""
-"""Benchmarks run by the online-RL fleet (``fleetmerge.fleet.rl``) instead of behaviour cloning."""
 
 
 @dataclass(frozen=True)

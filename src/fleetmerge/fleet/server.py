@@ -20,6 +20,7 @@ from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, merge_models
 from fleetmerge.fleet.robot import Update
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.merge import AlignConfig, MergeInputError, check_models, fedavg
+from fleetmerge.merge.average import distance, interpolate
 from fleetmerge.merge.robust import aligned_models, robust_average
 from fleetmerge.symmetry import PermutationSpec
 from fleetmerge.symmetry.spec import Params
@@ -194,10 +195,6 @@ def _claim_refused(update: Update, seen: set[int], known_samples: Mapping[int, i
     return None
 
 
-def _distance(anchor: Mapping[str, torch.Tensor], params: Mapping[str, torch.Tensor]) -> float:
-    return float(sum(((params[k].double() - anchor[k].double()) ** 2).sum() for k in anchor)) ** 0.5
-
-
 def _scale_screens(
     anchor: Mapping[str, torch.Tensor], updates: list[Update], bound: float
 ) -> tuple[list[Update], list[Rejection], list[Rejection], float | None]:
@@ -206,12 +203,12 @@ def _scale_screens(
     the farthest kept one's distance in those medians."""
     if len(updates) < 3:
         return updates, [], [], None
-    distance = [_distance(anchor, u.params) for u in updates]
-    median = float(np.median(distance))
+    dist = [distance(anchor, u.params) for u in updates]
+    median = float(np.median(dist))
     if median <= 0:
         return updates, [], [], None
     kept, far = [], []
-    for update, d in zip(updates, distance, strict=True):
+    for update, d in zip(updates, dist, strict=True):
         if d > ABSURD_RATIO * median:
             reason = f"moved {d:.3g} from the anchor, over {ABSURD_RATIO:g}x the round's median {median:.3g}"
             far.append(Rejection(update.robot, f"robot {update.robot}: {reason}"))
@@ -220,20 +217,16 @@ def _scale_screens(
     if len(kept) < 3:
         return [u for u, _ in kept], far, [], None
     median = float(np.median([d for _, d in kept]))
-    max_ratio = max(d for _, d in kept) / median if median > 0 else None
-    if bound <= 0:
-        return [u for u, _ in kept], far, [], max_ratio
+    if median <= 0:
+        return [u for u, _ in kept], far, [], None
+    max_ratio = max(d for _, d in kept) / median
     out, bounded = [], []
     for update, d in kept:
-        if median <= 0 or d <= bound * median:
+        if bound <= 0 or d <= bound * median:
             out.append(update)
             continue
-        scale = bound * median / d
-        params = {
-            k: (anchor[k] + (v - anchor[k]) * scale).to(v.dtype) if torch.is_floating_point(v) else v
-            for k, v in update.params.items()
-        }
-        out.append(replace(update, params=params))
+        # back to bound x median along its own direction (non-float tensors: the anchor's)
+        out.append(replace(update, params=interpolate(anchor, update.params, bound * median / d)))
         reason = (
             f"moved {d:.3g} from the anchor, over {bound:g}x the round's median {median:.3g}; scaled "
             f"down to {bound * median:.3g}"

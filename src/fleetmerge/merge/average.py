@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -27,6 +28,13 @@ def weighted_average(models: Sequence[Mapping[str, torch.Tensor]], weights: Sequ
             acc.add_(model[key], alpha=weight)
         out[key] = acc
     return out
+
+
+def distance(a: Mapping[str, torch.Tensor], b: Mapping[str, torch.Tensor]) -> float:
+    """The Euclidean distance from ``a`` to ``b`` over ``a``'s float tensors (summed in double)."""
+    return math.sqrt(
+        sum(float(((b[k] - v).double() ** 2).sum()) for k, v in a.items() if v.is_floating_point())
+    )
 
 
 def interpolate(a: Mapping[str, torch.Tensor], b: Mapping[str, torch.Tensor], lam: float) -> Params:

@@ -23,7 +23,7 @@ from typing import Any
 
 import torch
 
-from fleetmerge.merge.average import weighted_average
+from fleetmerge.merge.average import distance, weighted_average
 from fleetmerge.merge.result import MergeResult, normalise_weights
 from fleetmerge.merge.settings import AGGREGATION_RULES
 from fleetmerge.symmetry.spec import Params, PermutationSpec, apply_permutation
@@ -91,7 +91,7 @@ def _clipped_mean(
 ) -> tuple[Params, dict[str, Any]]:
     keys = [k for k, v in anchor.items() if v.is_floating_point()]
     deltas = [{k: m[k] - anchor[k] for k in keys} for m in models]
-    norms = [math.sqrt(sum(float((d[k].double() ** 2).sum()) for k in keys)) for d in deltas]
+    norms = [distance(anchor, m) for m in models]
     bound = statistics.median(norms)
     scale = [1.0 if n <= bound or n == 0 else bound / n for n in norms]
     out: Params = {k: v.clone() for k, v in anchor.items()}
