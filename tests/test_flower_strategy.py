@@ -18,6 +18,7 @@ from flwr.serverapp.strategy import (
     DifferentialPrivacyServerSideFixedClipping,
 )
 
+from fleetmerge.fleet.config import MergeSettings
 from fleetmerge.fleet.robot import RoundConfig, Update, derive_seed
 from fleetmerge.fleet.server import ServerOptConfig, ServerOptimiser
 from fleetmerge.fleet.store import RunStore
@@ -170,6 +171,28 @@ def test_too_few_valid_updates_keep_the_anchor(core: RecurrentCore) -> None:
     assert strategy.current.record["accepted"] == []  # type: ignore[union-attr]
 
 
+def test_a_round_with_too_few_updates_keeps_the_server_optimisers_state(
+    core: RecurrentCore, tmp_path: Path
+) -> None:
+    """A skipped round still checkpoints the server's moments: a run resumed after it continues
+    with them (before the round loop was shared, Flower saved none for such a round)."""
+    config = ServerOptConfig("momentum", lr=1.0, momentum=0.5)
+    store = RunStore(tmp_path)
+    server = ServerOptimiser(config, store, lambda r: f"server_{r:04d}", rounds=3)
+    strategy, anchor = _strategy(core, server=server, min_robots=2), _anchor(core)
+    ones = {k: v + 1 for k, v in anchor.items()}
+    sent = _round(strategy, anchor)
+    strategy.aggregate_train(1, [_reply(sent[101], ones, 0, 1), _reply(sent[102], ones, 1, 1)])
+    messages = strategy.configure_train(
+        2, params_to_record(anchor), ConfigRecord(), FakeGrid([101, 102, 103])
+    )
+    arrays, _ = strategy.aggregate_train(2, [_reply(next(iter(messages)), ones, 0, 1)])
+    assert arrays is not None and all(torch.equal(record_to_params(arrays)[k], anchor[k]) for k in anchor)
+    assert strategy.current is not None and strategy.current.record["accepted"] == []
+    kept = store.params("server_0001")
+    assert all(torch.equal(kept[f"m/{k}"], store.params("server_0000")[f"m/{k}"]) for k in anchor)
+
+
 def test_a_reply_claiming_another_robot_is_dropped(core: RecurrentCore) -> None:
     strategy, anchor = _strategy(core), _anchor(core)
     sent = _round(strategy, anchor)
@@ -297,7 +320,7 @@ def _three_robots_moved(
 
 def test_a_robust_rule_runs_on_flower_and_its_round_record_says_what_it_did(core: RecurrentCore) -> None:
     # norms 1, 2 and 30 (x the model's size): the bound scales 30 to 4, then clip takes it to 2
-    merged, record, anchor = _three_robots_moved(core, (1, 2, 30), aggregate="clip")
+    merged, record, anchor = _three_robots_moved(core, (1, 2, 30), merge=MergeSettings(aggregate="clip"))
     assert record["aggregate/clipped"] == 1 and record["accepted"] == [0, 1, 2]
     assert all(torch.allclose(merged[k], anchor[k] + 5 / 3, atol=1e-5) for k in anchor)
 

@@ -39,6 +39,25 @@ seen on digits and Meta-World (1.13 and 1.10 x the round's median)."""
 
 
 @dataclass(frozen=True)
+class MergeSettings:
+    """How the server merges a round's updates, the same in process and on Flower
+    (``fleet.rounds.server_merge``; ``FleetConfig.merge_settings`` gives a run's)."""
+
+    align: AlignConfig = AlignConfig()
+    """The server's alignment settings (Git Re-Basin, and FLEET-MERGE when the robots do not align)."""
+    align_on_robot: bool = True
+    """FLEET-MERGE's robots aligned their own updates on their data: the server averages them."""
+    anchor_mode: Literal["anchor", "leave_one_out"] = "anchor"
+    """Align each update to the broadcast model, or to the mean of the round's other updates."""
+    aggregate: str = "mean"
+    """How the aligned updates are combined (``merge.robust``)."""
+    screen: bool = True
+    """The default screens of updates (``fleet.server.screen_updates``)."""
+    bound: float = UPDATE_BOUND
+    """The screens' bound on an update's distance, in round medians (0: off)."""
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Local optimisation settings (a fresh optimiser every local phase, as in FedAvg)."""
 
@@ -313,6 +332,18 @@ class FleetConfig:
     def round_align(self) -> AlignConfig:
         """The robots' alignment settings in each round: ``align`` with ``round_align_steps`` steps."""
         return replace(self.align, steps=self.round_align_steps)
+
+    @property
+    def merge_settings(self) -> MergeSettings:
+        """How the server merges this run's rounds."""
+        return MergeSettings(
+            align=self.align,
+            align_on_robot=self.align_on_robot,
+            anchor_mode="leave_one_out" if self.round_anchor == "fresh" else "anchor",
+            aggregate=self.aggregate,
+            screen=self.screen,
+            bound=self.update_bound,
+        )
 
     def to_json(self) -> dict[str, Any]:
         data = asdict(self)

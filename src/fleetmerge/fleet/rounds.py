@@ -11,20 +11,29 @@ its records add, how it scores a policy, and what robot state a resumed run must
 
 from __future__ import annotations
 
+import logging
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Generic, Protocol, TypeVar
 
 import numpy as np
 import torch
 
-from fleetmerge.fleet.config import FleetConfig
+from fleetmerge.fleet.config import FleetConfig, MergeSettings
 from fleetmerge.fleet.robot import Update, derive_seed
-from fleetmerge.fleet.server import ServerOptimiser, ServerResult, merge_updates, round_record
+from fleetmerge.fleet.server import (
+    Rejection,
+    ServerOptimiser,
+    ServerResult,
+    merge_updates,
+    round_record,
+)
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.symmetry import PermutationSpec
 from fleetmerge.symmetry.spec import Params
+
+log = logging.getLogger(__name__)
 
 UpdateHook = Callable[[str, int, list[Update]], list[Update]]
 """``hook(method, round, updates) -> updates``: what the server receives instead (tests use it to
@@ -168,9 +177,8 @@ def run_rounds(rounds: Rounds[Any]) -> tuple[Params, dict[str, Any]]:
         global_params, record = one_round(rounds, r, global_params, server)
         record["wall_s"] = time.perf_counter() - start
         rounds.save_robots(r)
-        fleet.store.save(fleet.key(method, f"round_{r:04d}"), global_params, record)
+        store_round(fleet.store, lambda i: fleet.key(method, f"round_{i:04d}"), r, global_params, record)
         if r:  # resuming needs only the last round
-            fleet.store.supersede_round(fleet.key(method, f"round_{r - 1:04d}"))
             rounds.drop_robots(r - 1)
         records.append(record)
         fleet.progress(f"{method} round {r + 1}/{cfg.rounds}")
@@ -193,27 +201,78 @@ def one_round(
     updates = rounds.robot_updates(r, chosen, global_params)
     if fleet.update_hook is not None:
         updates = fleet.update_hook(method, r, updates)
-    server_seed = derive_seed(fleet.seed, "server", r) % 2**31
-    apart = rounds.merge_apart(r, global_params, updates, server_seed)
+    apart = rounds.merge_apart(r, global_params, updates, server_seed(fleet.seed, r))
     extra = 0
     if apart is not None:
         result, extra = apart
         params = result.params  # the server optimiser's first move is in the next round
     else:
-        result = merge_updates(
-            method, fleet.spec, global_params, updates, align=cfg.align,
-            align_on_robot=cfg.align_on_robot, seed=server_seed,
-            anchor_mode="leave_one_out" if cfg.round_anchor == "fresh" else "anchor",
-            known_samples=rounds.known_samples(), aggregate=cfg.aggregate, screen=cfg.screen,
-            bound=cfg.update_bound,
+        params, result = server_merge(
+            method, fleet.spec, r, fleet.seed, global_params, updates, cfg.merge_settings, server,
+            known_samples=rounds.known_samples(),
         )  # fmt: skip
-        params = server.step(r, global_params, result)
     record = round_record(r, chosen, updates, result, fleet.param_bytes)
     record["comm/bytes_up"] += extra // 2
     record["comm/bytes_down"] += extra - extra // 2
-    if "moved_fraction" in result.info:
-        record["align/moved_fraction"] = result.info["moved_fraction"]
     record.update(rounds.describe(updates))
-    if (r + 1) % cfg.eval_every == 0 or r + 1 == cfg.rounds:
+    if eval_due(cfg, r):
         record.update(rounds.scores(params))
     return params, record
+
+
+def server_seed(seed: int, r: int) -> int:
+    """The seed of the server's merge in round ``r`` of a run of ``seed``."""
+    return derive_seed(seed, "server", r) % 2**31
+
+
+def server_merge(
+    method: str,
+    spec: PermutationSpec,
+    r: int,
+    seed: int,
+    global_params: Params,
+    updates: Sequence[Update],
+    settings: MergeSettings,
+    server: ServerOptimiser | None,
+    *,
+    known_samples: Mapping[int, int] | None = None,
+    min_robots: int = 1,
+    dropped: Sequence[Rejection] = (),
+) -> tuple[Params, ServerResult]:
+    """The server's half of round ``r``, in process and on Flower alike: screen and merge the updates
+    around the global model (:func:`merge_updates` with ``settings``), then the server optimiser's
+    step. With fewer than ``min_robots`` accepted updates the round is skipped: the global model is
+    kept and the optimiser does not move. ``dropped``: updates refused before the merge (Flower's
+    unreadable replies), listed first among the round's rejections.
+
+    Returns the next global model and the merge (``accepted``, ``rejected``, ``info``)."""
+    result = merge_updates(
+        method, spec, global_params, updates, align=settings.align,
+        align_on_robot=settings.align_on_robot, seed=server_seed(seed, r),
+        anchor_mode=settings.anchor_mode, known_samples=known_samples,
+        aggregate=settings.aggregate, screen=settings.screen, bound=settings.bound,
+    )  # fmt: skip
+    result.rejected = [*dropped, *result.rejected]
+    if len(result.accepted) < min_robots and not result.info.get("skipped"):
+        log.error(
+            "round %d: %d valid updates, fewer than min_robots=%d; the global model is kept",
+            r, len(result.accepted), min_robots,
+        )  # fmt: skip
+        kept = {k: v.clone() for k, v in global_params.items()}
+        result = ServerResult(kept, [], result.rejected, {"skipped": True, "too_few": len(result.accepted)})
+    return (result.params if server is None else server.step(r, global_params, result)), result
+
+
+def eval_due(cfg: FleetConfig, r: int) -> bool:
+    """Whether round ``r``'s global model is scored (every ``eval_every`` rounds, and the last)."""
+    return (r + 1) % cfg.eval_every == 0 or r + 1 == cfg.rounds
+
+
+def store_round(
+    store: RunStore, name: Callable[[int], str], r: int, params: Params, record: Mapping[str, Any]
+) -> None:
+    """Store round ``r``'s global model and record under ``name(r)`` (the record marks the round
+    done), and drop round ``r - 1``'s weights, which a resume no longer needs."""
+    store.save(name(r), params, dict(record))
+    if r:
+        store.supersede_round(name(r - 1))

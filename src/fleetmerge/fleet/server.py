@@ -61,21 +61,34 @@ fraction whose weight-matching start was the identity, so no soft step ran)."""
 
 
 def round_record(
-    r: int, chosen: Sequence[int], updates: Sequence[Update], result: ServerResult, size: int
+    r: int,
+    chosen: Sequence[int],
+    updates: Sequence[Update],
+    result: ServerResult,
+    size: int,
+    *,
+    sent: int | None = None,
+    received: int | None = None,
 ) -> dict[str, Any]:
-    """The per-round metrics every fleet loop records: who took part, rejections, bytes, losses."""
+    """The per-round metrics every fleet loop records: who took part, rejections, bytes, alignment.
+
+    ``sent`` and ``received``: the models that went down and came up (default: one per chosen
+    robot and one per update; on Flower, the robots that were connected and the replies without
+    an error, readable or not)."""
     record: dict[str, Any] = {
         "round": r,
         "robots": list(chosen),
         "accepted": result.accepted,
         "rejected": [{"robot": x.robot, "reason": x.reason} for x in result.rejected],
-        "comm/bytes_down": len(chosen) * size,
-        "comm/bytes_up": len(updates) * size,
+        "comm/bytes_down": (len(chosen) if sent is None else sent) * size,
+        "comm/bytes_up": (len(updates) if received is None else received) * size,
     }
     for key in ALIGN_METRICS:
         values = [u.metrics[key] for u in updates if key in u.metrics]
         if values:
             record[key] = sum(values) / len(values)
+    if "moved_fraction" in result.info:  # the server's alignment (an independent start's round 0)
+        record["align/moved_fraction"] = result.info["moved_fraction"]
     return record | screen_record(result.bounded, result.max_ratio) | aggregate_metrics(result.info)
 
 

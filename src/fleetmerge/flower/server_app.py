@@ -3,10 +3,12 @@
 Every round's global weights and record go to the run directory's :class:`RunStore` under the
 in-process fleet's names (``seed_0/fleet_merge/round_0003``); a restarted ServerApp with the same
 run config resumes after the last checkpointed round. Round ``r``'s robots, seeds and merge are
-those of :func:`fleetmerge.fleet.rounds.run_rounds`, so both give the same weights. The round loop
-itself is Flower's (``Strategy.start``), so that Flower's strategy wrappers (server-side DP) compose
-with it; the sampling, the merge, the server optimiser, the stored names and the records are the
-fleet's.
+those of :func:`fleetmerge.fleet.rounds.run_rounds`, so both give the same weights. Flower's
+``Strategy.start`` calls the rounds, so that Flower's strategy wrappers (server-side DP) compose
+with them; what a round does is the fleet's one code: the sampling (``choose_robots``), the robot
+step (``fleet.robot.robot_step`` on the ClientApp), the server half (``fleet.rounds.server_merge``),
+the record (``fleet.server.round_record``), when to score (``eval_due``) and how a round is stored
+(``store_round``).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from flwr.serverapp.strategy import DifferentialPrivacyServerSideFixedClipping, 
 from fleetmerge.fleet.benchmark import Benchmark, FleetData
 from fleetmerge.fleet.phases import method_record
 from fleetmerge.fleet.robot import RoundConfig, derive_seed
-from fleetmerge.fleet.rounds import stored_rounds, totals
+from fleetmerge.fleet.rounds import eval_due, store_round, stored_rounds, totals
 from fleetmerge.fleet.server import ServerOptimiser
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.flower.codec import (
@@ -206,13 +208,11 @@ class Checkpointer:
             record = {"round": r, "robots": [], "accepted": [], "rejected": [], "skipped": True}
             record |= {"comm/bytes_down": 0, "comm/bytes_up": 0, "train/loss": float("nan")}
         params = record_to_params(arrays)
-        cfg = self.settings.config
-        if self.evaluator is not None and ((r + 1) % cfg.eval_every == 0 or r + 1 == cfg.rounds):
+        if self.evaluator is not None and eval_due(self.settings.config, r):
             record["eval/score_mean"] = float(np.mean(list(self.evaluator(params).values())))
         record["wall_s"] = time.perf_counter() - state.started if state is not None else 0.0
-        self.store.save(self.settings.key(self.settings.method, f"round_{r:04d}"), params, record)
-        if r:
-            self.store.supersede_round(self.settings.key(self.settings.method, f"round_{r - 1:04d}"))
+        method = self.settings.method
+        store_round(self.store, lambda i: self.settings.key(method, f"round_{i:04d}"), r, params, record)
         log.info("round %d checkpointed: accepted %s", r, record["accepted"])
         return MetricRecord({k: v for k, v in record.items() if k.startswith("eval/")})
 
@@ -258,8 +258,7 @@ def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
         RecurrentCore(benchmark.policy_config()).permutation_spec(), round_cfg, seed=settings.seed,
         num_robots=cfg.robots, fraction=cfg.fraction, robot_of_node=robot_of_node, normalizers=norms,
         round_offset=len(done), min_robots=settings.min_robots, fraction_evaluate=settings.fraction_evaluate,
-        server=server, known_samples=samples, aggregate=cfg.aggregate, screen=cfg.screen,
-        bound=cfg.update_bound,
+        server=server, known_samples=samples, merge=cfg.merge_settings,
     )  # fmt: skip
     evaluator = Evaluator(benchmark, benchmark.prepare(Path(settings.cache), settings.seed), norms)
     checkpoint = Checkpointer(settings, store, base, evaluator if settings.central_eval else None)

@@ -3,8 +3,9 @@
 :class:`FleetMergeStrategy` subclasses Flower's ``FedAvg``: node sampling, message construction and
 the round loop (``Strategy.start``) are Flower's; the strategy keeps the broadcast global weights
 as the anchor, samples the same robots the in-process fleet would, gives every robot its own seed,
-and in ``aggregate_train`` turns the replies into :class:`Update`\\ s and calls
-:func:`fleetmerge.fleet.server.merge_updates`, exactly the in-process server step.
+and in ``aggregate_train`` turns the replies into :class:`Update`\\ s and runs the in-process
+fleet's server half of a round on them (:func:`fleetmerge.fleet.rounds.server_merge`: the screens,
+the merge, the server optimiser) and its round record (:func:`fleetmerge.fleet.server.round_record`).
 """
 
 from __future__ import annotations
@@ -20,17 +21,10 @@ from flwr.app import ArrayRecord, ConfigRecord, Message, MessageType, MetricReco
 from flwr.serverapp import Grid
 from flwr.serverapp.strategy import FedAvg
 
-from fleetmerge.fleet.config import UPDATE_BOUND
+from fleetmerge.fleet.config import MergeSettings
 from fleetmerge.fleet.robot import RoundConfig, Update, derive_seed
-from fleetmerge.fleet.rounds import choose_robots
-from fleetmerge.fleet.server import (
-    ALIGN_METRICS,
-    Rejection,
-    ServerOptimiser,
-    aggregate_metrics,
-    merge_updates,
-    screen_record,
-)
+from fleetmerge.fleet.rounds import choose_robots, server_merge
+from fleetmerge.fleet.server import Rejection, ServerOptimiser, round_record
 from fleetmerge.flower.codec import (
     ARRAYS,
     CONFIG,
@@ -77,9 +71,8 @@ class FleetMergeStrategy(FedAvg):
         server: the server optimiser applied to each merge (``None``: the merge is the next anchor).
         known_samples: robot -> the sample count it reported before round 1; an update claiming more
             is refused (``fleet.server.screen_updates``).
-        aggregate: how the aligned updates are combined (``FleetConfig.aggregate``).
-        screen: the default screens of updates (``FleetConfig.screen``).
-        bound: the screens' bound on an update's distance (``FleetConfig.update_bound``).
+        merge: how the server merges (``FleetConfig.merge_settings``); by default the mean, the
+            default screens and ``round_config``'s alignment.
     """
 
     def __init__(
@@ -97,9 +90,7 @@ class FleetMergeStrategy(FedAvg):
         fraction_evaluate: float = 0.0,
         server: ServerOptimiser | None = None,
         known_samples: Mapping[int, int] | None = None,
-        aggregate: str = "mean",
-        screen: bool = True,
-        bound: float = UPDATE_BOUND,
+        merge: MergeSettings | None = None,
     ) -> None:
         super().__init__(
             fraction_train=fraction,
@@ -120,9 +111,7 @@ class FleetMergeStrategy(FedAvg):
         self.min_robots = min_robots
         self.server = server
         self.known_samples = dict(known_samples) if known_samples is not None else None
-        self.aggregate = aggregate
-        self.screen = screen
-        self.bound = bound
+        self.merge = merge or MergeSettings(round_config.align, round_config.align_on_robot)
         self.anchor: ArrayRecord | None = None
         self.current: RoundState | None = None
 
@@ -196,61 +185,26 @@ class FleetMergeStrategy(FedAvg):
     def aggregate_train(
         self, server_round: int, replies: Iterable[Message]
     ) -> tuple[ArrayRecord | None, MetricRecord | None]:
-        """Merge the valid updates around the anchor with :func:`merge_updates`."""
+        """The server's half of the round, the in-process fleet's own
+        (:func:`fleetmerge.fleet.rounds.server_merge`), on the decoded replies."""
         if self.anchor is None:
             raise RuntimeError("aggregate_train before configure_train: no anchor")
         r = self.fleet_round(server_round)
         replies = list(replies)
         updates, dropped = self.decode_replies(replies)
-        anchor = record_to_params(self.anchor)
-        result = merge_updates(
-            self.round_config.method, self.spec, anchor, updates, align=self.round_config.align,
-            align_on_robot=self.round_config.align_on_robot, seed=derive_seed(self.seed, "server", r) % 2**31,
-            known_samples=self.known_samples, aggregate=self.aggregate, screen=self.screen,
-            bound=self.bound,
+        params, result = server_merge(
+            self.round_config.method, self.spec, r, self.seed, record_to_params(self.anchor), updates,
+            self.merge, self.server, known_samples=self.known_samples, min_robots=self.min_robots,
+            dropped=dropped,
         )  # fmt: skip
-        rejected = dropped + result.rejected
-        enough = len(result.accepted) >= self.min_robots
-        if not enough:
-            log.error(
-                "round %d: %d valid updates, fewer than min_robots=%d; the anchor is kept",
-                r, len(result.accepted), self.min_robots,
-            )  # fmt: skip
-        screens = screen_record(result.bounded, result.max_ratio) if enough else {}
-        self._remember(r, replies, updates, result.accepted if enough else [], rejected, result.info, screens)
-        metrics = MetricRecord({"accepted": len(result.accepted), "rejected": len(rejected)})
-        if not enough:
-            return self.anchor, metrics
-        params = result.params if self.server is None else self.server.step(r, anchor, result)
-        return params_to_record(params), metrics
-
-    def _remember(
-        self,
-        r: int,
-        replies: list[Message],
-        updates: list[Update],
-        accepted: list[int],
-        rejected: list[Rejection],
-        info: Mapping[str, Any],
-        screens: Mapping[str, Any] | None = None,
-    ) -> None:
-        """The round's record, with the same keys as the in-process fleet's."""
-        size = sum(a.numpy().nbytes for a in self.anchor.values()) if self.anchor is not None else 0
         state = self.current or RoundState(r, [], {}, time.perf_counter())
-        record: dict[str, Any] = {
-            "round": r,
-            "robots": state.robots,
-            "accepted": accepted,
-            "rejected": [{"robot": x.robot, "reason": x.reason} for x in rejected],
-            "comm/bytes_down": len(state.sent) * size,
-            "comm/bytes_up": sum(not m.has_error() for m in replies) * size,
-            "train/loss": float(np.mean([u.metrics.get("train/loss", np.nan) for u in updates]))
-            if updates
-            else float("nan"),
-        }
-        for key in ALIGN_METRICS:
-            values = [u.metrics[key] for u in updates if key in u.metrics]
-            if values:
-                record[key] = float(np.mean(values))
-        state.record = record | dict(screens or {}) | aggregate_metrics(info)
+        size = sum(a.numpy().nbytes for a in self.anchor.values())
+        received = sum(not m.has_error() for m in replies)
+        loss = [u.metrics.get("train/loss", np.nan) for u in updates]
+        state.record = round_record(
+            r, state.robots, updates, result, size, sent=len(state.sent), received=received
+        )
+        state.record["train/loss"] = float(np.mean(loss)) if loss else float("nan")
         self.current = state
+        metrics = MetricRecord({"accepted": len(result.accepted), "rejected": len(result.rejected)})
+        return params_to_record(params), metrics
