@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from fleetmerge.benchmarks.presets import PRESETS, resolve_config
-from fleetmerge.fleet.config import METHODS, RL_BENCHMARKS, FleetConfig
+from fleetmerge.fleet.config import KNOWN_METHODS, RL_BENCHMARKS, FleetConfig
 from fleetmerge.merge.settings import AGGREGATION_RULES
 
 
@@ -86,7 +86,9 @@ def _what_to_run(what: argparse._ArgumentGroup) -> None:
         "--benchmark", default="digits", help=f"one of {sorted(PRESETS)} (default: %(default)s)"
     )
     what.add_argument("--preset", default="default", help=_preset_help())
-    what.add_argument("--methods", type=csv_list, help=f"comma-separated subset of {', '.join(METHODS)}")
+    what.add_argument(
+        "--methods", type=csv_list, help=f"comma-separated subset of {', '.join(KNOWN_METHODS)}"
+    )
     what.add_argument(
         "--tasks",
         help="the benchmark's tasks: metaworld mt10, mt50 or names a,b,... (one robot per task unless "

@@ -28,6 +28,12 @@ PAIRS: tuple[tuple[str, str], ...] = (
     ("oneshot_fleet_merge", "oneshot_fedavg"),
     ("oneshot_fleet_merge", "oneshot_git_rebasin"),
     ("oneshot_git_rebasin", "oneshot_fedavg"),
+    ("oneshot_activation_match", "oneshot_fedavg"),
+    ("oneshot_activation_match", "oneshot_fleet_merge"),
+    ("oneshot_regmean", "oneshot_fedavg"),
+    ("oneshot_regmean", "oneshot_git_rebasin"),
+    ("oneshot_regmean", "oneshot_fleet_merge"),
+    ("oneshot_regmean", "oneshot_activation_match"),
 )
 """The comparisons a results page makes wherever a run has both methods."""
 

@@ -18,7 +18,14 @@ METHODS = (
     *(f"oneshot_{m}" for m in MERGE_METHODS),
     "joint",
 )
-"""Every method a run can compare: local-only, iterative merging, one-shot merging, pooled data."""
+"""The methods a run compares by default: local-only, iterative merging, one-shot merging, pooled data."""
+
+PROBE_MERGERS = ("activation_match", "regmean")
+"""Mergers that read each robot's data through a probe (``fleetmerge.merge.activations``); a fleet
+runs them as one merge of policies trained apart (``oneshot_activation_match``, ``oneshot_regmean``)."""
+
+KNOWN_METHODS = (*METHODS[:-1], *(f"oneshot_{m}" for m in PROBE_MERGERS), METHODS[-1])
+"""Every method a run can compare (``--methods``): the defaults and the probe mergers' one-shot merges."""
 
 ROUND_ANCHORS = ("broadcast", "fresh")
 """What the server aligns a round's updates to (``FleetConfig.round_anchor``)."""
@@ -191,7 +198,7 @@ class FleetConfig:
     preset: str = "default"
     """Budget preset the other fields were resolved from (smoke, default, paper)."""
     methods: tuple[str, ...] = METHODS
-    """Methods to compare (see ``METHODS``)."""
+    """Methods to compare (``METHODS`` by default; any of ``KNOWN_METHODS``)."""
     robots: int = 5
     """Robots in the fleet."""
     rounds: int = 10
@@ -251,9 +258,9 @@ class FleetConfig:
     """``auto`` (CUDA when available), ``cpu`` or ``cuda``."""
 
     def __post_init__(self) -> None:
-        unknown = [m for m in self.methods if m not in METHODS]
+        unknown = [m for m in self.methods if m not in KNOWN_METHODS]
         if unknown:
-            raise ValueError(f"unknown methods {unknown}; choose from {list(METHODS)}")
+            raise ValueError(f"unknown methods {unknown}; choose from {list(KNOWN_METHODS)}")
         if self.robots < 2:
             raise ValueError(f"a fleet needs at least 2 robots, got {self.robots}")
         if not 0.0 < self.fraction <= 1.0:

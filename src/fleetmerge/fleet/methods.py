@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 import torch
 
-from fleetmerge.merge import MERGERS, AlignConfig, LossFn, MergeResult
+from fleetmerge.merge import MERGERS, AlignConfig, LossFn, MergeResult, Probe
 from fleetmerge.symmetry import PermutationSpec
 from fleetmerge.symmetry.spec import Params
 
@@ -32,6 +32,8 @@ class MergeContext:
     anchor_mode: AnchorMode = "auto"
     loss_fns: Sequence[LossFn] | None = None
     guard_fns: Sequence[Callable[[Params], float]] | None = None
+    probes: Sequence[Probe] | None = None
+    """One per model: its robot's data behind ``probe(params) -> Trace`` (the probe mergers)."""
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,8 @@ class FleetMethod:
     """The merger's keyword options from the fleet's context."""
     data_alignment: bool = False
     """It can align each robot's update on that robot's data (FLEET-MERGE's data objective)."""
+    probes: bool = False
+    """It reads each robot's data through a probe (``MergeContext.probes``)."""
 
 
 def _fleet_merge_options(context: MergeContext) -> dict[str, Any]:
@@ -61,6 +65,12 @@ METHODS: Mapping[str, FleetMethod] = {
     "fedavg": FleetMethod("fedavg", lambda context: {}),
     "git_rebasin": FleetMethod("git_rebasin", lambda context: {"seed": context.seed}),
     "fleet_merge": FleetMethod("fleet_merge", _fleet_merge_options, data_alignment=True),
+    "activation_match": FleetMethod(
+        "activation_match", lambda context: {"probes": context.probes, "anchor": context.anchor}, probes=True
+    ),
+    "regmean": FleetMethod(
+        "regmean", lambda context: {"probes": context.probes, "anchor": context.anchor}, probes=True
+    ),
 }
 """Merge method name -> how a fleet runs it."""
 
@@ -77,6 +87,11 @@ def aligns_on_robot(method: str, align_on_robot: bool) -> bool:
     """Whether the robots align their update on their own data before sending it (then the server
     averages what they send)."""
     return align_on_robot and fleet_method(method).data_alignment
+
+
+def uses_probes(method: str) -> bool:
+    """Whether ``method`` reads the robots' data through probes (then the fleet builds them)."""
+    return fleet_method(method).probes
 
 
 def merge_models(

@@ -22,7 +22,7 @@ import torch
 from fleetmerge.data import dataset_info
 from fleetmerge.fleet.benchmark import Benchmark, FleetData
 from fleetmerge.fleet.config import FleetConfig
-from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, merge_models
+from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, merge_models, uses_probes
 from fleetmerge.fleet.robot import (
     Robot,
     RoundConfig,
@@ -39,9 +39,10 @@ from fleetmerge.fleet.robot import (
 from fleetmerge.fleet.rounds import Rounds, UpdateHook, run_rounds
 from fleetmerge.fleet.server import ServerResult, screen_updates
 from fleetmerge.fleet.store import RunStore, evaluation_settings, fingerprint
-from fleetmerge.merge import MergeResult
+from fleetmerge.merge import MergeResult, Probe, Trace
 from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy
 from fleetmerge.policies.normalizer import pool_fleet_moments
+from fleetmerge.policies.probe import trace_core
 from fleetmerge.symmetry import PermutationSpec, moved_fraction
 from fleetmerge.symmetry.spec import Params
 
@@ -221,6 +222,10 @@ def merge_apart(
     (FLEET-MERGE on the robots: the anchor goes down, the aligned policies come up).
     """
     weights = [float(r.num_samples) for r in robots]
+    if uses_probes(method):
+        probes = [robot_probe(fleet, r, phase) for r in robots]
+        result = merge_models(method, fleet.spec, models, weights, MergeContext(seed=seed, probes=probes))
+        return result, probe_bytes(fleet, method, len(models))
     if not aligns_on_robot(method, fleet.config.align_on_robot):
         context = MergeContext(seed=seed, align=fleet.config.align)
         return merge_models(method, fleet.spec, models, weights, context), 0
@@ -229,6 +234,37 @@ def merge_apart(
     losses = robot_loss_fns(fleet, phase, robots)
     context = MergeContext(seed=seed, align=fleet.config.align, loss_fns=losses, guard_fns=judges)
     return merge_models(method, fleet.spec, models, weights, context), 2 * len(models) * fleet.param_bytes
+
+
+PROBE_WINDOWS = 256
+"""Windows of its own data each robot runs the models over for a probe merger."""
+
+
+def robot_probe(fleet: Fleet, robot: Robot, phase: str) -> Probe:
+    """``robot``'s probe: a model run over :data:`PROBE_WINDOWS` fixed windows of its own data."""
+    generator = torch.Generator().manual_seed(derive_seed(fleet.seed, phase, "probe", robot.robot))
+    batch = robot.sample(PROBE_WINDOWS, generator)
+    core = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
+    obs, mask = batch.obs["state"], batch.mask
+
+    def probe(params: Params) -> Trace:
+        trace = trace_core(core, params, obs, mask)
+        trace.units = {k: [s.cpu() for s in v] for k, v in trace.units.items()}
+        trace.inputs = {k: v.cpu() for k, v in trace.inputs.items()}
+        return trace
+
+    return probe
+
+
+def probe_bytes(fleet: Fleet, method: str, robots: int) -> int:
+    """What a probe merger moves beyond each robot's upload and the merge's download: the reference
+    policy down to every robot, and for RegMean each robot's Gram matrices up (float32)."""
+    extra = robots * fleet.param_bytes
+    if method == "regmean":
+        core = RecurrentCore(fleet.benchmark.policy_config())
+        grams = sum((v.shape[1] + 1) ** 2 for v in core.state_dict().values() if v.dim() == 2)
+        extra += robots * 4 * grams
+    return extra
 
 
 def run_oneshot(fleet: Fleet, method: str, locals_: list[Params]) -> dict[str, Any]:

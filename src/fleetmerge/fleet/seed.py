@@ -9,7 +9,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from fleetmerge.fleet.config import MERGE_METHODS
+from fleetmerge.fleet.config import MERGE_METHODS, PROBE_MERGERS
 from fleetmerge.symmetry.spec import Params
 
 Record = dict[str, Any]
@@ -78,7 +78,7 @@ def run_methods(methods: Sequence[str], phases: Phases) -> SeedResults:
     locals_ = phases.local() if needs_local else []
     if "local" in methods:
         add(phases.local_result(locals_))
-    for method in MERGE_METHODS:
+    for method in (*MERGE_METHODS, *PROBE_MERGERS):
         if f"oneshot_{method}" in methods:
             add(phases.oneshot(method, locals_))
     for method in MERGE_METHODS:

@@ -17,6 +17,12 @@ from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from fleetmerge.merge.activations import (  # noqa: F401
+        Probe,
+        Trace,
+        activation_match,
+        regmean,
+    )
     from fleetmerge.merge.alignment import Alignment, LossFn, aligned_model, soft_align, start_perms
     from fleetmerge.merge.average import fedavg, interpolate, weighted_average
     from fleetmerge.merge.barrier import BarrierCurve, barrier
@@ -32,6 +38,7 @@ if TYPE_CHECKING:
     MERGERS: Mapping[str, Merger]
 
 HOMES = {
+    "activations": ("Probe", "Trace", "activation_match", "regmean"),
     "alignment": ("Alignment", "LossFn", "aligned_model", "soft_align", "start_perms"),
     "average": ("fedavg", "interpolate", "weighted_average"),
     "barrier": ("BarrierCurve", "barrier"),
@@ -72,6 +79,8 @@ def __getattr__(name: str) -> Any:
             "fedavg": __getattr__("fedavg"),
             "git_rebasin": __getattr__("git_rebasin"),
             "fleet_merge": __getattr__("fleet_merge"),
+            "activation_match": __getattr__("activation_match"),
+            "regmean": __getattr__("regmean"),
         }
     elif name == "Merger":
         value = Callable[..., __getattr__("MergeResult")]

@@ -1,0 +1,312 @@
+"""Mergers that look at what the units compute on data: activation matching and RegMean.
+
+Both see a robot's data only through its *probe*: ``probe(params) -> Trace`` runs a model with
+``params`` over that robot's own sequences and returns what the merge needs (the units'
+activations per permutation, the inputs of every linear map). In a fleet the probe runs on the
+robot; only permutations, weights and the Gram matrices of the inputs leave it.
+
+- :func:`activation_match` (Ainsworth et al. 2023's activation matching, for N recurrent models):
+  each model's units are matched to a reference's by the correlation of their activations on the
+  model's robot's data (an LSTM layer by its ``h`` and its ``c``, summed), one exact assignment per
+  permutation; then the aligned models are averaged. Each permutation is solved alone: a unit's
+  activations do not depend on how the other layers are ordered.
+- :func:`regmean` (Jin et al. 2023, RegMean), after the same alignment: every 2-D weight ``W`` with
+  its bias is the least-squares merge on its inputs ``x``, ``W* = (Σ wᵢ Wᵢ Gᵢ)(Σ wᵢ Gᵢ)⁻¹`` with
+  ``Gᵢ`` the second moment of ``[x, 1]`` on robot ``i``'s data (for a recurrent layer, ``x_t`` for
+  ``weight_ih`` and ``h_{t-1}`` for ``weight_hh``). The off-diagonal of each ``Gᵢ`` is shrunk by
+  ``alpha`` (RegMean's regulariser) and a ridge towards the weighted average keeps the solve
+  stable. Tensors that are no map's
+  weight (``log_std``) are averaged.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+
+from fleetmerge.merge.average import weighted_average
+from fleetmerge.merge.result import MergeInputError, MergeResult, check_models, normalise_weights
+from fleetmerge.symmetry import moved_fraction
+from fleetmerge.symmetry.spec import AxisPerm, Params, Perms, PermutationSpec, apply_permutation
+
+__all__ = ["Probe", "Trace", "activation_match", "gram", "match_units", "regmean"]
+
+
+@dataclass
+class Trace:
+    """What a probe saw of one model on one robot's data."""
+
+    units: dict[str, list[torch.Tensor]]
+    """Permutation name -> its units' signals, each ``(samples, units)`` (an LSTM layer: ``h`` and
+    ``c``)."""
+    inputs: dict[str, torch.Tensor] = field(default_factory=dict)
+    """2-D weight key -> the inputs it multiplied, ``(samples, in_features)`` (RegMean)."""
+
+
+REGMEAN_ALPHA = 0.9
+"""RegMean's default off-diagonal weight, chosen on digits validation seeds 100-102 among 0.5, 0.9 and
+1.0 (``docs/results/trained-apart-validation.md``)."""
+
+Probe = Callable[[Params], Trace]
+"""``probe(params) -> Trace``: a model run over one robot's own sequences."""
+
+
+def match_units(
+    reference: Sequence[torch.Tensor], model: Sequence[torch.Tensor]
+) -> tuple[torch.Tensor, float]:
+    """The permutation ``p`` (``new unit j = old unit p[j]``) that matches ``model``'s units to
+    ``reference``'s by the summed correlation of their signals, and the mean matched correlation."""
+    if len(reference) != len(model) or not reference:
+        raise ValueError(f"{len(reference)} reference signals for {len(model)} model signals")
+    corr = sum(_correlation(a, b) for a, b in zip(reference, model, strict=True)) / len(reference)
+    assert isinstance(corr, torch.Tensor)
+    rows, cols = linear_sum_assignment(corr.numpy(), maximize=True)
+    perm = torch.as_tensor(cols[np.argsort(rows)], dtype=torch.long)
+    return perm, float(corr[torch.arange(len(perm)), perm].mean())
+
+
+def _correlation(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``(units_a, units_b)`` Pearson correlations over samples; a constant unit correlates 0."""
+    if a.shape != b.shape or a.dim() != 2:
+        raise ValueError(
+            f"signals of shapes {tuple(a.shape)} and {tuple(b.shape)}: expected one (samples, units)"
+        )
+    a, b = a.double(), b.double()
+    a, b = a - a.mean(0), b - b.mean(0)
+    a = a / a.norm(dim=0).clamp_min(1e-12)
+    b = b / b.norm(dim=0).clamp_min(1e-12)
+    return a.T @ b
+
+
+def _aligned_perms(
+    spec: PermutationSpec,
+    models: Sequence[Mapping[str, torch.Tensor]],
+    probes: Sequence[Probe],
+    reference: Mapping[str, torch.Tensor],
+    own: int | None,
+) -> tuple[list[Perms], list[float]]:
+    """Each model's permutations onto ``reference`` (model ``own`` is the reference: identity),
+    solved on its own robot's data, and each model's mean matched correlation."""
+    perms, scores = [], []
+    for i, (model, probe) in enumerate(zip(models, probes, strict=True)):
+        if i == own:
+            perms.append({n: torch.arange(size) for n, size in spec.sizes.items()})
+            scores.append(1.0)
+            continue
+        theirs, mine = probe(dict(reference)), probe(dict(model))
+        missing = sorted(set(spec.sizes) - set(theirs.units))
+        if missing:
+            raise MergeInputError(
+                f"the probe of model {i} gives no activations for permutations {missing}", i
+            )
+        matched = {name: match_units(theirs.units[name], mine.units[name]) for name in spec.sizes}
+        perms.append({name: p for name, (p, _) in matched.items()})
+        scores.append(float(np.mean([c for _, c in matched.values()])))
+    return perms, scores
+
+
+def _reference(
+    models: Sequence[Mapping[str, torch.Tensor]],
+    weights: list[float],
+    anchor: Mapping[str, torch.Tensor] | None,
+) -> tuple[Mapping[str, torch.Tensor], int | None]:
+    """The anchor when given, else the model with the largest weight (the first of a tie)."""
+    if anchor is not None:
+        return anchor, None
+    own = int(np.argmax(weights))
+    return models[own], own
+
+
+def _checked(
+    spec: PermutationSpec,
+    models: Sequence[Mapping[str, torch.Tensor]],
+    probes: Sequence[Probe] | None,
+    anchor: Mapping[str, torch.Tensor] | None,
+) -> Sequence[Probe]:
+    check_models(spec, [*models, *([anchor] if anchor is not None else [])])
+    if probes is None or len(probes) != len(models):
+        raise MergeInputError(
+            f"{0 if probes is None else len(probes)} probes for {len(models)} models: activation "
+            "matching needs one probe per model (its robot's data behind a callable)"
+        )
+    return probes
+
+
+def activation_match(
+    spec: PermutationSpec,
+    models: Sequence[Mapping[str, torch.Tensor]],
+    weights: Sequence[float] | None = None,
+    *,
+    probes: Sequence[Probe] | None = None,
+    anchor: Mapping[str, torch.Tensor] | None = None,
+) -> MergeResult:
+    """Align every model to a reference by the correlation of its units' activations on its own
+    robot's data, then take the weighted average (see the module).
+
+    Args:
+        spec: the models' permutation spec.
+        models: state dicts of the same architecture.
+        weights: merge weights (sample counts); uniform by default.
+        probes: one per model: its robot's data behind ``probe(params) -> Trace``.
+        anchor: the reference every model is aligned to (the broadcast model); by default the model
+            with the largest weight, which keeps its own order.
+    """
+    clock = time.perf_counter()
+    probes = _checked(spec, models, probes, anchor)
+    w = normalise_weights(weights, len(models))
+    reference, own = _reference(models, w, anchor)
+    perms, scores = _aligned_perms(spec, models, probes, reference, own)
+    aligned = [apply_permutation(spec, p, m) for p, m in zip(perms, models, strict=True)]
+    info = _info(spec, perms, scores, own, clock)
+    return MergeResult(weighted_average(aligned, w), perms, info)
+
+
+def _info(
+    spec: PermutationSpec, perms: list[Perms], scores: list[float], own: int | None, clock: float
+) -> dict[str, Any]:
+    moved = [moved_fraction(p) for p in perms] if spec.sizes else [0.0]
+    return {
+        "reference": "anchor" if own is None else own,
+        "matched_correlation": scores,
+        "moved_fraction": float(np.mean(moved)),
+        "seconds": time.perf_counter() - clock,
+    }
+
+
+def gram(inputs: torch.Tensor) -> torch.Tensor:
+    """The second moment of ``[x, 1]`` over the samples of ``inputs`` ``(samples, d)``: ``(d+1, d+1)``,
+    float64 (what a robot sends for RegMean)."""
+    x = torch.cat([inputs.double(), torch.ones(len(inputs), 1, dtype=torch.float64)], dim=1)
+    return x.T @ x / max(1, len(x))
+
+
+def _input_index(spec: PermutationSpec, key: str, perms: Perms, width: int) -> torch.Tensor:
+    """Where each aligned input of ``key`` (and its bias column) was in the model's own order."""
+    entry = spec.axes[key][1]
+    if entry is None:
+        index = torch.arange(width)
+    else:
+        assert isinstance(entry, AxisPerm)
+        p = perms[entry.name]
+        size = len(p)
+        index = torch.cat([b * size + p for b in range(entry.blocks)])
+    return torch.cat([index, torch.tensor([width])])
+
+
+def regmean(
+    spec: PermutationSpec,
+    models: Sequence[Mapping[str, torch.Tensor]],
+    weights: Sequence[float] | None = None,
+    *,
+    probes: Sequence[Probe] | None = None,
+    anchor: Mapping[str, torch.Tensor] | None = None,
+    align: bool = True,
+    alpha: float = REGMEAN_ALPHA,
+    ridge: float = 1e-4,
+    iterations: int = 1,
+) -> MergeResult:
+    """Activation matching (unless ``align`` is off), then every 2-D weight and its bias merged by
+    least squares on its inputs (see the module).
+
+    Args:
+        alpha: the weight kept on the off-diagonal of each Gram matrix (1: plain least squares,
+            0: a per-input weighted average).
+        iterations: passes of alignment and solve; after the first, every model is matched to the
+            last merge instead of the reference.
+        ridge: added to the merged Gram's diagonal, relative to its mean diagonal, pulling the
+            solution towards the weighted average where the inputs do not determine it.
+    """
+    clock = time.perf_counter()
+    probes = _checked(spec, models, probes, anchor)
+    if not 0.0 <= alpha <= 1.0 or ridge < 0 or iterations < 1:
+        raise ValueError(
+            f"regmean needs alpha in [0, 1], ridge >= 0 and iterations >= 1, got alpha={alpha}, "
+            f"ridge={ridge}, iterations={iterations}"
+        )
+    w = normalise_weights(weights, len(models))
+    inputs = [probe(dict(model)).inputs for probe, model in zip(probes, models, strict=True)]
+    if align:
+        reference, own = _reference(models, w, anchor)
+    else:
+        own, scores = None, [float("nan")] * len(models)
+        perms = [{n: torch.arange(size) for n, size in spec.sizes.items()} for _ in models]
+    for _ in range(iterations if align else 1):
+        if align:
+            perms, scores = _aligned_perms(spec, models, probes, reference, own)
+        merged, solved = _solve(spec, models, perms, inputs, w, alpha, ridge)
+        reference, own = merged, None  # the next pass matches every model to the merge
+    info = _info(spec, perms, scores, own, clock) | {"least_squares": solved, "iterations": iterations}
+    info["seconds"] = time.perf_counter() - clock
+    return MergeResult(merged, perms, info)
+
+
+def _solve(
+    spec: PermutationSpec,
+    models: Sequence[Mapping[str, torch.Tensor]],
+    perms: list[Perms],
+    inputs: list[dict[str, torch.Tensor]],
+    weights: list[float],
+    alpha: float,
+    ridge: float,
+) -> tuple[Params, list[str]]:
+    """The aligned models' average with every 2-D weight that every probe saw solved by least squares."""
+    aligned = [apply_permutation(spec, p, m) for p, m in zip(perms, models, strict=True)]
+    merged = weighted_average(aligned, weights)
+    solved = []
+    for key in sorted(set.intersection(*(set(x) for x in inputs))):
+        if key not in spec.axes or merged[key].dim() != 2:
+            continue
+        merged.update(
+            _least_squares(spec, key, aligned, perms, [x[key] for x in inputs], weights, alpha, ridge)
+        )
+        solved.append(key)
+    return merged, solved
+
+
+def _least_squares(
+    spec: PermutationSpec,
+    key: str,
+    aligned: Sequence[Mapping[str, torch.Tensor]],
+    perms: Sequence[Perms],
+    inputs: Sequence[torch.Tensor],
+    weights: Sequence[float],
+    alpha: float,
+    ridge: float,
+) -> Params:
+    """The least-squares merge of weight ``key`` (and its bias) on each model's inputs."""
+    bias_key = key.replace("weight", "bias")
+    has_bias = bias_key != key and bias_key in aligned[0]
+    width = aligned[0][key].shape[1]
+    lhs_terms, rhs_terms, mean_terms = [], [], []
+    for model, p, x, wi in zip(aligned, perms, inputs, weights, strict=True):
+        if x.shape[1] != width:
+            raise MergeInputError(
+                f"{key}: a probe gave {x.shape[1]} input features, the weight takes {width}"
+            )
+        index = _input_index(spec, key, p, width)
+        if not has_bias:
+            index = index[:-1]  # no bias: no constant input
+        g = gram(x)[index][:, index]
+        g = alpha * g + (1 - alpha) * torch.diag(torch.diag(g))
+        full = model[key].double()
+        if has_bias:
+            full = torch.cat([full, model[bias_key].double()[:, None]], dim=1)
+        lhs_terms.append(wi * g)
+        rhs_terms.append(wi * full @ g)
+        mean_terms.append(wi * full)
+    lhs, rhs, mean = (torch.stack(t).sum(0) for t in (lhs_terms, rhs_terms, mean_terms))
+    # the ridge pulls towards the weighted average (so copies of one model merge to it exactly)
+    shrink = ridge * float(torch.diag(lhs).mean())
+    lhs = lhs + shrink * torch.eye(len(lhs), dtype=torch.float64)
+    solved = torch.linalg.solve(lhs, (rhs + shrink * mean).T).T  # lhs is symmetric
+    dtype = aligned[0][key].dtype
+    out = {key: solved[:, :width].to(dtype)}
+    if has_bias:
+        out[bias_key] = solved[:, width].to(dtype)
+    return out

@@ -1,0 +1,176 @@
+"""Activation matching and RegMean on recurrent cores (issue 28, items 1, 2 and 5).
+
+Properties: the trace reproduces the core's forward; permuted copies of one core (LSTM or GRU, 1 or
+2 layers, MLP or PointNet encoder) merge back to it by both mergers, in any order; the merge is
+function-preserving where it should be; RegMean of one model's copies is that model; RegMean with
+plain least squares recovers a linear map that every robot saw only part of.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fleetmerge.merge import MERGERS, MergeInputError, fedavg
+from fleetmerge.merge.activations import Trace, activation_match, gram, match_units, regmean
+from fleetmerge.policies import RecurrentCore
+from fleetmerge.policies.core import PolicyConfig
+from fleetmerge.policies.probe import trace_core
+from fleetmerge.symmetry import apply_permutation, random_perms
+from fleetmerge.symmetry.spec import PermutationSpec
+
+TOLERANCE = 1e-4
+
+
+def _core(kind: str, layers: int, pointnet: bool, seed: int) -> RecurrentCore:
+    torch.manual_seed(seed)
+    if pointnet:
+        config = PolicyConfig(4 * 3 + 2, 2, encoder=(6, 5), hidden=7, layers=layers, core=kind,
+                              encoder_type="pointnet", points=4, point_channels=3)  # fmt: skip
+    else:
+        config = PolicyConfig(5, 2, encoder=(6,), hidden=7, layers=layers, head=(4,), core=kind)
+    return RecurrentCore(config)
+
+
+def _probe(core: RecurrentCore, seed: int):  # type: ignore[no-untyped-def]
+    generator = torch.Generator().manual_seed(seed)
+    obs = torch.randn(16, 6, core.config.obs_dim, generator=generator)
+    mask = torch.ones(16, 6, dtype=torch.bool)
+    mask[:4, 4:] = False
+    work = RecurrentCore(core.config)
+    return lambda params: trace_core(work, params, obs, mask)
+
+
+def _gap(core: RecurrentCore, a: dict, b: dict) -> float:
+    obs = torch.randn(4, 5, core.config.obs_dim, generator=torch.Generator().manual_seed(99))
+    one, two = RecurrentCore(core.config), RecurrentCore(core.config)
+    one.load_state_dict(a)
+    two.load_state_dict(b)
+    with torch.no_grad():
+        return float((one(obs)[0] - two(obs)[0]).abs().max())
+
+
+cases = st.fixed_dictionaries(
+    {
+        "kind": st.sampled_from(["lstm", "gru"]),
+        "layers": st.sampled_from([1, 2]),
+        "pointnet": st.booleans(),
+        "n": st.sampled_from([2, 3, 5]),
+        "seed": st.integers(0, 10_000),
+        "order": st.randoms(use_true_random=False),
+    }
+)
+
+
+@settings(max_examples=30, deadline=None)
+@given(case=cases)
+def test_permuted_copies_of_one_core_merge_back_to_it(case: dict) -> None:  # type: ignore[type-arg]
+    core = _core(case["kind"], case["layers"], case["pointnet"], case["seed"])
+    spec, theta = core.permutation_spec(), core.state_dict()
+    generator = torch.Generator().manual_seed(case["seed"] + 1)
+    copies = [theta] + [
+        apply_permutation(spec, random_perms(spec, generator), theta) for _ in range(case["n"] - 1)
+    ]
+    case["order"].shuffle(copies)
+    probes = [_probe(core, case["seed"] + i) for i in range(len(copies))]
+    for merger in (activation_match, regmean):
+        result = merger(spec, copies, probes=probes)
+        assert _gap(core, result.params, theta) < TOLERANCE, merger.__name__
+
+
+def test_the_negative_control_plain_averaging_misses_the_same_copies() -> None:
+    core = _core("lstm", 2, False, 0)
+    spec, theta = core.permutation_spec(), core.state_dict()
+    generator = torch.Generator().manual_seed(1)
+    copies = [theta] + [apply_permutation(spec, random_perms(spec, generator), theta) for _ in range(2)]
+    assert _gap(core, fedavg(spec, copies).params, theta) > 100 * TOLERANCE
+    probes = [_probe(core, i) for i in range(3)]
+    assert _gap(core, regmean(spec, copies, probes=probes).params, theta) < TOLERANCE
+
+
+def test_the_trace_sees_every_permutation_and_every_map() -> None:
+    for kind in ("lstm", "gru"):
+        core = _core(kind, 2, False, 0)
+        trace = _probe(core, 0)(core.state_dict())
+        assert set(trace.units) == set(core.permutation_spec().sizes)
+        assert len(trace.units["rnn.l0"]) == (2 if kind == "lstm" else 1)
+        two_d = {k for k, v in core.state_dict().items() if v.dim() == 2}
+        assert set(trace.inputs) == two_d
+        assert all(len(x) == 16 * 6 - 4 * 2 for x in trace.inputs.values() if x.shape[-1] != 3)
+
+
+def test_an_aligned_model_is_its_own_function_and_the_reference_keeps_its_order() -> None:
+    core = _core("lstm", 1, False, 3)
+    spec = core.permutation_spec()
+    other = _core("lstm", 1, False, 4).state_dict()
+    probes = [_probe(core, 0), _probe(core, 1)]
+    result = activation_match(spec, [core.state_dict(), other], [3.0, 1.0], probes=probes)
+    assert result.info["reference"] == 0
+    assert all(torch.equal(p, torch.arange(len(p))) for p in result.perms[0].values())
+    moved = apply_permutation(spec, result.perms[1], other)
+    assert _gap(core, moved, other) < 1e-5  # a permutation never changes what a model computes
+
+
+def test_match_units_recovers_a_shuffle_of_noisy_signals() -> None:
+    generator = torch.Generator().manual_seed(0)
+    a = torch.randn(500, 9, generator=generator)
+    shuffle = torch.randperm(9, generator=generator)
+    b = a[:, shuffle] + 0.1 * torch.randn(500, 9, generator=generator)
+    perm, score = match_units([a], [b])
+    assert torch.equal(shuffle[perm], torch.arange(9)) and score > 0.99
+
+
+def test_regmean_with_plain_least_squares_recovers_a_map_each_robot_saw_in_part() -> None:
+    """Two robots fit y = W x on inputs that span different halves of x: each fit is wrong off its
+    half, their mean is wrong everywhere, the least-squares merge of the two on their Grams is W."""
+    torch.manual_seed(0)
+    true = torch.randn(3, 4)
+    x0 = torch.cat([torch.randn(200, 2), torch.zeros(200, 2)], 1)
+    x1 = torch.cat([torch.zeros(200, 2), torch.randn(200, 2)], 1)
+    left, right = (
+        torch.cat([true[:, :2], torch.zeros(3, 2)], 1),
+        torch.cat([torch.zeros(3, 2), true[:, 2:]], 1),
+    )
+    fits = [{"w.weight": left}, {"w.weight": right}]  # the minimum-norm fit of each robot's data
+    assert torch.allclose(x0 @ left.T, x0 @ true.T) and torch.allclose(x1 @ right.T, x1 @ true.T)
+    spec = PermutationSpec({}, {"w.weight": (None, None)})
+    probes = [lambda p, x=x: Trace(units={}, inputs={"w.weight": x}) for x in (x0, x1)]
+    merged = regmean(spec, fits, probes=probes, align=False, alpha=1.0, ridge=1e-9).params["w.weight"]
+    mean = fedavg(spec, fits).params["w.weight"]
+    assert torch.allclose(merged, true, atol=1e-4)
+    assert not torch.allclose(mean, true, atol=1e-1)
+
+
+def test_gram_appends_the_constant_input() -> None:
+    g = gram(torch.tensor([[1.0, 2.0], [3.0, 4.0]]))
+    assert g.shape == (3, 3) and float(g[2, 2]) == 1.0 and float(g[0, 2]) == 2.0
+
+
+def test_activation_mergers_are_registered_and_refuse_missing_probes() -> None:
+    core = _core("gru", 1, False, 0)
+    spec, theta = core.permutation_spec(), core.state_dict()
+    assert MERGERS["activation_match"] is activation_match and MERGERS["regmean"] is regmean
+    with pytest.raises(MergeInputError, match="one probe per model"):
+        activation_match(spec, [theta, theta])
+    with pytest.raises(MergeInputError, match="no activations"):
+        activation_match(spec, [theta, theta], probes=[lambda p: Trace({}), lambda p: Trace({})])
+
+
+def test_a_fleet_merges_its_local_policies_by_the_probe_mergers(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The real path: digits robots train apart, each probes its own windows, and the one-shot
+    merges are scored; RegMean's bytes count the Gram matrices on top of activation matching's."""
+    from fleetmerge.benchmarks.presets import resolve_config
+    from fleetmerge.benchmarks.registry import make_benchmark
+    from fleetmerge.runs.run import run_fleet
+    from tiny import TINY_FLEET
+
+    methods = ("local", "oneshot_fedavg", "oneshot_activation_match", "oneshot_regmean")
+    config = resolve_config("digits", "smoke", {**TINY_FLEET, "methods": methods})
+    summary = run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=tmp_path / "cache")
+    got = summary["methods"]
+    assert set(got) == set(methods)
+    assert got["oneshot_regmean"]["comm_bytes"] > got["oneshot_activation_match"]["comm_bytes"]
+    assert got["oneshot_activation_match"]["comm_bytes"] > got["oneshot_fedavg"]["comm_bytes"]
+    assert all(0.0 <= got[m]["score_mean"] <= 1.0 for m in methods)
