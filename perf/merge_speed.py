@@ -9,6 +9,9 @@ Part 1 merges N randomly initialised LSTM policies (``Linear(39→H)`` + tanh en
 - ``fleet_merge`` with a data objective: robot i's loss is the behaviour-cloning MSE of
   ``torch.func.functional_call(policy, params, obs_i)`` against ``actions_i`` on a small synthetic
   batch of its own;
+- ``activation_match`` and ``regmean`` (issue 28), each robot's probe a trace of the same
+  architecture built as a ``RecurrentCore`` (``fleetmerge.policies.probe.trace_core``) on its own
+  synthetic batch; the probes' forward passes are inside the timed call;
 
 for N ∈ {2, 10, 50} and H ∈ {128, 256, 512}, each with its defaults (``AlignConfig()``, and the anchor
 mode ``fleet_merge`` picks by itself; both are recorded with the results). Only the merge call is timed.
@@ -80,7 +83,10 @@ from fleetmerge.symmetry import PermutationSpec, apply_permutation, spec_for
 OBS_DIM, ACT_DIM = 39, 4
 FULL_NS, FULL_HS = (2, 10, 50), (128, 256, 512)
 QUICK_NS, QUICK_HS = (2, 10), (128,)
-METHODS = ("fedavg", "git_rebasin", "fleet_merge", "fleet_merge_data")
+METHODS = ("fedavg", "git_rebasin", "fleet_merge", "fleet_merge_data", "activation_match", "regmean")
+PROBE_METHODS = ("activation_match", "regmean")
+"""Mergers that read each robot's data through a probe: timed with the probes (every robot's forward
+passes run here one after another; in a fleet each robot runs its own)."""
 TARGETS: dict[tuple[str, int, int], float] = {
     ("fedavg", 50, 256): 1.0,
     ("git_rebasin", 50, 256): 30.0,
@@ -304,9 +310,43 @@ def summarise_info(method: str, info: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def probe_fleet(
+    n: int, hidden: int, seed: int = 0
+) -> tuple[PermutationSpec, list[dict[str, torch.Tensor]], list[Any]]:
+    """:func:`make_fleet`'s architecture as ``RecurrentCore`` policies, with one probe per robot on
+    its own synthetic batch."""
+    from fleetmerge.policies import RecurrentCore
+    from fleetmerge.policies.core import PolicyConfig
+    from fleetmerge.policies.probe import trace_core
+
+    config = PolicyConfig(OBS_DIM, ACT_DIM, encoder=(hidden,), hidden=hidden, layers=2, activation="tanh")
+    work = RecurrentCore(config)
+    spec = work.permutation_spec()
+    models, probes = [], []
+    generator = torch.Generator().manual_seed(seed + 10_000)
+    mask = torch.ones(BATCH, SEQ_LEN, dtype=torch.bool)
+    for i in range(n):
+        torch.manual_seed(seed + i)
+        models.append({k: v.detach().clone() for k, v in RecurrentCore(config).state_dict().items()})
+        obs = torch.randn(BATCH, SEQ_LEN, OBS_DIM, generator=generator)
+        probes.append(lambda params, obs=obs: trace_core(work, params, obs, mask))
+    return spec, models, probes
+
+
 def worker(method: str, n: int, hidden: int, threads: int, seed: int = 0) -> dict[str, Any]:
     """One measurement in this process: build the fleet, time the merge, read the peak RSS."""
+    from fleetmerge.merge import activation_match, regmean
+
     torch.set_num_threads(threads)
+    if method in PROBE_METHODS:
+        spec, models, probes = probe_fleet(n, hidden, seed)
+        merger = activation_match if method == "activation_match" else regmean
+        base = peak_rss_mb()
+        start = time.perf_counter()
+        result = merger(spec, models, probes=probes)
+        seconds = time.perf_counter() - start
+        return {"seconds": seconds, "peak_rss_mb": peak_rss_mb(), "base_rss_mb": base, "info": {},
+                "code": code_version()}  # fmt: skip
     policy, spec, models = make_fleet(n, hidden, seed)
     loss_fns = make_loss_fns(policy, n, seed) if method == "fleet_merge_data" else None
     base = peak_rss_mb()

@@ -23,6 +23,10 @@ from typing import Any
 
 import numpy as np
 
+MERGE_APART = ("fleet_merge", "fleet_merge_regmean")
+"""Mergers scored through ``fleet.phases.merge_apart``, the one-shot merge's own code (FLEET-MERGE's
+robots' losses and guards included)."""
+
 TIE = 0.005
 """Candidates within this of the best mean tie; fewer iterations, then the larger alpha, win a tie
 (the plan's rule)."""
@@ -34,7 +38,7 @@ def _validate_seed(seed: int, alphas: list[float], iterations: list[int], root: 
     from fleetmerge.benchmarks.presets import resolve_config
     from fleetmerge.benchmarks.registry import make_benchmark
     from fleetmerge.data.cache import default_cache
-    from fleetmerge.fleet.phases import build_fleet, local_result, robot_probe, run_local
+    from fleetmerge.fleet.phases import build_fleet, local_result, merge_apart, robot_probe, run_local
     from fleetmerge.fleet.store import RunStore
     from fleetmerge.merge import activation_match, fedavg, regmean
 
@@ -61,6 +65,10 @@ def _validate_seed(seed: int, alphas: list[float], iterations: list[int], root: 
         "fedavg": score(fedavg(fleet.spec, locals_, weights).params),
         "activation_match": score(activation_match(fleet.spec, locals_, weights, probes=probes).params),
     }
+    for method in MERGE_APART:  # the one-shot merge exactly as a run makes it
+        scores[method] = score(
+            merge_apart(fleet, method, locals_, fleet.robots, "oneshot", fleet.seed)[0].params
+        )
     for passes in iterations:
         for alpha in alphas:
             merged = regmean(fleet.spec, locals_, weights, probes=probes, alpha=alpha, iterations=passes)
@@ -85,7 +93,8 @@ def validate(args: argparse.Namespace) -> int:
         if not path.exists():
             path.write_text(json.dumps({}))
         scores = json.loads(path.read_text())
-        wanted = ["local", "fedavg", "activation_match", *(_name(a, i) for i in iterations for a in alphas)]
+        wanted = ["local", "fedavg", "activation_match", *MERGE_APART]
+        wanted += [_name(a, i) for i in iterations for a in alphas]
         if any(n not in scores for n in wanted):
             scores |= _validate_seed(seed, alphas, iterations, root)
             path.write_text(json.dumps(scores, indent=1))
@@ -127,6 +136,9 @@ def validate(args: argparse.Namespace) -> int:
     return 0
 
 
+NEW = ("oneshot_activation_match", "oneshot_regmean", "oneshot_fleet_merge_regmean")
+"""The probe mergers' one-shot methods (issue 28)."""
+
 TARGETS = (
     ("digits", "oneshot_regmean", "local", 0.85, "merged / mean local"),
     ("metaworld", "oneshot_regmean", "joint", 0.5, "merged / joint"),
@@ -139,8 +151,9 @@ def _targets(run_dirs: list[Path]) -> list[str]:
     lines += ["| run | target | best new merger | measured | met |", "|---|---|---|---|---|"]
     for run in run_dirs:
         summary = json.loads((run / "summary.json").read_text())
-        methods, benchmark = summary["methods"], summary["config"]["benchmark"]
-        news = [m for m in ("oneshot_regmean", "oneshot_activation_match") if m in methods]
+        config = json.loads((run / "config.json").read_text())["config"]
+        methods, benchmark = summary["methods"], config["benchmark"]
+        news = [m for m in NEW if m in methods]
         if not news:
             continue
         best = max(news, key=lambda m: methods[m]["score_mean"])
@@ -159,7 +172,7 @@ def _targets(run_dirs: list[Path]) -> list[str]:
 
 def page(args: argparse.Namespace) -> int:
     runs = [Path(r) for r in args.runs]
-    command = [sys.executable, "-m", "fleetmerge", "results", *map(str, runs), "--out", args.out,
+    command = [sys.executable, "-m", "fleetmerge.cli.main", "results", *map(str, runs), "--out", args.out,
                "--title", "Merging policies trained apart: activation matching and RegMean"]  # fmt: skip
     if args.append:
         command += ["--append", args.append]

@@ -184,6 +184,31 @@ def test_resume_on_a_directory_that_does_not_exist_is_refused(tmp_path: Path) ->
     assert not (tmp_path / "nope").exists()
 
 
+def test_a_run_assembled_from_another_runs_state_reuses_it_and_adds_methods(
+    finished: tuple[Path, str, str], tmp_path: Path
+) -> None:
+    """The documented way to add a method to a finished run: copy its state/ into a new directory
+    and --resume there with the longer method list (a regression refused it as 'not a fleetmerge run
+    directory'). What was stored is read back, not recomputed."""
+    run = tmp_path / "more"
+    run.mkdir()
+    shutil.copytree(finished[0] / "state", run / "state")
+    stored = {p: p.stat().st_mtime_ns for p in (run / "state").rglob("*.safetensors")}
+    main(["run", "--benchmark", "digits", "--preset", "smoke", "--methods", METHODS + ",oneshot_git_rebasin",
+          "--seeds", "0,1", "--rounds", "2", "--jobs", "1", "--cache", str(finished[0].parent / "cache"),
+          "--out", str(run), "--resume"])  # fmt: skip
+    summary = json.loads((run / "summary.json").read_text())
+    before = json.loads((finished[0] / "summary.json").read_text())
+    assert set(summary["methods"]) == {*before["methods"], "oneshot_git_rebasin"}
+    for method, result in before["methods"].items():
+        assert summary["methods"][method]["per_seed"] == result["per_seed"], method
+    assert all(p.stat().st_mtime_ns == t for p, t in stored.items())
+    other = tmp_path / "other"
+    (other / "state").mkdir(parents=True)
+    with pytest.raises(SystemExit, match="not a fleetmerge run directory"):  # without --resume: refused
+        main(["run", "--benchmark", "digits", "--preset", "smoke", "--seeds", "0", "--out", str(other)])
+
+
 def test_the_bar_measures_its_rate_from_the_first_seed_that_starts_training() -> None:
     import time
 

@@ -34,6 +34,9 @@ PAIRS: tuple[tuple[str, str], ...] = (
     ("oneshot_regmean", "oneshot_git_rebasin"),
     ("oneshot_regmean", "oneshot_fleet_merge"),
     ("oneshot_regmean", "oneshot_activation_match"),
+    ("oneshot_fleet_merge_regmean", "oneshot_fedavg"),
+    ("oneshot_fleet_merge_regmean", "oneshot_fleet_merge"),
+    ("oneshot_fleet_merge_regmean", "oneshot_regmean"),
 )
 """The comparisons a results page makes wherever a run has both methods."""
 

@@ -20,9 +20,9 @@ METHODS = (
 )
 """The methods a run compares by default: local-only, iterative merging, one-shot merging, pooled data."""
 
-PROBE_MERGERS = ("activation_match", "regmean")
+PROBE_MERGERS = ("activation_match", "regmean", "fleet_merge_regmean")
 """Mergers that read each robot's data through a probe (``fleetmerge.merge.activations``); a fleet
-runs them as one merge of policies trained apart (``oneshot_activation_match``, ``oneshot_regmean``)."""
+runs them as one merge of policies trained apart (``oneshot_activation_match``, ...)."""
 
 KNOWN_METHODS = (*METHODS[:-1], *(f"oneshot_{m}" for m in PROBE_MERGERS), METHODS[-1])
 """Every method a run can compare (``--methods``): the defaults and the probe mergers' one-shot merges."""

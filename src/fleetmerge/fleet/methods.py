@@ -71,6 +71,12 @@ METHODS: Mapping[str, FleetMethod] = {
     "regmean": FleetMethod(
         "regmean", lambda context: {"probes": context.probes, "anchor": context.anchor}, probes=True
     ),
+    "fleet_merge_regmean": FleetMethod(
+        "fleet_merge_regmean",
+        lambda context: {**_fleet_merge_options(context), "probes": context.probes},
+        data_alignment=True,
+        probes=True,
+    ),
 }
 """Merge method name -> how a fleet runs it."""
 

@@ -219,21 +219,21 @@ def merge_apart(
 
     ``robots`` are the robots the models came from (their data drives FLEET-MERGE's alignment).
     Returns the merge and the bytes it moved beyond one upload and one download per robot
-    (FLEET-MERGE on the robots: the anchor goes down, the aligned policies come up).
+    (FLEET-MERGE on the robots: the anchor goes down, the aligned policies come up; a probe merger:
+    :func:`probe_bytes`).
     """
     weights = [float(r.num_samples) for r in robots]
+    context = MergeContext(seed=seed, align=fleet.config.align)
+    extra = 0
+    if aligns_on_robot(method, fleet.config.align_on_robot):
+        core = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
+        judges = [fixed_batch_loss(r, core, derive_seed(fleet.seed, phase, "guard", r.robot)) for r in robots]
+        context = replace(context, loss_fns=robot_loss_fns(fleet, phase, robots), guard_fns=judges)
+        extra += 2 * len(models) * fleet.param_bytes
     if uses_probes(method):
-        probes = [robot_probe(fleet, r, phase) for r in robots]
-        result = merge_models(method, fleet.spec, models, weights, MergeContext(seed=seed, probes=probes))
-        return result, probe_bytes(fleet, method, len(models))
-    if not aligns_on_robot(method, fleet.config.align_on_robot):
-        context = MergeContext(seed=seed, align=fleet.config.align)
-        return merge_models(method, fleet.spec, models, weights, context), 0
-    core = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
-    judges = [fixed_batch_loss(r, core, derive_seed(fleet.seed, phase, "guard", r.robot)) for r in robots]
-    losses = robot_loss_fns(fleet, phase, robots)
-    context = MergeContext(seed=seed, align=fleet.config.align, loss_fns=losses, guard_fns=judges)
-    return merge_models(method, fleet.spec, models, weights, context), 2 * len(models) * fleet.param_bytes
+        context = replace(context, probes=[robot_probe(fleet, r, phase) for r in robots])
+        extra += probe_bytes(fleet, method, len(models))
+    return merge_models(method, fleet.spec, models, weights, context), extra
 
 
 PROBE_WINDOWS = 256
@@ -258,9 +258,10 @@ def robot_probe(fleet: Fleet, robot: Robot, phase: str) -> Probe:
 
 def probe_bytes(fleet: Fleet, method: str, robots: int) -> int:
     """What a probe merger moves beyond each robot's upload and the merge's download: the reference
-    policy down to every robot, and for RegMean each robot's Gram matrices up (float32)."""
-    extra = robots * fleet.param_bytes
-    if method == "regmean":
+    policy down to every robot (activation matching; FLEET-MERGE's alignment counts its own), and
+    each robot's Gram matrices up (float32) for a least-squares merge."""
+    extra = robots * fleet.param_bytes if method in ("activation_match", "regmean") else 0
+    if method in ("regmean", "fleet_merge_regmean"):
         core = RecurrentCore(fleet.benchmark.policy_config())
         grams = sum((v.shape[1] + 1) ** 2 for v in core.state_dict().values() if v.dim() == 2)
         extra += robots * 4 * grams

@@ -21,6 +21,7 @@ if TYPE_CHECKING:
         Probe,
         Trace,
         activation_match,
+        fleet_merge_regmean,
         regmean,
     )
     from fleetmerge.merge.alignment import Alignment, LossFn, aligned_model, soft_align, start_perms
@@ -38,7 +39,7 @@ if TYPE_CHECKING:
     MERGERS: Mapping[str, Merger]
 
 HOMES = {
-    "activations": ("Probe", "Trace", "activation_match", "regmean"),
+    "activations": ("Probe", "Trace", "activation_match", "fleet_merge_regmean", "regmean"),
     "alignment": ("Alignment", "LossFn", "aligned_model", "soft_align", "start_perms"),
     "average": ("fedavg", "interpolate", "weighted_average"),
     "barrier": ("BarrierCurve", "barrier"),
@@ -81,6 +82,7 @@ def __getattr__(name: str) -> Any:
             "fleet_merge": __getattr__("fleet_merge"),
             "activation_match": __getattr__("activation_match"),
             "regmean": __getattr__("regmean"),
+            "fleet_merge_regmean": __getattr__("fleet_merge_regmean"),
         }
     elif name == "Merger":
         value = Callable[..., __getattr__("MergeResult")]

@@ -17,6 +17,7 @@ robot; only permutations, weights and the Gram matrices of the inputs leave it.
   ``alpha`` (RegMean's regulariser) and a ridge towards the weighted average keeps the solve
   stable. Tensors that are no map's
   weight (``log_std``) are averaged.
+- :func:`fleet_merge_regmean`: FLEET-MERGE's alignment (on the robots' data), then RegMean's solve.
 """
 
 from __future__ import annotations
@@ -31,11 +32,12 @@ import torch
 from scipy.optimize import linear_sum_assignment
 
 from fleetmerge.merge.average import weighted_average
+from fleetmerge.merge.fleet_merge import fleet_merge
 from fleetmerge.merge.result import MergeInputError, MergeResult, check_models, normalise_weights
 from fleetmerge.symmetry import moved_fraction
 from fleetmerge.symmetry.spec import AxisPerm, Params, Perms, PermutationSpec, apply_permutation
 
-__all__ = ["Probe", "Trace", "activation_match", "gram", "match_units", "regmean"]
+__all__ = ["Probe", "Trace", "activation_match", "fleet_merge_regmean", "gram", "match_units", "regmean"]
 
 
 @dataclass
@@ -210,6 +212,7 @@ def regmean(
     alpha: float = REGMEAN_ALPHA,
     ridge: float = 1e-4,
     iterations: int = 1,
+    perms: Sequence[Perms] | None = None,
 ) -> MergeResult:
     """Activation matching (unless ``align`` is off), then every 2-D weight and its bias merged by
     least squares on its inputs (see the module).
@@ -219,6 +222,8 @@ def regmean(
             0: a per-input weighted average).
         iterations: passes of alignment and solve; after the first, every model is matched to the
             last merge instead of the reference.
+        perms: each model's permutations from another alignment (e.g. FLEET-MERGE's); then no
+            activations are matched.
         ridge: added to the merged Gram's diagonal, relative to its mean diagonal, pulling the
             solution towards the weighted average where the inputs do not determine it.
     """
@@ -231,19 +236,41 @@ def regmean(
         )
     w = normalise_weights(weights, len(models))
     inputs = [probe(dict(model)).inputs for probe, model in zip(probes, models, strict=True)]
-    if align:
+    match = align and perms is None
+    if match:
         reference, own = _reference(models, w, anchor)
     else:
         own, scores = None, [float("nan")] * len(models)
-        perms = [{n: torch.arange(size) for n, size in spec.sizes.items()} for _ in models]
-    for _ in range(iterations if align else 1):
-        if align:
-            perms, scores = _aligned_perms(spec, models, probes, reference, own)
-        merged, solved = _solve(spec, models, perms, inputs, w, alpha, ridge)
+        fixed = perms or [{n: torch.arange(size) for n, size in spec.sizes.items()} for _ in models]
+        if len(fixed) != len(models):
+            raise MergeInputError(f"{len(fixed)} permutation sets for {len(models)} models")
+    for _ in range(iterations if match else 1):
+        if match:
+            chosen, scores = _aligned_perms(spec, models, probes, reference, own)
+        else:
+            chosen = list(fixed)
+        merged, solved = _solve(spec, models, chosen, inputs, w, alpha, ridge)
         reference, own = merged, None  # the next pass matches every model to the merge
-    info = _info(spec, perms, scores, own, clock) | {"least_squares": solved, "iterations": iterations}
+    info = _info(spec, chosen, scores, own, clock) | {"least_squares": solved, "iterations": iterations}
     info["seconds"] = time.perf_counter() - clock
-    return MergeResult(merged, perms, info)
+    return MergeResult(merged, chosen, info)
+
+
+def fleet_merge_regmean(
+    spec: PermutationSpec,
+    models: Sequence[Mapping[str, torch.Tensor]],
+    weights: Sequence[float] | None = None,
+    *,
+    probes: Sequence[Probe] | None = None,
+    alpha: float = REGMEAN_ALPHA,
+    ridge: float = 1e-4,
+    **align: Any,
+) -> MergeResult:
+    """FLEET-MERGE's alignment (``align``: its options, the robots' losses included), then RegMean's
+    least-squares solve on the aligned models instead of their average."""
+    aligned = fleet_merge(spec, models, weights, **align)
+    result = regmean(spec, models, weights, probes=probes, alpha=alpha, ridge=ridge, perms=aligned.perms)
+    return MergeResult(result.params, result.perms, {"fleet_merge": aligned.info, **result.info})
 
 
 def _solve(

@@ -98,8 +98,13 @@ def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
         if diff:
             raise RunDirError(f"{out} was started with a different configuration (differs in {diff})")
         return
-    if _holds_anything(out):
-        raise RunDirError(f"{out} exists and is not a fleetmerge run directory; choose another --out")
+    if _holds_anything(out) and not (resume and (out / "state").is_dir()):
+        hint = (
+            " (it holds a state/ folder: --resume starts a run there from it)"
+            if (out / "state").is_dir()
+            else ""
+        )
+        raise RunDirError(f"{out} exists and is not a fleetmerge run directory{hint}; choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic({"config": config.to_json(), "versions": versions()}, config_path)
 
