@@ -174,3 +174,30 @@ def test_a_fleet_merges_its_local_policies_by_the_probe_mergers(tmp_path) -> Non
     assert got["oneshot_regmean"]["comm_bytes"] > got["oneshot_activation_match"]["comm_bytes"]
     assert got["oneshot_activation_match"]["comm_bytes"] > got["oneshot_fedavg"]["comm_bytes"]
     assert all(0.0 <= got[m]["score_mean"] <= 1.0 for m in methods)
+
+
+def test_rounds_of_fedavg_after_a_one_shot_merge_start_from_it_and_count_its_bytes(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Issue 28, item 4: ``--rounds-after-merge R`` runs R rounds of FedAvg from each one-shot merge;
+    the method's bytes are the merge's plus the rounds', and the progress bar's total holds."""
+    from fleetmerge.benchmarks.presets import resolve_config
+    from fleetmerge.benchmarks.registry import make_benchmark
+    from fleetmerge.cli.progress import expected_steps
+    from fleetmerge.fleet.seed import Note
+    from fleetmerge.fleet.store import RunStore
+    from fleetmerge.runs.run import run_fleet
+    from tiny import TINY_FLEET
+
+    methods = ("local", "oneshot_fedavg", "oneshot_regmean")
+    config = resolve_config("digits", "smoke", {**TINY_FLEET, "methods": methods, "rounds_after_merge": 2})
+    labels: list[str] = []
+    summary = run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=tmp_path / "c",
+                        progress=labels.append)  # fmt: skip
+    got = summary["methods"]
+    assert set(got) == {*methods, "oneshot_fedavg+fedavg2", "oneshot_regmean+fedavg2"}
+    size = sum(v.numel() * 4 for v in RunStore(tmp_path / "run").params("seed_0/local/robot_0").values())
+    per_round = 2 * config.robots * size  # every robot down and up
+    for merger in ("oneshot_fedavg", "oneshot_regmean"):
+        assert got[f"{merger}+fedavg2"]["comm_bytes"] == got[merger]["comm_bytes"] + 2 * per_round
+    assert len([x for x in labels if not isinstance(x, Note)]) == expected_steps(config)
+    store = RunStore(tmp_path / "run")
+    assert store.record("seed_0/oneshot_regmean+fedavg2/round_0001") is not None

@@ -133,6 +133,13 @@ def _rounds_of_merging(rounds: argparse._ArgumentGroup) -> None:
         help="after the last merge, each robot fine-tunes the merged policy this many steps on its own "
         "data (fleet_merge+finetune; default 0: off)",
     )
+    rounds.add_argument(
+        "--rounds-after-merge",
+        type=int,
+        metavar="R",
+        help="after each one-shot merge, R rounds of FedAvg from it, --local-steps each "
+        "(oneshot_<merger>+fedavg<R>; default 0: off)",
+    )
 
 
 def _training(train: argparse._ArgumentGroup) -> None:
@@ -300,6 +307,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         "start": args.start,
         "seeds": args.seeds or (tuple(range(args.num_seeds)) if getattr(args, "num_seeds", None) else None),
         "finetune_steps": args.finetune_steps,
+        "rounds_after_merge": getattr(args, "rounds_after_merge", None),
         "joint_steps": getattr(args, "joint_steps", None),
         "eval_every": getattr(args, "eval_every", None),
         "round_align_steps": getattr(args, "round_align_steps", None),

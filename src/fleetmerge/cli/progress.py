@@ -36,7 +36,10 @@ def seed_events(config: FleetConfig) -> list[str]:
     events = []
     if "local" in methods or any(m.startswith("oneshot_") for m in methods):
         events += [f"local robot {r}" for r in range(config.robots)]
-    events += [f"one-shot {m.removeprefix('oneshot_')}" for m in methods if m.startswith("oneshot_")]
+    after = config.rounds_after_merge
+    for m in (m for m in methods if m.startswith("oneshot_")):
+        events += [f"one-shot {m.removeprefix('oneshot_')}"]
+        events += [f"{m}+fedavg{after} round {r + 1}/{after}" for r in range(after)]
     for method in (m for m in methods if m in MERGE_METHODS):
         events += [f"{method} round {r + 1}/{config.rounds}" for r in range(config.rounds)]
     return events + ["joint"] * ("joint" in methods)

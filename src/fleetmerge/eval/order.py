@@ -25,7 +25,12 @@ ORDER = (
 def ordered(methods: Mapping[str, Any]) -> list[str]:
     """Method names in reading order (references first, then one-shot, iterative, joint)."""
     rank = {name: i for i, name in enumerate(ORDER)}
-    return sorted(methods, key=lambda name: (rank.get(name, len(ORDER)), name))
+
+    def key(name: str) -> tuple[float, str]:
+        base = name.split("+")[0]  # oneshot_regmean+fedavg3 follows oneshot_regmean
+        return (rank.get(name, rank.get(base, len(ORDER)) + 0.5), name)
+
+    return sorted(methods, key=key)
 
 
 LABELS = {

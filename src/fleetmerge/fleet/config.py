@@ -220,6 +220,9 @@ class FleetConfig:
     """Steps of joint training on the pooled data (0: ``oneshot_steps * robots``)."""
     finetune_steps: int = 0
     """After the last round, each robot fine-tunes the merged FLEET-MERGE policy this long (0: off)."""
+    rounds_after_merge: int = 0
+    """After each one-shot merge, this many rounds of FedAvg from it (``local_steps`` each): the
+    method ``oneshot_<merger>+fedavg<R>`` (0: off)."""
     train: TrainConfig = TrainConfig()
     """Local optimiser settings."""
     server: ServerOptConfig = ServerOptConfig()
@@ -276,7 +279,7 @@ class FleetConfig:
                 "RL robots keep their own Adam across rounds (the RL options' lr); "
                 "--client-opt and --client-lr apply to behaviour cloning"
             )
-        for name in ("oneshot_steps", "joint_steps", "finetune_steps"):
+        for name in ("oneshot_steps", "joint_steps", "finetune_steps", "rounds_after_merge"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0: the default), got {getattr(self, name)}")
         if self.round_align_steps < 0:

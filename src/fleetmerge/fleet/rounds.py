@@ -86,6 +86,14 @@ class Rounds(Generic[F]):
     method: str
     robot_count: int
     device: torch.device | str = "cpu"
+    name: str = ""
+    """What the rounds are stored and reported as, when not ``method`` (rounds of FedAvg after a
+    one-shot merge: ``oneshot_regmean+fedavg3``)."""
+
+    @property
+    def label(self) -> str:
+        """The name the rounds' records and results are stored under."""
+        return self.name or self.method
 
     def initial_params(self) -> Params:
         """The global model of round 0 (and anything the robots need built before it)."""
@@ -161,7 +169,7 @@ def totals(records: list[dict[str, Any]]) -> tuple[int, float]:
 def run_rounds(rounds: Rounds[Any]) -> tuple[Params, dict[str, Any]]:
     """R rounds: the sampled robots step from the global model, the server merges; resumes after the
     last stored round. Returns the final global model and the method's record."""
-    fleet, method, cfg = rounds.fleet, rounds.method, rounds.fleet.config
+    fleet, method, cfg = rounds.fleet, rounds.label, rounds.fleet.config
     global_params = rounds.initial_params()
     records = stored_rounds(fleet.store, lambda r: fleet.key(method, f"round_{r:04d}"), cfg.rounds)
     start_round = len(records)

@@ -50,6 +50,8 @@ class Phases:
     """``merger -> (final global model, record)``: rounds of merging."""
     joint: Callable[[], tuple[Params | None, Record]]
     """One policy trained on what every robot has (the reference)."""
+    after_oneshot: Callable[[str, Record], list[Record]] = lambda method, record: []
+    """What the fleet adds after a one-shot merge (rounds of FedAvg from it)."""
     after_iterative: Callable[[str, Params, Record], list[Record]] = lambda method, params, record: []
     """What the fleet adds after an iterative method (its round metrics, a fine-tuning)."""
     finished: Callable[[Record], None] = lambda record: None
@@ -80,7 +82,8 @@ def run_methods(methods: Sequence[str], phases: Phases) -> SeedResults:
         add(phases.local_result(locals_))
     for method in (*MERGE_METHODS, *PROBE_MERGERS):
         if f"oneshot_{method}" in methods:
-            add(phases.oneshot(method, locals_))
+            record = phases.oneshot(method, locals_)
+            add(record, *phases.after_oneshot(method, record))
     for method in MERGE_METHODS:
         if method in methods:
             params, record = phases.iterative(method)

@@ -24,6 +24,7 @@ from fleetmerge.fleet.phases import (
     UpdateHook,
     build_fleet,
     local_result,
+    run_after_merge,
     run_finetune,
     run_iterative,
     run_joint,
@@ -82,6 +83,9 @@ def run_seed(fleet: Fleet) -> tuple[list[dict[str, Any]], list[dict[str, Any]], 
         local=lambda: run_local(fleet),
         local_result=lambda locals_: local_result(fleet, locals_),
         oneshot=lambda method, locals_: run_oneshot(fleet, method, locals_),
+        after_oneshot=lambda method, record: (
+            [run_after_merge(fleet, method, record)] if fleet.config.rounds_after_merge else []
+        ),
         iterative=lambda method: run_iterative(fleet, method),
         joint=lambda: run_joint(fleet),
         after_iterative=after_iterative,
