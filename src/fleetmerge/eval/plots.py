@@ -127,3 +127,33 @@ def _save(fig: Any, path: Path) -> Path:
     write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
     return path
+
+
+def plot_frontier(runs: Sequence[tuple[str, Mapping[str, Any]]], path: Path) -> Path:
+    """Score against bytes sent (log scale), one panel per run: every method a point with its std
+    over seeds, and joint training's bytes (the pooled data) as a vertical line: the choice a fleet
+    operator makes between bytes and skill."""
+    fig, axes = plt.subplots(1, len(runs), figsize=(6.5 * len(runs), 4.6), squeeze=False)
+    for ax, (name, summary) in zip(axes[0], runs, strict=True):
+        methods = summary["methods"]
+        for i, m in enumerate(ordered(methods)):
+            if m in ("local", "joint") or not methods[m]["comm_bytes"]:
+                continue
+            result = methods[m]
+            ax.errorbar(result["comm_bytes"], result["score_mean"], yerr=result["score_std"], fmt="o",
+                        capsize=3, label=label(m), color=f"C{i % 10}")  # fmt: skip
+        for ref, style in (("joint", "--"), ("local", ":")):
+            if ref in methods:
+                ax.axhline(methods[ref]["score_mean"], color="gray", linestyle=style, linewidth=1)
+                ax.annotate(ref, (0.01, methods[ref]["score_mean"]), xycoords=("axes fraction", "data"),
+                            fontsize=7, va="bottom")  # fmt: skip
+        if "joint" in methods and methods["joint"]["comm_bytes"]:
+            ax.axvline(methods["joint"]["comm_bytes"], color="gray", linewidth=1)
+            ax.annotate("pooled data", (methods["joint"]["comm_bytes"], 0.02), fontsize=7, rotation=90)
+        ax.set_xscale("log")
+        ax.set_xlabel("bytes sent (all robots, up and down)")
+        ax.set_ylabel("score (mean over tasks)")
+        ax.set_ylim(-0.02, 1.05)
+        ax.set_title(name, fontsize=9)
+        ax.legend(fontsize=6, loc="lower right")
+    return _save(fig, path)

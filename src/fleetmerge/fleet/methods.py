@@ -48,6 +48,10 @@ class FleetMethod:
     """It can align each robot's update on that robot's data (FLEET-MERGE's data objective)."""
     probes: bool = False
     """It reads each robot's data through a probe (``MergeContext.probes``)."""
+    reference_down: bool = False
+    """It sends a reference policy to every robot before they align (activation matching)."""
+    grams: bool = False
+    """Each robot sends the Gram matrices of its layers' inputs (a least-squares merge)."""
 
 
 def _fleet_merge_options(context: MergeContext) -> dict[str, Any]:
@@ -61,21 +65,22 @@ def _fleet_merge_options(context: MergeContext) -> dict[str, Any]:
     }
 
 
+def _probe_options(context: MergeContext) -> dict[str, Any]:
+    return {"probes": context.probes, "anchor": context.anchor}
+
+
 METHODS: Mapping[str, FleetMethod] = {
     "fedavg": FleetMethod("fedavg", lambda context: {}),
     "git_rebasin": FleetMethod("git_rebasin", lambda context: {"seed": context.seed}),
     "fleet_merge": FleetMethod("fleet_merge", _fleet_merge_options, data_alignment=True),
-    "activation_match": FleetMethod(
-        "activation_match", lambda context: {"probes": context.probes, "anchor": context.anchor}, probes=True
-    ),
-    "regmean": FleetMethod(
-        "regmean", lambda context: {"probes": context.probes, "anchor": context.anchor}, probes=True
-    ),
+    "activation_match": FleetMethod("activation_match", _probe_options, probes=True, reference_down=True),
+    "regmean": FleetMethod("regmean", _probe_options, probes=True, reference_down=True, grams=True),
     "fleet_merge_regmean": FleetMethod(
         "fleet_merge_regmean",
         lambda context: {**_fleet_merge_options(context), "probes": context.probes},
         data_alignment=True,
         probes=True,
+        grams=True,
     ),
 }
 """Merge method name -> how a fleet runs it."""

@@ -22,7 +22,7 @@ import torch
 from fleetmerge.data import dataset_info
 from fleetmerge.fleet.benchmark import Benchmark, FleetData
 from fleetmerge.fleet.config import FleetConfig
-from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, merge_models, uses_probes
+from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, fleet_method, merge_models, uses_probes
 from fleetmerge.fleet.robot import (
     Robot,
     RoundConfig,
@@ -260,8 +260,9 @@ def probe_bytes(fleet: Fleet, method: str, robots: int) -> int:
     """What a probe merger moves beyond each robot's upload and the merge's download: the reference
     policy down to every robot (activation matching; FLEET-MERGE's alignment counts its own), and
     each robot's Gram matrices up (float32) for a least-squares merge."""
-    extra = robots * fleet.param_bytes if method in ("activation_match", "regmean") else 0
-    if method in ("regmean", "fleet_merge_regmean"):
+    chosen = fleet_method(method)
+    extra = robots * fleet.param_bytes if chosen.reference_down else 0
+    if chosen.grams:
         core = RecurrentCore(fleet.benchmark.policy_config())
         grams = sum((v.shape[1] + 1) ** 2 for v in core.state_dict().values() if v.dim() == 2)
         extra += robots * 4 * grams
