@@ -71,7 +71,9 @@ def build_parser() -> Parser:
     combine.add_argument("--out", type=Path, required=True, help="the combined run directory (new)")
     from fleetmerge.cli.collect import add_collect_parser
     from fleetmerge.cli.flower import add_flower_parser
+    from fleetmerge.cli.merge import add_merge_parser
 
+    add_merge_parser(sub)
     add_collect_parser(sub)
     add_flower_parser(sub, add_fleet_options)
     return parser
@@ -265,6 +267,10 @@ def _main(words: list[str]) -> int:
         from fleetmerge.cli.flower import command_flower
 
         return command_flower(args)
+    if args.command == "merge":
+        from fleetmerge.cli.merge import command_merge
+
+        return command_merge(args)
     if args.command == "collect":
         from fleetmerge.cli.collect import command_collect
         from fleetmerge.data.cache import default_cache

@@ -34,7 +34,7 @@ from fleetmerge.fleet.phases import (
 from fleetmerge.fleet.rounds import round_metrics
 from fleetmerge.fleet.seed import STARTED, Phases, run_methods, score_line
 from fleetmerge.fleet.store import RunStore
-from fleetmerge.policies import write_json_atomic, write_text_atomic
+from fleetmerge.policies import save_policy, write_json_atomic, write_text_atomic
 from fleetmerge.runs.extend import earlier_wall_s, prepare_extension
 from fleetmerge.runs.processes import bound_cpu_heap, run_seeds_in_processes, seed_progress
 from fleetmerge.runs.rundir import (
@@ -94,12 +94,47 @@ def run_seed(fleet: Fleet) -> tuple[list[dict[str, Any]], list[dict[str, Any]], 
     fleet.progress(STARTED)
     done = run_methods(fleet.config.methods, phases)
     results, locals_, merged = done.results, done.locals_, done.merged
+    save_final_policies(fleet, results, locals_, merged)
     barriers: dict[str, Any] = {}
     if len(locals_) >= 2:
         barriers = fleet.store.computed(
             fleet.key("barriers", "result"), lambda: fleet_barriers(fleet, locals_, merged)
         )
     return results, metrics, barriers
+
+
+def final_params(fleet: Fleet, method: str, merged: dict[str, Params]) -> Params | None:
+    """The weights a method of this seed ended with: its last round, its one-shot merge, or joint
+    training's model (``None`` for a method that leaves one copy per robot)."""
+    if method in merged:
+        return merged[method]
+    store = fleet.store
+    for name in (
+        fleet.key(method, "result"),
+        fleet.key(method, f"round_{fleet.config.rounds_after_merge - 1:04d}"),
+    ):
+        if (store.root / f"{name}.safetensors").exists():
+            return store.params(name, fleet.device)
+    return None
+
+
+def save_final_policies(
+    fleet: Fleet, results: list[dict[str, Any]], locals_: list[Params], merged: dict[str, Params]
+) -> None:
+    """Every method's final policy as a loadable policy directory (``fleetmerge.policies.load_policy``):
+    ``policies/seed_<s>/<method>/`` and each robot's own ``policies/seed_<s>/local/robot_<i>/`` (with
+    its sample count, which ``fleetmerge merge`` weighs it by), with the fleet's normalisers."""
+    root = fleet.store.root.parent / "policies" / f"seed_{fleet.seed}"
+    about = {"benchmark": fleet.config.benchmark, "seed": fleet.seed}
+    for robot, own in zip(fleet.robots, locals_, strict=False):
+        where = root / "local" / f"robot_{robot.robot}"
+        meta = {**about, "method": "local", "robot": robot.robot, "num_samples": robot.num_samples}
+        save_policy(fleet.policy(own), where, meta)
+    for record in results:
+        method = record["method"]
+        params = None if method == "local" else final_params(fleet, method, merged)
+        if params is not None:
+            save_policy(fleet.policy(params), root / method, {**about, "method": method})
 
 
 def summarise(
