@@ -80,6 +80,11 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
             "options": {"tasks": "mt50", "episodes": 20, "eval_episodes": 5, "hidden": 64},
         },
     },
+    # your own demonstrations (--data): the robots are the files, counted by resolve_config
+    "hdf5": {
+        "smoke": {"rounds": 2, "local_steps": 20, "seeds": (0,), "align": AlignConfig(steps=10)},
+        "default": {"rounds": 10, "local_steps": 50, "seeds": (0, 1, 2), "eval_every": 5},
+    },
     "tools": {
         # one task, two tools, a handful of demonstrations: the whole run (collection included)
         # takes a few minutes on one CPU core (docs/notes/tools.md)
@@ -268,4 +273,8 @@ def resolve_config(benchmark: str, preset: str, overrides: Mapping[str, Any]) ->
     base = FleetConfig(benchmark=benchmark, preset=preset)
     values = {**PRESETS[benchmark][preset], **{k: v for k, v in overrides.items() if v is not None}}
     options = {**dict(PRESETS[benchmark][preset].get("options", {})), **dict(overrides.get("options") or {})}
+    if benchmark == "hdf5" and "robots" not in values:  # one robot per file of --data
+        from fleetmerge.benchmarks.files import data_files
+
+        values["robots"] = len(data_files(str(options.get("data", ""))))
     return replace(base, **{**values, "options": options})

@@ -13,6 +13,7 @@ def make_benchmark(config: FleetConfig) -> Benchmark:
     """The benchmark ``config`` names, built with its options; an unknown name or option raises
     ``ValueError`` listing the valid ones."""
     from fleetmerge.benchmarks.digits import DigitsFleet
+    from fleetmerge.benchmarks.hdf5 import HDF5Fleet
     from fleetmerge.benchmarks.linear import LinearFleet
     from fleetmerge.benchmarks.metaworld import MetaWorldFleet
     from fleetmerge.benchmarks.tools import ToolsFleet
@@ -22,6 +23,7 @@ def make_benchmark(config: FleetConfig) -> Benchmark:
         "digits": DigitsFleet,
         "metaworld": MetaWorldFleet,
         "tools": ToolsFleet,
+        "hdf5": HDF5Fleet,
     }
     if config.benchmark not in registry:
         raise ValueError(f"unknown benchmark {config.benchmark!r}; choose one of {sorted(registry)}")

@@ -94,6 +94,15 @@ def _what_to_run(what: argparse._ArgumentGroup) -> None:
         help="the benchmark's tasks: metaworld mt10, mt50 or names a,b,... (one robot per task unless "
         "--robots says otherwise); the same as --option tasks=...",
     )
+    what.add_argument(
+        "--data",
+        help="--benchmark hdf5: your demonstrations, one robomimic-layout HDF5 file per robot (a "
+        "directory of *.hdf5, or files a.hdf5,b.hdf5); the same as --option data=...",
+    )
+    what.add_argument(
+        "--obs-keys", help="--benchmark hdf5: observation keys, comma-separated (default: every key)"
+    )
+    what.add_argument("--filter-key", help="--benchmark hdf5: robomimic's mask/<key> of the training demos")
     what.add_argument("--robots", type=int, help="robots in the fleet (the preset's)")
     seeds = what.add_mutually_exclusive_group()
     seeds.add_argument(
@@ -297,6 +306,17 @@ def _align_on_robot(objective: str | None) -> bool | None:
     return None if objective is None else objective == "data"
 
 
+def _own_data(args: argparse.Namespace, options: dict[str, object]) -> None:
+    """``--data``, ``--obs-keys`` and ``--filter-key`` as the hdf5 benchmark's options."""
+    given = {key: getattr(args, flag, None) for key, flag in
+             (("data", "data"), ("obs_keys", "obs_keys"), ("filter_key", "filter_key"))}  # fmt: skip
+    given = {k: v for k, v in given.items() if v is not None}
+    if given and args.benchmark != "hdf5":
+        flags = ", ".join("--" + k.replace("_", "-") for k in given)
+        raise ValueError(f"{flags} read your own demonstrations: add --benchmark hdf5")
+    options.update(given)
+
+
 def config_from_args(args: argparse.Namespace) -> FleetConfig:
     overrides = {
         "methods": args.methods,
@@ -327,6 +347,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
                 from fleetmerge.envs.metaworld import resolve_tasks
 
                 overrides["robots"] = len(resolve_tasks(args.tasks))
+        _own_data(args, overrides["options"])
         config = resolve_config(args.benchmark, args.preset, overrides)
         if getattr(args, "align_steps", None) is not None:
             config = replace(config, align=replace(config.align, steps=args.align_steps))

@@ -192,6 +192,32 @@ def read_episodes(path: str | Path, *, obs_keys: Sequence[str] | None = None) ->
     return episodes
 
 
+def demo_names(path: str | Path) -> list[str]:
+    """The ``demo_<i>`` groups of ``path`` in the order :func:`read_episodes` reads them."""
+    path = Path(path)
+    with _open(path) as f:
+        return [name for _, name, _ in _demos(_data_group(path, f))]
+
+
+def filter_keys(path: str | Path) -> dict[str, list[str]]:
+    """robomimic's filter keys of ``path``: ``mask/<key>`` -> the demo names it lists (``{}`` when
+    the file has none). A name the file does not hold is a ``DatasetError``."""
+    path = Path(path)
+    with _open(path) as f:
+        names = {name for _, name, _ in _demos(_data_group(path, f))}
+        mask = f.get("mask")
+        if not isinstance(mask, h5py.Group):
+            return {}
+        out = {}
+        for key, listed in mask.items():
+            demos = [n.decode() if isinstance(n, bytes) else str(n) for n in listed[()]]
+            missing = sorted(set(demos) - names)
+            if missing:
+                raise DatasetError(f"{path}: mask/{key} lists {missing[:3]}, which the file does not hold")
+            out[key] = demos
+        return out
+
+
 def dataset_info(path: str | Path) -> DatasetInfo:
     """Describe ``path`` from its attributes and dataset shapes, without reading the arrays."""
     path = Path(path)

@@ -1,0 +1,36 @@
+"""The files of ``--benchmark hdf5``'s robots (torch-free: the command line counts them before
+anything is built)."""
+
+from __future__ import annotations
+
+import glob
+from pathlib import Path
+
+__all__ = ["data_files"]
+
+
+def data_files(data: str) -> list[Path]:
+    """The robots' files: the sorted ``*.hdf5`` (and ``*.h5``) of a directory, or comma-separated
+    files and globs in the order given."""
+    if not data:
+        raise ValueError("the hdf5 benchmark needs its data: --data DIR or --data a.hdf5,b.hdf5")
+    root = Path(data)
+    if root.is_dir():
+        files = sorted([*root.glob("*.hdf5"), *root.glob("*.h5")])
+        if not files:
+            raise ValueError(f"{root} holds no *.hdf5 or *.h5 files: one file per robot")
+        return files
+    files = []
+    for part in (p.strip() for p in data.split(",") if p.strip()):
+        matched = sorted(glob.glob(part)) if any(c in part for c in "*?[") else [part]
+        if not matched:
+            raise ValueError(f"--data {part!r} matches no file")
+        files += [Path(m) for m in matched]
+    for f in files:
+        if not f.is_file():
+            raise ValueError(f"--data names {f}, which is not a file")
+    if len({f.stem for f in files}) != len(files):
+        raise ValueError(
+            f"--data names files with the same name {[f.name for f in files]}: tasks are named by file"
+        )
+    return files
