@@ -36,6 +36,7 @@ from fleetmerge.merge.fleet_merge import fleet_merge
 from fleetmerge.merge.result import MergeInputError, MergeResult, check_models, normalise_weights
 from fleetmerge.symmetry import moved_fraction
 from fleetmerge.symmetry.spec import AxisPerm, Params, Perms, PermutationSpec, apply_permutation
+from fleetmerge.threads import with_cpu_threads
 
 __all__ = ["Probe", "Trace", "activation_match", "fleet_merge_regmean", "gram", "match_units", "regmean"]
 
@@ -140,6 +141,7 @@ def _checked(
     return probes
 
 
+@with_cpu_threads
 def activation_match(
     spec: PermutationSpec,
     models: Sequence[Mapping[str, torch.Tensor]],
@@ -201,6 +203,7 @@ def _input_index(spec: PermutationSpec, key: str, perms: Perms, width: int) -> t
     return torch.cat([index, torch.tensor([width])])
 
 
+@with_cpu_threads
 def regmean(
     spec: PermutationSpec,
     models: Sequence[Mapping[str, torch.Tensor]],
@@ -256,6 +259,7 @@ def regmean(
     return MergeResult(merged, chosen, info)
 
 
+@with_cpu_threads
 def fleet_merge_regmean(
     spec: PermutationSpec,
     models: Sequence[Mapping[str, torch.Tensor]],
