@@ -113,3 +113,29 @@ def test_a_run_writes_its_policies_and_fleetmerge_merge_merges_them(
     with pytest.raises(SystemExit, match="not a readable fleetmerge policy"):
         main(["merge", str(robots[0]), str(tmp_path / "broken"), "--out", str(tmp_path / "m4")])
     assert not (tmp_path / "m3").exists() and not (tmp_path / "m4").exists()
+
+
+def test_a_run_logs_its_records_for_tensorboard(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 29, item 6: ``--log tensorboard`` writes the rows of metrics.jsonl as TensorBoard
+    scalars, read back here by TensorBoard's own reader."""
+    import json
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = tmp_path / "run"
+    assert main(["run", "--benchmark", "digits", "--preset", "smoke", "--methods", "local,fedavg", "--seeds", "0",
+                 "--rounds", "2", "--eval-every", "1", "--jobs", "1", "--cache", str(tmp_path / "c"),
+                 "--out", str(out), "--log", "tensorboard"]) == 0  # fmt: skip
+    assert "tensorboard --logdir" in capsys.readouterr().out
+    events = EventAccumulator(str(out / "tensorboard" / "seed_0"))
+    events.Reload()
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    for row in rows:
+        logged = {e.step: e.value for e in events.Scalars("fedavg/eval/score_mean")}
+        assert logged[row["round"] + 1] == pytest.approx(row["eval/score_mean"], rel=1e-6)
+    final = events.Scalars("final/local/score_mean")[0].value
+    assert final == pytest.approx(
+        json.loads((out / "summary.json").read_text())["methods"]["local"]["per_seed"][0]
+    )
+    with pytest.raises(SystemExit, match="choose one of"):
+        main(["run", "--preset", "smoke", "--out", str(tmp_path / "x"), "--log", "nope"])

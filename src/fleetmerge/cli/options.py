@@ -299,6 +299,14 @@ def _output_and_machine(out: argparse._ArgumentGroup) -> None:
     out.add_argument(
         "-v", "--verbose", action="store_true", help="log at INFO level (default: warnings only)"
     )
+    out.add_argument(
+        "--log",
+        action="append",
+        default=[],
+        metavar="LOGGER",
+        help="also write the run's records for an experiment logger when it ends: tensorboard "
+        "(into <out>/tensorboard; needs the tensorboard package)",
+    )
 
 
 def _align_on_robot(objective: str | None) -> bool | None:

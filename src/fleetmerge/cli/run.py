@@ -87,6 +87,7 @@ def command_run(args: argparse.Namespace) -> int:
 
     out = args.out or Path("runs") / f"{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
     benchmark = _checked_benchmark(config, args)
+    loggers = _checked_loggers(args)
     rl = benchmark is None
     jobs = 1 if rl else resolve_jobs(args.jobs, len(config.seeds), args.threads or 1)
     _interrupt_on_sigterm()
@@ -103,7 +104,25 @@ def command_run(args: argparse.Namespace) -> int:
         )
     print(format_table(summary))
     print(f"\nreport: {out / 'report.md'}   summary: {out / 'summary.json'}")
+    if loggers:
+        from fleetmerge.runs.logs import write_logs
+
+        for folder in write_logs(out, loggers):
+            print(f"logs: {folder}   (tensorboard --logdir {folder})")
     return 0
+
+
+def _checked_loggers(args: argparse.Namespace) -> list[str]:
+    """``--log``'s loggers, each known and installed (refused before anything starts)."""
+    kinds = [k.strip() for given in getattr(args, "log", []) for k in given.split(",") if k.strip()]
+    if kinds:
+        from fleetmerge.runs.logs import check_loggers
+
+        try:
+            check_loggers(kinds)
+        except ValueError as err:
+            raise SystemExit(f"fleetmerge run: {err}") from None
+    return kinds
 
 
 def _checked_benchmark(config: FleetConfig, args: argparse.Namespace) -> Benchmark | None:
