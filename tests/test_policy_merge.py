@@ -105,6 +105,13 @@ def test_a_run_writes_its_policies_and_fleetmerge_merge_merges_them(
                           _acts(saved, OBS[..., :1].expand(4, 6, saved.config.obs_dim).contiguous()),
                           atol=1e-5)  # fmt: skip
     assert "merged 3 policies by fedavg" in capsys.readouterr().out
+    # the merged file scores on the run's benchmark what the run's one-shot FedAvg scored
+    assert main(["evaluate", str(out), "--policy", str(tmp_path / "m"), "--cache", str(tmp_path / "c")]) == 0
+    printed = capsys.readouterr().out
+    import json
+
+    expected = json.loads((out / "summary.json").read_text())["methods"]["oneshot_fedavg"]["per_seed"][0]
+    assert f"{expected:.3f}" in printed.split("mean ± std")[0]
     assert main(["merge", *map(str, robots), "--out", str(tmp_path / "m2")]) == 0  # data-free FLEET-MERGE
     save_policy(_policy(), tmp_path / "other")
     with pytest.raises(SystemExit, match="another architecture"):

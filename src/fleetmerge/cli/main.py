@@ -120,7 +120,15 @@ def _add_evaluate_parser(sub: Any) -> None:
         help="score a finished run's policies again with more evaluation episodes per task",
     )
     evaluate.add_argument("run_dirs", type=Path, nargs="+")
-    evaluate.add_argument("--episodes", type=int, required=True, help="evaluation episodes per task")
+    evaluate.add_argument(
+        "--policy",
+        type=Path,
+        help="score this saved policy directory (e.g. fleetmerge merge's) on the run's benchmark and "
+        "seeds, instead of the run's own policies",
+    )
+    evaluate.add_argument(
+        "--episodes", type=int, help="evaluation episodes per task (required but with --policy)"
+    )
     evaluate.add_argument(
         "--first-episode",
         type=int,
@@ -180,6 +188,10 @@ def command_evaluate(args: argparse.Namespace) -> int:
     from fleetmerge.runs.processes import SeedProcessError
     from fleetmerge.runs.rescore import HEADER, episodes_label, rescore_run, rows, write_page
 
+    if args.policy is not None:
+        return _score_policy(args)
+    if args.episodes is None:
+        raise SystemExit("fleetmerge evaluate: --episodes N (evaluation episodes per task) is required")
     results = []
     try:
         for run_dir in args.run_dirs:
@@ -210,6 +222,31 @@ def command_evaluate(args: argparse.Namespace) -> int:
         command += f" --methods {','.join(args.methods)}" if args.methods else ""
         command += f" --out {args.out} --title {shlex.quote(args.title)}"
         print(write_page(results, args.out, args.title, command))
+    return 0
+
+
+def _score_policy(args: argparse.Namespace) -> int:
+    """``fleetmerge evaluate RUN --policy DIR``: a saved policy on the run's benchmark, seed by seed."""
+    import numpy as np
+
+    from fleetmerge.benchmarks.registry import make_benchmark
+    from fleetmerge.data.cache import default_cache
+    from fleetmerge.eval.report import plain_table
+    from fleetmerge.runs.rescore import score_policy
+
+    table = []
+    for run_dir in args.run_dirs:
+        try:
+            result = score_policy(run_dir, args.policy, cache_dir=args.cache or default_cache(),
+                                  make_benchmark=make_benchmark, episodes=args.episodes,
+                                  first_episode=args.first_episode)  # fmt: skip
+        except (FileNotFoundError, ValueError) as err:
+            raise SystemExit(f"fleetmerge evaluate: {err}") from None
+        for seed, per_task in result["per_seed"].items():
+            table.append([run_dir.name, str(seed), f"{float(np.mean(list(per_task.values()))):.3f}"])
+        table.append([run_dir.name, "mean ± std", f"{result['score_mean']:.3f} ± {result['score_std']:.3f}"])
+    print(f"policy {args.policy}")
+    print(plain_table(["run", "seed", "score"], table))
     return 0
 
 

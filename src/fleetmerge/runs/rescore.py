@@ -157,6 +157,43 @@ def _rescoring_benchmark(
     return int(base.eval_episodes), make_benchmark(replace(config, options=options))
 
 
+def score_policy(
+    run_dir: Path,
+    policy_dir: Path,
+    *,
+    cache_dir: Path,
+    make_benchmark: Callable[[FleetConfig], Benchmark],
+    episodes: int | None = None,
+    first_episode: int = 0,
+) -> dict[str, Any]:
+    """A saved policy (``fleetmerge merge``'s, or any ``policies/`` directory) scored on the benchmark
+    of the run in ``run_dir``, seed by seed (each seed's data and evaluation episodes): ``{"per_seed":
+    {seed: {task: score}}, "score_mean", "score_std"}``. ``episodes`` / ``first_episode`` score other
+    evaluation episodes, as :func:`rescore_run` does."""
+    from fleetmerge.policies import load_policy
+    from fleetmerge.runs.rundir import read_run_config
+
+    config = read_run_config(run_dir)
+    if episodes is None:
+        benchmark = make_benchmark(config)
+    else:
+        _, benchmark = _rescoring_benchmark(config, make_benchmark, episodes, first_episode)
+    policy = load_policy(policy_dir)
+    wanted = benchmark.policy_config()
+    if (policy.config.obs_dim, policy.config.action_dim) != (wanted.obs_dim, wanted.action_dim):
+        raise ValueError(
+            f"{policy_dir} reads {policy.config.obs_dim} observation features and writes "
+            f"{policy.config.action_dim} actions; {run_dir}'s benchmark has {wanted.obs_dim} and "
+            f"{wanted.action_dim}: score it on a run of its own benchmark"
+        )
+    per_seed = {}
+    for seed in config.seeds:
+        data = benchmark.prepare(cache_dir, seed)
+        per_seed[seed] = benchmark.evaluate(policy, sorted(data.task_owner), data)
+    means = [float(np.mean(list(s.values()))) for s in per_seed.values()]
+    return {"per_seed": per_seed, "score_mean": float(np.mean(means)), "score_std": float(np.std(means))}
+
+
 def episodes_label(episodes: int, first_episode: int = 0) -> str:
     """The name a re-scoring is stored under: ``episodes_<n>``, or ``episodes_<n>_from_<first>``."""
     return f"episodes_{episodes}" + (f"_from_{first_episode}" if first_episode else "")
