@@ -126,6 +126,16 @@ def _reference(
     return models[own], own
 
 
+def _on_cpu(model: Mapping[str, torch.Tensor]) -> Params:
+    """``model`` on the CPU, where the assignments and the least-squares solves run."""
+    return {k: v.detach().cpu() for k, v in model.items()}
+
+
+def _on(device: torch.device, result: MergeResult) -> MergeResult:
+    """``result`` with its weights on ``device`` (the models' own)."""
+    return MergeResult({k: v.to(device) for k, v in result.params.items()}, result.perms, result.info)
+
+
 def _checked(
     spec: PermutationSpec,
     models: Sequence[Mapping[str, torch.Tensor]],
@@ -163,12 +173,15 @@ def activation_match(
     """
     clock = time.perf_counter()
     probes = _checked(spec, models, probes, anchor)
+    device = next(iter(models[0].values())).device
+    models = [_on_cpu(m) for m in models]
+    anchor = None if anchor is None else _on_cpu(anchor)
     w = normalise_weights(weights, len(models))
     reference, own = _reference(models, w, anchor)
     perms, scores = _aligned_perms(spec, models, probes, reference, own)
     aligned = [apply_permutation(spec, p, m) for p, m in zip(perms, models, strict=True)]
     info = _info(spec, perms, scores, own, clock)
-    return MergeResult(weighted_average(aligned, w), perms, info)
+    return _on(device, MergeResult(weighted_average(aligned, w), perms, info))
 
 
 def _info(
@@ -237,6 +250,9 @@ def regmean(
             f"regmean needs alpha in [0, 1], ridge >= 0 and iterations >= 1, got alpha={alpha}, "
             f"ridge={ridge}, iterations={iterations}"
         )
+    device = next(iter(models[0].values())).device
+    models = [_on_cpu(m) for m in models]
+    anchor = None if anchor is None else _on_cpu(anchor)
     w = normalise_weights(weights, len(models))
     inputs = [probe(dict(model)).inputs for probe, model in zip(probes, models, strict=True)]
     match = align and perms is None
@@ -256,7 +272,7 @@ def regmean(
         reference, own = merged, None  # the next pass matches every model to the merge
     info = _info(spec, chosen, scores, own, clock) | {"least_squares": solved, "iterations": iterations}
     info["seconds"] = time.perf_counter() - clock
-    return MergeResult(merged, chosen, info)
+    return _on(device, MergeResult(merged, chosen, info))
 
 
 @with_cpu_threads

@@ -95,7 +95,7 @@ def _recurrent(core: RecurrentCore, x: torch.Tensor, trace: Trace, rows: Rows) -
     for layer in range(core.config.layers):
         w_ih, w_hh = weights[f"weight_ih_l{layer}"], weights[f"weight_hh_l{layer}"]
         b_ih, b_hh = weights[f"bias_ih_l{layer}"], weights[f"bias_hh_l{layer}"]
-        h = torch.zeros(batch, hidden, dtype=x.dtype)
+        h = torch.zeros(batch, hidden, dtype=x.dtype, device=x.device)
         c = torch.zeros_like(h)
         hs, cs, previous = [], [], []
         for t in range(steps):
