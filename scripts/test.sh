@@ -11,7 +11,7 @@ PY=${PYTHON:-python3}
 # shellcheck disable=SC1091
 . .venv/bin/activate
 python -m pip install --quiet --upgrade pip
-python -m pip install --quiet -e ".[test,tools,metaworld,flower,rl,log]"
+python -m pip install --quiet -e ".[test,tools,metaworld,flower,rl,log,lerobot]"
 
 ruff check src tests perf examples
 ruff format --check src tests perf examples

@@ -9,16 +9,24 @@ from pathlib import Path
 __all__ = ["data_files"]
 
 
+def _lerobot(path: Path) -> bool:
+    return (path / "meta" / "info.json").is_file()
+
+
 def data_files(data: str) -> list[Path]:
-    """The robots' files: the sorted ``*.hdf5`` (and ``*.h5``) of a directory, or comma-separated
-    files and globs in the order given."""
+    """The robots' sources: the sorted ``*.hdf5`` / ``*.h5`` files and LeRobot dataset folders of a
+    directory, or comma-separated files, folders and globs in the order given."""
     if not data:
         raise ValueError("the hdf5 benchmark needs its data: --data DIR or --data a.hdf5,b.hdf5")
     root = Path(data)
-    if root.is_dir():
-        files = sorted([*root.glob("*.hdf5"), *root.glob("*.h5")])
+    if root.is_dir() and not _lerobot(root):
+        files = sorted(
+            [*root.glob("*.hdf5"), *root.glob("*.h5"), *(d for d in root.iterdir() if _lerobot(d))]
+        )
         if not files:
-            raise ValueError(f"{root} holds no *.hdf5 or *.h5 files: one file per robot")
+            raise ValueError(
+                f"{root} holds no *.hdf5 or *.h5 files and no LeRobot datasets: one file or dataset per robot"
+            )
         return files
     files = []
     for part in (p.strip() for p in data.split(",") if p.strip()):
@@ -27,8 +35,10 @@ def data_files(data: str) -> list[Path]:
             raise ValueError(f"--data {part!r} matches no file")
         files += [Path(m) for m in matched]
     for f in files:
-        if not f.is_file():
-            raise ValueError(f"--data names {f}, which is not a file")
+        if not (f.is_file() or _lerobot(f)):
+            raise ValueError(
+                f"--data names {f}, which is neither a file nor a LeRobot dataset (meta/info.json)"
+            )
     if len({f.stem for f in files}) != len(files):
         raise ValueError(
             f"--data names files with the same name {[f.name for f in files]}: tasks are named by file"

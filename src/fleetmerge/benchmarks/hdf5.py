@@ -34,10 +34,63 @@ from fleetmerge.data import (
     read_episodes,
     write_episodes,
 )
+from fleetmerge.data.lerobot import is_lerobot, lerobot_features, read_lerobot
 from fleetmerge.fleet.benchmark import FleetData, LossKind, RobotDataset, dataset_key
 from fleetmerge.policies import PolicyConfig, RecurrentPolicy
 
 __all__ = ["HDF5Fleet"]
+
+
+def _stamp(path: Path) -> dict[str, object]:
+    """What names a source's cached copy: its path, and the size and time of every file in it."""
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    stats = [(f.name if f == path else str(f.relative_to(path)), f.stat().st_size, f.stat().st_mtime_ns)
+             for f in files]  # fmt: skip
+    return {"source": str(path.resolve()), "files": stats}
+
+
+@dataclass(frozen=True)
+class _Source:
+    """What a robot's source holds, from its metadata (an HDF5 file or a LeRobot dataset)."""
+
+    path: Path
+    shapes: dict[str, tuple[int, ...]]
+    """Observation key -> its per-step shape."""
+    defaults: list[str]
+    """The keys read when none are chosen: every key of a file; a LeRobot dataset's low-dimensional
+    ``observation.*`` features (its videos and images are left out)."""
+    action_dim: int
+    demos: list[str]
+    """Its episodes, in read order."""
+    masks: dict[str, list[str]]
+    """robomimic filter keys (none in a LeRobot dataset)."""
+
+    @property
+    def lerobot(self) -> bool:
+        return is_lerobot(self.path)
+
+    def episodes(self, keys: Sequence[str]) -> list[Episode]:
+        if self.lerobot:
+            return read_lerobot(self.path, obs_keys=keys)
+        return read_episodes(self.path, obs_keys=keys)
+
+
+def _source(path: Path) -> _Source:
+    if not is_lerobot(path):
+        info = dataset_info(path)
+        return _Source(path, dict(info.obs_shapes), list(info.obs_keys), info.action_dim, demo_names(path),
+                       filter_keys(path))  # fmt: skip
+    features = lerobot_features(path)
+    shapes = {
+        k: tuple(int(n) for n in f.get("shape", []))
+        for k, f in features.items()
+        if k.startswith("observation.")
+    }
+    low = [k for k, f in features.items() if k.startswith("observation.")
+           and f.get("dtype") not in ("image", "video") and len(shapes[k]) <= 1]  # fmt: skip
+    episodes = read_lerobot(path, obs_keys=low)
+    demos = [f"episode_{ep.attrs['episode_index']}" for ep in episodes]
+    return _Source(path, shapes, low, int(features["action"]["shape"][0]), demos, {})
 
 
 @dataclass
@@ -70,67 +123,68 @@ class HDF5Fleet:
     window_starts: Literal["all", "episode"] = "all"
     loss_kind: LossKind = "mse"
     _widths: tuple[int, int] | None = field(default=None, repr=False)
+    _sources: list[_Source] = field(default_factory=list, repr=False)
 
     def __post_init__(self) -> None:
         files = data_files(self.data)
         if self.robots not in (0, len(files)):
-            raise ValueError(f"--robots {self.robots}, but --data holds {len(files)} files (one per robot)")
+            raise ValueError(f"--robots {self.robots}, but --data holds {len(files)} sources (one per robot)")
         self.robots = len(files)
         if not 0.0 < self.valid_fraction < 1.0:
             raise ValueError(f"valid_fraction must lie in (0, 1), got {self.valid_fraction}")
         if self.seq_length < 1 or self.hidden < 1:
             raise ValueError(f"seq_length and hidden must be >= 1, got {self.seq_length}, {self.hidden}")
+        self._sources = [_source(path) for path in files]
         widths = set()
-        for path in files:  # refused before anything is written: keys, filters, one width (metadata only)
-            info = dataset_info(path)
-            keys = self.keys(path)
-            self._split(path)
-            widths.add((sum(int(np.prod(info.obs_shapes[k] or (1,))) for k in keys), info.action_dim))
+        for source in self._sources:  # refused before anything is written: keys, filters, one width
+            keys = self.keys(source)
+            self._split(source)
+            widths.add((sum(int(np.prod(source.shapes[k] or (1,))) for k in keys), source.action_dim))
         if len(widths) > 1:
             raise DatasetError(
-                f"the files' (observation, action) widths differ, {sorted(widths)}: one policy reads "
+                f"the sources' (observation, action) widths differ, {sorted(widths)}: one policy reads "
                 "them all; choose the same --obs-keys in every file"
             )
+        self._widths = widths.pop()
 
     @property
     def window(self) -> int:
         return self.seq_length
 
     @property
-    def files(self) -> list[Path]:
-        return data_files(self.data)
+    def tasks(self) -> list[str]:
+        """One task per source, named by the source (a file's or a dataset folder's stem)."""
+        return [source.path.stem for source in self._sources]
 
-    def keys(self, path: Path) -> list[str]:
-        """The observation keys read from ``path``, every one low-dimensional."""
-        info = dataset_info(path)
-        keys = [k.strip() for k in self.obs_keys.split(",") if k.strip()] or list(info.obs_keys)
-        missing = [k for k in keys if k not in info.obs_shapes]
+    def keys(self, source: _Source) -> list[str]:
+        """The observation keys read from ``source``, every one low-dimensional."""
+        keys = [k.strip() for k in self.obs_keys.split(",") if k.strip()] or source.defaults
+        missing = [k for k in keys if k not in source.shapes]
         if missing:
-            raise DatasetError(f"{path} has no observation keys {missing}; it holds {list(info.obs_keys)}")
-        images = {k: info.obs_shapes[k] for k in keys if len(info.obs_shapes[k]) > 1}
+            raise DatasetError(
+                f"{source.path} has no observation keys {missing}; it holds {sorted(source.shapes)}"
+            )
+        images = {k: source.shapes[k] for k in keys if len(source.shapes[k]) > 1}
         if images:
             raise DatasetError(
-                f"{path}: observation keys {images} have more than one axis per step (images?); the hdf5 "
-                "benchmark reads low-dimensional state: choose keys with --obs-keys"
+                f"{source.path}: observation keys {images} have more than one axis per step (images?); the "
+                "hdf5 benchmark reads low-dimensional state: choose keys with --obs-keys"
             )
         return keys
 
     def policy_config(self) -> PolicyConfig:
-        if self._widths is None:
-            first = self.files[0]
-            info = dataset_info(first)
-            width = sum(int(np.prod(info.obs_shapes[k] or (1,))) for k in self.keys(first))
-            self._widths = (width, info.action_dim)
+        assert self._widths is not None
         obs_dim, action_dim = self._widths
         return PolicyConfig(obs_dim, action_dim, encoder=(self.hidden,), hidden=self.hidden)
 
-    def _split(self, path: Path) -> tuple[list[int], list[int]]:
+    def _split(self, source: _Source) -> tuple[list[int], list[int]]:
         """Indices (in read order) of the training demos and the held-out ones."""
-        names = demo_names(path)
-        masks = filter_keys(path)
+        names, masks = source.demos, source.masks
         for key in (self.filter_key, self.valid_filter):
             if key and key not in masks:
-                raise DatasetError(f"{path} has no filter key mask/{key}; it has {sorted(masks) or 'none'}")
+                raise DatasetError(
+                    f"{source.path} has no filter key mask/{key}; it has {sorted(masks) or 'none'}"
+                )
         index = {n: i for i, n in enumerate(names)}
         if self.valid_filter:
             held = sorted(index[n] for n in masks[self.valid_filter])
@@ -142,13 +196,13 @@ class HDF5Fleet:
         train = [i for i in train if i not in set(held)]
         if not train or not held:
             raise DatasetError(
-                f"{path}: {len(train)} training and {len(held)} held-out demos; each robot needs both "
+                f"{source.path}: {len(train)} training and {len(held)} held-out demos; each robot needs both "
                 "(more demos, or other --filter-key / valid_filter)"
             )
         return train, held
 
-    def _flat(self, path: Path, episodes: Sequence[Episode]) -> list[Episode]:
-        keys = self.keys(path)
+    def _flat(self, source: _Source, episodes: Sequence[Episode]) -> list[Episode]:
+        keys = self.keys(source)
         out = []
         for ep in episodes:
             state = np.concatenate([ep.obs[k].reshape(ep.num_samples, -1) for k in keys], axis=1)
@@ -158,23 +212,23 @@ class HDF5Fleet:
         return out
 
     def prepare(self, cache_dir: Path, seed: int) -> FleetData:
-        sources = [{"file": str(f.resolve()), "bytes": f.stat().st_size, "mtime": f.stat().st_mtime_ns}
-                   for f in self.files]  # fmt: skip
-        params = {"sources": sources, "obs_keys": self.obs_keys, "filter_key": self.filter_key,
+        stamps = [_stamp(source.path) for source in self._sources]
+        params = {"sources": stamps, "obs_keys": self.obs_keys, "filter_key": self.filter_key,
                   "valid_filter": self.valid_filter, "valid_fraction": self.valid_fraction}  # fmt: skip
         root = Path(cache_dir) / self.name / dataset_key(self.name, params)
         robots = []
-        for i, source in enumerate(self.files):
+        for i, source in enumerate(self._sources):
             train_path, held_path = root / f"robot_{i}.hdf5", root / f"robot_{i}_held_out.hdf5"
             if not (train_path.exists() and held_path.exists()):
-                episodes = self._flat(source, read_episodes(source, obs_keys=self.keys(source)))
+                keys = self.keys(source)
+                episodes = self._flat(source, source.episodes(keys))
                 train, held = self._split(source)
-                meta = {"benchmark": self.name, "source": str(source), "robot": i, "keys": self.keys(source)}
+                meta = {"benchmark": self.name, "source": str(source.path), "robot": i, "keys": keys}
                 write_episodes(held_path, [episodes[j] for j in held], env_meta={**meta, "split": "held_out"})
                 write_episodes(train_path, [episodes[j] for j in train], env_meta={**meta, "split": "train"})
             dataset_info(train_path)
-            robots.append(RobotDataset(i, train_path, (source.stem,)))
-        owner = {f.stem: i for i, f in enumerate(self.files)}
+            robots.append(RobotDataset(i, train_path, (self.tasks[i],)))
+        owner = {task: i for i, task in enumerate(self.tasks)}
         return FleetData(tuple(robots), owner, {"seed": seed, "root": str(root), **params})
 
     def evaluate(self, policy: RecurrentPolicy, tasks: Sequence[str], data: FleetData) -> dict[str, float]:

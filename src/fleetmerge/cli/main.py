@@ -70,10 +70,12 @@ def build_parser() -> Parser:
     )
     combine.add_argument("--out", type=Path, required=True, help="the combined run directory (new)")
     from fleetmerge.cli.collect import add_collect_parser
+    from fleetmerge.cli.convert import add_convert_parser
     from fleetmerge.cli.flower import add_flower_parser
     from fleetmerge.cli.merge import add_merge_parser
 
     add_merge_parser(sub)
+    add_convert_parser(sub)
     add_collect_parser(sub)
     add_flower_parser(sub, add_fleet_options)
     return parser
@@ -304,6 +306,10 @@ def _main(words: list[str]) -> int:
         from fleetmerge.cli.flower import command_flower
 
         return command_flower(args)
+    if args.command == "convert":
+        from fleetmerge.cli.convert import command_convert
+
+        return command_convert(args)
     if args.command == "merge":
         from fleetmerge.cli.merge import command_merge
 
