@@ -195,7 +195,9 @@ def test_the_benchmark_registry_names_what_is_valid_and_the_cli_says_it_plainly(
     valid = r"\['alpha', 'hidden', 'loss_kind', 'name', 'window', 'window_starts'\]"
     with pytest.raises(ValueError, match=r"digits has no options \['bogus'\]; it knows " + valid):
         make_benchmark(config)
-    with pytest.raises(ValueError, match=r"unknown benchmark 'nope'; choose one of \['digits', 'linear'"):
+    with pytest.raises(
+        ValueError, match=r"unknown benchmark 'nope'; choose one of \['digits', 'hdf5', 'linear'"
+    ):
         make_benchmark(replace(config, benchmark="nope"))
     argv = [
         "run",

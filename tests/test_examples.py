@@ -22,14 +22,21 @@ def test_readme_shows_the_quickstart_code() -> None:
             assert line.split("#")[0].strip() in readme
 
 
-def test_every_fleetmerge_run_line_of_the_readme_parses_to_a_configuration() -> None:
+def test_every_fleetmerge_run_line_of_the_readme_parses_to_a_configuration(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import shlex
 
     from fleetmerge.cli.main import build_parser, config_from_args
+    from test_own_data import _robomimic_file
 
     text = (ROOT / "README.md").read_text().replace("\\\n", " ")
     lines = [line.split("#")[0] for line in text.splitlines() if line.startswith("fleetmerge run")]
     assert len(lines) >= 5
+    monkeypatch.chdir(tmp_path)  # the README's own demonstrations (--data demos/): two robots' files
+    (tmp_path / "demos").mkdir()
+    for robot in range(2):
+        _robomimic_file(tmp_path / "demos" / f"robot_{robot}.hdf5", robot)
     for line in lines:
         args = build_parser().parse_args(shlex.split(line)[1:])
         if not args.resume:

@@ -90,7 +90,9 @@ def test_what_the_files_cannot_give_is_refused_by_name(
     _refused([*base, "--data", str(files), "--filter-key", "nope", "--out", str(tmp_path / "b")],
              "no filter key mask/nope", capsys)  # fmt: skip
     _refused(
-        [*base, "--data", str(files), "--robots", "2", "--out", str(tmp_path / "c")], "holds 3 sources", capsys
+        [*base, "--data", str(files), "--robots", "2", "--out", str(tmp_path / "c")],
+        "holds 3 sources",
+        capsys,
     )
     _refused([*base, "--data", str(tmp_path), "--out", str(tmp_path / "d")], "holds no", capsys)
     _refused(["run", "--data", str(files), "--out", str(tmp_path / "e")], "add --benchmark hdf5", capsys)
