@@ -227,6 +227,7 @@ def page(args: argparse.Namespace) -> int:
     subprocess.run(command, check=True)
     text = Path(args.out).read_text()
     curve_flag = f"--curve {args.curve} " if args.curve else ""
+    curve_flag = (f"--append {args.append} " if args.append else "") + curve_flag
     regenerate = f"python scripts/trained_apart.py page --out {args.out} {curve_flag}" + " ".join(
         map(str, runs)
     )
