@@ -38,7 +38,9 @@ def _validate_seed(seed: int, alphas: list[float], iterations: list[int], root: 
     from fleetmerge.benchmarks.presets import resolve_config
     from fleetmerge.benchmarks.registry import make_benchmark
     from fleetmerge.data.cache import default_cache
-    from fleetmerge.fleet.phases import build_fleet, local_result, merge_apart, robot_probe, run_local
+    from fleetmerge.fleet.phases import build_fleet, local_result, merge_apart, run_local
+    from fleetmerge.fleet.probes import robot_probe
+    from fleetmerge.fleet.robot import derive_seed
     from fleetmerge.fleet.store import RunStore
     from fleetmerge.merge import activation_match, fedavg, regmean
 
@@ -55,7 +57,9 @@ def _validate_seed(seed: int, alphas: list[float], iterations: list[int], root: 
     )
     locals_ = run_local(fleet)
     weights = [float(r.num_samples) for r in fleet.robots]
-    probes = [robot_probe(fleet, r, "oneshot") for r in fleet.robots]
+    config_core = fleet.benchmark.policy_config()
+    probes = [robot_probe(r, config_core, fleet.device, derive_seed(seed, "oneshot", "probe", r.robot))
+              for r in fleet.robots]  # fmt: skip
 
     def score(params: dict[str, torch.Tensor]) -> float:
         return float(np.mean(list(fleet.evaluate(params).values())))

@@ -9,8 +9,9 @@ from pathlib import Path
 from typing import Any
 
 from fleetmerge.benchmarks.presets import PRESETS, resolve_config
+from fleetmerge.cli.own_data import add_own_data_options, own_data
+from fleetmerge.cli.server_options import add_server_options, with_optimisers
 from fleetmerge.fleet.config import KNOWN_METHODS, RL_BENCHMARKS, FleetConfig
-from fleetmerge.merge.settings import AGGREGATION_RULES
 
 
 def add_cache_option(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
@@ -74,7 +75,7 @@ def add_fleet_options(parser: argparse.ArgumentParser) -> argparse._ArgumentGrou
     _rounds_of_merging(parser.add_argument_group("rounds of merging"))
     _training(parser.add_argument_group("training"))
     _alignment(parser.add_argument_group("FLEET-MERGE alignment"))
-    _server_optimiser(parser.add_argument_group("server optimiser"))
+    add_server_options(parser.add_argument_group("server optimiser"))
     out = parser.add_argument_group("output and machine")
     _output_and_machine(out)
     return out
@@ -94,15 +95,7 @@ def _what_to_run(what: argparse._ArgumentGroup) -> None:
         help="the benchmark's tasks: metaworld mt10, mt50 or names a,b,... (one robot per task unless "
         "--robots says otherwise); the same as --option tasks=...",
     )
-    what.add_argument(
-        "--data",
-        help="--benchmark hdf5: your demonstrations, one robomimic-layout HDF5 file per robot (a "
-        "directory of *.hdf5, or files a.hdf5,b.hdf5); the same as --option data=...",
-    )
-    what.add_argument(
-        "--obs-keys", help="--benchmark hdf5: observation keys, comma-separated (default: every key)"
-    )
-    what.add_argument("--filter-key", help="--benchmark hdf5: robomimic's mask/<key> of the training demos")
+    add_own_data_options(what)
     what.add_argument("--robots", type=int, help="robots in the fleet (the preset's)")
     seeds = what.add_mutually_exclusive_group()
     seeds.add_argument(
@@ -221,67 +214,6 @@ def _alignment(align: argparse._ArgumentGroup) -> None:
     )
 
 
-def _server_optimiser(server: argparse._ArgumentGroup) -> None:
-    """The server's step on each merge (FedAvgM, FedAdam), and how it combines and screens updates."""
-    server.add_argument(
-        "--aggregate",
-        choices=AGGREGATION_RULES,
-        help="how the server combines a round's aligned updates: mean (sample-weighted, the default), "
-        "median, trimmed (mean without the 20%% largest and smallest) or clip (each update bounded by "
-        "the round's median norm); docs/fleet.md, 'Bad updates'",
-    )
-    server.add_argument(
-        "--no-screen",
-        action="store_true",
-        help="switch off the server's default screens (a robot's second update, an inflated sample "
-        "count, an update over 100x the round's median); only to measure what they defend against",
-    )
-    server.add_argument(
-        "--update-bound",
-        type=float,
-        metavar="K",
-        help="scale an update that moved over K times the round's median distance from the global "
-        "model back to that distance (default 2; 0 switches the bound off)",
-    )
-    server.add_argument(
-        "--server-opt",
-        choices=["none", "momentum", "adam"],
-        help="server optimiser on each merge: none (default), momentum (FedAvgM) or adam (FedAdam); "
-        "docs/fleet.md, 'Server optimisers'",
-    )
-    server.add_argument("--server-lr", type=float, help="server step size (default: momentum 1, adam 1e-3)")
-    server.add_argument("--server-momentum", type=float, help="FedAvgM momentum / Adam beta1 (default 0.9)")
-    server.add_argument(
-        "--server-schedule",
-        choices=["constant", "cosine"],
-        help="server step over the rounds: constant (default) or cosine decay to 0",
-    )
-    server.add_argument(
-        "--server-lr-after",
-        type=_lr_steps,
-        metavar="ROUND:LR[,ROUND:LR...]",
-        help="from round ROUND (0-based) on, the server step is LR (the constant schedule in steps); "
-        "with --extend, a new step at or after the run's last round lowers the step of the new rounds",
-    )
-    server.add_argument(
-        "--server-mix",
-        type=float,
-        metavar="ALPHA",
-        help="the server's mixing step: the next global model is (1 - ALPHA) x the last + ALPHA x the "
-        "merge (FedAvgM with momentum 0 and step ALPHA; 1 is the merge itself)",
-    )
-
-
-def _lr_steps(text: str) -> tuple[tuple[int, float], ...]:
-    """``--server-lr-after 5000:1e-3,5500:3e-4`` as ``((5000, 0.001), (5500, 0.0003))``."""
-    try:
-        return tuple((int(r), float(lr)) for r, lr in (item.split(":") for item in text.split(",")))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not ROUND:LR[,ROUND:LR...] (for example 5000:1e-3)"
-        ) from None
-
-
 def _output_and_machine(out: argparse._ArgumentGroup) -> None:
     """Run directory, cache, resume, device and threads."""
     out.add_argument("--out", type=Path, help="run directory (default: runs/<benchmark>-<preset>-<time>)")
@@ -314,17 +246,6 @@ def _align_on_robot(objective: str | None) -> bool | None:
     return None if objective is None else objective == "data"
 
 
-def _own_data(args: argparse.Namespace, options: dict[str, object]) -> None:
-    """``--data``, ``--obs-keys`` and ``--filter-key`` as the hdf5 benchmark's options."""
-    given = {key: getattr(args, flag, None) for key, flag in
-             (("data", "data"), ("obs_keys", "obs_keys"), ("filter_key", "filter_key"))}  # fmt: skip
-    given = {k: v for k, v in given.items() if v is not None}
-    if given and args.benchmark != "hdf5":
-        flags = ", ".join("--" + k.replace("_", "-") for k in given)
-        raise ValueError(f"{flags} read your own demonstrations: add --benchmark hdf5")
-    options.update(given)
-
-
 def config_from_args(args: argparse.Namespace) -> FleetConfig:
     overrides = {
         "methods": args.methods,
@@ -355,7 +276,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
                 from fleetmerge.envs.metaworld import resolve_tasks
 
                 overrides["robots"] = len(resolve_tasks(args.tasks))
-        _own_data(args, overrides["options"])
+        own_data(args, overrides["options"])
         config = resolve_config(args.benchmark, args.preset, overrides)
         if getattr(args, "align_steps", None) is not None:
             config = replace(config, align=replace(config.align, steps=args.align_steps))
@@ -396,41 +317,3 @@ def _with_alignment_switches(config: FleetConfig, args: argparse.Namespace) -> F
     if getattr(args, "update_bound", None) is not None:
         config = replace(config, update_bound=args.update_bound)
     return config
-
-
-def _server_mix(config: FleetConfig, args: argparse.Namespace) -> FleetConfig:
-    """``--server-mix ALPHA`` as the optimiser it is: FedAvgM with momentum 0 and step ALPHA."""
-    alpha = getattr(args, "server_mix", None)
-    if alpha is None:
-        return config
-    if any(getattr(args, k, None) is not None for k in ("server_opt", "server_lr", "server_momentum")):
-        raise ValueError(
-            "--server-mix is a server optimiser of its own: give it without --server-opt/-lr/-momentum"
-        )
-    if not 0.0 < alpha <= 1.0:
-        raise ValueError(f"--server-mix must lie in (0, 1], got {alpha}")
-    return replace(config, server=replace(config.server, name="momentum", lr=alpha, momentum=0.0))
-
-
-def with_optimisers(config: FleetConfig, args: argparse.Namespace) -> FleetConfig:
-    """``config`` with the ``--server-*`` and ``--client-*`` options applied."""
-    config = _server_mix(config, args)
-    server: dict[str, Any] = {
-        "name": getattr(args, "server_opt", None),
-        "lr": getattr(args, "server_lr", None),
-        "momentum": getattr(args, "server_momentum", None),
-        "schedule": getattr(args, "server_schedule", None),
-        "lr_after": getattr(args, "server_lr_after", None),
-        "client_opt": getattr(args, "client_opt", None),
-        "client_lr": getattr(args, "client_lr", None),
-    }
-    tuned = ("lr", "momentum", "schedule", "lr_after")
-    if any(server[k] is not None for k in tuned) and (server["name"] or config.server.name) == "none":
-        raise ValueError(
-            "--server-lr, --server-momentum, --server-schedule and --server-lr-after need "
-            "--server-opt momentum or adam"
-        )
-    given = {k: v for k, v in server.items() if v is not None}
-    if server["name"] and server["lr"] is None:
-        given["lr"] = None  # a new optimiser takes its own default step
-    return replace(config, server=replace(config.server, **given))

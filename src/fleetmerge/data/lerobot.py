@@ -141,26 +141,7 @@ def write_lerobot(root: str | Path, episodes: Sequence[Episode], *, fps: int = 1
     if not episodes:
         raise DatasetError("no episodes to write")
     names = {k: (k if k.startswith("observation.") else f"observation.{k}") for k in episodes[0].obs}
-    columns: dict[str, list[Any]] = {n: [] for n in [*names.values(), "action", *BOOKKEEPING]}
-    meta_columns = ("episode_index", "length", "dataset_from_index", "dataset_to_index", "data/chunk_index",
-                    "data/file_index", "tasks")  # fmt: skip
-    meta_rows: dict[str, list[Any]] = {c: [] for c in meta_columns}
-    start = 0
-    for e, ep in enumerate(episodes):
-        steps = ep.num_samples
-        for key, name in names.items():
-            columns[name] += ep.obs[key].reshape(steps, -1).astype(np.float32).tolist()
-        columns["action"] += ep.actions.astype(np.float32).tolist()
-        columns["timestamp"] += [t / fps for t in range(steps)]
-        columns["frame_index"] += list(range(steps))
-        columns["episode_index"] += [e] * steps
-        columns["index"] += list(range(start, start + steps))
-        columns["task_index"] += [0] * steps
-        for c, v in (("episode_index", e), ("length", steps), ("dataset_from_index", start),
-                     ("dataset_to_index", start + steps), ("data/chunk_index", 0), ("data/file_index", 0),
-                     ("tasks", [task])):  # fmt: skip
-            meta_rows[c].append(v)
-        start += steps
+    columns, meta_rows, start = _frames(episodes, names, fps, task)
     (root / "data" / "chunk-000").mkdir(parents=True)
     (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
     pq.write_table(pa.table(columns), root / "data" / "chunk-000" / "file-000.parquet")
@@ -199,6 +180,33 @@ def write_lerobot(root: str | Path, episodes: Sequence[Episode], *, fps: int = 1
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=2))
     (root / "meta" / "stats.json").write_text(json.dumps(stats, indent=2))
     return root
+
+
+def _frames(
+    episodes: Sequence[Episode], names: dict[str, str], fps: int, task: str
+) -> tuple[dict[str, list[Any]], dict[str, list[Any]], int]:
+    """The per-frame columns, the per-episode meta rows and the frame count of ``episodes``."""
+    columns: dict[str, list[Any]] = {n: [] for n in [*names.values(), "action", *BOOKKEEPING]}
+    meta_columns = ("episode_index", "length", "dataset_from_index", "dataset_to_index", "data/chunk_index",
+                    "data/file_index", "tasks")  # fmt: skip
+    meta_rows: dict[str, list[Any]] = {c: [] for c in meta_columns}
+    start = 0
+    for e, ep in enumerate(episodes):
+        steps = ep.num_samples
+        for key, name in names.items():
+            columns[name] += ep.obs[key].reshape(steps, -1).astype(np.float32).tolist()
+        columns["action"] += ep.actions.astype(np.float32).tolist()
+        columns["timestamp"] += [t / fps for t in range(steps)]
+        columns["frame_index"] += list(range(steps))
+        columns["episode_index"] += [e] * steps
+        columns["index"] += list(range(start, start + steps))
+        columns["task_index"] += [0] * steps
+        for c, v in (("episode_index", e), ("length", steps), ("dataset_from_index", start),
+                     ("dataset_to_index", start + steps), ("data/chunk_index", 0), ("data/file_index", 0),
+                     ("tasks", [task])):  # fmt: skip
+            meta_rows[c].append(v)
+        start += steps
+    return columns, meta_rows, start
 
 
 def hdf5_to_lerobot(source: str | Path, root: str | Path, *, fps: int = 10) -> Path:

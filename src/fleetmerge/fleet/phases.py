@@ -23,6 +23,7 @@ from fleetmerge.data import dataset_info
 from fleetmerge.fleet.benchmark import Benchmark, FleetData
 from fleetmerge.fleet.config import FleetConfig
 from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, fleet_method, merge_models, uses_probes
+from fleetmerge.fleet.probes import probe_bytes, robot_probe
 from fleetmerge.fleet.robot import (
     Robot,
     RoundConfig,
@@ -39,10 +40,9 @@ from fleetmerge.fleet.robot import (
 from fleetmerge.fleet.rounds import Rounds, UpdateHook, run_rounds
 from fleetmerge.fleet.server import ServerResult, screen_updates
 from fleetmerge.fleet.store import RunStore, evaluation_settings, fingerprint
-from fleetmerge.merge import MergeResult, Probe, Trace
+from fleetmerge.merge import MergeResult
 from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy
 from fleetmerge.policies.normalizer import pool_fleet_moments
-from fleetmerge.policies.probe import trace_core
 from fleetmerge.symmetry import PermutationSpec, moved_fraction
 from fleetmerge.symmetry.spec import Params
 
@@ -231,42 +231,14 @@ def merge_apart(
         context = replace(context, loss_fns=robot_loss_fns(fleet, phase, robots), guard_fns=judges)
         extra += 2 * len(models) * fleet.param_bytes
     if uses_probes(method):
-        context = replace(context, probes=[robot_probe(fleet, r, phase) for r in robots])
-        extra += probe_bytes(fleet, method, len(models))
+        config = fleet.benchmark.policy_config()
+        probes = [
+            robot_probe(r, config, fleet.device, derive_seed(fleet.seed, phase, "probe", r.robot))
+            for r in robots
+        ]
+        context = replace(context, probes=probes)
+        extra += probe_bytes(fleet_method(method), config, fleet.param_bytes, len(models))
     return merge_models(method, fleet.spec, models, weights, context), extra
-
-
-PROBE_WINDOWS = 256
-"""Windows of its own data each robot runs the models over for a probe merger."""
-
-
-def robot_probe(fleet: Fleet, robot: Robot, phase: str) -> Probe:
-    """``robot``'s probe: a model run over :data:`PROBE_WINDOWS` fixed windows of its own data."""
-    generator = torch.Generator().manual_seed(derive_seed(fleet.seed, phase, "probe", robot.robot))
-    batch = robot.sample(PROBE_WINDOWS, generator)
-    core = RecurrentCore(fleet.benchmark.policy_config()).to(fleet.device)
-    obs, mask = batch.obs["state"], batch.mask
-
-    def probe(params: Params) -> Trace:
-        trace = trace_core(core, params, obs, mask)
-        trace.units = {k: [s.cpu() for s in v] for k, v in trace.units.items()}
-        trace.inputs = {k: v.cpu() for k, v in trace.inputs.items()}
-        return trace
-
-    return probe
-
-
-def probe_bytes(fleet: Fleet, method: str, robots: int) -> int:
-    """What a probe merger moves beyond each robot's upload and the merge's download: the reference
-    policy down to every robot (activation matching; FLEET-MERGE's alignment counts its own), and
-    each robot's Gram matrices up (float32) for a least-squares merge."""
-    chosen = fleet_method(method)
-    extra = robots * fleet.param_bytes if chosen.reference_down else 0
-    if chosen.grams:
-        core = RecurrentCore(fleet.benchmark.policy_config())
-        grams = sum((v.shape[1] + 1) ** 2 for v in core.state_dict().values() if v.dim() == 2)
-        extra += robots * 4 * grams
-    return extra
 
 
 def run_oneshot(fleet: Fleet, method: str, locals_: list[Params]) -> dict[str, Any]:
@@ -370,40 +342,6 @@ class BCRounds(Rounds[Fleet]):
 
     def result(self, params: Params, comm: int, wall: float, rounds: int) -> dict[str, Any]:
         return method_record(self.method, self.fleet.evaluate(params), comm, wall, rounds=rounds)
-
-
-@dataclass
-class AfterMerge(BCRounds):
-    """Rounds of FedAvg that start from a one-shot merge instead of a fresh initialisation; their
-    record counts the merge's bytes and seconds too."""
-
-    start: Params = field(default_factory=dict)
-    merge_record: dict[str, Any] = field(default_factory=dict)
-
-    def initial_params(self) -> Params:
-        super().initial_params()
-        return {k: v.detach().clone() for k, v in self.start.items()}
-
-    def result(self, params: Params, comm: int, wall: float, rounds: int) -> dict[str, Any]:
-        before = self.merge_record
-        return method_record(
-            self.label, self.fleet.evaluate(params), comm + int(before["comm_bytes"]),
-            wall + float(before["wall_s"]), rounds=rounds, merged_by=before["method"],
-        )  # fmt: skip
-
-
-def run_after_merge(fleet: Fleet, method: str, merge_record: dict[str, Any]) -> dict[str, Any]:
-    """``rounds_after_merge`` rounds of FedAvg from the one-shot merge of ``method`` (its stored
-    weights), ``local_steps`` each: ``oneshot_<method>+fedavg<R>``."""
-    cfg = fleet.config
-    rounds = cfg.rounds_after_merge
-    after = replace(fleet, config=replace(cfg, rounds=rounds, start="shared"))
-    merged = fleet.store.params(fleet.key(f"oneshot_{method}", "result"), fleet.device)
-    name = f"oneshot_{method}+fedavg{rounds}"
-    loop = AfterMerge(
-        after, "fedavg", len(fleet.robots), fleet.device, name, start=merged, merge_record=merge_record
-    )
-    return run_rounds(loop)[1]
 
 
 def run_joint(fleet: Fleet) -> tuple[Params, dict[str, Any]]:

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from fleetmerge.fleet.after_merge import run_after_merge
 from fleetmerge.fleet.benchmark import Benchmark
 from fleetmerge.fleet.config import FleetConfig
 from fleetmerge.fleet.phases import (
@@ -24,7 +25,6 @@ from fleetmerge.fleet.phases import (
     UpdateHook,
     build_fleet,
     local_result,
-    run_after_merge,
     run_finetune,
     run_iterative,
     run_joint,
