@@ -34,7 +34,7 @@ from fleetmerge.data import (
     read_episodes,
     write_episodes,
 )
-from fleetmerge.data.lerobot import is_lerobot, lerobot_features, read_lerobot
+from fleetmerge.data.lerobot import is_lerobot, lerobot_episodes, lerobot_features, read_lerobot
 from fleetmerge.fleet.benchmark import FleetData, LossKind, RobotDataset, dataset_key
 from fleetmerge.policies import PolicyConfig, RecurrentPolicy
 
@@ -88,8 +88,7 @@ def _source(path: Path) -> _Source:
     }
     low = [k for k, f in features.items() if k.startswith("observation.")
            and f.get("dtype") not in ("image", "video") and len(shapes[k]) <= 1]  # fmt: skip
-    episodes = read_lerobot(path, obs_keys=low)
-    demos = [f"episode_{ep.attrs['episode_index']}" for ep in episodes]
+    demos = [f"episode_{i}" for i in lerobot_episodes(path)]  # read_lerobot's order, from one column
     return _Source(path, shapes, low, int(features["action"]["shape"][0]), demos, {})
 
 

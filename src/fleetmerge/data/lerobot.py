@@ -36,6 +36,7 @@ from fleetmerge.data.hdf5 import read_episodes, write_episodes
 __all__ = [
     "hdf5_to_lerobot",
     "is_lerobot",
+    "lerobot_episodes",
     "lerobot_features",
     "lerobot_to_hdf5",
     "read_lerobot",
@@ -83,6 +84,29 @@ def _low_dim(name: str, feature: dict[str, Any]) -> bool:
     return feature.get("dtype") not in ("image", "video", "string") and len(feature.get("shape", [])) <= 1
 
 
+def _data_files(root: Path) -> list[Path]:
+    files = sorted((root / "data").rglob("*.parquet"))
+    if not files:
+        raise DatasetError(f"{root}/data holds no parquet files")
+    return files
+
+
+def lerobot_episodes(root: str | Path) -> list[int]:
+    """The ``episode_index`` values of the dataset at ``root``, sorted (read from that column alone)."""
+    _, pq = _pyarrow()
+    root = Path(root)
+    lerobot_features(root)
+    seen: set[int] = set()
+    for path in _data_files(root):
+        try:
+            seen.update(int(i) for i in pq.read_table(path, columns=["episode_index"]).column(0).to_pylist())
+        except Exception as err:  # pyarrow raises its own error types
+            raise DatasetError(
+                f"{path} is not readable as parquet with an episode_index column ({err})"
+            ) from err
+    return sorted(seen)
+
+
 def read_lerobot(root: str | Path, *, obs_keys: Sequence[str] | None = None) -> list[Episode]:
     """Every episode of the LeRobot dataset at ``root``, in ``episode_index`` order (see the module).
     ``obs_keys``: the observation features to read (default: every low-dimensional ``observation.*``)."""
@@ -102,9 +126,7 @@ def read_lerobot(root: str | Path, *, obs_keys: Sequence[str] | None = None) -> 
             )
     if not keys:
         raise DatasetError(f"{root} has no low-dimensional observation.* feature to read")
-    files = sorted((root / "data").rglob("*.parquet"))
-    if not files:
-        raise DatasetError(f"{root}/data holds no parquet files")
+    files = _data_files(root)
     columns = [*keys, "action", "episode_index", "frame_index"]
     frames: dict[str, list[np.ndarray]] = {c: [] for c in columns}
     for path in files:

@@ -25,8 +25,12 @@ def robot_probe(robot: Robot, config: PolicyConfig, device: torch.device, seed: 
     core = RecurrentCore(config).to(device)
     obs, mask = batch.obs["state"], batch.mask
 
+    checked = False
+
     def probe(params: Params) -> Trace:
-        trace = trace_core(core, params, obs, mask)
+        nonlocal checked
+        trace = trace_core(core, params, obs, mask, check=not checked)  # the layout, checked once
+        checked = True
         trace.units = {k: [s.cpu() for s in v] for k, v in trace.units.items()}
         trace.inputs = {k: v.cpu() for k, v in trace.inputs.items()}
         return trace

@@ -89,20 +89,21 @@ def _correlation(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def _aligned_perms(
     spec: PermutationSpec,
-    models: Sequence[Mapping[str, torch.Tensor]],
+    traces: Sequence[Trace],
     probes: Sequence[Probe],
     reference: Mapping[str, torch.Tensor],
     own: int | None,
 ) -> tuple[list[Perms], list[float]]:
     """Each model's permutations onto ``reference`` (model ``own`` is the reference: identity),
-    solved on its own robot's data, and each model's mean matched correlation."""
+    solved on its own robot's data (``traces[i]``: model ``i`` on it), and each model's mean
+    matched correlation."""
     perms, scores = [], []
-    for i, (model, probe) in enumerate(zip(models, probes, strict=True)):
+    for i, (mine, probe) in enumerate(zip(traces, probes, strict=True)):
         if i == own:
             perms.append({n: torch.arange(size) for n, size in spec.sizes.items()})
             scores.append(1.0)
             continue
-        theirs, mine = probe(dict(reference)), probe(dict(model))
+        theirs = probe(dict(reference))
         missing = sorted(set(spec.sizes) - set(theirs.units))
         if missing:
             raise MergeInputError(
@@ -136,19 +137,37 @@ def _on(device: torch.device, result: MergeResult) -> MergeResult:
     return MergeResult({k: v.to(device) for k, v in result.params.items()}, result.perms, result.info)
 
 
-def _checked(
+@dataclass
+class _Prepared:
+    """A probe merger's inputs, checked and on the CPU, and where its result goes back to."""
+
+    models: list[Params]
+    anchor: Params | None
+    probes: Sequence[Probe]
+    weights: list[float]
+    traces: list[Trace]
+    """Each model on its own robot's data (traced once, for the matching and the solve)."""
+    device: torch.device
+
+
+def _prepared(
     spec: PermutationSpec,
     models: Sequence[Mapping[str, torch.Tensor]],
+    weights: Sequence[float] | None,
     probes: Sequence[Probe] | None,
     anchor: Mapping[str, torch.Tensor] | None,
-) -> Sequence[Probe]:
+) -> _Prepared:
     check_models(spec, [*models, *([anchor] if anchor is not None else [])])
     if probes is None or len(probes) != len(models):
         raise MergeInputError(
             f"{0 if probes is None else len(probes)} probes for {len(models)} models: activation "
             "matching needs one probe per model (its robot's data behind a callable)"
         )
-    return probes
+    device = next(iter(models[0].values())).device
+    cpu = [_on_cpu(m) for m in models]
+    traces = [probe(dict(model)) for probe, model in zip(probes, cpu, strict=True)]
+    centre = None if anchor is None else _on_cpu(anchor)
+    return _Prepared(cpu, centre, probes, normalise_weights(weights, len(models)), traces, device)
 
 
 @with_cpu_threads
@@ -172,16 +191,12 @@ def activation_match(
             with the largest weight, which keeps its own order.
     """
     clock = time.perf_counter()
-    probes = _checked(spec, models, probes, anchor)
-    device = next(iter(models[0].values())).device
-    models = [_on_cpu(m) for m in models]
-    anchor = None if anchor is None else _on_cpu(anchor)
-    w = normalise_weights(weights, len(models))
-    reference, own = _reference(models, w, anchor)
-    perms, scores = _aligned_perms(spec, models, probes, reference, own)
-    aligned = [apply_permutation(spec, p, m) for p, m in zip(perms, models, strict=True)]
+    given = _prepared(spec, models, weights, probes, anchor)
+    reference, own = _reference(given.models, given.weights, given.anchor)
+    perms, scores = _aligned_perms(spec, given.traces, given.probes, reference, own)
+    aligned = [apply_permutation(spec, p, m) for p, m in zip(perms, given.models, strict=True)]
     info = _info(spec, perms, scores, own, clock)
-    return _on(device, MergeResult(weighted_average(aligned, w), perms, info))
+    return _on(given.device, MergeResult(weighted_average(aligned, given.weights), perms, info))
 
 
 def _info(
@@ -244,20 +259,16 @@ def regmean(
             solution towards the weighted average where the inputs do not determine it.
     """
     clock = time.perf_counter()
-    probes = _checked(spec, models, probes, anchor)
     if not 0.0 <= alpha <= 1.0 or ridge < 0 or iterations < 1:
         raise ValueError(
             f"regmean needs alpha in [0, 1], ridge >= 0 and iterations >= 1, got alpha={alpha}, "
             f"ridge={ridge}, iterations={iterations}"
         )
-    device = next(iter(models[0].values())).device
-    models = [_on_cpu(m) for m in models]
-    anchor = None if anchor is None else _on_cpu(anchor)
-    w = normalise_weights(weights, len(models))
-    inputs = [probe(dict(model)).inputs for probe, model in zip(probes, models, strict=True)]
+    given = _prepared(spec, models, weights, probes, anchor)
+    inputs = [trace.inputs for trace in given.traces]
     match = align and perms is None
     if match:
-        reference, own = _reference(models, w, anchor)
+        reference, own = _reference(given.models, given.weights, given.anchor)
     else:
         own, scores = None, [float("nan")] * len(models)
         fixed = perms or [{n: torch.arange(size) for n, size in spec.sizes.items()} for _ in models]
@@ -265,14 +276,14 @@ def regmean(
             raise MergeInputError(f"{len(fixed)} permutation sets for {len(models)} models")
     for _ in range(iterations if match else 1):
         if match:
-            chosen, scores = _aligned_perms(spec, models, probes, reference, own)
+            chosen, scores = _aligned_perms(spec, given.traces, given.probes, reference, own)
         else:
             chosen = list(fixed)
-        merged, solved = _solve(spec, models, chosen, inputs, w, alpha, ridge)
+        merged, solved = _solve(spec, given.models, chosen, inputs, given.weights, alpha, ridge)
         reference, own = merged, None  # the next pass matches every model to the merge
     info = _info(spec, chosen, scores, own, clock) | {"least_squares": solved, "iterations": iterations}
     info["seconds"] = time.perf_counter() - clock
-    return _on(device, MergeResult(merged, chosen, info))
+    return _on(given.device, MergeResult(merged, chosen, info))
 
 
 @with_cpu_threads

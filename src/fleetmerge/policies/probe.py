@@ -27,10 +27,17 @@ Rows = Callable[[torch.Tensor], torch.Tensor]
 
 
 def trace_core(
-    core: RecurrentCore, params: Mapping[str, torch.Tensor], obs: torch.Tensor, mask: torch.Tensor
+    core: RecurrentCore,
+    params: Mapping[str, torch.Tensor],
+    obs: torch.Tensor,
+    mask: torch.Tensor,
+    *,
+    check: bool = True,
 ) -> Trace:
     """The units and the maps' inputs of ``core`` with ``params`` on ``obs`` ``(B, L, obs_dim)``
-    (``mask`` ``(B, L)``: the steps that count). ``core``'s weights are overwritten."""
+    (``mask`` ``(B, L)``: the steps that count). ``core``'s weights are overwritten. ``check``
+    compares the trace's output with the core's own forward (a check of the layout, which does not
+    depend on ``params``: a caller that traces one core many times checks it once)."""
     core.load_state_dict(dict(params))
     core.eval()
     valid = mask.reshape(-1).bool()
@@ -46,8 +53,7 @@ def trace_core(
         x = _encoder(core.encoder, obs, trace, rows)
         x = _recurrent(core, x, trace, rows)
         out = _mlp(core.head, "head", x, trace, rows, last_is_output=True)
-        expected, _ = core(obs)
-        if not torch.allclose(out, expected, atol=1e-4, rtol=1e-4):
+        if check and not torch.allclose(out, core(obs)[0], atol=1e-4, rtol=1e-4):
             raise RuntimeError("trace_core does not reproduce the core's forward: a layout it does not know")
     return trace
 
