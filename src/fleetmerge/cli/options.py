@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from fleetmerge.benchmarks.presets import PRESETS, resolve_config
+from fleetmerge.cli.compress_options import add_compress_options, with_compression
 from fleetmerge.cli.own_data import add_own_data_options, own_data
 from fleetmerge.cli.server_options import add_server_options, with_optimisers
 from fleetmerge.fleet.config import KNOWN_METHODS, RL_BENCHMARKS, FleetConfig
@@ -76,6 +77,7 @@ def add_fleet_options(parser: argparse.ArgumentParser) -> argparse._ArgumentGrou
     _training(parser.add_argument_group("training"))
     _alignment(parser.add_argument_group("FLEET-MERGE alignment"))
     add_server_options(parser.add_argument_group("server optimiser"))
+    add_compress_options(parser.add_argument_group("compression"))
     out = parser.add_argument_group("output and machine")
     _output_and_machine(out)
     return out
@@ -293,7 +295,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
             config = replace(
                 config, train=replace(config.train, **{k: v for k, v in train.items() if v is not None})
             )
-        return with_optimisers(config, args)
+        return with_optimisers(with_compression(config, args), args)
     except ValueError as err:
         raise SystemExit(f"fleetmerge run: {err}") from None
 

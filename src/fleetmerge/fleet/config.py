@@ -9,6 +9,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Literal
 
+from fleetmerge.comm.settings import Compression
 from fleetmerge.merge.settings import AGGREGATION_RULES, AlignConfig
 
 MERGE_METHODS = ("fedavg", "git_rebasin", "fleet_merge")
@@ -251,6 +252,9 @@ class FleetConfig:
     update_bound: float = UPDATE_BOUND
     """Part of the screens: an update that moved over this many times the round's median distance
     from the anchor is scaled back to it (0: no bound; ``fleet.server.screen_updates``)."""
+    compress: Compression = Compression()
+    """How the rounds' updates and broadcasts travel (``--compress``; docs/compression.md; default
+    float32 weights)."""
     eval_every: int = 5
     """Evaluate the global model of iterative methods every this many rounds (and at the end)."""
     barrier_points: int = 11
@@ -374,6 +378,7 @@ class FleetConfig:
         values["train"] = TrainConfig(**values.get("train", {}))
         values["align"] = AlignConfig(**values.get("align", {}))
         values["server"] = ServerOptConfig(**values.get("server", {}))
+        values["compress"] = Compression(**values.get("compress", {}))
         for key in ("methods", "seeds"):
             if key in values:
                 values[key] = tuple(values[key])

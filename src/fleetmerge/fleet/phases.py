@@ -287,6 +287,9 @@ class BCRounds(Rounds[Fleet]):
         """Round ``r`` starts each robot from its own initialisation (nothing to align to yet)."""
         return r == 0 and self.fleet.config.start == "independent"
 
+    def starts_apart(self, r: int) -> bool:
+        return self.apart(r)
+
     def robot_updates(self, r: int, chosen: list[int], global_params: Params) -> list[Update]:
         fleet, apart = self.fleet, self.apart(r)
         round_cfg = replace(self.round_cfg, align_on_robot=False) if apart else self.round_cfg

@@ -20,6 +20,7 @@ from typing import Any, Generic, Protocol, TypeVar
 import numpy as np
 import torch
 
+from fleetmerge.comm.channel import Channel
 from fleetmerge.fleet.config import FleetConfig, MergeSettings
 from fleetmerge.fleet.robot import Update, derive_seed
 from fleetmerge.fleet.server import (
@@ -103,6 +104,11 @@ class Rounds(Generic[F]):
         """The updates the ``chosen`` robots send in round ``r``."""
         raise NotImplementedError
 
+    def starts_apart(self, r: int) -> bool:
+        """Whether round ``r``'s robots train from their own weights, not the broadcast (an
+        independent start's first round; its updates travel uncompressed)."""
+        return False
+
     def merge_apart(
         self, r: int, global_params: Params, updates: list[Update], seed: int
     ) -> tuple[ServerResult, int] | None:
@@ -180,14 +186,19 @@ def run_rounds(rounds: Rounds[Any]) -> tuple[Params, dict[str, Any]]:
         cfg.server, fleet.store, lambda r: fleet.key(method, f"server_{r:04d}"), cfg.rounds
     )
     server.resume(start_round)
+    channel = open_channel(fleet, method, start_round)
     for r in range(start_round, cfg.rounds):
         start = time.perf_counter()
-        global_params, record = one_round(rounds, r, global_params, server)
+        global_params, record = one_round(rounds, r, global_params, server, channel)
         record["wall_s"] = time.perf_counter() - start
         rounds.save_robots(r)
+        if channel is not None:
+            fleet.store.save(fleet.key(method, f"channel_{r:04d}"), *channel.state())
         store_round(fleet.store, lambda i: fleet.key(method, f"round_{i:04d}"), r, global_params, record)
         if r:  # resuming needs only the last round
             rounds.drop_robots(r - 1)
+            if channel is not None:
+                fleet.store.remove(fleet.key(method, f"channel_{r - 1:04d}"))
         records.append(record)
         fleet.progress(f"{method} round {r + 1}/{cfg.rounds}")
     comm, wall = totals(records)
@@ -200,13 +211,42 @@ def run_rounds(rounds: Rounds[Any]) -> tuple[Params, dict[str, Any]]:
     return global_params, record
 
 
+def open_channel(fleet: RoundFleet, method: str, start_round: int) -> Channel | None:
+    """The run's :class:`Channel` under ``--compress`` (its state after round ``start_round - 1``
+    when resuming); ``None`` without compression."""
+    if not fleet.config.compress.active:
+        return None
+    channel = Channel(fleet.config.compress, fleet.param_bytes)
+    if start_round:
+        name = fleet.key(method, f"channel_{start_round - 1:04d}")
+        record = fleet.store.record(name)
+        if record is None:
+            raise RuntimeError(
+                f"the run's compression state after round {start_round - 1} is missing ({name})"
+            )
+        channel.load(fleet.store.params(name), record)
+    return channel
+
+
 def one_round(
-    rounds: Rounds[Any], r: int, global_params: Params, server: ServerOptimiser
+    rounds: Rounds[Any],
+    r: int,
+    global_params: Params,
+    server: ServerOptimiser,
+    channel: Channel | None = None,
 ) -> tuple[Params, dict[str, Any]]:
-    """Round ``r``: sample, the robots' updates, the server's merge and step, the round's record."""
+    """Round ``r``: sample, the robots' updates, the server's merge and step, the round's record.
+    With a ``channel`` the robots start from its broadcast and their updates travel compressed."""
     fleet, method, cfg = rounds.fleet, rounds.method, rounds.fleet.config
     chosen = choose_robots(fleet.seed, rounds.robot_count, cfg.fraction, r)
-    updates = rounds.robot_updates(r, chosen, global_params)
+    broadcast, down, up = global_params, None, 0
+    if channel is not None and not rounds.starts_apart(r):
+        broadcast, down = channel.down(r, global_params, chosen)
+    elif channel is not None:
+        channel.forget()
+    updates = rounds.robot_updates(r, chosen, broadcast)
+    if channel is not None and down is not None:
+        updates, up = channel.up(updates, broadcast)
     if fleet.update_hook is not None:
         updates = fleet.update_hook(method, r, updates)
     apart = rounds.merge_apart(r, global_params, updates, server_seed(fleet.seed, r))
@@ -216,12 +256,15 @@ def one_round(
         params = result.params  # the server optimiser's first move is in the next round
     else:
         params, result = server_merge(
-            method, fleet.spec, r, fleet.seed, global_params, updates, cfg.merge_settings, server,
-            known_samples=rounds.known_samples(),
+            method, fleet.spec, r, fleet.seed, broadcast, updates, cfg.merge_settings, server,
+            known_samples=rounds.known_samples(), base=global_params,
         )  # fmt: skip
     record = round_record(r, chosen, updates, result, fleet.param_bytes)
     record["comm/bytes_up"] += extra // 2
     record["comm/bytes_down"] += extra - extra // 2
+    if down is not None:  # the encoded sizes of what was sent
+        record["comm/bytes_down"], record["comm/bytes_up"] = down, up
+        record["comm/codec"] = cfg.compress.label
     record.update(rounds.describe(updates))
     if eval_due(cfg, r):
         record.update(rounds.scores(params))
@@ -246,12 +289,15 @@ def server_merge(
     known_samples: Mapping[int, int] | None = None,
     min_robots: int = 1,
     dropped: Sequence[Rejection] = (),
+    base: Params | None = None,
 ) -> tuple[Params, ServerResult]:
     """The server's half of round ``r``, in process and on Flower alike: screen and merge the updates
     around the global model (:func:`merge_updates` with ``settings``), then the server optimiser's
     step. With fewer than ``min_robots`` accepted updates the round is skipped: the global model is
     kept and the optimiser does not move. ``dropped``: updates refused before the merge (Flower's
-    unreadable replies), listed first among the round's rejections.
+    unreadable replies), listed first among the round's rejections. ``base``: the server's model
+    when the robots started from a compressed broadcast ``global_params`` of it: the merge's move
+    from the broadcast is applied to ``base`` (what the broadcast missed is kept, not lost).
 
     Returns the next global model and the merge (``accepted``, ``rejected``, ``info``)."""
     result = merge_updates(
@@ -268,7 +314,12 @@ def server_merge(
         )  # fmt: skip
         kept = {k: v.clone() for k, v in global_params.items()}
         result = ServerResult(kept, [], result.rejected, {"skipped": True, "too_few": len(result.accepted)})
-    return (result.params if server is None else server.step(r, global_params, result)), result
+    anchor = global_params
+    if base is not None and base is not global_params:
+        result.params = {k: v + (base[k] - global_params[k]) if torch.is_floating_point(v) else v
+                         for k, v in result.params.items()}  # fmt: skip
+        anchor = base
+    return (result.params if server is None else server.step(r, anchor, result)), result
 
 
 def eval_due(cfg: FleetConfig, r: int) -> bool:

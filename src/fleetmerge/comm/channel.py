@@ -1,0 +1,148 @@
+"""Both directions of a run's rounds under a :class:`Compression`: what the robots hold, what each
+message costs, and the residuals that error feedback keeps (docs/compression.md).
+
+Down: the server keeps the broadcast ``b`` the robots hold. Round ``r`` sends the encoded delta
+``Q(θ - b)`` of its model ``θ``, and ``b <- b + Q(θ - b)``; what ``Q`` lost stays in ``θ - b`` and
+goes out with a later round (the server's error feedback). A robot that missed rounds gets the
+deltas since its last round, or the float32 broadcast where that is smaller.
+
+Up: robot ``i`` sends ``Q(w_i - b + e_i)`` and keeps ``e_i <- (w_i - b + e_i) - Q(...)``; the server
+decodes ``b + Q(...)``. The server's merge is taken around ``b``, the model the robots started from,
+and moved onto ``θ`` (``fleet.rounds.server_merge``'s ``base``), so that FedAvg's next model is
+``θ`` plus the mean decoded delta.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import torch
+
+from fleetmerge.comm.codec import Payload, decode, encode, payload_bytes
+from fleetmerge.comm.settings import Compression
+from fleetmerge.symmetry.spec import Params
+
+
+def difference(a: Mapping[str, torch.Tensor], b: Mapping[str, torch.Tensor]) -> Params:
+    """``a - b`` on float entries; ``a``'s values elsewhere (counters travel as they are)."""
+    return {k: a[k] - b[k] if torch.is_floating_point(v) else a[k] for k, v in b.items()}
+
+
+def applied(base: Mapping[str, torch.Tensor], delta: Mapping[str, torch.Tensor]) -> Params:
+    """``base + delta`` on float entries; ``delta``'s values elsewhere."""
+    return {
+        k: v + delta[k].to(v.device) if torch.is_floating_point(v) else delta[k].to(v.device)
+        for k, v in base.items()
+    }
+
+
+def robot_encode(
+    params: Mapping[str, torch.Tensor],
+    reference: Mapping[str, torch.Tensor],
+    residual: Mapping[str, torch.Tensor] | None,
+    compression: Compression,
+) -> tuple[Payload, Params | None]:
+    """A robot's side: its weights' delta against ``reference`` (plus its ``residual``) as a
+    payload, and the residual it keeps (``None`` without error feedback)."""
+    delta = difference(params, reference)
+    if compression.feedback and residual is not None:
+        delta = {
+            k: v + residual[k].to(v.device) if torch.is_floating_point(v) else v for k, v in delta.items()
+        }
+    payload = encode(delta, compression)
+    if not compression.feedback:
+        return payload, None
+    sent = decode(payload, compression, delta)
+    return payload, {k: delta[k] - sent[k] for k, v in delta.items() if torch.is_floating_point(v)}
+
+
+def server_decode(
+    payload: Mapping[str, torch.Tensor], reference: Mapping[str, torch.Tensor], compression: Compression
+) -> Params:
+    """The server's side: the weights a payload carries (``MalformedPayload`` if it does not decode)."""
+    return applied(reference, decode(payload, compression, reference))
+
+
+@dataclass
+class Channel:
+    """A run's messages under ``compression``, in process; its state is stored with each round."""
+
+    compression: Compression
+    param_bytes: int
+    """The bytes of the float32 model (a robot that holds no broadcast gets it whole)."""
+    broadcast: Params | None = None
+    """What the robots hold (``None``: nothing yet, or an independent round trained from their own)."""
+    residuals: dict[int, Params] = field(default_factory=dict)
+    synced: dict[int, int] = field(default_factory=dict)
+    """Robot -> the round whose broadcast it holds."""
+    sent: dict[int, int] = field(default_factory=dict)
+    """Round -> the bytes of the broadcasts' deltas up to it (so that what a robot missed is a
+    difference of two entries)."""
+
+    def down(self, r: int, model: Mapping[str, torch.Tensor], chosen: Sequence[int]) -> tuple[Params, int]:
+        """Round ``r``'s broadcast of ``model`` and the bytes that bring every ``chosen`` robot to it."""
+        before = self.sent[max(self.sent)] if self.sent else 0
+        if self.broadcast is None or not self.compression.down:
+            self.broadcast = {k: v.detach().clone() for k, v in model.items()}
+            self.sent[r] = before + self.param_bytes
+        else:
+            payload = encode(difference(model, self.broadcast), self.compression)
+            self.broadcast = server_decode(payload, self.broadcast, self.compression)
+            self.sent[r] = before + payload_bytes(payload)
+        total = 0
+        for i in chosen:
+            since = self.synced.get(i)
+            missed = self.param_bytes if since is None else self.sent[r] - self.sent[since]
+            total += min(self.param_bytes, missed)
+            self.synced[i] = r
+        held = min(self.synced.values())  # no robot needs the deltas before this
+        self.sent = {s: b for s, b in self.sent.items() if s >= held}
+        return self.broadcast, total
+
+    def up(self, updates: Sequence[Any], reference: Mapping[str, torch.Tensor]) -> tuple[list[Any], int]:
+        """The robots' ``updates`` as the server decodes them, and the bytes they took."""
+        out, total = [], 0
+        for update in updates:
+            payload, residual = robot_encode(
+                update.params, reference, self.residuals.get(update.robot), self.compression
+            )
+            if residual is not None:
+                self.residuals[update.robot] = residual
+            total += payload_bytes(payload)
+            out.append(replace(update, params=server_decode(payload, reference, self.compression)))
+        return out, total
+
+    def forget(self) -> None:
+        """The robots trained from their own weights (an independent round): no broadcast is common."""
+        self.broadcast = None
+        self.synced.clear()
+
+    def state(self) -> tuple[Params, dict[str, Any]]:
+        """Tensors and a JSON record that :meth:`load` restores exactly."""
+        tensors: Params = {f"broadcast/{k}": v for k, v in (self.broadcast or {}).items()}
+        for i, residual in self.residuals.items():
+            tensors |= {f"residual/{i}/{k}": v for k, v in residual.items()}
+        record = {
+            "codec": self.compression.label,
+            "broadcast": self.broadcast is not None,
+            "synced": {str(i): s for i, s in self.synced.items()},
+            "sent": {str(r): b for r, b in self.sent.items()},
+        }
+        return tensors, record
+
+    def load(self, tensors: Mapping[str, torch.Tensor], record: Mapping[str, Any]) -> None:
+        """The state :meth:`state` gave."""
+        self.broadcast = (
+            {k.split("/", 1)[1]: v for k, v in tensors.items() if k.startswith("broadcast/")}
+            if record["broadcast"]
+            else None
+        )
+        self.residuals = {}
+        for name, v in tensors.items():
+            if name.startswith("residual/"):
+                _, robot, key = name.split("/", 2)
+                self.residuals.setdefault(int(robot), {})[key] = v
+        self.synced = {int(i): int(s) for i, s in record["synced"].items()}
+        self.sent = {int(r): int(b) for r, b in record["sent"].items()}
