@@ -163,19 +163,22 @@ def test_with_error_feedback_every_codec_reaches_the_uncompressed_result_on_a_qu
         assert gap(replace(compression, feedback=False)) > 20 * with_feedback
 
 
-def test_a_robot_that_missed_rounds_pays_for_the_deltas_it_missed_or_the_whole_model() -> None:
+def test_a_robot_that_missed_a_round_gets_the_whole_broadcast_and_the_others_the_delta() -> None:
     compression = Compression("int8", block=8)
     channel = Channel(compression, param_bytes=10_000)
     model = _model(0)
     _, first = channel.down(0, model, [0, 1])
     assert first == 2 * 10_000  # nothing held yet: the float32 model
-    sizes = []
-    for r in (1, 2, 3):
-        model = {k: v + 0.1 if v.is_floating_point() else v for k, v in model.items()}
-        _, cost = channel.down(r, model, [0])
-        sizes.append(cost)
-    _, late = channel.down(4, model, [0, 1])
-    assert late - sizes[0] < 10_000 and late > 2 * sizes[0]  # robot 1 catches up on rounds 1-4
+    model = {k: v + 0.1 if v.is_floating_point() else v for k, v in model.items()}
+    _, one = channel.down(1, model, [0])
+    assert one < 10_000
+    held, both = channel.down(2, model, [0, 1])
+    assert both == payload_bytes(encode(difference(model, model), compression)) + 10_000  # robot 1 missed round 1
+    assert channel.synced == {0: 2, 1: 2}
+    again = Channel(compression, param_bytes=10_000)
+    again.load(*channel.state())
+    assert again.round == 2 and again.synced == channel.synced and again.broadcast is not None
+    assert all(torch.equal(again.broadcast[k], held[k]) for k in held)
 
 
 TINY = {

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 pytest.importorskip("flwr")
 
@@ -60,10 +61,16 @@ def test_flower_simulate_matches_fleetmerge_run(tmp_path: Path) -> None:
     flower = json.loads((tmp_path / "flower" / "summary.json").read_text())
     assert set(flower) >= set(inproc) and flower["methods"].keys() == inproc["methods"].keys()
     assert flower["methods"]["fleet_merge"].keys() == inproc["methods"]["fleet_merge"].keys()
-    for key in ("score_mean", "score_std", "per_task", "comm_bytes", "per_seed"):
+    for key in ("score_mean", "score_std", "per_task", "per_seed"):
         assert flower["methods"]["fleet_merge"][key] == pytest.approx(
             inproc["methods"]["fleet_merge"][key]
         ), key
+    # Flower's bytes are measured (its messages as serialised), in process the weights' bytes
+    sent, weights = (
+        flower["methods"]["fleet_merge"]["comm_bytes"],
+        inproc["methods"]["fleet_merge"]["comm_bytes"],
+    )
+    assert weights < sent < 1.05 * weights
     for name in ("config.json", "metrics.jsonl", "report.md", "plots/scores.png", "plots/rounds.png"):
         assert (tmp_path / "flower" / name).exists(), name
     merged = RunStore(tmp_path / "flower").params("seed_0/fleet_merge/round_0001")
@@ -87,3 +94,26 @@ def test_flower_simulate_with_fedadam_matches_fleetmerge_run(tmp_path: Path) -> 
             "seed_0/fedavg/server_0002"
         )
         assert max(float((merged[k] - local[k]).abs().max()) for k in local) < 1e-5, name
+
+
+@pytest.mark.slow
+def test_flower_simulate_with_int8_updates_matches_fleetmerge_run_and_measures_its_bytes(
+    tmp_path: Path,
+) -> None:
+    common = ["--benchmark", "digits", "--preset", "smoke", "--robots", "3", "--rounds", "3", "--local-steps", "2",
+              "--seeds", "0,", "--methods", "fedavg", "--device", "cpu", "--cache", str(tmp_path / "cache"),
+              "--compress", "int8"]  # fmt: skip
+    assert main(["flower", "simulate", *common, "--out", str(tmp_path / "flower")]) == 0
+    assert main(["run", *common, "--out", str(tmp_path / "inproc")]) == 0
+    merged = RunStore(tmp_path / "flower").params("seed_0/fedavg/round_0002")
+    local = RunStore(tmp_path / "inproc").params("seed_0/fedavg/round_0002")
+    assert all(torch.equal(merged[k], local[k]) for k in local)  # the same codes, decoded the same way
+    rows = [json.loads(line) for line in (tmp_path / "flower" / "metrics.jsonl").read_text().splitlines()]
+    ours = [json.loads(line) for line in (tmp_path / "inproc" / "metrics.jsonl").read_text().splitlines()]
+    for row, mine in zip(rows, ours, strict=True):
+        assert row["comm/codec"] == mine["comm/codec"] == "int8"
+        per_robot = row["comm/per_robot"]
+        assert sorted(per_robot) == ["0", "1", "2"]
+        assert row["comm/bytes_up"] == sum(x["up"] for x in per_robot.values())
+        for way in ("down", "up"):  # the arrays' headers and the configuration on top of the codes
+            assert mine[f"comm/bytes_{way}"] < row[f"comm/bytes_{way}"] < 1.15 * mine[f"comm/bytes_{way}"]

@@ -3,8 +3,8 @@ message costs, and the residuals that error feedback keeps (docs/compression.md)
 
 Down: the server keeps the broadcast ``b`` the robots hold. Round ``r`` sends the encoded delta
 ``Q(θ - b)`` of its model ``θ``, and ``b <- b + Q(θ - b)``; what ``Q`` lost stays in ``θ - b`` and
-goes out with a later round (the server's error feedback). A robot that missed rounds gets the
-deltas since its last round, or the float32 broadcast where that is smaller.
+goes out with a later round (the server's error feedback). A robot that holds the last broadcast
+gets the delta; any other (it missed a round, or holds nothing yet) gets the float32 broadcast.
 
 Up: robot ``i`` sends ``Q(w_i - b + e_i)`` and keeps ``e_i <- (w_i - b + e_i) - Q(...)``; the server
 decodes ``b + Q(...)``. The server's merge is taken around ``b``, the model the robots started from,
@@ -67,38 +67,45 @@ def server_decode(
 
 @dataclass
 class Channel:
-    """A run's messages under ``compression``, in process; its state is stored with each round."""
+    """A run's messages under ``compression``: the server's side (the broadcast, who holds it) and,
+    in process, the robots' residuals; its state is stored with each round."""
 
     compression: Compression
     param_bytes: int
     """The bytes of the float32 model (a robot that holds no broadcast gets it whole)."""
     broadcast: Params | None = None
     """What the robots hold (``None``: nothing yet, or an independent round trained from their own)."""
+    round: int | None = None
+    """The round of ``broadcast``."""
     residuals: dict[int, Params] = field(default_factory=dict)
     synced: dict[int, int] = field(default_factory=dict)
     """Robot -> the round whose broadcast it holds."""
-    sent: dict[int, int] = field(default_factory=dict)
-    """Round -> the bytes of the broadcasts' deltas up to it (so that what a robot missed is a
-    difference of two entries)."""
+
+    def advance(self, r: int, model: Mapping[str, torch.Tensor]) -> tuple[Payload | None, int | None]:
+        """Round ``r``'s broadcast of ``model``: the payload of its delta against the last broadcast
+        and that broadcast's round (``None, None``: there is none, the robots get the float32 model)."""
+        previous = self.round
+        if self.broadcast is None or not self.compression.down:
+            self.broadcast, self.round = {k: v.detach().clone() for k, v in model.items()}, r
+            return None, None
+        payload = encode(difference(model, self.broadcast), self.compression)
+        self.broadcast, self.round = server_decode(payload, self.broadcast, self.compression), r
+        return payload, previous
+
+    def holds(self, robot: int, r: int | None) -> bool:
+        """Whether ``robot`` holds the broadcast of round ``r`` (it can apply the next delta)."""
+        return r is not None and self.synced.get(robot) == r
 
     def down(self, r: int, model: Mapping[str, torch.Tensor], chosen: Sequence[int]) -> tuple[Params, int]:
-        """Round ``r``'s broadcast of ``model`` and the bytes that bring every ``chosen`` robot to it."""
-        before = self.sent[max(self.sent)] if self.sent else 0
-        if self.broadcast is None or not self.compression.down:
-            self.broadcast = {k: v.detach().clone() for k, v in model.items()}
-            self.sent[r] = before + self.param_bytes
-        else:
-            payload = encode(difference(model, self.broadcast), self.compression)
-            self.broadcast = server_decode(payload, self.broadcast, self.compression)
-            self.sent[r] = before + payload_bytes(payload)
+        """Round ``r``'s broadcast of ``model`` and the bytes that bring every ``chosen`` robot to it:
+        the delta to a robot that holds the last broadcast, the float32 broadcast to any other."""
+        payload, previous = self.advance(r, model)
         total = 0
         for i in chosen:
-            since = self.synced.get(i)
-            missed = self.param_bytes if since is None else self.sent[r] - self.sent[since]
-            total += min(self.param_bytes, missed)
+            delta = payload is not None and self.holds(i, previous)
+            total += payload_bytes(payload) if delta and payload is not None else self.param_bytes
             self.synced[i] = r
-        held = min(self.synced.values())  # no robot needs the deltas before this
-        self.sent = {s: b for s, b in self.sent.items() if s >= held}
+        assert self.broadcast is not None
         return self.broadcast, total
 
     def up(self, updates: Sequence[Any], reference: Mapping[str, torch.Tensor]) -> tuple[list[Any], int]:
@@ -116,7 +123,7 @@ class Channel:
 
     def forget(self) -> None:
         """The robots trained from their own weights (an independent round): no broadcast is common."""
-        self.broadcast = None
+        self.broadcast, self.round = None, None
         self.synced.clear()
 
     def state(self) -> tuple[Params, dict[str, Any]]:
@@ -126,9 +133,8 @@ class Channel:
             tensors |= {f"residual/{i}/{k}": v for k, v in residual.items()}
         record = {
             "codec": self.compression.label,
-            "broadcast": self.broadcast is not None,
+            "broadcast": self.round,
             "synced": {str(i): s for i, s in self.synced.items()},
-            "sent": {str(r): b for r, b in self.sent.items()},
         }
         return tensors, record
 
@@ -136,13 +142,13 @@ class Channel:
         """The state :meth:`state` gave."""
         self.broadcast = (
             {k.split("/", 1)[1]: v for k, v in tensors.items() if k.startswith("broadcast/")}
-            if record["broadcast"]
+            if record["broadcast"] is not None
             else None
         )
+        self.round = record["broadcast"]
         self.residuals = {}
         for name, v in tensors.items():
             if name.startswith("residual/"):
                 _, robot, key = name.split("/", 2)
                 self.residuals.setdefault(int(robot), {})[key] = v
         self.synced = {int(i): int(s) for i, s in record["synced"].items()}
-        self.sent = {int(r): int(b) for r, b in record["sent"].items()}

@@ -14,7 +14,7 @@ same data: raw data never leaves the node), ``evaluate`` (the global model's los
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,9 +22,12 @@ import torch
 from flwr.app import ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
+from fleetmerge.comm.channel import robot_encode, server_decode
+from fleetmerge.comm.settings import Compression
 from fleetmerge.fleet.benchmark import Benchmark, RobotDataset
 from fleetmerge.fleet.robot import (
     Robot,
+    Update,
     check_fleet_data,
     derive_seed,
     local_moments,
@@ -39,6 +42,8 @@ from fleetmerge.flower.codec import (
     WEIGHT_KEY,
     as_int,
     normalizer_to_record,
+    params_to_record,
+    record_to_compression,
     record_to_normalizer,
     record_to_params,
     record_to_round_config,
@@ -47,6 +52,7 @@ from fleetmerge.flower.codec import (
 from fleetmerge.flower.settings import FlowerSettings
 from fleetmerge.policies import RecurrentCore
 from fleetmerge.runs.run import resolve_device
+from fleetmerge.symmetry.spec import Params
 
 log = logging.getLogger(__name__)
 
@@ -119,12 +125,56 @@ def train(msg: Message, context: Context, settings: FlowerSettings | None) -> Me
     device = resolve_device(data.settings.config.device)
     robot = load_robot(data, config, device)
     core = RecurrentCore(data.benchmark.policy_config()).to(device)
-    anchor = {k: v.to(device) for k, v in record_to_params(msg.content.array_records[ARRAYS]).items()}
+    arrays = {k: v.to(device) for k, v in record_to_params(msg.content.array_records[ARRAYS]).items()}
+    compressed = record_to_compression(config)
+    anchor = (
+        arrays
+        if compressed is None
+        else held_broadcast(context, arrays, *compressed, as_int(config["server-round"]) - 1)
+    )
     round_config = record_to_round_config(config)
     update = robot_step(
         robot, core, core.permutation_spec(), anchor, round_config, as_int(config["robot-seed"])
     )
+    if compressed is not None:
+        update = encoded_update(context, update, anchor, compressed[0])
     return Message(update_to_content(update), reply_to=msg)
+
+
+BROADCAST, HELD, RESIDUAL = "fleetmerge.broadcast", "fleetmerge.held", "fleetmerge.residual"
+"""Where a node keeps, across rounds, the broadcast it holds, its round, and its residual (its
+``Context.state``, which Flower keeps for the run)."""
+
+
+def held_broadcast(context: Context, arrays: Params, compression: Compression, base: int, r: int) -> Params:
+    """Round ``r``'s broadcast: ``arrays`` itself (``base`` -1), or the broadcast of round ``base``
+    the node holds with the delta ``arrays`` applied; kept in the node's state for the next round."""
+    state = context.state
+    if base >= 0:
+        held = as_int(state[HELD]["round"]) if HELD in state else None
+        if held != base or BROADCAST not in state:
+            raise ValueError(
+                f"round {r}'s broadcast is a delta against round {base}'s, and this node holds "
+                f"{'none' if held is None else f'round {held}'}s; the server sends the whole broadcast "
+                "to a node whose reply failed"
+            )
+        device = next(iter(arrays.values())).device
+        previous = {k: v.to(device) for k, v in record_to_params(state[BROADCAST]).items()}  # type: ignore[arg-type]
+        arrays = server_decode(arrays, previous, compression)
+    state[BROADCAST] = params_to_record(arrays)
+    state[HELD] = ConfigRecord({"round": r})
+    return arrays
+
+
+def encoded_update(context: Context, update: Update, anchor: Params, compression: Compression) -> Update:
+    """``update`` with its weights as the encoded delta against ``anchor``; the node's residual
+    (error feedback) kept in its state."""
+    state = context.state
+    residual = record_to_params(state[RESIDUAL]) if RESIDUAL in state else None  # type: ignore[arg-type]
+    payload, residual = robot_encode(update.params, anchor, residual, compression)
+    if residual is not None:
+        state[RESIDUAL] = params_to_record(residual)
+    return replace(update, params=payload)
 
 
 def evaluate(msg: Message, context: Context, settings: FlowerSettings | None) -> Message:

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from flwr.app import Array, ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
 
+from fleetmerge.comm.settings import Compression
 from fleetmerge.fleet.robot import RoundConfig, TrainConfig, Update
 from fleetmerge.merge import AlignConfig
 from fleetmerge.policies import Normalizer
@@ -49,6 +50,29 @@ def params_to_record(params: Mapping[str, torch.Tensor]) -> ArrayRecord:
 def record_to_params(record: ArrayRecord) -> Params:
     """An ``ArrayRecord`` as a state dict; dtypes are kept so that validation can refuse a wrong one."""
     return {k: torch.from_numpy(np.array(v.numpy(), copy=True)) for k, v in record.items()}
+
+
+def content_bytes(content: RecordDict) -> int:
+    """The bytes of a message's content as Flower serialises it (protobuf: arrays with their
+    headers, configs, metrics): what the message takes on the wire, framing aside."""
+    from flwr.common.serde import recorddict_to_proto
+
+    return int(recorddict_to_proto(content).ByteSize())
+
+
+def compression_to_record(compression: Compression, base_round: int) -> dict[str, Any]:
+    """A train instruction's compression entries: the codec and the broadcast round its arrays are a
+    delta against (``-1``: the arrays are the float32 broadcast itself)."""
+    return {f"compress.{k}": v for k, v in asdict(compression).items()} | {"compress.base-round": base_round}
+
+
+def record_to_compression(record: Mapping[str, Any]) -> tuple[Compression, int] | None:
+    """The inverse of :func:`compression_to_record` (``None``: the instruction is uncompressed)."""
+    if "compress.codec" not in record:
+        return None
+    values = {k.split(".", 1)[1]: v for k, v in record.items() if k.startswith("compress.")}
+    base = as_int(values.pop("base-round"))
+    return Compression(**values), base
 
 
 def round_config_to_record(config: RoundConfig) -> dict[str, Any]:

@@ -25,6 +25,7 @@ from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MessageType, M
 from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.strategy import DifferentialPrivacyServerSideFixedClipping, Strategy
 
+from fleetmerge.comm.channel import Channel
 from fleetmerge.fleet.benchmark import Benchmark, FleetData
 from fleetmerge.fleet.phases import method_record
 from fleetmerge.fleet.robot import RoundConfig, derive_seed
@@ -212,9 +213,26 @@ class Checkpointer:
             record["eval/score_mean"] = float(np.mean(list(self.evaluator(params).values())))
         record["wall_s"] = time.perf_counter() - state.started if state is not None else 0.0
         method = self.settings.method
+        channel = self.strategy.channel
+        if channel is not None:  # the server's side of the compression, stored before the round
+            self.store.save(self.settings.key(method, f"channel_{r:04d}"), *channel.state())
         store_round(self.store, lambda i: self.settings.key(method, f"round_{i:04d}"), r, params, record)
+        if channel is not None and r:
+            self.store.remove(self.settings.key(method, f"channel_{r - 1:04d}"))
         log.info("round %d checkpointed: accepted %s", r, record["accepted"])
         return MetricRecord({k: v for k, v in record.items() if k.startswith("eval/")})
+
+
+def resume_channel(store: RunStore, settings: FlowerSettings, channel: Channel, r: int) -> None:
+    """The server's compression state after round ``r``. The nodes of a restarted run hold nothing
+    (their ``Context.state`` belongs to the run they were in): each gets the whole broadcast in the
+    first round, and their residuals start again from zero (docs/compression.md)."""
+    name = settings.key(settings.method, f"channel_{r:04d}")
+    record = store.record(name)
+    if record is None:
+        raise RuntimeError(f"the run's compression state after round {r} is missing ({name})")
+    channel.load(store.params(name), record)
+    channel.synced.clear()
 
 
 def build_strategy(
@@ -258,8 +276,10 @@ def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
         RecurrentCore(benchmark.policy_config()).permutation_spec(), round_cfg, seed=settings.seed,
         num_robots=cfg.robots, fraction=cfg.fraction, robot_of_node=robot_of_node, normalizers=norms,
         round_offset=len(done), min_robots=settings.min_robots, fraction_evaluate=settings.fraction_evaluate,
-        server=server, known_samples=samples, merge=cfg.merge_settings,
+        server=server, known_samples=samples, merge=cfg.merge_settings, compression=cfg.compress,
     )  # fmt: skip
+    if done and base.channel is not None:
+        resume_channel(store, settings, base.channel, len(done) - 1)
     evaluator = Evaluator(benchmark, benchmark.prepare(Path(settings.cache), settings.seed), norms)
     checkpoint = Checkpointer(settings, store, base, evaluator if settings.central_eval else None)
     if len(done) < cfg.rounds:

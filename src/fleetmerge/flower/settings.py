@@ -61,6 +61,11 @@ class FlowerSettings:
                 f"connect_timeout and round_timeout must be positive seconds, got {self.connect_timeout} "
                 f"and {self.round_timeout}"
             )
+        if self.dp_noise >= 0 and self.config.compress.active:
+            raise ValueError(
+                "server-side DP clips and noises float32 updates, and compressed replies carry encoded "
+                "deltas: run DP with --compress none"
+            )
         if self.dp_noise >= 0 and self.config.server.active:
             raise ValueError(
                 "server-side DP noises the merged weights, and a server optimiser would act on the "

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -21,6 +21,9 @@ from flwr.app import ArrayRecord, ConfigRecord, Message, MessageType, MetricReco
 from flwr.serverapp import Grid
 from flwr.serverapp.strategy import FedAvg
 
+from fleetmerge.comm.channel import Channel, server_decode
+from fleetmerge.comm.codec import MalformedPayload, Payload
+from fleetmerge.comm.settings import Compression
 from fleetmerge.fleet.config import MergeSettings
 from fleetmerge.fleet.robot import RoundConfig, Update, derive_seed
 from fleetmerge.fleet.rounds import choose_robots, server_merge
@@ -30,6 +33,8 @@ from fleetmerge.flower.codec import (
     CONFIG,
     WEIGHT_KEY,
     MalformedReply,
+    compression_to_record,
+    content_bytes,
     normalizer_to_record,
     params_to_record,
     record_to_params,
@@ -38,6 +43,7 @@ from fleetmerge.flower.codec import (
 )
 from fleetmerge.policies import Normalizer
 from fleetmerge.symmetry import PermutationSpec
+from fleetmerge.symmetry.spec import Params
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +58,8 @@ class RoundState:
     """node id -> robot index of every train instruction sent."""
     started: float
     record: dict[str, Any] = field(default_factory=dict)
+    down: dict[int, int] = field(default_factory=dict)
+    """Robot -> the bytes of its train instruction, as Flower serialises it."""
 
 
 class FleetMergeStrategy(FedAvg):
@@ -73,6 +81,9 @@ class FleetMergeStrategy(FedAvg):
             is refused (``fleet.server.screen_updates``).
         merge: how the server merges (``FleetConfig.merge_settings``); by default the mean, the
             default screens and ``round_config``'s alignment.
+        compression: how the instructions and replies carry weights (``FleetConfig.compress``;
+            ``None``: float32 weights). The strategy keeps the server's side of the in-process
+            :class:`~fleetmerge.comm.channel.Channel`; the nodes keep theirs in ``Context.state``.
     """
 
     def __init__(
@@ -91,6 +102,7 @@ class FleetMergeStrategy(FedAvg):
         server: ServerOptimiser | None = None,
         known_samples: Mapping[int, int] | None = None,
         merge: MergeSettings | None = None,
+        compression: Compression | None = None,
     ) -> None:
         super().__init__(
             fraction_train=fraction,
@@ -114,6 +126,7 @@ class FleetMergeStrategy(FedAvg):
         self.merge = merge or MergeSettings(round_config.align, round_config.align_on_robot)
         self.anchor: ArrayRecord | None = None
         self.current: RoundState | None = None
+        self.channel = Channel(compression, 0) if compression is not None and compression.active else None
 
     def fleet_round(self, server_round: int) -> int:
         """Flower's 1-based ``server_round`` as the fleet's 0-based round index."""
@@ -145,14 +158,35 @@ class FleetMergeStrategy(FedAvg):
         for robot in sorted(set(chosen) - set(sent.values())):
             log.warning("round %d: robot %d is sampled but not connected; it sits this round out", r, robot)
         self.current = RoundState(r, chosen, sent, time.perf_counter())
+        payload, previous = (
+            self.channel.advance(r, record_to_params(arrays)) if self.channel else (None, None)
+        )
         messages = []
         for node, robot in sent.items():
             record = self.robot_config(r, robot)
             record.update(config)
             record["server-round"] = r + 1
-            content = RecordDict({ARRAYS: arrays, CONFIG: record})
+            sent_arrays = self.instruction_arrays(robot, arrays, payload, previous)
+            if self.channel is not None:
+                base = previous if payload is not None and self.channel.holds(robot, previous) else None
+                record.update(compression_to_record(self.channel.compression, -1 if base is None else base))
+                self.channel.synced[robot] = r
+            content = RecordDict({ARRAYS: sent_arrays, CONFIG: record})
+            self.current.down[robot] = content_bytes(content)
             messages.append(Message(content=content, dst_node_id=node, message_type=MessageType.TRAIN))
         return messages
+
+    def instruction_arrays(
+        self, robot: int, arrays: ArrayRecord, payload: Payload | None, previous: int | None
+    ) -> ArrayRecord:
+        """What robot ``robot``'s instruction carries: the global model, or under compression the
+        delta of the broadcast (to a robot that holds the last one) or the float32 broadcast."""
+        if self.channel is None:
+            return arrays
+        if payload is not None and self.channel.holds(robot, previous):
+            return params_to_record(payload)
+        assert self.channel.broadcast is not None
+        return params_to_record(self.channel.broadcast)
 
     def configure_evaluate(
         self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
@@ -192,19 +226,50 @@ class FleetMergeStrategy(FedAvg):
         r = self.fleet_round(server_round)
         replies = list(replies)
         updates, dropped = self.decode_replies(replies)
+        anchor = record_to_params(self.anchor)
+        broadcast = anchor
+        if self.channel is not None:
+            updates, dropped, broadcast = self.decoded(updates, dropped)
         params, result = server_merge(
-            self.round_config.method, self.spec, r, self.seed, record_to_params(self.anchor), updates,
+            self.round_config.method, self.spec, r, self.seed, broadcast, updates,
             self.merge, self.server, known_samples=self.known_samples, min_robots=self.min_robots,
-            dropped=dropped,
+            dropped=dropped, base=anchor,
         )  # fmt: skip
         state = self.current or RoundState(r, [], {}, time.perf_counter())
-        size = sum(a.numpy().nbytes for a in self.anchor.values())
-        received = sum(not m.has_error() for m in replies)
         loss = [u.metrics.get("train/loss", np.nan) for u in updates]
-        state.record = round_record(
-            r, state.robots, updates, result, size, sent=len(state.sent), received=received
-        )
+        state.record = round_record(r, state.robots, updates, result, 0)
+        state.record["comm/bytes_down"] = sum(state.down.values())
+        up = {self.robot_of_node.get(m.metadata.src_node_id, -1): content_bytes(m.content)
+              for m in replies if not m.has_error()}  # fmt: skip
+        state.record["comm/bytes_up"] = sum(up.values())
+        state.record["comm/per_robot"] = {
+            str(i): {"down": state.down.get(i, 0), "up": up.get(i, 0)}
+            for i in sorted(state.down.keys() | up.keys())
+        }
+        if self.channel is not None:
+            state.record["comm/codec"] = self.channel.compression.label
         state.record["train/loss"] = float(np.mean(loss)) if loss else float("nan")
         self.current = state
         metrics = MetricRecord({"accepted": len(result.accepted), "rejected": len(result.rejected)})
         return params_to_record(params), metrics
+
+    def decoded(
+        self, updates: list[Update], dropped: list[Rejection]
+    ) -> tuple[list[Update], list[Rejection], Params]:
+        """The compressed replies' weights around the round's broadcast, the rejections with the
+        payloads that do not decode, and the broadcast; a robot whose reply failed is sent the whole
+        broadcast next round (its node may not hold this one)."""
+        assert self.channel is not None and self.channel.broadcast is not None
+        broadcast, compression = self.channel.broadcast, self.channel.compression
+        asked = set(self.current.sent.values()) if self.current is not None else set()
+        for robot in asked - {u.robot for u in updates}:
+            self.channel.synced.pop(robot, None)
+        out = []
+        for update in updates:
+            try:
+                out.append(replace(update, params=server_decode(update.params, broadcast, compression)))
+            except MalformedPayload as err:
+                log.warning("dropped reply of robot %d: %s", update.robot, err)
+                dropped = [*dropped, Rejection(update.robot, f"malformed compressed update: {err}")]
+                self.channel.synced.pop(update.robot, None)
+        return out, dropped, broadcast
