@@ -173,7 +173,9 @@ def test_a_robot_that_missed_a_round_gets_the_whole_broadcast_and_the_others_the
     _, one = channel.down(1, model, [0])
     assert one < 10_000
     held, both = channel.down(2, model, [0, 1])
-    assert both == payload_bytes(encode(difference(model, model), compression)) + 10_000  # robot 1 missed round 1
+    assert (
+        both == payload_bytes(encode(difference(model, model), compression)) + 10_000
+    )  # robot 1 missed round 1
     assert channel.synced == {0: 2, 1: 2}
     again = Channel(compression, param_bytes=10_000)
     again.load(*channel.state())

@@ -19,6 +19,7 @@ from fleetmerge.flower.client_app import encoded_update, held_broadcast
 from fleetmerge.flower.codec import (
     ARRAYS,
     CONFIG,
+    as_int,
     content_bytes,
     record_to_compression,
     record_to_params,
@@ -70,7 +71,7 @@ def _robot(context: Context, message: Message, robot: int, shift: float) -> Mess
     compressed = record_to_compression(config)
     assert compressed is not None
     arrays = record_to_params(message.content.array_records[ARRAYS])
-    anchor = held_broadcast(context, arrays, *compressed, int(config["server-round"]) - 1)
+    anchor = held_broadcast(context, arrays, *compressed, as_int(config["server-round"]) - 1)
     trained = {k: v + shift * (1 + torch.arange(v.numel()).reshape(v.shape) % 3) for k, v in anchor.items()}
     update = encoded_update(context, Update(robot, trained, 10), anchor, compressed[0])
     return Message(update_to_content(update), reply_to=message)
@@ -106,7 +107,7 @@ def test_nodes_hold_the_servers_broadcast_and_the_merge_is_the_in_process_channe
         assert record["comm/bytes_up"] == sum(content_bytes(m.content) for m in replies)
         # the same round in process
         broadcast, _ = reference.down(server_round - 1, model, [0, 1])
-        held = record_to_params(nodes[101].state["fleetmerge.broadcast"])  # type: ignore[arg-type]
+        held = record_to_params(nodes[101].state["fleetmerge.broadcast"])
         assert all(torch.equal(held[k], broadcast[k]) for k in broadcast)
         trained = [
             Update(i, {k: v + shift * (i + 1) * (1 + torch.arange(v.numel()).reshape(v.shape) % 3)
