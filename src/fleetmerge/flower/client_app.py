@@ -13,10 +13,12 @@ same data: raw data never leaves the node), ``evaluate`` (the global model's los
 
 from __future__ import annotations
 
+import json
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 from flwr.app import ConfigRecord, Context, Message, MetricRecord, RecordDict
@@ -56,6 +58,8 @@ from fleetmerge.symmetry.spec import Params
 
 log = logging.getLogger(__name__)
 
+T = TypeVar("T")
+
 
 @dataclass
 class NodeData:
@@ -85,8 +89,32 @@ def node_data(context: Context, settings: FlowerSettings | None) -> NodeData:
     if "partition-id" not in node:
         raise ValueError("node config needs dataset=<file> robot=<index>, or partition-id=<index>")
     robot = int(node["partition-id"])
-    data = benchmark.prepare(Path(settings.cache), settings.seed)
+    key = (settings.cache, settings.seed, json.dumps(settings.config.to_json(), sort_keys=True, default=str))
+    data = remembered(PREPARED, key, lambda: benchmark.prepare(Path(settings.cache), settings.seed))
     return NodeData(robot, data.robots[robot], benchmark, settings)
+
+
+NODE_CACHE = 8
+"""Prepared fleets and normalised robots a node process keeps between messages (each at most)."""
+
+PREPARED: dict[tuple[Any, ...], Any] = {}
+ROBOTS: dict[tuple[Any, ...], Robot] = {}
+
+
+def remembered(store: dict[tuple[Any, ...], T], key: tuple[Any, ...], make: Callable[[], T]) -> T:
+    """``store[key]``, made once: a node reads and normalises its data for its first message, not
+    for every round (the reading was 93 % of a digits robot's round on Flower; docs/flower.md)."""
+    if key not in store:
+        if len(store) >= NODE_CACHE:
+            store.pop(next(iter(store)))
+        store[key] = make()
+    return store[key]
+
+
+def file_stamp(path: Path) -> tuple[int, int]:
+    """A file's modification time and size: a dataset that changed on disk is read again."""
+    stat = path.stat()
+    return stat.st_mtime_ns, stat.st_size
 
 
 def load_robot(data: NodeData, config: ConfigRecord, device: torch.device) -> Robot:
@@ -96,14 +124,31 @@ def load_robot(data: NodeData, config: ConfigRecord, device: torch.device) -> Ro
         raise ValueError("the train instruction carries no 'obs' normaliser")
     act_norm = record_to_normalizer("act", config)
     b = data.benchmark
-    return make_robot(
+    path = Path(data.dataset.path)
+    moments = [config[k] for k in sorted(config) if k[:4] in ("obs.", "act.")]
+    key = (
+        str(path),
+        file_stamp(path),
         data.robot,
-        read_normalised(data.dataset, obs_norm, act_norm),
-        window=b.window,
-        window_starts=b.window_starts,
-        loss_kind=b.loss_kind,
-        device=device,
+        b.window,
+        b.window_starts,
+        b.loss_kind,
+        repr(moments),
+        str(device),
     )
+
+    def make() -> Robot:
+        episodes = read_normalised(data.dataset, obs_norm, act_norm)
+        return make_robot(
+            data.robot,
+            episodes,
+            window=b.window,
+            window_starts=b.window_starts,
+            loss_kind=b.loss_kind,
+            device=device,
+        )
+
+    return remembered(ROBOTS, key, make)
 
 
 def query(msg: Message, context: Context, settings: FlowerSettings | None) -> Message:
