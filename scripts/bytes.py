@@ -1,0 +1,219 @@
+"""Issue 32's bytes frontier: the grid of ``docs/bytes-plan.md`` and its results page.
+
+    python scripts/bytes.py run --root /work/runs            # the grid, one run directory per codec
+    python scripts/bytes.py page --out docs/results/bytes.md /work/runs/bytes-mt10-none \\
+        /work/runs/bytes-mt10-int8 /work/runs/bytes-mt10-topk [/work/runs/bytes-mt10-int4]
+
+``run`` starts the plan's runs one after the other (each resumable: rerun with the same arguments
+and it adds ``--resume`` where a run directory exists). ``page`` reads the run directories: every
+seed's score and bytes (up and down, from ``metrics.jsonl``: the encoded sizes the rounds recorded),
+joint training's score and the pooled data's bytes from the uncompressed run, each codec's paired
+difference to the uncompressed rounds, the issue's target, and a plot of score against bytes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fleetmerge.eval.paired import paired_difference, signed
+from fleetmerge.eval.report import format_bytes, markdown_table
+
+RECIPE = [
+    "--benchmark", "metaworld", "--preset", "mt10", "--rounds", "2000", "--local-steps", "1",
+    "--server-opt", "adam", "--server-lr", "3e-3", "--client-opt", "sgd", "--client-lr", "0.1",
+    "--update-bound", "0", "--eval-every", "2000", "--num-seeds", "5", "--jobs", "2",
+]  # fmt: skip
+"""The MT10 recipe that reached 0.99 x joint (docs/notes/metaworld.md), scored at its last round."""
+
+GRID = {
+    "none": ["--methods", "fedavg,joint"],
+    "int8": ["--methods", "fedavg", "--compress", "int8"],
+    "topk": ["--methods", "fedavg", "--compress", "topk", "--compress-topk", "0.01"],
+    "int4": ["--methods", "fedavg", "--compress", "int4"],
+}
+"""The plan's codecs in order (``int4`` if time is left); the uncompressed run holds joint training."""
+
+TARGET_SHARE, TARGET_BYTES = 0.9, 1 / 20
+"""Issue 32: >= 0.9 x joint with <= 1/20 of the uncompressed recipe's bytes."""
+
+
+def run(args: argparse.Namespace) -> int:
+    root = Path(args.root)
+    for codec in args.codecs.split(","):
+        out = root / f"bytes-mt10-{codec}"
+        resume = ["--resume"] if (out / "config.json").exists() else []
+        command = ["nice", "-n", "19", sys.executable, "-m", "fleetmerge.cli.main", "run", *RECIPE,
+                   *GRID[codec], "--out", str(out), *resume]  # fmt: skip
+        print(" ".join(command), flush=True)
+        subprocess.run(command, check=True)
+    return 0
+
+
+def seed_bytes(run_dir: Path, method: str) -> dict[int, tuple[int, int]]:
+    """Seed -> (bytes up, bytes down) of ``method``'s rounds, from the run's ``metrics.jsonl``."""
+    out: dict[int, tuple[int, int]] = {}
+    for line in (run_dir / "metrics.jsonl").read_text().splitlines():
+        row = json.loads(line)
+        if row.get("method") != method or "comm/bytes_up" not in row:
+            continue
+        up, down = out.get(int(row["seed"]), (0, 0))
+        out[int(row["seed"])] = (up + int(row["comm/bytes_up"]), down + int(row["comm/bytes_down"]))
+    return out
+
+
+def load(run_dir: Path) -> dict[str, Any]:
+    """One codec's run: its label, seeds, FedAvg's scores and bytes by seed, joint's if it has it."""
+    summary = json.loads((run_dir / "summary.json").read_text())
+    config = json.loads((run_dir / "config.json").read_text())["config"]
+    compress = config.get("compress", {})
+    label = compress.get("codec", "none")
+    if label == "topk":
+        label = f"topk {compress['topk']:g}"
+    seeds = list(config["seeds"])
+    fedavg = summary["methods"]["fedavg"]
+    by_seed = seed_bytes(run_dir, "fedavg")
+    missing = [s for s in seeds if s not in by_seed]
+    if missing:
+        raise SystemExit(
+            f"{run_dir}: metrics.jsonl has no fedavg rounds of seeds {missing}; rerun it with --resume"
+        )
+    return {
+        "name": run_dir.name, "label": label, "seeds": seeds, "scores": list(fedavg["per_seed"]),
+        "up": [by_seed[s][0] for s in seeds], "down": [by_seed[s][1] for s in seeds],
+        "joint": summary["methods"].get("joint"),
+    }  # fmt: skip
+
+
+def rows_of(runs: list[dict[str, Any]], joint: float, base: dict[str, Any]) -> list[list[str]]:
+    """The table: one row per codec."""
+    rows = []
+    base_total = float(np.mean(np.add(base["up"], base["down"])))
+    for r in runs:
+        scores, total = np.array(r["scores"]), np.add(r["up"], r["down"])
+        std = float(scores.std(ddof=1)) if len(scores) > 1 else float("nan")
+        if r is base:
+            diff = "–"
+        else:
+            if r["seeds"] != base["seeds"]:
+                raise SystemExit(f"{r['name']} has seeds {r['seeds']}, the uncompressed run {base['seeds']}")
+            d = paired_difference(r["scores"], base["scores"])
+            diff = f"{signed(d.mean)} [{signed(d.low)}, {signed(d.high)}]"
+        share, fewer = scores.mean() / joint, base_total / total.mean()
+        met = share >= TARGET_SHARE and total.mean() <= TARGET_BYTES * base_total
+        up, down = format_bytes(float(np.mean(r["up"]))), format_bytes(float(np.mean(r["down"])))
+        rows.append([
+            r["label"], f"{scores.mean():.3f} ± {std:.3f}", f"{share:.2f}", up, down,
+            format_bytes(float(total.mean())), f"{fewer:.1f} ×", diff, "yes" if met else "no",
+        ])  # fmt: skip
+    return rows
+
+
+def plot(runs: list[dict[str, Any]], joint: float, pooled: float, path: Path) -> None:
+    """Score against total bytes per seed, one point per codec, with the pooled data's bytes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.4))
+    for i, r in enumerate(runs):
+        total = np.add(r["up"], r["down"])
+        ax.errorbar(total.mean(), np.mean(r["scores"]), yerr=np.std(r["scores"], ddof=1), fmt="o", capsize=3,
+                    color=f"C{i}", label=f"FedAvg, {r['label']}")  # fmt: skip
+    ax.axhline(joint, color="gray", linestyle="--", linewidth=1)
+    ax.annotate("joint", (0.01, joint), xycoords=("axes fraction", "data"), fontsize=7, va="bottom")
+    ax.axhline(TARGET_SHARE * joint, color="gray", linestyle=":", linewidth=1)
+    ax.annotate("0.9 × joint", (0.01, TARGET_SHARE * joint), xycoords=("axes fraction", "data"), fontsize=7,
+                va="top")  # fmt: skip
+    ax.axvline(pooled, color="gray", linewidth=1)
+    ax.annotate("pooled data", (pooled, 0.02), fontsize=7, rotation=90)
+    ax.set_xscale("log")
+    ax.set_xlabel("bytes per seed (all robots, up and down; encoded sizes)")
+    ax.set_ylabel("success rate (mean over MT10's tasks)")
+    ax.set_ylim(-0.02, 1.05)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+
+
+def page(args: argparse.Namespace) -> int:
+    runs = [load(Path(r)) for r in args.runs]
+    base = next((r for r in runs if r["label"] == "none"), None)
+    if base is None or base["joint"] is None:
+        raise SystemExit("the first run must be the uncompressed one, with joint training (bytes-mt10-none)")
+    joint = float(np.mean(base["joint"]["per_seed"]))
+    pooled = float(base["joint"]["comm_bytes"])
+    out = Path(args.out)
+    figure = out.parent / out.stem / "frontier.png"
+    plot(runs, joint, pooled, figure)
+    header = ["codec", "score (mean ± sample std)", "× joint", "up", "down", "total", "fewer bytes",
+              "− uncompressed, 95 % CI", "target"]  # fmt: skip
+    ran = ", ".join(f"`{r['label']}`" for r in runs)
+    absent = [c for c in GRID if not any(r["name"] == f"bytes-mt10-{c}" for r in runs)]
+    lines = [
+        "# Fewer bytes per skill: compressed rounds on MT10 (issue 32)",
+        "",
+        f"Generated by `python scripts/bytes.py page --out {args.out} {' '.join(args.runs)}` from the run "
+        "directories of `python scripts/bytes.py run --root /work/runs` (the grid and its reasons: "
+        "`docs/bytes-plan.md`, written before any compressed run; the codecs: `docs/compression.md`). "
+        "Do not edit by hand.",
+        "",
+        "Fleet: the `mt10` preset (10 robots, one MT10 task each, 20 demonstrations, hidden 64), FedAvg "
+        "merging after every step, 2 000 rounds × 1 step, SGD 0.1 on the robots and FedAdam 3e-3 on the "
+        "server (`" + " ".join(RECIPE[:-4]) + "`), each codec with error feedback on the robots and on "
+        f"the broadcast. Seeds {base['seeds']} (evaluation seeds; nothing was tuned on them), 10 episodes "
+        "per task, the final global model scored.",
+        "",
+        f"Joint training on the pooled data (the uncompressed run's): **{joint:.3f}**; pooling the "
+        f"demonstrations moves {format_bytes(pooled)}. Codecs run: {ran}"
+        + (f"; not run: {', '.join(f'`{c}`' for c in absent)} (see the plan)." if absent else "."),
+        "",
+        "Bytes are per seed, the mean over seeds: the encoded sizes of every round's messages (up: the "
+        "robots' updates; down: the broadcasts), as the rounds recorded them. *Fewer bytes* is the "
+        "uncompressed run's total over the codec's. The difference is the codec's score less the "
+        "uncompressed run's, paired by seed, with a 95 % t interval (sample std, ddof 1). *Target*: "
+        f"≥ {TARGET_SHARE} × joint with ≤ 1/{round(1 / TARGET_BYTES)} of the uncompressed bytes.",
+        "",
+        table := markdown_table(header, rows_of(runs, joint, base)),
+        "",
+        f"![score against bytes]({out.stem}/{figure.name})",
+        "",
+        "Per seed:",
+        "",
+        markdown_table(
+            ["codec", *(f"seed {s}" for s in base["seeds"])],
+            [[r["label"], *(f"{x:.2f}" for x in r["scores"])] for r in runs]
+            + [["joint", *(f"{x:.2f}" for x in base["joint"]["per_seed"])]],
+        ),
+        "",
+    ]
+    out.write_text("\n".join(lines))
+    print(table)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="the grid of docs/bytes-plan.md")
+    r.add_argument("--root", default="/work/runs")
+    r.add_argument("--codecs", default="none,int8,topk,int4")
+    p = sub.add_parser("page", help="the results page from the run directories")
+    p.add_argument("--out", default="docs/results/bytes.md")
+    p.add_argument("runs", nargs="+")
+    args = parser.parse_args(argv)
+    return run(args) if args.command == "run" else page(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
