@@ -15,6 +15,7 @@ FLOORS = {
     "threads": 0,
     "merge": 1,
     "policies": 1,
+    "comm": 1,
     "data": 2,
     "envs": 3,
     "fleet": 4,
