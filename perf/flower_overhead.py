@@ -50,14 +50,20 @@ def measure(args: argparse.Namespace, steps: int) -> dict[str, object]:
         run_fleet(config, make_benchmark(config), root / "inproc", cache_dir=cache)
         inproc_total = time.perf_counter() - start
         start = time.perf_counter()
-        simulate_fleet(config, make_benchmark(config), root / "flower", cache_dir=cache)
+        simulate_fleet(
+            config,
+            make_benchmark(config),
+            root / "flower",
+            cache_dir=cache,
+            cpus_per_robot=args.cpus_per_robot,
+        )
         flower_total = time.perf_counter() - start
         ours = round_walls(root / "inproc", args.method, args.rounds)
         theirs = round_walls(root / "flower", args.method, args.rounds)
     inproc, flower = steady(ours), steady(theirs)
     return {
         "robots": args.robots, "rounds": args.rounds, "local_steps": steps, "method": args.method,
-        "threads": args.threads, "load_average": os.getloadavg()[0],
+        "threads": args.threads, "cpus_per_robot": args.cpus_per_robot, "load_average": os.getloadavg()[0],
         "inproc_s_per_round": round(inproc, 3), "flower_s_per_round": round(flower, 3),
         "ratio_flower_over_inproc": round(flower / inproc, 2),
         "inproc_round0_s": round(ours[0], 2), "flower_round0_s": round(theirs[0], 2),
@@ -73,6 +79,7 @@ def main() -> None:
     parser.add_argument("--method", default="fleet_merge")
     parser.add_argument("--threads", type=int, default=1, help="torch threads here (Ray gives each robot 1)")
     parser.add_argument("--cache", help="dataset cache (default: a temporary one)")
+    parser.add_argument("--cpus-per-robot", type=float, default=1.0, help="Ray's cores per robot (Flower)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     rows = [measure(args, int(steps)) for steps in args.local_steps.split(",")]

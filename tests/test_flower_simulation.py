@@ -117,3 +117,16 @@ def test_flower_simulate_with_int8_updates_matches_fleetmerge_run_and_measures_i
         assert row["comm/bytes_up"] == sum(x["up"] for x in per_robot.values())
         for way in ("down", "up"):  # the arrays' headers and the configuration on top of the codes
             assert mine[f"comm/bytes_{way}"] < row[f"comm/bytes_{way}"] < 1.15 * mine[f"comm/bytes_{way}"]
+
+
+def test_robot_resources_ray_cannot_give_are_refused_before_the_run_directory(tmp_path: Path) -> None:
+    import torch
+
+    out = tmp_path / "run"
+    base = ["flower", "simulate", "--preset", "smoke", "--out", str(out), "--cache", str(tmp_path / "cache")]
+    with pytest.raises(SystemExit, match="--cpus-per-robot must be > 0"):
+        main([*base, "--cpus-per-robot", "0"])
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit, match="torch sees no CUDA device on this machine: drop the option"):
+            main([*base, "--gpus-per-robot", "0.5"])
+    assert not out.exists()

@@ -39,6 +39,18 @@ def add_flower_parser(sub: Any, add_fleet_options: Callable[[argparse.ArgumentPa
     simulate = commands.add_parser("simulate", help="iterative methods on Flower's simulation engine")
     add_fleet_options(simulate)
     _add_flower_options(simulate)
+    simulate.add_argument(
+        "--cpus-per-robot",
+        type=float,
+        default=1.0,
+        help="cores Ray gives each robot (default 1; 0.5: two a core)",
+    )
+    simulate.add_argument(
+        "--gpus-per-robot",
+        type=float,
+        default=0.0,
+        help="GPU share Ray gives each robot (default 0; 0.25: four a GPU)",
+    )
     certs = commands.add_parser("certs", help="write a TLS CA, the SuperLink certificate and node keys")
     certs.add_argument("--dir", type=Path, default=None, help="default: ~/.config/fleetmerge/flower")
     certs.add_argument("--hosts", default="127.0.0.1,localhost", help="SuperLink IPs / DNS names")
@@ -93,6 +105,7 @@ def command_simulate(args: argparse.Namespace) -> int:
         summary = simulate_fleet(
             config, make_benchmark(config), out, cache_dir=args.cache or default_cache(), resume=args.resume,
             progress=lambda label: print(f"done: {label}", file=sys.stderr), **_flower_options(args),
+            cpus_per_robot=args.cpus_per_robot, gpus_per_robot=args.gpus_per_robot,
         )  # fmt: skip
     except (RunDirError, ValueError) as err:
         raise SystemExit(f"fleetmerge flower simulate: {err}") from None

@@ -37,8 +37,28 @@ def check_methods(config: FleetConfig) -> tuple[str, ...]:
     return config.methods
 
 
-def simulate_one(settings: FlowerSettings, *, cpus_per_robot: float = 1.0) -> dict[str, Any]:
-    """One seed and method on Flower's simulation engine (Ray): one virtual SuperNode per robot."""
+def check_resources(cpus_per_robot: float, gpus_per_robot: float) -> None:
+    """Refuse resources Ray cannot give (``ValueError`` saying what to change)."""
+    if not cpus_per_robot > 0:
+        raise ValueError(f"--cpus-per-robot must be > 0 (a fraction shares a core), got {cpus_per_robot}")
+    if gpus_per_robot < 0:
+        raise ValueError(f"--gpus-per-robot must be >= 0, got {gpus_per_robot}")
+    if gpus_per_robot > 0:
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError(
+                f"--gpus-per-robot {gpus_per_robot:g} asks for a GPU share per robot, and torch sees no CUDA "
+                "device on this machine: drop the option (the robots train on the CPU)"
+            )
+
+
+def simulate_one(
+    settings: FlowerSettings, *, cpus_per_robot: float = 1.0, gpus_per_robot: float = 0.0
+) -> dict[str, Any]:
+    """One seed and method on Flower's simulation engine (Ray): one virtual SuperNode per robot, each
+    with ``cpus_per_robot`` cores and ``gpus_per_robot`` of a GPU (Ray runs as many robots at once as
+    the machine has room for)."""
     from flwr.simulation import run_simulation
 
     from fleetmerge.flower.client_app import make_client_app
@@ -51,7 +71,7 @@ def simulate_one(settings: FlowerSettings, *, cpus_per_robot: float = 1.0) -> di
             server_app=make_server_app(settings),
             client_app=make_client_app(settings),
             num_supernodes=settings.config.robots,
-            backend_config={"client_resources": {"num_cpus": cpus_per_robot, "num_gpus": 0.0}},
+            backend_config={"client_resources": {"num_cpus": cpus_per_robot, "num_gpus": gpus_per_robot}},
         )
     record = store.record(name)
     if record is None:
@@ -77,6 +97,8 @@ def simulate_fleet(
     cache_dir: Path,
     resume: bool = False,
     progress: Callable[[str], None] | None = None,
+    cpus_per_robot: float = 1.0,
+    gpus_per_robot: float = 0.0,
     **options: Any,
 ) -> dict[str, Any]:
     """Every seed and iterative method of ``config`` on Flower; write the run directory; return the summary.
@@ -84,6 +106,7 @@ def simulate_fleet(
     ``options`` are further :class:`FlowerSettings` fields (``min_robots``, ``dp_noise``, ...).
     """
     methods = check_methods(config)
+    check_resources(cpus_per_robot, gpus_per_robot)
     out = Path(out)
     with run_dir_lock(out, create=not resume):  # one process per run directory
         prepare_run_dir(out, config, resume)
@@ -94,7 +117,9 @@ def simulate_fleet(
             per_seed[seed] = []
             for method in methods:
                 settings = FlowerSettings(config, seed, method, str(out), str(cache_dir), **options)
-                per_seed[seed].append(simulate_one(settings))
+                per_seed[seed].append(
+                    simulate_one(settings, cpus_per_robot=cpus_per_robot, gpus_per_robot=gpus_per_robot)
+                )
                 metrics += round_rows(store, settings)
                 (progress or (lambda _: None))(f"{method} seed {seed}")
         data = benchmark.prepare(cache_dir, config.seeds[-1])
