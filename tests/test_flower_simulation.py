@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -130,3 +131,45 @@ def test_robot_resources_ray_cannot_give_are_refused_before_the_run_directory(tm
         with pytest.raises(SystemExit, match="torch sees no CUDA device on this machine: drop the option"):
             main([*base, "--gpus-per-robot", "0.5"])
     assert not out.exists()
+
+
+def test_the_run_config_is_flat_and_one_key_overrides_one_setting(tmp_path: Path) -> None:
+    config = resolve_config("digits", "smoke", {**TINY, "seeds": (0, 2), "options": {"alpha": 0.3}})
+    settings = FlowerSettings(config, 0, "fleet_merge", str(tmp_path), str(tmp_path))
+    user = settings.to_user_config()
+    assert user["fleet.rounds"] == config.rounds and user["fleet.local-steps"] == config.local_steps
+    assert user["fleet.seeds"] == "0,2" and user["fleet.options.alpha"] == 0.3 and "config" not in user
+    changed = {
+        **user,
+        "fleet.rounds": 7,
+        "fleet.train.lr": "0.01",
+        "fleet.seeds": "0,1,2",
+        "fleet.compress.codec": "int8",
+    }
+    got = FlowerSettings.from_user_config(changed).config
+    assert (got.rounds, got.train.lr, got.seeds, got.compress.codec) == (7, 0.01, (0, 1, 2), "int8")
+    assert (
+        replace(got, rounds=config.rounds, train=config.train, seeds=config.seeds, compress=config.compress)
+        == config
+    )
+    with pytest.raises(
+        ValueError, match=r"unknown run config key fleet.no-such; the fleet's settings are \["
+    ):
+        FlowerSettings.from_user_config({**user, "fleet.no-such": 1})
+    old = {k: v for k, v in user.items() if not k.startswith("fleet.")} | {
+        "config": json.dumps(config.to_json())
+    }
+    assert FlowerSettings.from_user_config(old) == settings  # an app directory of an earlier fleetmerge
+
+
+def test_the_app_directorys_config_reads_back_through_flowers_own_flattening(tmp_path: Path) -> None:
+    import tomllib
+
+    from flwr.common.config import flatten_dict
+
+    from fleetmerge.flower.deploy import write_app
+
+    config = resolve_config("digits", "smoke", {**TINY, "options": {"alpha": 0.3}})
+    settings = FlowerSettings(config, 0, "fedavg", str(tmp_path / "out"), str(tmp_path / "cache"))
+    app = tomllib.loads(write_app(tmp_path / "app", settings).read_text())
+    assert FlowerSettings.from_user_config(flatten_dict(app["tool"]["flwr"]["app"]["config"])) == settings

@@ -77,20 +77,30 @@ class FlowerSettings:
         return "/".join([f"seed_{self.seed}", *map(str, parts)])
 
     def to_user_config(self) -> dict[str, str | int | float | bool]:
-        """Flat Flower run config (``--run-config`` / ``[tool.flwr.app.config]``)."""
+        """Flat Flower run config (``--run-config`` / ``[tool.flwr.app.config]``): the Flower settings
+        as ``min-robots = 1``, the fleet's configuration as ``fleet.rounds = 10``,
+        ``fleet.local-steps = 50``, ``fleet.train.lr = 0.001``, ``fleet.options.alpha = 0.3``
+        (docs/flower.md, "Run config"), so that ``flwr run . --run-config 'fleet.rounds=5'`` changes
+        one setting."""
         values: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "config"}
-        values["config"] = json.dumps(self.config.to_json(), sort_keys=True)
-        return {k.replace("_", "-"): v for k, v in values.items()}
+        flat = {k.replace("_", "-"): v for k, v in values.items()}
+        return flat | {f"fleet.{k.replace('_', '-')}": v for k, v in flatten(self.config.to_json()).items()}
 
     @staticmethod
     def from_user_config(user: Mapping[str, Any]) -> FlowerSettings:
-        """The inverse of :meth:`to_user_config`; unknown keys raise with the known ones listed."""
+        """The inverse of :meth:`to_user_config`; unknown keys raise with the known ones listed.
+        (A run config of an earlier fleetmerge, with the whole configuration as one JSON string under
+        ``config``, is read too; flat ``fleet.*`` keys then override it.)"""
         known = {f.name for f in fields(FlowerSettings)}
-        values = {k.replace("-", "_"): v for k, v in user.items()}
+        values = {k.replace("-", "_"): v for k, v in user.items() if not k.startswith("fleet.")}
         unknown = sorted(set(values) - known)
         if unknown:
             raise ValueError(f"unknown fleetmerge run config keys {unknown}; known: {sorted(known)}")
-        values["config"] = FleetConfig.from_json(json.loads(str(values["config"])))
+        base = json.loads(str(values["config"])) if "config" in values else FleetConfig().to_json()
+        fleet = {
+            k.removeprefix("fleet.").replace("-", "_"): v for k, v in user.items() if k.startswith("fleet.")
+        }
+        values["config"] = FleetConfig.from_json(unflatten(fleet, base))
         values["seed"] = int(values["seed"])
         return FlowerSettings(**values)
 
@@ -99,3 +109,68 @@ class FlowerSettings:
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+NONE = "none"
+"""A Flower run config has no null: a setting that is ``None`` travels as this string."""
+
+
+def flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, str | int | float | bool]:
+    """A configuration's JSON as flat keys (``train.lr``); lists as comma-joined strings where
+    their items are plain (``methods = "fedavg,fleet_merge"``), else as JSON; ``None`` as ``"none"``."""
+    out: dict[str, str | int | float | bool] = {}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out |= flatten(value, name + ".")
+        elif isinstance(value, list | tuple):
+            plain = all(isinstance(x, str | int | float) and not isinstance(x, bool) for x in value)
+            out[name] = ",".join(map(str, value)) if plain and value else json.dumps(list(value))
+        else:
+            out[name] = NONE if value is None else value
+    return out
+
+
+def unflatten(flat: Mapping[str, Any], base: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` (a configuration's JSON) with the flat keys of :func:`flatten` applied; a value is
+    read back as the type ``base`` holds at its place (a list from its comma-joined or JSON string, an
+    int from ``"3"``), and an unknown key raises naming the known ones."""
+    out: dict[str, Any] = json.loads(json.dumps(base))
+    for key, value in flat.items():
+        *parents, leaf = key.split(".")
+        node = out
+        for part in parents:
+            if not isinstance(node.get(part), dict):
+                raise ValueError(
+                    f"unknown run config key fleet.{key.replace('_', '-')}: {part} is not a section"
+                )
+            node = node[part]
+        if parents == ["options"]:
+            node[leaf] = None if value == NONE else value
+            continue
+        if leaf not in node:
+            known = sorted(k.replace("_", "-") for k in flatten(out))
+            raise ValueError(
+                f"unknown run config key fleet.{key.replace('_', '-')}; the fleet's settings are {known}"
+            )
+        node[leaf] = parsed(value, node[leaf], key)
+    return out
+
+
+def parsed(value: Any, like: Any, key: str) -> Any:
+    """A flat run-config ``value`` as the type of ``like`` (the setting's value in the base)."""
+    if value == NONE and not isinstance(like, str):
+        return None
+    if isinstance(like, list):
+        if isinstance(value, str) and value.startswith("["):
+            return json.loads(value)
+        items = [x for x in str(value).split(",") if x != ""]
+        kind = type(like[0]) if like and not isinstance(like[0], list) else (int if key == "seeds" else str)
+        return [kind(x) for x in items]
+    if isinstance(like, bool) or isinstance(value, bool):
+        return value if isinstance(value, bool) else str(value).lower() in ("1", "true")
+    if isinstance(like, int) and isinstance(value, str):
+        return int(value)
+    if isinstance(like, float) and isinstance(value, str | int):
+        return float(value)
+    return value
