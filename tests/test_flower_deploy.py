@@ -5,6 +5,7 @@ Every process is started here, by its id, in its own session, and stopped in a `
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -21,6 +22,7 @@ pytest.importorskip("flwr")
 
 from fleetmerge.benchmarks.presets import resolve_config
 from fleetmerge.benchmarks.registry import make_benchmark
+from fleetmerge.cli.main import main
 from fleetmerge.fleet.robot import TrainConfig
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.flower import deploy
@@ -166,6 +168,19 @@ def test_two_rounds_of_fleet_merge_over_tls_match_the_in_process_fleet(
     flower = store.params(settings.key("fleet_merge", "round_0001"))
     local = RunStore(tmp_path / "inproc").params("seed_0/fleet_merge/round_0001")
     assert max(float((flower[k] - local[k]).abs().max()) for k in local) < 1e-5
+    # the ServerApp wrote the run's files, as fleetmerge run does: fleetmerge report reads them
+    out = Path(settings.out)
+    deadline = time.monotonic() + 120
+    while not (out / "summary.json").exists() and time.monotonic() < deadline:
+        time.sleep(0.5)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["engine"] == "flower" and summary["methods"]["fleet_merge"]["per_seed"] == [
+        result["score_mean"]
+    ]
+    assert (
+        (out / "config.json").exists() and (out / "report.md").exists() and (out / "metrics.jsonl").exists()
+    )
+    assert main(["report", str(out)]) == 0
 
 
 def test_a_killed_supernode_and_a_restarted_serverapp(deployment: Deployment, tmp_path: Path) -> None:

@@ -173,3 +173,27 @@ def test_the_app_directorys_config_reads_back_through_flowers_own_flattening(tmp
     settings = FlowerSettings(config, 0, "fedavg", str(tmp_path / "out"), str(tmp_path / "cache"))
     app = tomllib.loads(write_app(tmp_path / "app", settings).read_text())
     assert FlowerSettings.from_user_config(flatten_dict(app["tool"]["flwr"]["app"]["config"])) == settings
+
+
+def test_a_flower_run_directory_is_refused_for_another_fleet_and_reported_while_partial(
+    tmp_path: Path,
+) -> None:
+    from fleetmerge.fleet.phases import method_record
+    from fleetmerge.flower.summary import ensure_run_config
+    from fleetmerge.runs.partial import partial_summary
+
+    config = resolve_config("digits", "smoke", {**TINY, "seeds": (0, 1)})
+    out = tmp_path / "run"
+    ensure_run_config(out, config)
+    ensure_run_config(out, config)  # the next flwr run of the same fleet (another seed) shares it
+    with pytest.raises(
+        ValueError, match=r"holds a run of another configuration \(it differs in \['rounds'\]\)"
+    ):
+        ensure_run_config(out, replace(config, rounds=config.rounds + 1))
+    record = method_record(
+        "fleet_merge", {"digit_0": 0.5, "digit_1": 0.7}, 1000, 3.0, rounds=2, engine="flower"
+    )
+    RunStore(out).save("seed_0/fleet_merge/flower_result", None, record)
+    summary = partial_summary(out)  # seed 1 is still to run
+    assert summary["methods"]["fleet_merge"]["per_seed"] == [pytest.approx(0.6)]
+    assert summary["partial"]["missing"] == ["seed 1: fleet_merge"]

@@ -41,6 +41,7 @@ from fleetmerge.flower.codec import (
 )
 from fleetmerge.flower.settings import FlowerSettings
 from fleetmerge.flower.strategy import FleetMergeStrategy
+from fleetmerge.flower.summary import ensure_run_config, write_summary
 from fleetmerge.policies import (
     Normalizer,
     RecurrentCore,
@@ -311,7 +312,19 @@ def make_server_app(settings: FlowerSettings | None = None) -> ServerApp:
 
     @app.main()
     def _main(grid: Grid, context: Context) -> None:
-        run_server(grid, settings or FlowerSettings.from_user_config(context.run_config))
+        if settings is not None:  # simulate_fleet writes the run's files itself
+            run_server(grid, settings)
+            return
+        deployed = FlowerSettings.from_user_config(context.run_config)
+        ensure_run_config(Path(deployed.out), deployed.config)
+        run_server(grid, deployed)
+        from fleetmerge.benchmarks.registry import make_benchmark
+
+        cfg = deployed.config
+        if write_summary(Path(deployed.out), cfg, make_benchmark(cfg), Path(deployed.cache)) is None:
+            log.info(
+                "%s: seeds or methods are still to run; fleetmerge report shows what is done", deployed.out
+            )
 
     return app
 

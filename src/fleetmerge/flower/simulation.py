@@ -14,13 +14,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from fleetmerge.data import dataset_info
 from fleetmerge.fleet.benchmark import Benchmark
 from fleetmerge.fleet.config import MERGE_METHODS, FleetConfig
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.flower.settings import FlowerSettings
-from fleetmerge.policies import RecurrentCore
-from fleetmerge.runs.run import prepare_run_dir, resolve_device, summarise, what_was_run, write_outputs
+from fleetmerge.flower.summary import write_summary
+from fleetmerge.runs.run import prepare_run_dir
 from fleetmerge.runs.rundir import run_dir_lock
 
 log = logging.getLogger(__name__)
@@ -79,16 +78,6 @@ def simulate_one(
     return record
 
 
-def round_rows(store: RunStore, settings: FlowerSettings) -> list[dict[str, Any]]:
-    """``metrics.jsonl`` rows of one seed and method (the in-process layout)."""
-    rows = []
-    for r in range(settings.config.rounds):
-        record = store.record(settings.key(settings.method, f"round_{r:04d}"))
-        if record is not None:
-            rows.append({"method": settings.method, "seed": settings.seed, **record})
-    return rows
-
-
 def simulate_fleet(
     config: FleetConfig,
     benchmark: Benchmark,
@@ -110,29 +99,13 @@ def simulate_fleet(
     out = Path(out)
     with run_dir_lock(out, create=not resume):  # one process per run directory
         prepare_run_dir(out, config, resume)
-        store, start = RunStore(out), time.perf_counter()
-        per_seed: dict[int, list[dict[str, Any]]] = {}
-        metrics: list[dict[str, Any]] = []
+        start = time.perf_counter()
         for seed in config.seeds:
-            per_seed[seed] = []
             for method in methods:
                 settings = FlowerSettings(config, seed, method, str(out), str(cache_dir), **options)
-                per_seed[seed].append(
-                    simulate_one(settings, cpus_per_robot=cpus_per_robot, gpus_per_robot=gpus_per_robot)
-                )
-                metrics += round_rows(store, settings)
+                simulate_one(settings, cpus_per_robot=cpus_per_robot, gpus_per_robot=gpus_per_robot)
                 (progress or (lambda _: None))(f"{method} seed {seed}")
-        data = benchmark.prepare(cache_dir, config.seeds[-1])
-        core = RecurrentCore(benchmark.policy_config())
-        extra: dict[str, Any] = {
-            "device": str(resolve_device(config.device)),
-            "engine": "flower",
-            "pooling_bytes": sum(dataset_info(d.path).raw_nbytes for d in data.robots),
-            "param_bytes": sum(v.numel() * v.element_size() for v in core.state_dict().values()),
-            "barriers": {str(seed): {} for seed in config.seeds},
-            "wall_s_total": time.perf_counter() - start,
-            **what_was_run(config, benchmark),
-        }
-        summary = summarise(config, per_seed, extra)
-        write_outputs(out, summary, metrics)
+        summary = write_summary(out, config, benchmark, cache_dir, wall_s_total=time.perf_counter() - start)
+        if summary is None:
+            raise RuntimeError(f"{out}: a seed or method left no Flower result")
         return summary

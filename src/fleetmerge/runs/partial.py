@@ -37,7 +37,11 @@ def partial_summary(run_dir: Path) -> dict[str, Any]:
     found: dict[int, list[dict[str, Any]]] = {}
     for folder in sorted((run_dir / "state").glob("seed_*")):
         names = [p.name for p in folder.iterdir() if p.is_dir() and p.name not in NOT_METHODS]
-        records = (store.record(f"{folder.name}/{name}/result") for name in names)
+        records = (  # a Flower run's methods store theirs as flower_result
+            store.record(f"{folder.name}/{name}/result")
+            or store.record(f"{folder.name}/{name}/flower_result")
+            for name in names
+        )
         found[int(folder.name.removeprefix("seed_"))] = [r for r in records if r and "score_mean" in r]
     if not any(found.values()):
         raise FileNotFoundError(
