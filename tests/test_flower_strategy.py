@@ -330,3 +330,14 @@ def test_the_update_bound_runs_on_flower_and_its_round_record_names_the_robot(co
     merged, record, anchor = _three_robots_moved(core, (1, 2, 50))
     assert [x["robot"] for x in record["bounded"]] == [2] and record["accepted"] == [0, 1, 2]
     assert all(torch.allclose(merged[k], anchor[k] + 7 / 3, atol=1e-4) for k in anchor)
+
+
+def test_a_fleet_short_of_nodes_is_told_what_to_change(caplog: pytest.LogCaptureFixture) -> None:
+    from fleetmerge.flower.server_app import wait_for_nodes
+
+    with caplog.at_level(logging.WARNING), pytest.raises(TimeoutError) as err:
+        wait_for_nodes(FakeGrid([101, 102]), 3, timeout=1.2, advise_after=0.4)  # type: ignore[arg-type]
+    assert "2 of 3 robots connected within 1 s" in str(err.value)
+    assert "--federation-config num-supernodes=3" in str(err.value) and "fleet.robots=2" in str(err.value)
+    assert sum("still waiting for robots" in r.message for r in caplog.records) == 1
+    assert wait_for_nodes(FakeGrid([101, 102, 103]), 3, timeout=1.0) == [101, 102, 103]  # type: ignore[arg-type]

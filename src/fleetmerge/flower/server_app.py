@@ -64,12 +64,26 @@ def initial_global(benchmark: Benchmark, seed: int) -> Params:
     return {k: v.detach().clone() for k, v in core.state_dict().items()}
 
 
-def wait_for_nodes(grid: Grid, count: int, timeout: float) -> list[int]:
-    """Node ids once ``count`` nodes are connected; ``TimeoutError`` after ``timeout`` seconds."""
-    deadline = time.monotonic() + timeout
+NODES_ADVICE = (
+    "the fleet has {count} robots and {have} nodes are connected: under `flwr run` give the federation as "
+    "many SuperNodes (`--federation-config num-supernodes={count}`), or the fleet as many robots "
+    "(`--run-config fleet.robots={have}`); in a deployment, start the missing SuperNodes"
+)
+
+
+def wait_for_nodes(grid: Grid, count: int, timeout: float, advise_after: float = 10.0) -> list[int]:
+    """Node ids once ``count`` nodes are connected; ``TimeoutError`` after ``timeout`` seconds. After
+    ``advise_after`` seconds short of nodes, a warning says what to change (once)."""
+    start = time.monotonic()
+    advised = False
     while len(nodes := sorted(grid.get_node_ids())) < count:
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"{len(nodes)} of {count} robots connected within {timeout:.0f} s")
+        waited = time.monotonic() - start
+        if waited > timeout:
+            advice = NODES_ADVICE.format(count=count, have=len(nodes))
+            raise TimeoutError(f"{len(nodes)} of {count} robots connected within {timeout:.0f} s; {advice}")
+        if waited > advise_after and not advised:
+            log.warning("still waiting for robots: %s", NODES_ADVICE.format(count=count, have=len(nodes)))
+            advised = True
         time.sleep(0.5)
     return nodes
 
