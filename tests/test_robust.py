@@ -134,3 +134,20 @@ def test_the_update_bound_is_a_checked_setting() -> None:
     for bad in (0.5, -1.0, float("inf"), float("nan")):
         with pytest.raises(ValueError, match=r"update_bound \(--update-bound\) must be 0"):
             resolve_config("digits", "smoke", {"update_bound": bad})
+
+
+def test_a_robot_the_bound_holds_back_in_many_rounds_is_named_with_the_remedy(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    import logging
+
+    from fleetmerge.fleet.rounds import warn_bounded
+
+    records = [
+        {"robots": [0, 1, 2], "bounded": [{"robot": 1, "reason": "far"}] if r % 2 else []} for r in range(10)
+    ]
+    records[0]["bounded"] = [{"robot": 2, "reason": "far"}]  # once: an outlier round, not a pattern
+    with caplog.at_level(logging.WARNING):
+        assert warn_bounded("fedavg", records) == {"1": 5}
+    assert "robot 1 in 5 of 10 rounds" in caplog.text and "--update-bound" in caplog.text
+    assert warn_bounded("fedavg", records[:1]) == {}

@@ -203,12 +203,42 @@ def run_rounds(rounds: Rounds[Any]) -> tuple[Params, dict[str, Any]]:
         fleet.progress(f"{method} round {r + 1}/{cfg.rounds}")
     comm, wall = totals(records)
     final = global_params
+    often = warn_bounded(method, records)
     record = fleet.store.computed(  # the final evaluation; the params are the last round's
         fleet.key(method, "result"),
-        lambda: rounds.result(final, comm, wall, len(records)),
+        lambda: (
+            rounds.result(final, comm, wall, len(records))
+            | ({"screen/bounded_rounds": often} if often else {})
+        ),
         redo=start_round < cfg.rounds,
     )
     return global_params, record
+
+
+BOUNDED_OFTEN = 0.2
+"""A robot whose updates the bound scaled back in this share of its rounds (or more) is named at the end."""
+
+
+def warn_bounded(method: str, records: Sequence[Mapping[str, Any]]) -> dict[str, int]:
+    """Robot -> rounds in which the update bound scaled its update back, for the robots it held back
+    in at least :data:`BOUNDED_OFTEN` of their rounds (and three); a warning names them and the remedy
+    when they are honest (robots whose tasks give larger updates than the others')."""
+    took_part: dict[int, int] = {}
+    bounded: dict[int, int] = {}
+    for record in records:
+        for robot in record.get("robots", []):
+            took_part[robot] = took_part.get(robot, 0) + 1
+        for note in record.get("bounded", []):
+            bounded[note["robot"]] = bounded.get(note["robot"], 0) + 1
+    often = {i: n for i, n in sorted(bounded.items()) if n >= 3 and n >= BOUNDED_OFTEN * took_part.get(i, n)}
+    if often:
+        named = ", ".join(f"robot {i} in {n} of {took_part.get(i, n)} rounds" for i, n in often.items())
+        log.warning(
+            "%s: the update bound scaled back %s. If these robots are honest (their tasks move them "
+            "farther than the others), the bound holds their skills back: raise --update-bound or set it "
+            "to 0 (docs/robustness-plan.md)", method, named,
+        )  # fmt: skip
+    return {str(i): n for i, n in often.items()}
 
 
 def open_channel(fleet: RoundFleet, method: str, start_round: int) -> Channel | None:

@@ -140,6 +140,10 @@ class Screened:
     """The farthest kept update's distance from the anchor, in medians of the round (before bounding)."""
 
 
+WARNED_BOUNDED: set[int] = set()
+"""Robots whose bounded update this process has warned about (the rest are logged at INFO)."""
+
+
 def screen_updates(
     spec: PermutationSpec,
     anchor: Mapping[str, torch.Tensor],
@@ -168,8 +172,11 @@ def screen_updates(
     over ``bound`` times their median distance from the anchor is scaled back to that distance
     along its own direction (``Screened.bounded`` says which and why). Random weights or a long
     step the wrong way then weigh no more than ``bound`` honest updates. An honest fleet's updates
-    stay close to their median (at most 1.13 x on digits and Meta-World; ``screen/max_ratio`` in
-    each round's record), so it merges as it would without the bound.
+    stayed close to their median at 50-100 local steps (at most 1.13 x on digits and the 5-task
+    Meta-World fleet; ``screen/max_ratio`` in each round's record), so such a fleet merges as it
+    would without the bound. Not so at one local step on MT10: two robots' honest updates lay beyond
+    2 x the median in about a third of the rounds (``docs/bytes-plan.md``); the loop warns at the end
+    of such a run (``fleet.rounds.warn_bounded``).
     """
     good, rejected = [], []
     seen: set[int] = set()
@@ -190,7 +197,12 @@ def screen_updates(
     for rejection in rejected:
         log.warning("rejected update: %s", rejection.reason)
     for note in bounded:
-        log.warning("bounded update: %s", note.reason)
+        if note.robot in WARNED_BOUNDED:  # once a robot: its rounds' records count the rest
+            log.info("bounded update: %s", note.reason)
+            continue
+        WARNED_BOUNDED.add(note.robot)
+        log.warning("bounded update: %s (this robot's later ones are logged at INFO; the round records "
+                    "list every one)", note.reason)  # fmt: skip
     return Screened(good, sorted(rejected, key=lambda x: x.robot), bounded, max_ratio)
 
 
