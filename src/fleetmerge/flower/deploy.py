@@ -139,15 +139,59 @@ clientapp = "fleetmerge.flower.client_app:app"
     return path
 
 
-def _control_client(address: str, ca: Path | None):  # type: ignore[no-untyped-def]
-    """Flower's Control API client for a user-managed SuperLink (never starts one)."""
-    from flwr.cli.typing import SuperLinkConnection
-    from flwr.cli.utils import init_http_client_from_connection
+CONNECTION = "fleetmerge"
+"""The name of the SuperLink connection in the Flower CLI configuration fleetmerge writes."""
 
-    connection = SuperLinkConnection(
-        name="fleetmerge", address=address, root_certificates=str(ca) if ca else None, insecure=ca is None
-    )
-    return init_http_client_from_connection(connection)
+
+def flwr_home(address: str, ca: Path | None) -> Path:
+    """A ``FLWR_HOME`` of fleetmerge's own (under :func:`secrets_dir`) whose ``config.toml`` names
+    the SuperLink at ``address`` as the connection :data:`CONNECTION` (TLS with ``ca``, or insecure
+    without); the user's own ``~/.flwr`` is left as it is. This is the Flower CLI's documented
+    configuration file (``[superlink.<name>]`` with ``address`` and ``root-certificates``)."""
+    home = secrets_dir() / "flwr-home" / "".join(c if c.isalnum() else "-" for c in address)
+    home.mkdir(parents=True, exist_ok=True)
+    lines = [
+        "[superlink]",
+        f'default = "{CONNECTION}"',
+        "",
+        f"[superlink.{CONNECTION}]",
+        f"address = {_toml_value(address)}",
+    ]
+    lines.append(f"root-certificates = {_toml_value(str(Path(ca).resolve()))}" if ca else "insecure = true")
+    (home / "config.toml").write_text("\n".join(lines) + "\n")
+    return home
+
+
+def flwr_cli(
+    arguments: Sequence[str], address: str, ca: Path | None, timeout: float = 300.0
+) -> dict[str, object]:
+    """Run Flower's public CLI (``flwr ...``) against the SuperLink at ``address`` and return its JSON
+    output (``--format json``); a failure raises ``RuntimeError`` with what the CLI said."""
+    import json
+    import shutil
+    import subprocess
+    import sys
+
+    local = Path(sys.executable).with_name("flwr")
+    executable = str(local) if local.exists() else shutil.which("flwr")
+    if executable is None:
+        raise RuntimeError(
+            "the Flower CLI (flwr) is not installed here: pip install 'flwr[simulation]==1.42.0'"
+        )
+    env = {**os.environ, "FLWR_HOME": str(flwr_home(address, ca))}
+    command = [executable, *arguments, CONNECTION, "--format", "json"]
+    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=timeout, check=False)
+    start = done.stdout.find("{")
+    try:
+        answer = json.loads(done.stdout[start:]) if start >= 0 else {}
+    except json.JSONDecodeError:
+        answer = {}
+    if done.returncode != 0 or answer.get("success") is False or not answer:
+        said = (done.stderr.strip() or done.stdout.strip())[-1500:]
+        raise RuntimeError(
+            f"`flwr {' '.join(arguments)}` against {address} failed (exit {done.returncode}): {said}"
+        )
+    return dict(answer)
 
 
 def submit_run(
@@ -156,45 +200,22 @@ def submit_run(
     ca: Path | None,
     overrides: Mapping[str, str | int | float | bool] | None = None,
 ) -> int:
-    """Start a run of the app in ``app_dir`` on the SuperLink at ``address``; returns the run id.
-
-    What ``flwr run`` does against an explicit address, without its managed local SuperLink.
-    """
-    import hashlib
-
-    from flwr.cli.build import build_fab_from_disk
-    from flwr.common.serde import fab_to_proto, user_config_to_proto
-    from flwr.proto.control_pb2 import StartRunRequest
-    from flwr.supercore.fab import Fab
-
-    fab_bytes = build_fab_from_disk(app_dir)
-    fab = Fab(hashlib.sha256(fab_bytes).hexdigest(), fab_bytes, {})
-    client = _control_client(address, ca)
-    try:
-        request = StartRunRequest(
-            fab=fab_to_proto(fab), override_config=user_config_to_proto(dict(overrides or {})), federation=""
-        )
-        response = client.StartRun(request)
-    finally:
-        client.close()
-    if not response.HasField("run_id"):
-        raise RuntimeError(f"the SuperLink at {address} did not start the run")
-    return int(response.run_id)
+    """Start a run of the app in ``app_dir`` on the SuperLink at ``address`` with ``flwr run``;
+    returns the run id. ``overrides``: run config keys to change (``fleet.rounds``)."""
+    flags = [f"--run-config={key}={_toml_value(value)}" for key, value in (overrides or {}).items()]
+    answer = flwr_cli(["run", str(Path(app_dir).resolve()), *flags], address, ca)
+    run_id = answer.get("run-id")
+    if run_id is None:
+        raise RuntimeError(f"the SuperLink at {address} did not start the run: {answer}")
+    return int(str(run_id))
 
 
 def register_node(address: str, ca: Path | None, public_key: Path, name: str | None = None) -> int:
-    """Register a SuperNode's public key with a SuperLink started with ``--enable-supernode-auth``."""
-    from flwr.cli.supernode.register import try_load_public_key
-    from flwr.proto.control_pb2 import RegisterNodeRequest
-
-    client = _control_client(address, ca)
-    try:
-        response = client.RegisterNode(
-            RegisterNodeRequest(public_key=try_load_public_key(public_key), name=name)
-        )
-    finally:
-        client.close()
-    return int(response.node_id)
+    """Register a SuperNode's public key with a SuperLink started with ``--enable-supernode-auth``,
+    with ``flwr supernode register``; returns the node id."""
+    named = ["--name", name] if name else []
+    answer = flwr_cli(["supernode", "register", str(Path(public_key).resolve()), *named], address, ca)
+    return int(str(answer["node-id"]))
 
 
 def secrets_dir() -> Path:
