@@ -115,6 +115,28 @@ def rows_of(runs: list[dict[str, Any]], joint: float, base: dict[str, Any]) -> l
     return rows
 
 
+def verdict(runs: list[dict[str, Any]], joint: float, base: dict[str, Any]) -> list[str]:
+    """The target in words: which codecs reach the score, which the bytes, and whether one does both."""
+    base_total = float(np.mean(np.add(base["up"], base["down"])))
+
+    def fewer(r: dict[str, Any]) -> float:
+        return base_total / float(np.mean(np.add(r["up"], r["down"])))
+
+    skilled = [r for r in runs if np.mean(r["scores"]) >= TARGET_SHARE * joint]
+    lean = [r for r in runs if fewer(r) >= 1 / TARGET_BYTES]
+    both = [r for r in skilled if r in lean]
+    said = ", ".join(f"`{r['label']}` (1/{fewer(r):.1f} of the bytes)" for r in skilled) or "none"
+    lean_said = (
+        ", ".join(f"`{r['label']}` ({np.mean(r['scores']) / joint:.2f} × joint)" for r in lean) or "none"
+    )
+    names = ", ".join("`" + r["label"] + "`" for r in both)
+    met = f"**Met** by {names}." if both else "**Not met**: no codec run does both."
+    return [
+        f"Target: {met} At ≥ {TARGET_SHARE} × joint: {said}. At ≤ 1/{round(1 / TARGET_BYTES)} of the "
+        f"uncompressed bytes: {lean_said}."
+    ]
+
+
 def plot(runs: list[dict[str, Any]], joint: float, pooled: float, path: Path) -> None:
     """Score against total bytes per seed, one point per codec, with the pooled data's bytes."""
     import matplotlib
@@ -183,6 +205,8 @@ def page(args: argparse.Namespace) -> int:
         f"≥ {TARGET_SHARE} × joint with ≤ 1/{round(1 / TARGET_BYTES)} of the uncompressed bytes.",
         "",
         table := markdown_table(header, rows_of(runs, joint, base)),
+        "",
+        *verdict(runs, joint, base),
         "",
         f"![score against bytes]({out.stem}/{figure.name})",
         "",
