@@ -96,15 +96,24 @@ class Channel:
         """Whether ``robot`` holds the broadcast of round ``r`` (it can apply the next delta)."""
         return r is not None and self.synced.get(robot) == r
 
+    def send(self, robot: int, r: int, payload: Payload | None, previous: int | None) -> int:
+        """Which form of round ``r``'s broadcast goes to ``robot``: the round the delta ``payload`` is
+        against when the robot holds it, ``-1`` for the float32 broadcast (any other robot); the robot
+        holds round ``r``'s from now on."""
+        base = (
+            previous if payload is not None and previous is not None and self.holds(robot, previous) else -1
+        )
+        self.synced[robot] = r
+        return base
+
     def down(self, r: int, model: Mapping[str, torch.Tensor], chosen: Sequence[int]) -> tuple[Params, int]:
-        """Round ``r``'s broadcast of ``model`` and the bytes that bring every ``chosen`` robot to it:
-        the delta to a robot that holds the last broadcast, the float32 broadcast to any other."""
+        """Round ``r``'s broadcast of ``model`` and the bytes that bring every ``chosen`` robot to it
+        (:meth:`send`: the delta, or the float32 broadcast)."""
         payload, previous = self.advance(r, model)
         total = 0
         for i in chosen:
-            delta = payload is not None and self.holds(i, previous)
+            delta = self.send(i, r, payload, previous) >= 0
             total += payload_bytes(payload) if delta and payload is not None else self.param_bytes
-            self.synced[i] = r
         assert self.broadcast is not None
         return self.broadcast, total
 

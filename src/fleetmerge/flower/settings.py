@@ -153,11 +153,11 @@ def unflatten(flat: Mapping[str, Any], base: Mapping[str, Any]) -> dict[str, Any
             raise ValueError(
                 f"unknown run config key fleet.{key.replace('_', '-')}; the fleet's settings are {known}"
             )
-        node[leaf] = parsed(value, node[leaf], key)
+        node[leaf] = parsed(value, node[leaf])
     return out
 
 
-def parsed(value: Any, like: Any, key: str) -> Any:
+def parsed(value: Any, like: Any) -> Any:
     """A flat run-config ``value`` as the type of ``like`` (the setting's value in the base)."""
     if value == NONE and not isinstance(like, str):
         return None
@@ -165,7 +165,7 @@ def parsed(value: Any, like: Any, key: str) -> Any:
         if isinstance(value, str) and value.startswith("["):
             return json.loads(value)
         items = [x for x in str(value).split(",") if x != ""]
-        kind = type(like[0]) if like and not isinstance(like[0], list) else (int if key == "seeds" else str)
+        kind = type(like[0]) if like else str
         return [kind(x) for x in items]
     if isinstance(like, bool) or isinstance(value, bool):
         return value if isinstance(value, bool) else str(value).lower() in ("1", "true")

@@ -161,32 +161,29 @@ class FleetMergeStrategy(FedAvg):
         payload, previous = (
             self.channel.advance(r, record_to_params(arrays)) if self.channel else (None, None)
         )
+        forms = self.broadcast_forms(arrays, payload)
         messages = []
         for node, robot in sent.items():
             record = self.robot_config(r, robot)
             record.update(config)
             record["server-round"] = r + 1
-            sent_arrays = self.instruction_arrays(robot, arrays, payload, previous)
-            if self.channel is not None:
-                base = previous if payload is not None and self.channel.holds(robot, previous) else None
-                record.update(compression_to_record(self.channel.compression, -1 if base is None else base))
-                self.channel.synced[robot] = r
-            content = RecordDict({ARRAYS: sent_arrays, CONFIG: record})
+            base = -1
+            if self.channel is not None:  # the delta to a robot that holds the last broadcast
+                base = self.channel.send(robot, r, payload, previous)
+                record.update(compression_to_record(self.channel.compression, base))
+            content = RecordDict({ARRAYS: forms[base >= 0], CONFIG: record})
             self.current.down[robot] = content_bytes(content)
             messages.append(Message(content=content, dst_node_id=node, message_type=MessageType.TRAIN))
         return messages
 
-    def instruction_arrays(
-        self, robot: int, arrays: ArrayRecord, payload: Payload | None, previous: int | None
-    ) -> ArrayRecord:
-        """What robot ``robot``'s instruction carries: the global model, or under compression the
-        delta of the broadcast (to a robot that holds the last one) or the float32 broadcast."""
+    def broadcast_forms(self, arrays: ArrayRecord, payload: Payload | None) -> dict[bool, ArrayRecord]:
+        """What an instruction carries, by whether it is a delta: the global model itself without
+        compression; under it, the float32 broadcast and the delta's payload (made once a round)."""
         if self.channel is None:
-            return arrays
-        if payload is not None and self.channel.holds(robot, previous):
-            return params_to_record(payload)
+            return {False: arrays}
         assert self.channel.broadcast is not None
-        return params_to_record(self.channel.broadcast)
+        forms = {False: params_to_record(self.channel.broadcast)}
+        return forms if payload is None else forms | {True: params_to_record(payload)}
 
     def configure_evaluate(
         self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
