@@ -21,8 +21,8 @@ from fleetmerge.comm.channel import Channel, applied, difference
 from fleetmerge.comm.codec import MalformedPayload, decode, encode, payload_bytes, roundtrip
 from fleetmerge.comm.settings import Compression
 from fleetmerge.fleet.config import FleetConfig
-from fleetmerge.fleet.robot import TrainConfig
 from fleetmerge.runs.run import run_fleet
+from tiny import TINY_FLEET
 
 CODECS = [
     Compression("fp16"),
@@ -184,14 +184,11 @@ def test_a_robot_that_missed_a_round_gets_the_whole_broadcast_and_the_others_the
 
 
 TINY = {
-    "robots": 3,
+    **TINY_FLEET,
     "rounds": 3,
     "local_steps": 2,
-    "seeds": (0,),
     "methods": ("fedavg", "fleet_merge"),
     "round_align_steps": 3,
-    "barrier_points": 3,
-    "train": TrainConfig(batch_size=16),
 }
 
 

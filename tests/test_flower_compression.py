@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
-
 import pytest
 import torch
 
@@ -28,27 +26,11 @@ from fleetmerge.flower.codec import (
 from fleetmerge.flower.strategy import FleetMergeStrategy
 from fleetmerge.merge import AlignConfig
 from fleetmerge.policies import PolicyConfig, RecurrentCore
+from flower_fakes import FakeGrid, task_identity  # noqa: F401  (task_identity: autouse)
 
 pytestmark = pytest.mark.flower
 
 INT8 = Compression("int8", block=16)
-
-
-@pytest.fixture(autouse=True)
-def task_identity(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Flower stamps instructions with the running task's ids; outside a run, set them by hand."""
-    from flwr.supercore.task_identity import TaskIdentity
-
-    for name, value in (("_run_id", 1), ("_node_id", 0), ("_task_id", 1)):
-        monkeypatch.setattr(TaskIdentity, name, value)
-
-
-class FakeGrid:
-    def __init__(self, nodes: Iterable[int]) -> None:
-        self.nodes = list(nodes)
-
-    def get_node_ids(self) -> list[int]:
-        return self.nodes
 
 
 def _setup() -> tuple[FleetMergeStrategy, dict[str, torch.Tensor]]:

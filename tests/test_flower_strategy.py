@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -33,27 +32,9 @@ from fleetmerge.flower.codec import (
 from fleetmerge.flower.strategy import FleetMergeStrategy
 from fleetmerge.merge import AlignConfig
 from fleetmerge.policies import PolicyConfig, RecurrentCore
+from flower_fakes import FakeGrid, task_identity  # noqa: F401  (task_identity: autouse)
 
 pytestmark = pytest.mark.flower
-
-
-@pytest.fixture(autouse=True)
-def task_identity(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Flower stamps instructions with the running task's ids; outside a run, set them by hand."""
-    from flwr.supercore.task_identity import TaskIdentity
-
-    for name, value in (("_run_id", 1), ("_node_id", 0), ("_task_id", 1)):
-        monkeypatch.setattr(TaskIdentity, name, value)
-
-
-class FakeGrid:
-    """Just enough of a Grid for ``configure_train``: the connected node ids."""
-
-    def __init__(self, nodes: Iterable[int]) -> None:
-        self.nodes = list(nodes)
-
-    def get_node_ids(self) -> list[int]:
-        return self.nodes
 
 
 @pytest.fixture
