@@ -12,6 +12,8 @@ Part 1 merges N randomly initialised LSTM policies (``Linear(39→H)`` + tanh en
 - ``activation_match`` and ``regmean`` (issue 28), each robot's probe a trace of the same
   architecture built as a ``RecurrentCore`` (``fleetmerge.policies.probe.trace_core``) on its own
   synthetic batch; the probes' forward passes are inside the timed call;
+- ``zip_merge`` with its defaults (every robot's probe at each of the N - 1 steps) and
+  ``zip_merge_partial`` (``within=True``, the partial slots), probed the same way;
 
 for N ∈ {2, 10, 50} and H ∈ {128, 256, 512}, each with its defaults (``AlignConfig()``, and the anchor
 mode ``fleet_merge`` picks by itself; both are recorded with the results). Only the merge call is timed.
@@ -46,6 +48,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import functools
 import hashlib
 import json
 import os
@@ -83,8 +86,11 @@ from fleetmerge.symmetry import PermutationSpec, apply_permutation, spec_for
 OBS_DIM, ACT_DIM = 39, 4
 FULL_NS, FULL_HS = (2, 10, 50), (128, 256, 512)
 QUICK_NS, QUICK_HS = (2, 10), (128,)
-METHODS = ("fedavg", "git_rebasin", "fleet_merge", "fleet_merge_data", "activation_match", "regmean")
-PROBE_METHODS = ("activation_match", "regmean")
+METHODS = (
+    "fedavg", "git_rebasin", "fleet_merge", "fleet_merge_data", "activation_match", "regmean", "zip_merge",
+    "zip_merge_partial",
+)  # fmt: skip
+PROBE_METHODS = ("activation_match", "regmean", "zip_merge", "zip_merge_partial")
 """Mergers that read each robot's data through a probe: timed with the probes (every robot's forward
 passes run here one after another; in a fleet each robot runs its own)."""
 TARGETS: dict[tuple[str, int, int], float] = {
@@ -335,15 +341,16 @@ def probe_fleet(
 
 def worker(method: str, n: int, hidden: int, threads: int, seed: int = 0) -> dict[str, Any]:
     """One measurement in this process: build the fleet, time the merge, read the peak RSS."""
-    from fleetmerge.merge import activation_match, regmean
+    from fleetmerge.merge import activation_match, regmean, zip_merge
 
     torch.set_num_threads(threads)
     if method in PROBE_METHODS:
         spec, models, probes = probe_fleet(n, hidden, seed)
-        merger = activation_match if method == "activation_match" else regmean
+        mergers = {"activation_match": activation_match, "regmean": regmean, "zip_merge": zip_merge,
+                   "zip_merge_partial": functools.partial(zip_merge, within=True)}  # fmt: skip
         base = peak_rss_mb()
         start = time.perf_counter()
-        result = merger(spec, models, probes=probes)
+        result = mergers[method](spec, models, probes=probes)
         seconds = time.perf_counter() - start
         return {"seconds": seconds, "peak_rss_mb": peak_rss_mb(), "base_rss_mb": base, "info": {},
                 "code": code_version()}  # fmt: skip

@@ -15,42 +15,9 @@ from hypothesis import strategies as st
 
 from fleetmerge.merge import MERGERS, MergeInputError, fedavg
 from fleetmerge.merge.activations import Trace, activation_match, gram, match_units, regmean
-from fleetmerge.policies import RecurrentCore
-from fleetmerge.policies.core import PolicyConfig
-from fleetmerge.policies.probe import trace_core
 from fleetmerge.symmetry import apply_permutation, random_perms
 from fleetmerge.symmetry.spec import PermutationSpec
-
-TOLERANCE = 1e-4
-
-
-def _core(kind: str, layers: int, pointnet: bool, seed: int) -> RecurrentCore:
-    torch.manual_seed(seed)
-    if pointnet:
-        config = PolicyConfig(4 * 3 + 2, 2, encoder=(6, 5), hidden=7, layers=layers, core=kind,
-                              encoder_type="pointnet", points=4, point_channels=3)  # fmt: skip
-    else:
-        config = PolicyConfig(5, 2, encoder=(6,), hidden=7, layers=layers, head=(4,), core=kind)
-    return RecurrentCore(config)
-
-
-def _probe(core: RecurrentCore, seed: int):  # type: ignore[no-untyped-def]
-    generator = torch.Generator().manual_seed(seed)
-    obs = torch.randn(16, 6, core.config.obs_dim, generator=generator)
-    mask = torch.ones(16, 6, dtype=torch.bool)
-    mask[:4, 4:] = False
-    work = RecurrentCore(core.config)
-    return lambda params: trace_core(work, params, obs, mask)
-
-
-def _gap(core: RecurrentCore, a: dict, b: dict) -> float:
-    obs = torch.randn(4, 5, core.config.obs_dim, generator=torch.Generator().manual_seed(99))
-    one, two = RecurrentCore(core.config), RecurrentCore(core.config)
-    one.load_state_dict(a)
-    two.load_state_dict(b)
-    with torch.no_grad():
-        return float((one(obs)[0] - two(obs)[0]).abs().max())
-
+from small_cores import TOLERANCE, output_gap, probe_of, small_core
 
 cases = st.fixed_dictionaries(
     {
@@ -67,33 +34,33 @@ cases = st.fixed_dictionaries(
 @settings(max_examples=30, deadline=None)
 @given(case=cases)
 def test_permuted_copies_of_one_core_merge_back_to_it(case: dict) -> None:  # type: ignore[type-arg]
-    core = _core(case["kind"], case["layers"], case["pointnet"], case["seed"])
+    core = small_core(case["kind"], case["layers"], case["pointnet"], case["seed"])
     spec, theta = core.permutation_spec(), core.state_dict()
     generator = torch.Generator().manual_seed(case["seed"] + 1)
     copies = [theta] + [
         apply_permutation(spec, random_perms(spec, generator), theta) for _ in range(case["n"] - 1)
     ]
     case["order"].shuffle(copies)
-    probes = [_probe(core, case["seed"] + i) for i in range(len(copies))]
+    probes = [probe_of(core, case["seed"] + i) for i in range(len(copies))]
     for merger in (activation_match, regmean):
         result = merger(spec, copies, probes=probes)
-        assert _gap(core, result.params, theta) < TOLERANCE, merger.__name__
+        assert output_gap(core, result.params, theta) < TOLERANCE, merger.__name__
 
 
 def test_the_negative_control_plain_averaging_misses_the_same_copies() -> None:
-    core = _core("lstm", 2, False, 0)
+    core = small_core("lstm", 2, False, 0)
     spec, theta = core.permutation_spec(), core.state_dict()
     generator = torch.Generator().manual_seed(1)
     copies = [theta] + [apply_permutation(spec, random_perms(spec, generator), theta) for _ in range(2)]
-    assert _gap(core, fedavg(spec, copies).params, theta) > 100 * TOLERANCE
-    probes = [_probe(core, i) for i in range(3)]
-    assert _gap(core, regmean(spec, copies, probes=probes).params, theta) < TOLERANCE
+    assert output_gap(core, fedavg(spec, copies).params, theta) > 100 * TOLERANCE
+    probes = [probe_of(core, i) for i in range(3)]
+    assert output_gap(core, regmean(spec, copies, probes=probes).params, theta) < TOLERANCE
 
 
 def test_the_trace_sees_every_permutation_and_every_map() -> None:
     for kind in ("lstm", "gru"):
-        core = _core(kind, 2, False, 0)
-        trace = _probe(core, 0)(core.state_dict())
+        core = small_core(kind, 2, False, 0)
+        trace = probe_of(core, 0)(core.state_dict())
         assert set(trace.units) == set(core.permutation_spec().sizes)
         assert len(trace.units["rnn.l0"]) == (2 if kind == "lstm" else 1)
         two_d = {k for k, v in core.state_dict().items() if v.dim() == 2}
@@ -102,15 +69,15 @@ def test_the_trace_sees_every_permutation_and_every_map() -> None:
 
 
 def test_an_aligned_model_is_its_own_function_and_the_reference_keeps_its_order() -> None:
-    core = _core("lstm", 1, False, 3)
+    core = small_core("lstm", 1, False, 3)
     spec = core.permutation_spec()
-    other = _core("lstm", 1, False, 4).state_dict()
-    probes = [_probe(core, 0), _probe(core, 1)]
+    other = small_core("lstm", 1, False, 4).state_dict()
+    probes = [probe_of(core, 0), probe_of(core, 1)]
     result = activation_match(spec, [core.state_dict(), other], [3.0, 1.0], probes=probes)
     assert result.info["reference"] == 0
     assert all(torch.equal(p, torch.arange(len(p))) for p in result.perms[0].values())
     moved = apply_permutation(spec, result.perms[1], other)
-    assert _gap(core, moved, other) < 1e-5  # a permutation never changes what a model computes
+    assert output_gap(core, moved, other) < 1e-5  # a permutation never changes what a model computes
 
 
 def test_match_units_recovers_a_shuffle_of_noisy_signals() -> None:
@@ -149,7 +116,7 @@ def test_gram_appends_the_constant_input() -> None:
 
 
 def test_activation_mergers_are_registered_and_refuse_missing_probes() -> None:
-    core = _core("gru", 1, False, 0)
+    core = small_core("gru", 1, False, 0)
     spec, theta = core.permutation_spec(), core.state_dict()
     assert MERGERS["activation_match"] is activation_match and MERGERS["regmean"] is regmean
     with pytest.raises(MergeInputError, match="one probe per model"):

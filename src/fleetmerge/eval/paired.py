@@ -37,6 +37,10 @@ PAIRS: tuple[tuple[str, str], ...] = (
     ("oneshot_fleet_merge_regmean", "oneshot_fedavg"),
     ("oneshot_fleet_merge_regmean", "oneshot_fleet_merge"),
     ("oneshot_fleet_merge_regmean", "oneshot_regmean"),
+    ("oneshot_zip_merge", "oneshot_fedavg"),
+    ("oneshot_zip_merge", "oneshot_activation_match"),
+    ("oneshot_zip_merge", "oneshot_fleet_merge"),
+    ("oneshot_zip_merge", "oneshot_regmean"),
 )
 """The comparisons a results page makes wherever a run has both methods."""
 

@@ -21,7 +21,7 @@ METHODS = (
 )
 """The methods a run compares by default: local-only, iterative merging, one-shot merging, pooled data."""
 
-PROBE_MERGERS = ("activation_match", "regmean", "fleet_merge_regmean")
+PROBE_MERGERS = ("activation_match", "regmean", "fleet_merge_regmean", "zip_merge")
 """Mergers that read each robot's data through a probe (``fleetmerge.merge.activations``); a fleet
 runs them as one merge of policies trained apart (``oneshot_activation_match``, ...)."""
 

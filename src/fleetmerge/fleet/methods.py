@@ -82,6 +82,7 @@ METHODS: Mapping[str, FleetMethod] = {
         probes=True,
         grams=True,
     ),
+    "zip_merge": FleetMethod("zip_merge", lambda context: {"probes": context.probes}, probes=True),
 }
 """Merge method name -> how a fleet runs it."""
 

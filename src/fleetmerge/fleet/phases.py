@@ -220,7 +220,7 @@ def merge_apart(
     ``robots`` are the robots the models came from (their data drives FLEET-MERGE's alignment).
     Returns the merge and the bytes it moved beyond one upload and one download per robot
     (FLEET-MERGE on the robots: the anchor goes down, the aligned policies come up; a probe merger:
-    :func:`probe_bytes`).
+    :func:`probe_bytes`, and what a merger itself reports as ``moved_bytes``: a zip's steps).
     """
     weights = [float(r.num_samples) for r in robots]
     context = MergeContext(seed=seed, align=fleet.config.align)
@@ -238,7 +238,8 @@ def merge_apart(
         ]
         context = replace(context, probes=probes)
         extra += probe_bytes(fleet_method(method), config, fleet.param_bytes, len(models))
-    return merge_models(method, fleet.spec, models, weights, context), extra
+    result = merge_models(method, fleet.spec, models, weights, context)
+    return result, extra + int(result.info.get("moved_bytes", 0))  # what a zip moved, step by step
 
 
 def run_oneshot(fleet: Fleet, method: str, locals_: list[Params]) -> dict[str, Any]:

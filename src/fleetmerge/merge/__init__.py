@@ -34,6 +34,7 @@ if TYPE_CHECKING:
     from fleetmerge.merge.robust import aligned_models, robust_average
     from fleetmerge.merge.settings import AlignConfig
     from fleetmerge.merge.sinkhorn import SinkhornWarmStart, sinkhorn, sinkhorn_unrolled
+    from fleetmerge.merge.zipping import zip_merge
 
     Merger = Callable[..., MergeResult]
     MERGERS: Mapping[str, Merger]
@@ -50,6 +51,7 @@ HOMES = {
     "robust": ("aligned_models", "robust_average"),
     "settings": ("AlignConfig",),
     "sinkhorn": ("SinkhornWarmStart", "sinkhorn", "sinkhorn_unrolled"),
+    "zipping": ("zip_merge",),
 }
 """Module (under ``fleetmerge.merge``) -> the public names it defines."""
 
@@ -83,6 +85,7 @@ def __getattr__(name: str) -> Any:
             "activation_match": __getattr__("activation_match"),
             "regmean": __getattr__("regmean"),
             "fleet_merge_regmean": __getattr__("fleet_merge_regmean"),
+            "zip_merge": __getattr__("zip_merge"),
         }
     elif name == "Merger":
         value = Callable[..., __getattr__("MergeResult")]
@@ -130,4 +133,5 @@ __all__ = [
     "start_perms",
     "weight_matching",
     "weighted_average",
+    "zip_merge",
 ]
