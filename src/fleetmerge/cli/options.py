@@ -239,7 +239,8 @@ def _output_and_machine(out: argparse._ArgumentGroup) -> None:
         default=[],
         metavar="LOGGER",
         help="also write the run's records for an experiment logger when it ends: tensorboard "
-        "(into <out>/tensorboard; needs the tensorboard package)",
+        "(into <out>/tensorboard; needs the tensorboard package) or wandb (offline, into <out>/wandb; "
+        "needs the wandb package)",
     )
 
 

@@ -105,10 +105,10 @@ def command_run(args: argparse.Namespace) -> int:
     print(format_table(summary))
     print(f"\nreport: {out / 'report.md'}   summary: {out / 'summary.json'}")
     if loggers:
-        from fleetmerge.runs.logs import write_logs
+        from fleetmerge.runs.logs import HINTS, write_logs
 
-        for folder in write_logs(out, loggers):
-            print(f"logs: {folder}   (tensorboard --logdir {folder})")
+        for kind, folder in write_logs(out, loggers):
+            print(f"logs: {folder}   ({HINTS[kind].format(folder=folder)})")
     return 0
 
 
