@@ -15,7 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from fleetmerge.fleet.config import MERGE_METHODS, FleetConfig
+from fleetmerge.fleet.config import ITERATIVE_METHODS, FleetConfig
 
 __all__ = [
     "event_work",
@@ -40,7 +40,7 @@ def seed_events(config: FleetConfig) -> list[str]:
     for m in (m for m in methods if m.startswith("oneshot_")):
         events += [f"one-shot {m.removeprefix('oneshot_')}"]
         events += [f"{m}+fedavg{after} round {r + 1}/{after}" for r in range(after)]
-    for method in (m for m in methods if m in MERGE_METHODS):
+    for method in (m for m in methods if m in ITERATIVE_METHODS):
         events += [f"{method} round {r + 1}/{config.rounds}" for r in range(config.rounds)]
     return events + ["joint"] * ("joint" in methods)
 
@@ -82,7 +82,7 @@ def rounds_done(out: Path, config: FleetConfig) -> int:
     run does not report them again, so its bar starts there (the other steps report when reused)."""
     done = 0
     for seed in config.seeds:
-        for method in (m for m in config.methods if m in MERGE_METHODS):
+        for method in (m for m in config.methods if m in ITERATIVE_METHODS):
             rounds = out / "state" / f"seed_{seed}" / method
             done += sum((rounds / f"round_{r:04d}.json").exists() for r in range(config.rounds))
     return done

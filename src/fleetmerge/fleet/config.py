@@ -25,8 +25,17 @@ PROBE_MERGERS = ("activation_match", "regmean", "fleet_merge_regmean", "zip_merg
 """Mergers that read each robot's data through a probe (``fleetmerge.merge.activations``); a fleet
 runs them as one merge of policies trained apart (``oneshot_activation_match``, ...)."""
 
-KNOWN_METHODS = (*METHODS[:-1], *(f"oneshot_{m}" for m in PROBE_MERGERS), METHODS[-1])
-"""Every method a run can compare (``--methods``): the defaults and the probe mergers' one-shot merges."""
+ROUND_PROBE_MERGERS = ("activation_match", "regmean", "zip_merge")
+"""Probe mergers that also merge a round's updates (on each robot's probe; in process only, not on
+Flower nor in the RL fleet). ``fleet_merge_regmean`` is one-shot only: in rounds its robots align
+their own updates, and the server would only average them."""
+
+ITERATIVE_METHODS = (*MERGE_METHODS, *ROUND_PROBE_MERGERS)
+"""Methods that merge in rounds."""
+
+KNOWN_METHODS = (*METHODS[:-1], *ROUND_PROBE_MERGERS, *(f"oneshot_{m}" for m in PROBE_MERGERS), METHODS[-1])
+"""Every method a run can compare (``--methods``): the defaults and the probe mergers, iterative and
+one-shot."""
 
 ROUND_ANCHORS = ("broadcast", "fresh")
 """What the server aligns a round's updates to (``FleetConfig.round_anchor``)."""
@@ -268,6 +277,12 @@ class FleetConfig:
         unknown = [m for m in self.methods if m not in KNOWN_METHODS]
         if unknown:
             raise ValueError(f"unknown methods {unknown}; choose from {list(KNOWN_METHODS)}")
+        probing = [m for m in self.methods if m.removeprefix("oneshot_") in PROBE_MERGERS]
+        if probing and self.benchmark in RL_BENCHMARKS:
+            raise ValueError(
+                f"{probing} read the robots' demonstration windows; the RL fleet runs "
+                f"{list(MERGE_METHODS)} and their one-shot merges"
+            )
         if self.robots < 2:
             raise ValueError(f"a fleet needs at least 2 robots, got {self.robots}")
         if not 0.0 < self.fraction <= 1.0:
@@ -300,6 +315,11 @@ class FleetConfig:
         if self.aggregate not in AGGREGATION_RULES:
             raise ValueError(
                 f"unknown aggregation {self.aggregate!r}; choose one of {list(AGGREGATION_RULES)}"
+            )
+        if self.aggregate != "mean" and any(m.removeprefix("oneshot_") == "zip_merge" for m in self.methods):
+            raise ValueError(
+                f"--aggregate {self.aggregate} combines aligned copies of the robots' policies unit by "
+                "unit; a zip is no permutation of them: drop zip_merge or use --aggregate mean"
             )
         if self.aggregate != "mean" and not self.align.hard:
             raise ValueError(

@@ -40,7 +40,7 @@ from fleetmerge.fleet.robot import (
 from fleetmerge.fleet.rounds import Rounds, UpdateHook, run_rounds
 from fleetmerge.fleet.server import ServerResult, screen_updates
 from fleetmerge.fleet.store import RunStore, evaluation_settings, fingerprint
-from fleetmerge.merge import MergeResult
+from fleetmerge.merge import MergeResult, Probe
 from fleetmerge.policies import Normalizer, RecurrentCore, RecurrentPolicy
 from fleetmerge.policies.normalizer import pool_fleet_moments
 from fleetmerge.symmetry import PermutationSpec, moved_fraction
@@ -274,6 +274,8 @@ class BCRounds(Rounds[Fleet]):
     work: RecurrentCore = field(init=False)
     """The module every robot trains in (each step overwrites its weights)."""
     round_cfg: RoundConfig = field(init=False)
+    round_probes: dict[int, Probe] | None = field(default=None, init=False)
+    """The robots' probes for a probe merger's rounds (:meth:`probes`)."""
 
     def initial_params(self) -> Params:
         fleet, cfg = self.fleet, self.fleet.config
@@ -308,6 +310,22 @@ class BCRounds(Rounds[Fleet]):
 
     def known_samples(self) -> dict[int, int]:
         return {robot.robot: robot.num_samples for robot in self.fleet.robots}
+
+    def probes(self) -> dict[int, Probe] | None:
+        """Each robot's probe over fixed windows of its own data, for a probe merger's rounds (built
+        once: a robot's windows stay the same in every round)."""
+        if not uses_probes(self.method):
+            return None
+        if self.round_probes is None:
+            fleet = self.fleet
+            config = fleet.benchmark.policy_config()
+            self.round_probes = {
+                r.robot: robot_probe(
+                    r, config, fleet.device, derive_seed(fleet.seed, "rounds", "probe", r.robot)
+                )
+                for r in fleet.robots
+            }
+        return self.round_probes
 
     def merge_apart(
         self, r: int, global_params: Params, updates: list[Update], seed: int

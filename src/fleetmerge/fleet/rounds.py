@@ -31,6 +31,7 @@ from fleetmerge.fleet.server import (
     round_record,
 )
 from fleetmerge.fleet.store import RunStore
+from fleetmerge.merge import Probe
 from fleetmerge.symmetry import PermutationSpec
 from fleetmerge.symmetry.spec import Params
 
@@ -120,6 +121,11 @@ class Rounds(Generic[F]):
     def describe(self, updates: list[Update]) -> dict[str, Any]:
         """What this fleet's round record adds (losses, returns, environment steps)."""
         return {}
+
+    def probes(self) -> Mapping[int, Probe] | None:
+        """Robot -> its probe (its own windows behind ``probe(params) -> Trace``) when the method
+        reads the robots' data in every round (the probe mergers); ``None`` (the default): it does not."""
+        return None
 
     def known_samples(self) -> Mapping[int, int] | None:
         """Robot -> the sample count the server knows it holds (an update claiming more is refused);
@@ -287,7 +293,7 @@ def one_round(
     else:
         params, result = server_merge(
             method, fleet.spec, r, fleet.seed, broadcast, updates, cfg.merge_settings, server,
-            known_samples=rounds.known_samples(), base=global_params,
+            known_samples=rounds.known_samples(), base=global_params, probes=rounds.probes(),
         )  # fmt: skip
     record = round_record(r, chosen, updates, result, fleet.param_bytes)
     record["comm/bytes_up"] += extra // 2
@@ -295,6 +301,8 @@ def one_round(
     if down is not None:  # the encoded sizes of what was sent
         record["comm/bytes_down"], record["comm/bytes_up"] = down, up
         record["comm/codec"] = cfg.compress.label
+    if apart is None and result.info.get("probe_bytes"):  # a probe merger's moments, and a zip's steps
+        record["comm/bytes_up"] += int(result.info["probe_bytes"])
     record.update(rounds.describe(updates))
     if eval_due(cfg, r):
         record.update(rounds.scores(params))
@@ -320,6 +328,7 @@ def server_merge(
     min_robots: int = 1,
     dropped: Sequence[Rejection] = (),
     base: Params | None = None,
+    probes: Mapping[int, Probe] | None = None,
 ) -> tuple[Params, ServerResult]:
     """The server's half of round ``r``, in process and on Flower alike: screen and merge the updates
     around the global model (:func:`merge_updates` with ``settings``), then the server optimiser's
@@ -328,13 +337,14 @@ def server_merge(
     unreadable replies), listed first among the round's rejections. ``base``: the server's model
     when the robots started from a compressed broadcast ``global_params`` of it: the merge's move
     from the broadcast is applied to ``base`` (what the broadcast missed is kept, not lost).
+    ``probes``: robot -> its probe, for a probe merger.
 
     Returns the next global model and the merge (``accepted``, ``rejected``, ``info``)."""
     result = merge_updates(
         method, spec, global_params, updates, align=settings.align,
         align_on_robot=settings.align_on_robot, seed=server_seed(seed, r),
         anchor_mode=settings.anchor_mode, known_samples=known_samples,
-        aggregate=settings.aggregate, screen=settings.screen, bound=settings.bound,
+        aggregate=settings.aggregate, screen=settings.screen, bound=settings.bound, probes=probes,
     )  # fmt: skip
     result.rejected = [*dropped, *result.rejected]
     if len(result.accepted) < min_robots and not result.info.get("skipped"):

@@ -9,7 +9,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from fleetmerge.fleet.config import MERGE_METHODS, PROBE_MERGERS
+from fleetmerge.fleet.config import ITERATIVE_METHODS, MERGE_METHODS, PROBE_MERGERS
 from fleetmerge.symmetry.spec import Params
 
 Record = dict[str, Any]
@@ -84,7 +84,7 @@ def run_methods(methods: Sequence[str], phases: Phases) -> SeedResults:
         if f"oneshot_{method}" in methods:
             record = phases.oneshot(method, locals_)
             add(record, *phases.after_oneshot(method, record))
-    for method in MERGE_METHODS:
+    for method in ITERATIVE_METHODS:
         if method in methods:
             params, record = phases.iterative(method)
             merged[method] = params

@@ -16,10 +16,10 @@ import numpy as np
 import torch
 
 from fleetmerge.fleet.config import UPDATE_BOUND, ServerOptConfig
-from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, merge_models
+from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, fleet_method, merge_models
 from fleetmerge.fleet.robot import Update
 from fleetmerge.fleet.store import RunStore
-from fleetmerge.merge import AlignConfig, MergeInputError, check_models, fedavg
+from fleetmerge.merge import AlignConfig, MergeInputError, Probe, check_models, fedavg
 from fleetmerge.merge.average import distance, interpolate
 from fleetmerge.merge.robust import aligned_models, robust_average
 from fleetmerge.symmetry import PermutationSpec
@@ -274,6 +274,7 @@ def merge_updates(
     aggregate: str = "mean",
     screen: bool = True,
     bound: float = UPDATE_BOUND,
+    probes: Mapping[int, Probe] | None = None,
 ) -> ServerResult:
     """Merge the valid updates; an invalid one is rejected with a logged reason, the rest go on.
 
@@ -283,7 +284,9 @@ def merge_updates(
     around the mean of the others (``"leave_one_out"``, a fresh anchor). ``git_rebasin`` merges the updates by
     MergeMany weight matching; ``fedavg`` averages. What is screened out first:
     :func:`screen_updates`. ``aggregate`` other than ``mean`` combines the aligned updates by that
-    rule instead of the merger's weighted mean (``fleetmerge.merge.robust``).
+    rule instead of the merger's weighted mean (``fleetmerge.merge.robust``). A probe merger reads
+    each accepted robot's data through ``probes[robot]``; ``info["probe_bytes"]`` is what that moved
+    beyond the updates (:func:`probe_round_bytes`).
     """
     screened = screen_updates(spec, anchor, updates, known_samples, screen=screen, bound=bound)
     good, rejected = screened.good, screened.rejected
@@ -296,13 +299,31 @@ def merge_updates(
     else:
         centre = anchor if anchor_mode == "anchor" else None
         context = MergeContext(seed=seed, align=align, anchor=centre, anchor_mode=anchor_mode)
+        if fleet_method(method).probes:
+            if probes is None or any(u.robot not in probes for u in good):
+                raise MergeInputError(f"{method} merges a round on each robot's probe; none was given")
+            context = replace(context, probes=[probes[u.robot] for u in good])
         result = merge_models(method, spec, models, weights, context)
     info: dict[str, Any] = {"merge": result.info}
+    if fleet_method(method).probes:
+        info["probe_bytes"] = probe_round_bytes(method, models[0], result.info, len(good))
     params = result.params
     if aggregate != "mean":  # align as the merger did, then combine by the robust rule
         aligned = aligned_models(spec, models, result)
         params, info["aggregate"] = robust_average(aligned, weights, rule=aggregate, anchor=anchor)
     return ServerResult(params, [u.robot for u in good], rejected, info, screened.bounded, screened.max_ratio)
+
+
+def probe_round_bytes(
+    method: str, model: Mapping[str, torch.Tensor], info: Mapping[str, Any], robots: int
+) -> int:
+    """What a probe merger's round moves beyond the updates: the robots already hold the broadcast
+    they were matched to, so activation matching moves nothing more; RegMean's robots send the Gram
+    matrix of every weight it solved (float32); a zip moves what its steps did (``moved_bytes``)."""
+    extra = int(info.get("moved_bytes", 0))
+    if fleet_method(method).grams:
+        extra += robots * sum(4 * (model[key].shape[1] + 1) ** 2 for key in info.get("least_squares", []))
+    return extra
 
 
 ServerState = dict[str, torch.Tensor]

@@ -22,7 +22,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
+from fleetmerge.fleet.config import ITERATIVE_METHODS, RL_BENCHMARKS, FleetConfig
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies import write_json_atomic
 from fleetmerge.runs.rundir import RunDirError, config_differences, read_run_config, versions
@@ -83,7 +83,7 @@ def prepare_extension(out: Path, config: FleetConfig) -> int:
         {"config": config.to_json(), "versions": versions(), "extended": history}, out / "config.json"
     )
     store = RunStore(out)
-    stale = [m for m in MERGE_METHODS if m in config.methods]
+    stale = [m for m in ITERATIVE_METHODS if m in config.methods]
     stale += [f"{m}+finetune" for m in stale] + ["barriers"]
     for seed in config.seeds:
         for name in stale:

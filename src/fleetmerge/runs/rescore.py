@@ -27,7 +27,7 @@ import torch
 from fleetmerge.eval.report import resume_hint
 from fleetmerge.eval.results import SOLVED, page_header
 from fleetmerge.fleet.benchmark import Benchmark
-from fleetmerge.fleet.config import MERGE_METHODS, RL_BENCHMARKS, FleetConfig
+from fleetmerge.fleet.config import ITERATIVE_METHODS, RL_BENCHMARKS, FleetConfig
 from fleetmerge.fleet.phases import Fleet, build_fleet
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies.policy import write_json_atomic, write_text_atomic
@@ -35,7 +35,7 @@ from fleetmerge.runs.processes import run_seeds_in_processes, seed_progress
 from fleetmerge.runs.run import read_run_config, resolve_device
 from fleetmerge.symmetry.spec import Params
 
-NOT_KEPT = {f"{m}+finetune": "the fine-tuned copies' weights are not kept" for m in MERGE_METHODS}
+NOT_KEPT = {f"{m}+finetune": "the fine-tuned copies' weights are not kept" for m in ITERATIVE_METHODS}
 """Methods whose final weights a run does not store, and why (they are reported, not re-scored)."""
 
 
@@ -55,7 +55,7 @@ def final_policies(fleet: Fleet, method: str) -> list[tuple[Params, list[str]]]:
             if owned:
                 out.append((store.params(key("local", f"robot_{robot.robot}"), fleet.device), owned))
         return out
-    if method in MERGE_METHODS:
+    if method in ITERATIVE_METHODS:
         last = f"round_{fleet.config.rounds - 1:04d}"
         return [(store.params(key(method, last), fleet.device), fleet.tasks)]
     return [(store.params(key(method, "result"), fleet.device), fleet.tasks)]  # one-shot merges, joint
