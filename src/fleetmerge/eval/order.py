@@ -18,6 +18,9 @@ ORDER = (
     "git_rebasin",
     "fleet_merge",
     "fleet_merge+finetune",
+    "activation_match",
+    "regmean",
+    "zip_merge",
     "joint",
 )
 """Reading order: each robot alone, the one-shot merges, the iterative merges, pooled data."""
@@ -47,6 +50,9 @@ LABELS = {
     "git_rebasin": "Git Re-Basin",
     "fleet_merge": "FLEET-MERGE",
     "fleet_merge+finetune": "FLEET-MERGE + fine-tuning",
+    "activation_match": "activation matching",
+    "regmean": "RegMean",
+    "zip_merge": "zip",
     "joint": "joint (pooled data)",
 }
 """The plain names plots give the methods (tables keep the names the command line takes)."""

@@ -41,6 +41,11 @@ PAIRS: tuple[tuple[str, str], ...] = (
     ("oneshot_zip_merge", "oneshot_activation_match"),
     ("oneshot_zip_merge", "oneshot_fleet_merge"),
     ("oneshot_zip_merge", "oneshot_regmean"),
+    ("activation_match", "fedavg"),
+    ("regmean", "fedavg"),
+    ("regmean", "fleet_merge"),
+    ("zip_merge", "fedavg"),
+    ("zip_merge", "activation_match"),
 )
 """The comparisons a results page makes wherever a run has both methods."""
 
