@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -48,7 +49,7 @@ from scipy.optimize import linear_sum_assignment
 
 from fleetmerge.merge.activations import Probe, Trace
 from fleetmerge.merge.result import MergeInputError, MergeResult, check_models, normalise_weights
-from fleetmerge.symmetry.spec import AxisPerm, Params, PermutationSpec
+from fleetmerge.symmetry.spec import AxisPerm, Params, PermutationSpec, block_index
 from fleetmerge.threads import with_cpu_threads
 
 __all__ = ["ZIP_DATA", "ZIP_DEFAULTS", "zip_merge"]
@@ -119,8 +120,14 @@ def zip_merge(
     steps: list[dict[str, Any]] = []
     model_bytes = sum(v.numel() * v.element_size() for v in cpu[0].values())
     moved = 0
+    sums = _Sums(renormalise)
+    sums.add(spec, cpu[order[0]], w[order[0]], _slots_of(slots, order[0]))
     for m in order[1:]:
-        merged = _zipped(spec, cpu, w, slots, visited, renormalise)
+        # pairs across only keep every slot where it was: the sums grow by one model a step; a slot
+        # joined within moves units of the models before, whose sums are then taken again
+        merged = (
+            sums.merged(cpu[order[0]]) if not within else _zipped(spec, cpu, w, slots, visited, renormalise)
+        )
         robots = [m] if data == "own" else list(range(len(models)))
         merged_traces = [probes[r](merged) for r in robots]
         model_traces = []
@@ -138,8 +145,10 @@ def zip_merge(
         # the merge down to every robot read; to the others also the model being zipped in
         moved += model_bytes * sum(1 if r == m else 2 for r in robots)
         visited.append(m)
+        if not within:
+            sums.add(spec, cpu[m], w[m], _slots_of(slots, m))
         steps.append({"model": m, "slots": kinds})
-    result = _zipped(spec, cpu, w, slots, visited, renormalise)
+    result = sums.merged(cpu[order[0]]) if not within else _zipped(spec, cpu, w, slots, visited, renormalise)
     info = {
         "order": order,
         "data": data,
@@ -257,25 +266,69 @@ def _shared(slots: Slots, count: int) -> dict[str, float]:
     return out
 
 
-def _along(tensor: torch.Tensor, axis: int, blocks: int, matrix: torch.Tensor) -> torch.Tensor:
-    """``tensor`` with axis ``axis`` (``blocks`` blocks of units) mapped by ``matrix`` ``(units,
-    slots)``, block by block: ``new[..., b, s] = Σ_k old[..., b, k] matrix[k, s]``."""
-    moved = tensor.movedim(axis, -1)
-    lead = moved.shape[:-1]
-    units = moved.shape[-1] // blocks
-    out = moved.reshape(*lead, blocks, units) @ matrix
-    return out.reshape(*lead, blocks * matrix.shape[1]).movedim(-1, axis)
+def _into_slots(
+    tensor: torch.Tensor, axis: int, blocks: int, slot: torch.Tensor, average: bool
+) -> torch.Tensor:
+    """``tensor`` with axis ``axis`` (``blocks`` blocks of units) gathered into slots, block by block:
+    each slot the sum (inputs: ZipIt!'s unmerge) or the mean (``average``, outputs: its merge) of the
+    units in it."""
+    size = len(slot)
+    index = block_index(slot, blocks)
+    out = torch.zeros_like(tensor).index_add_(axis, index, tensor)
+    if average:
+        counts = torch.bincount(slot, minlength=size).clamp_min(1).to(tensor.dtype).repeat(blocks)
+        shape = [1] * tensor.dim()
+        shape[axis] = counts.numel()
+        out = out / counts.reshape(shape)
+    return out
 
 
-def _matrices(slot: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """For one model's slots: the unmerge ``U`` ``(units, slots)`` (a unit feeds from its slot), the
-    merge ``M`` ``(units, slots)`` (a slot averages the model's units in it) and which slots hold
-    any of them."""
-    unmerge = torch.zeros(size, size, dtype=torch.float64)
-    unmerge[torch.arange(size), slot] = 1.0
-    counts = unmerge.sum(0)
-    merge = unmerge / counts.clamp_min(1.0)
-    return unmerge, merge, counts > 0
+@dataclass
+class _Sums:
+    """Per key, the weighted sums of the zipped-in models' tensors mapped into their slots and of
+    their weights: per row (``rows``) and, with ``renormalise``, per entry (``full``)."""
+
+    renormalise: bool
+    rows: dict[str, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)
+    full: dict[str, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)
+
+    def add(
+        self, spec: PermutationSpec, model: Params, weight: float, slots: Mapping[str, torch.Tensor]
+    ) -> None:
+        """Add one model, its units in ``slots`` (permutation name -> each unit's slot)."""
+        for key, value in model.items():
+            t = value.double()
+            rows = torch.full(t.shape, weight, dtype=torch.float64)
+            full = rows.clone()
+            for axis, entry in enumerate(spec.axes.get(key, (None,) * t.dim())):
+                if entry is None:
+                    continue
+                assert isinstance(entry, AxisPerm)
+                slot = slots[entry.name]
+                held = (torch.bincount(slot, minlength=len(slot)) > 0).double().repeat(entry.blocks)
+                shape = [1] * t.dim()
+                shape[axis] = held.numel()
+                t = _into_slots(t, axis, entry.blocks, slot, average=axis == 0)
+                if axis == 0:
+                    rows = rows * held.reshape(shape)
+                    full = full * held.reshape(shape)
+                elif self.renormalise:
+                    full = full * held.reshape(shape)
+            for sums, w in ((self.rows, rows), *(((self.full, full),) if self.renormalise else ())):
+                num, den = sums.get(key, (torch.zeros_like(t), torch.zeros_like(t)))
+                sums[key] = (num + w * t, den + w)
+
+    def merged(self, like: Params) -> Params:
+        """The weighted averages, in ``like``'s dtypes."""
+        out: Params = {}
+        for key, first in like.items():
+            num, den = self.rows[key]
+            value = num / den.clamp_min(1e-300)
+            if self.renormalise:  # where no model holds both an entry's slots, the row's average
+                full_num, full_den = self.full[key]
+                value = torch.where(full_den > 0, full_num / full_den.clamp_min(1e-300), value)
+            out[key] = value.to(first.dtype)
+        return out
 
 
 def _zipped(
@@ -287,41 +340,17 @@ def _zipped(
     renormalise: bool,
 ) -> Params:
     """The visited models' weights mapped into their slots and averaged (see the module)."""
-    mats = {
-        name: {m: _matrices(slot, spec.sizes[name]) for m in visited if (slot := per_model[m]) is not None}
-        for name, per_model in slots.items()
-    }
-    out: Params = {}
-    for key, first in models[visited[0]].items():
-        entries = spec.axes.get(key, (None,) * first.dim())
-        num = torch.zeros(first.shape, dtype=torch.float64)
-        den = torch.zeros(first.shape, dtype=torch.float64)
-        row_num, row_den = torch.zeros_like(num), torch.zeros_like(den)
-        for m in visited:
-            t = models[m][key].double()
-            rows = torch.full(first.shape, weights[m], dtype=torch.float64)
-            full = rows.clone()
-            for axis, entry in enumerate(entries):
-                if entry is None:
-                    continue
-                assert isinstance(entry, AxisPerm)
-                unmerge, merge, held = mats[entry.name][m]
-                mask = held.double().repeat(entry.blocks)
-                shape = [1] * first.dim()
-                shape[axis] = mask.numel()
-                if axis == 0:
-                    t = _along(t, 0, entry.blocks, merge)
-                    rows = rows * mask.reshape(shape)
-                    full = full * mask.reshape(shape)
-                else:
-                    t = _along(t, axis, entry.blocks, unmerge)
-                    if renormalise:
-                        full = full * mask.reshape(shape)
-            row_num += rows * t
-            row_den += rows
-            num += full * t
-            den += full
-        plain = row_num / row_den.clamp_min(1e-300)
-        value = torch.where(den > 0, num / den.clamp_min(1e-300), plain) if renormalise else plain
-        out[key] = value.to(first.dtype)
+    sums = _Sums(renormalise)
+    for m in visited:
+        sums.add(spec, models[m], weights[m], _slots_of(slots, m))
+    return sums.merged(models[visited[0]])
+
+
+def _slots_of(slots: Slots, m: int) -> dict[str, torch.Tensor]:
+    """Model ``m``'s slots per permutation (it must have been zipped in)."""
+    out = {}
+    for name, per_model in slots.items():
+        slot = per_model[m]
+        assert slot is not None
+        out[name] = slot
     return out
