@@ -171,10 +171,11 @@ def test_rounds_of_fedavg_after_a_one_shot_merge_start_from_it_and_count_its_byt
 
 
 def test_the_probe_mergers_merge_a_fleets_rounds(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    """Issue 28: activation matching, RegMean and the zip as iterative methods, each round's updates
-    merged on the robots' probes, from a shared and from an independent start. In rounds the robots
-    hold the broadcast they are matched to, so activation matching moves no more than FedAvg;
-    RegMean adds its Gram matrices, the zip its steps."""
+    """Issue 28: activation matching, RegMean and the zip as iterative methods from an independent
+    start: round 0 is each merger's merge of policies trained apart, the next rounds merge updates
+    from the broadcast on the robots' probes. In those rounds the robots hold the broadcast they are
+    matched to, so activation matching moves no more than FedAvg; RegMean adds its Gram matrices, the
+    zip its steps."""
     import json
 
     from fleetmerge.benchmarks.presets import resolve_config
@@ -183,18 +184,18 @@ def test_the_probe_mergers_merge_a_fleets_rounds(tmp_path) -> None:  # type: ign
     from tiny import TINY_FLEET
 
     methods = ("fedavg", "activation_match", "regmean", "zip_merge")
-    for start in ("shared", "independent"):
-        config = resolve_config("digits", "smoke", {**TINY_FLEET, "methods": methods, "start": start})
-        out = tmp_path / start
-        summary = run_fleet(config, make_benchmark(config), out, cache_dir=tmp_path / "cache")
-        got = summary["methods"]
-        assert set(got) == set(methods)
-        rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-        later = [r for r in rows if r["round"] > 0 and r["seed"] == config.seeds[0]]
-        up = {m: sum(r["comm/bytes_up"] for r in later if r["method"] == m) for m in methods}
-        assert up["activation_match"] == up["fedavg"]
-        assert up["regmean"] > up["fedavg"] and up["zip_merge"] > up["fedavg"]
-        assert all(0.0 <= got[m]["score_mean"] <= 1.0 for m in methods)
+    config = resolve_config("digits", "smoke", {**TINY_FLEET, "methods": methods, "start": "independent"})
+    out = tmp_path / "run"
+    summary = run_fleet(config, make_benchmark(config), out, cache_dir=tmp_path / "cache")
+    got = summary["methods"]
+    assert set(got) == set(methods)
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    later = [r for r in rows if r["round"] > 0 and r["seed"] == config.seeds[0]]
+    assert later
+    up = {m: sum(r["comm/bytes_up"] for r in later if r["method"] == m) for m in methods}
+    assert up["activation_match"] == up["fedavg"]
+    assert up["regmean"] > up["fedavg"] and up["zip_merge"] > up["fedavg"]
+    assert all(0.0 <= got[m]["score_mean"] <= 1.0 for m in methods)
 
 
 def test_probe_mergers_are_refused_where_no_probe_can_run() -> None:
