@@ -47,7 +47,7 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from fleetmerge.merge.activations import Probe, Trace
+from fleetmerge.merge.activations import Probe
 from fleetmerge.merge.result import MergeInputError, MergeResult, check_models, normalise_weights
 from fleetmerge.symmetry.spec import AxisPerm, Params, PermutationSpec, block_index
 from fleetmerge.threads import with_cpu_threads
@@ -116,7 +116,6 @@ def zip_merge(
     for name, size in spec.sizes.items():
         slots[name][order[0]] = torch.arange(size)
     visited = [order[0]]
-    cache: dict[tuple[int, int], Trace] = {}
     steps: list[dict[str, Any]] = []
     model_bytes = sum(v.numel() * v.element_size() for v in cpu[0].values())
     moved = 0
@@ -130,11 +129,7 @@ def zip_merge(
         )
         robots = [m] if data == "own" else list(range(len(models)))
         merged_traces = [probes[r](merged) for r in robots]
-        model_traces = []
-        for r in robots:
-            if (m, r) not in cache:
-                cache[m, r] = probes[r](cpu[m])
-            model_traces.append(cache[m, r])
+        model_traces = [probes[r](cpu[m]) for r in robots]
         kinds: dict[str, dict[str, int]] = {}
         for name, size in spec.sizes.items():
             corr, sent = _pooled_correlation(
