@@ -1,4 +1,4 @@
-"""A Flower ``Grid`` that looks for replies soon after it sends (the ServerApp's rounds).
+"""A Flower ``Grid`` that looks for replies soon after it sends.
 
 Flower's in-memory grid (simulation) waits a fixed 0.1 s between its looks for replies, so every
 message of a short round waits on average 0.05 s and up to 0.1 s longer than its node took.

@@ -110,7 +110,7 @@ def ask_nodes(grid: Grid, nodes: list[int], timeout: float, attempts: int = QUER
                 "nodes %s did not answer the query within %.0f s: asking them again", waiting, timeout
             )
         asks = [Message(RecordDict({"config": ConfigRecord()}), n, MessageType.QUERY) for n in waiting]
-        for reply in grid.send_and_receive(asks, timeout=timeout):
+        for reply in PromptGrid(grid).send_and_receive(asks, timeout=timeout):
             replies.setdefault(reply.metadata.src_node_id, reply)
     return [replies[n] for n in nodes if n in replies]
 
