@@ -39,7 +39,6 @@ from fleetmerge.flower.codec import (
     record_to_normalizer,
     record_to_params,
 )
-from fleetmerge.flower.polling import PromptGrid
 from fleetmerge.flower.settings import FlowerSettings
 from fleetmerge.flower.strategy import FleetMergeStrategy
 from fleetmerge.flower.summary import ensure_run_config, write_summary
@@ -110,7 +109,7 @@ def ask_nodes(grid: Grid, nodes: list[int], timeout: float, attempts: int = QUER
                 "nodes %s did not answer the query within %.0f s: asking them again", waiting, timeout
             )
         asks = [Message(RecordDict({"config": ConfigRecord()}), n, MessageType.QUERY) for n in waiting]
-        for reply in PromptGrid(grid).send_and_receive(asks, timeout=timeout):
+        for reply in grid.send_and_receive(asks, timeout=timeout):
             replies.setdefault(reply.metadata.src_node_id, reply)
     return [replies[n] for n in nodes if n in replies]
 
@@ -300,7 +299,7 @@ def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
     checkpoint = Checkpointer(settings, store, base, evaluator if settings.central_eval else None)
     if len(done) < cfg.rounds:
         result = build_strategy(settings, base).start(
-            PromptGrid(grid), params_to_record(params), num_rounds=cfg.rounds - len(done),
+            grid, params_to_record(params), num_rounds=cfg.rounds - len(done),
             timeout=settings.round_timeout, evaluate_fn=checkpoint,
         )  # fmt: skip
         del result  # the checkpoints are the record of what happened
