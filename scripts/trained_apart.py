@@ -21,6 +21,7 @@ import argparse
 import json
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,53 +36,81 @@ TIE = 0.005
 (the plan's rule)."""
 
 
-def _validate_seed(seed: int, alphas: list[float], iterations: list[int], root: Path) -> dict[str, Any]:
+@dataclass
+class _Seed:
+    """One validation seed's fleet (digits, default preset), its stored local policies, their merge
+    weights and the robots' probes."""
+
+    fleet: Any
+    locals_: list[Any]
+    weights: list[float]
+    probes: list[Any]
+
+    def score(self, params: Any) -> float:
+        """Mean score on the held-out split."""
+        return float(np.mean(list(self.fleet.evaluate(params).values())))
+
+
+def _seed_fleet(seed: int, root: Path) -> _Seed:
+    """The fleet of validation seed ``seed`` with its local policies (trained once and stored under
+    ``root``, reused by every later validation)."""
     import torch
 
     from fleetmerge.benchmarks.presets import resolve_config
     from fleetmerge.benchmarks.registry import make_benchmark
     from fleetmerge.data.cache import default_cache
-    from fleetmerge.fleet.phases import build_fleet, local_result, merge_apart, run_local
+    from fleetmerge.fleet.phases import build_fleet, run_local
     from fleetmerge.fleet.probes import robot_probe
     from fleetmerge.fleet.robot import derive_seed
     from fleetmerge.fleet.store import RunStore
-    from fleetmerge.merge import activation_match, fedavg, regmean
 
     torch.set_num_threads(1)
     config = resolve_config("digits", "default", {"seeds": (seed,), "methods": ("local",)})
-    store = RunStore(root / f"seed_{seed}")
-    fleet = build_fleet(
-        config,
-        make_benchmark(config),
-        seed,
-        cache_dir=default_cache(),
-        store=store,
-        device=torch.device("cpu"),
-    )
-    locals_ = run_local(fleet)
-    weights = [float(r.num_samples) for r in fleet.robots]
+    fleet = build_fleet(config, make_benchmark(config), seed, cache_dir=default_cache(),
+                        store=RunStore(root / f"seed_{seed}"), device=torch.device("cpu"))  # fmt: skip
     config_core = fleet.benchmark.policy_config()
     probes = [robot_probe(r, config_core, fleet.device, derive_seed(seed, "oneshot", "probe", r.robot))
               for r in fleet.robots]  # fmt: skip
+    return _Seed(fleet, run_local(fleet), [float(r.num_samples) for r in fleet.robots], probes)
 
-    def score(params: dict[str, torch.Tensor]) -> float:
-        return float(np.mean(list(fleet.evaluate(params).values())))
 
+def _validate_seed(seed: int, alphas: list[float], iterations: list[int], root: Path) -> dict[str, Any]:
+    from fleetmerge.fleet.phases import local_result, merge_apart
+    from fleetmerge.merge import activation_match, fedavg, regmean
+
+    one = _seed_fleet(seed, root)
+    fleet, locals_, weights, probes = one.fleet, one.locals_, one.weights, one.probes
     scores = {
         "local": float(local_result(fleet, locals_)["score_mean"]),
-        "fedavg": score(fedavg(fleet.spec, locals_, weights).params),
-        "activation_match": score(activation_match(fleet.spec, locals_, weights, probes=probes).params),
+        "fedavg": one.score(fedavg(fleet.spec, locals_, weights).params),
+        "activation_match": one.score(activation_match(fleet.spec, locals_, weights, probes=probes).params),
     }
     for method in MERGE_APART:  # the one-shot merge exactly as a run makes it
-        scores[method] = score(
+        scores[method] = one.score(
             merge_apart(fleet, method, locals_, fleet.robots, "oneshot", fleet.seed)[0].params
         )
     for passes in iterations:
         for alpha in alphas:
             merged = regmean(fleet.spec, locals_, weights, probes=probes, alpha=alpha, iterations=passes)
-            scores[_name(alpha, passes)] = score(merged.params)
+            scores[_name(alpha, passes)] = one.score(merged.params)
     print(f"seed {seed}: " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()), flush=True)
     return scores
+
+
+def _score_table(seeds: list[int], names: list[str], per_seed: dict[int, dict[str, float]]) -> list[str]:
+    """A validation page's table: each candidate's score per seed, mean and sample std (ddof = 1)."""
+    lines = [
+        "Score per seed, mean and sample standard deviation (ddof = 1):",
+        "",
+        "| method | " + " | ".join(f"seed {s}" for s in seeds) + " | mean | std |",
+        "|---|" + "---|" * (len(seeds) + 2),
+    ]
+    for n in names:
+        values = [per_seed[s][n] for s in seeds]
+        std = float(np.std(values, ddof=1)) if len(values) > 1 else float("nan")
+        mean = float(np.mean(values))
+        lines.append(f"| {n} | " + " | ".join(f"{v:.3f}" for v in values) + f" | {mean:.3f} | {std:.3f} |")
+    return lines
 
 
 ZIP_CANDIDATES = tuple(
@@ -101,34 +130,15 @@ def _zip_name(options: dict[str, Any]) -> str:
 def _zip_seed(seed: int, root: Path) -> dict[str, float]:
     """Every zip candidate on one validation seed's stored local policies (trained by ``validate``
     if absent), scored on the held-out split, with activation matching as the reference."""
-    import torch
-
-    from fleetmerge.benchmarks.presets import resolve_config
-    from fleetmerge.benchmarks.registry import make_benchmark
-    from fleetmerge.data.cache import default_cache
-    from fleetmerge.fleet.phases import build_fleet, run_local
-    from fleetmerge.fleet.probes import robot_probe
-    from fleetmerge.fleet.robot import derive_seed
-    from fleetmerge.fleet.store import RunStore
     from fleetmerge.merge import activation_match, zip_merge
 
-    torch.set_num_threads(1)
-    config = resolve_config("digits", "default", {"seeds": (seed,), "methods": ("local",)})
-    fleet = build_fleet(config, make_benchmark(config), seed, cache_dir=default_cache(),
-                        store=RunStore(root / f"seed_{seed}"), device=torch.device("cpu"))  # fmt: skip
-    locals_ = run_local(fleet)
-    weights = [float(r.num_samples) for r in fleet.robots]
-    config_core = fleet.benchmark.policy_config()
-    probes = [robot_probe(r, config_core, fleet.device, derive_seed(seed, "oneshot", "probe", r.robot))
-              for r in fleet.robots]  # fmt: skip
-
-    def score(params: dict[str, torch.Tensor]) -> float:
-        return float(np.mean(list(fleet.evaluate(params).values())))
-
-    scores = {"activation_match": score(activation_match(fleet.spec, locals_, weights, probes=probes).params)}
+    one = _seed_fleet(seed, root)
+    spec, locals_, weights, probes = one.fleet.spec, one.locals_, one.weights, one.probes
+    scores = {"activation_match": one.score(activation_match(spec, locals_, weights, probes=probes).params)}
     for options in ZIP_CANDIDATES:
-        merged = zip_merge(fleet.spec, locals_, weights, probes=probes, **options)
-        scores[_zip_name(options)] = score(merged.params)
+        scores[_zip_name(options)] = one.score(
+            zip_merge(spec, locals_, weights, probes=probes, **options).params
+        )
     print(f"seed {seed}: " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()), flush=True)
     return scores
 
@@ -161,17 +171,8 @@ def validate_zip(args: argparse.Namespace) -> int:
         f"a tie within {TIE} to `data=own`, then to `renormalise` off, then to `within` on. Activation "
         "matching is the reference (the same probes, no partial slots).",
         "",
-        "Score per seed, mean and sample standard deviation (ddof = 1):",
-        "",
-        "| method | " + " | ".join(f"seed {s}" for s in seeds) + " | mean | std |",
-        "|---|" + "---|" * (len(seeds) + 2),
+        *_score_table(seeds, names, per_seed),
     ]
-    for n in names:
-        values = [per_seed[s][n] for s in seeds]
-        std = float(np.std(values, ddof=1)) if len(values) > 1 else float("nan")
-        lines.append(
-            f"| {n} | " + " | ".join(f"{v:.3f}" for v in values) + f" | {means[n]:.3f} | {std:.3f} |"
-        )
     lines += ["", f"Chosen: **{_zip_name(chosen)}** (mean {means[_zip_name(chosen)]:.3f}).", ""]
     Path(args.out).write_text("\n".join(lines))
     print("\n".join(lines))
@@ -216,17 +217,8 @@ def validate(args: argparse.Namespace) -> int:
         "seeds are never reported elsewhere; the rule (`docs/trained-apart-plan.md`): the best mean, "
         f"a tie within {TIE} to fewer iterations, then to the larger alpha.",
         "",
-        "Score per seed, mean and sample standard deviation (ddof = 1):",
-        "",
-        "| method | " + " | ".join(f"seed {s}" for s in seeds) + " | mean | std |",
-        "|---|" + "---|" * (len(seeds) + 2),
+        *_score_table(seeds, names, per_seed),
     ]
-    for n in names:
-        values = [per_seed[s][n] for s in seeds]
-        std = float(np.std(values, ddof=1)) if len(values) > 1 else float("nan")
-        lines.append(
-            f"| {n} | " + " | ".join(f"{v:.3f}" for v in values) + f" | {means[n]:.3f} | {std:.3f} |"
-        )
     lines += [
         "",
         f"Chosen: **alpha = {chosen[0]:g}, iterations = {chosen[1]}** (mean {candidates[chosen]:.3f}).",
