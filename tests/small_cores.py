@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
+from hypothesis import strategies as st
 
 from fleetmerge.policies import RecurrentCore
 from fleetmerge.policies.core import PolicyConfig
 from fleetmerge.policies.probe import trace_core
+from fleetmerge.symmetry import apply_permutation, random_perms
 
 TOLERANCE = 1e-4
 
@@ -40,3 +44,30 @@ def output_gap(core: RecurrentCore, a: dict, b: dict) -> float:  # type: ignore[
     two.load_state_dict(b)
     with torch.no_grad():
         return float((one(obs)[0] - two(obs)[0]).abs().max())
+
+
+CORE_CASES = {
+    "kind": st.sampled_from(["lstm", "gru"]),
+    "layers": st.sampled_from([1, 2]),
+    "pointnet": st.booleans(),
+    "n": st.sampled_from([2, 3, 5]),
+    "seed": st.integers(0, 10_000),
+    "order": st.randoms(use_true_random=False),
+}
+"""The hypothesis cases of the permuted-copies properties: core, fleet size, seed and model order."""
+
+
+def permuted_copies(
+    case: dict[str, Any],
+) -> tuple[RecurrentCore, Any, dict[str, torch.Tensor], list[Any], list[Any]]:
+    """``case``'s core, its spec and weights, ``n`` copies of it (all but one randomly permuted) in
+    the case's order, and one probe per copy."""
+    core = small_core(case["kind"], case["layers"], case["pointnet"], case["seed"])
+    spec, theta = core.permutation_spec(), core.state_dict()
+    generator = torch.Generator().manual_seed(case["seed"] + 1)
+    copies = [theta] + [
+        apply_permutation(spec, random_perms(spec, generator), theta) for _ in range(case["n"] - 1)
+    ]
+    case["order"].shuffle(copies)
+    probes = [probe_of(core, case["seed"] + i) for i in range(len(copies))]
+    return core, spec, theta, copies, probes

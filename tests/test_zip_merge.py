@@ -17,16 +17,11 @@ from hypothesis import strategies as st
 from fleetmerge.merge import MERGERS, MergeInputError, activation_match, zip_merge
 from fleetmerge.merge.activations import Trace
 from fleetmerge.symmetry import apply_permutation, random_perms
-from small_cores import TOLERANCE, output_gap, probe_of, small_core
+from small_cores import CORE_CASES, TOLERANCE, output_gap, permuted_copies, probe_of, small_core
 
 cases = st.fixed_dictionaries(
     {
-        "kind": st.sampled_from(["lstm", "gru"]),
-        "layers": st.sampled_from([1, 2]),
-        "pointnet": st.booleans(),
-        "n": st.sampled_from([2, 3, 5]),
-        "seed": st.integers(0, 10_000),
-        "order": st.randoms(use_true_random=False),
+        **CORE_CASES,
         "data": st.sampled_from(["own", "all"]),
         "within": st.booleans(),
         "renormalise": st.booleans(),
@@ -37,14 +32,7 @@ cases = st.fixed_dictionaries(
 @settings(max_examples=25, deadline=None)
 @given(case=cases)
 def test_permuted_copies_of_one_core_zip_back_to_it(case: dict) -> None:  # type: ignore[type-arg]
-    core = small_core(case["kind"], case["layers"], case["pointnet"], case["seed"])
-    spec, theta = core.permutation_spec(), core.state_dict()
-    generator = torch.Generator().manual_seed(case["seed"] + 1)
-    copies = [theta] + [
-        apply_permutation(spec, random_perms(spec, generator), theta) for _ in range(case["n"] - 1)
-    ]
-    case["order"].shuffle(copies)
-    probes = [probe_of(core, case["seed"] + i) for i in range(len(copies))]
+    core, spec, theta, copies, probes = permuted_copies(case)
     options = {k: case[k] for k in ("data", "within", "renormalise")}
     result = zip_merge(spec, copies, probes=probes, **options)
     assert output_gap(core, result.params, theta) < TOLERANCE

@@ -38,7 +38,10 @@ from fleetmerge.symmetry import moved_fraction
 from fleetmerge.symmetry.spec import AxisPerm, Params, Perms, PermutationSpec, apply_permutation
 from fleetmerge.threads import with_cpu_threads
 
-__all__ = ["Probe", "Trace", "activation_match", "fleet_merge_regmean", "gram", "match_units", "regmean"]
+__all__ = [
+    "Probe", "Trace", "activation_match", "checked_probes", "fleet_merge_regmean", "gram", "match_units",
+    "on_cpu", "regmean",
+]  # fmt: skip
 
 
 @dataclass
@@ -127,7 +130,17 @@ def _reference(
     return models[own], own
 
 
-def _on_cpu(model: Mapping[str, torch.Tensor]) -> Params:
+def checked_probes(probes: Sequence[Probe] | None, count: int, merger: str) -> Sequence[Probe]:
+    """``probes``, one per model, or :class:`MergeInputError` naming ``merger``."""
+    if probes is None or len(probes) != count:
+        raise MergeInputError(
+            f"{0 if probes is None else len(probes)} probes for {count} models: {merger} needs one "
+            "probe per model (its robot's data behind a callable)"
+        )
+    return probes
+
+
+def on_cpu(model: Mapping[str, torch.Tensor]) -> Params:
     """``model`` on the CPU, where the assignments and the least-squares solves run."""
     return {k: v.detach().cpu() for k, v in model.items()}
 
@@ -158,15 +171,11 @@ def _prepared(
     anchor: Mapping[str, torch.Tensor] | None,
 ) -> _Prepared:
     check_models(spec, [*models, *([anchor] if anchor is not None else [])])
-    if probes is None or len(probes) != len(models):
-        raise MergeInputError(
-            f"{0 if probes is None else len(probes)} probes for {len(models)} models: activation "
-            "matching needs one probe per model (its robot's data behind a callable)"
-        )
+    probes = checked_probes(probes, len(models), "activation matching")
     device = next(iter(models[0].values())).device
-    cpu = [_on_cpu(m) for m in models]
+    cpu = [on_cpu(m) for m in models]
     traces = [probe(dict(model)) for probe, model in zip(probes, cpu, strict=True)]
-    centre = None if anchor is None else _on_cpu(anchor)
+    centre = None if anchor is None else on_cpu(anchor)
     return _Prepared(cpu, centre, probes, normalise_weights(weights, len(models)), traces, device)
 
 

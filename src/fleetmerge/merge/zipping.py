@@ -47,7 +47,7 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from fleetmerge.merge.activations import Probe
+from fleetmerge.merge.activations import Probe, Trace, checked_probes, on_cpu
 from fleetmerge.merge.result import MergeInputError, MergeResult, check_models, normalise_weights
 from fleetmerge.symmetry.spec import AxisPerm, Params, PermutationSpec, block_index
 from fleetmerge.threads import with_cpu_threads
@@ -103,58 +103,86 @@ def zip_merge(
     if data not in ZIP_DATA:
         raise ValueError(f"zip_merge data must be one of {ZIP_DATA}, got {data!r}")
     check_models(spec, models)
-    if probes is None or len(probes) != len(models):
-        raise MergeInputError(
-            f"{0 if probes is None else len(probes)} probes for {len(models)} models: zip_merge needs "
-            "one probe per model (its robot's data behind a callable)"
-        )
+    probes = checked_probes(probes, len(models), "zip_merge")
     device = next(iter(models[0].values())).device
-    cpu = [{k: v.detach().cpu() for k, v in m.items()} for m in models]
+    cpu = [on_cpu(m) for m in models]
     w = normalise_weights(weights, len(models))
     order = sorted(range(len(models)), key=lambda i: -w[i])  # stable: the first of a tie leads
-    slots: Slots = {name: [None] * len(models) for name in spec.sizes}
-    for name, size in spec.sizes.items():
-        slots[name][order[0]] = torch.arange(size)
-    visited = [order[0]]
-    steps: list[dict[str, Any]] = []
+    zipped = _Zip(spec, cpu, w, within, renormalise, order[0])
     model_bytes = sum(v.numel() * v.element_size() for v in cpu[0].values())
+    steps: list[dict[str, Any]] = []
     moved = 0
-    sums = _Sums(renormalise)
-    sums.add(spec, cpu[order[0]], w[order[0]], _slots_of(slots, order[0]))
     for m in order[1:]:
-        # pairs across only keep every slot where it was: the sums grow by one model a step; a slot
-        # joined within moves units of the models before, whose sums are then taken again
-        merged = (
-            sums.merged(cpu[order[0]]) if not within else _zipped(spec, cpu, w, slots, visited, renormalise)
-        )
+        merged = zipped.merged()
         robots = [m] if data == "own" else list(range(len(models)))
-        merged_traces = [probes[r](merged) for r in robots]
-        model_traces = [probes[r](cpu[m]) for r in robots]
-        kinds: dict[str, dict[str, int]] = {}
-        for name, size in spec.sizes.items():
-            corr, sent = _pooled_correlation(
-                [t.units.get(name) for t in merged_traces], [t.units.get(name) for t in model_traces], name
-            )
-            moved += sent
-            kinds[name] = _rezip(slots[name], visited, m, _clusters(corr, size, within), size)
-        # the merge down to every robot read; to the others also the model being zipped in
-        moved += model_bytes * sum(1 if r == m else 2 for r in robots)
-        visited.append(m)
-        if not within:
-            sums.add(spec, cpu[m], w[m], _slots_of(slots, m))
+        kinds, sent = zipped.add(m, [probes[r](merged) for r in robots], [probes[r](cpu[m]) for r in robots])
+        # the moments up; the merge down to every robot read, and to the others the model zipped in
+        moved += sent + model_bytes * sum(1 if r == m else 2 for r in robots)
         steps.append({"model": m, "slots": kinds})
-    result = sums.merged(cpu[order[0]]) if not within else _zipped(spec, cpu, w, slots, visited, renormalise)
     info = {
         "order": order,
         "data": data,
         "within": within,
         "renormalise": renormalise,
         "steps": steps,
-        "shared_slots": _shared(slots, len(models)),
+        "shared_slots": _shared(zipped.slots, len(models)),
         "moved_bytes": int(moved),
         "seconds": time.perf_counter() - clock,
     }
-    return MergeResult({k: v.to(device) for k, v in result.items()}, [], info)
+    return MergeResult({k: v.to(device) for k, v in zipped.merged().items()}, [], info)
+
+
+@dataclass
+class _Zip:
+    """The zip so far: every model's slots (``None`` until it is zipped in) and the merge they give."""
+
+    spec: PermutationSpec
+    models: Sequence[Params]
+    weights: Sequence[float]
+    within: bool
+    renormalise: bool
+    first: int
+    slots: Slots = field(init=False)
+    visited: list[int] = field(init=False)
+    sums: _Sums = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.slots = {name: [None] * len(self.models) for name in self.spec.sizes}
+        for name, size in self.spec.sizes.items():
+            self.slots[name][self.first] = torch.arange(size)
+        self.visited = [self.first]
+        self.sums = _Sums(self.renormalise)
+        self.sums.add(
+            self.spec, self.models[self.first], self.weights[self.first], _slots_of(self.slots, self.first)
+        )
+
+    def merged(self) -> Params:
+        """The zipped-in models averaged in their slots. Pairs across only keep every slot where it
+        was, so the sums grow by one model a step; a slot joined within moves units of the models
+        before, whose sums are then taken again."""
+        if not self.within:
+            return self.sums.merged(self.models[self.first])
+        sums = _Sums(self.renormalise)
+        for m in self.visited:
+            sums.add(self.spec, self.models[m], self.weights[m], _slots_of(self.slots, m))
+        return sums.merged(self.models[self.first])
+
+    def add(
+        self, m: int, merged: Sequence[Trace], model: Sequence[Trace]
+    ) -> tuple[dict[str, dict[str, int]], int]:
+        """Zip model ``m`` in from the traces of the current merge and of ``m`` on the same robots;
+        returns the slots of each kind per permutation and the bytes of the robots' moments."""
+        kinds, sent = {}, 0
+        for name, size in self.spec.sizes.items():
+            corr, moments = _pooled_correlation(
+                [t.units.get(name) for t in merged], [t.units.get(name) for t in model], name
+            )
+            sent += moments
+            kinds[name] = _rezip(self.slots[name], self.visited, m, _clusters(corr, size, self.within), size)
+        self.visited.append(m)
+        if not self.within:
+            self.sums.add(self.spec, self.models[m], self.weights[m], _slots_of(self.slots, m))
+        return kinds, sent
 
 
 def _pooled_correlation(
@@ -324,21 +352,6 @@ class _Sums:
                 value = torch.where(full_den > 0, full_num / full_den.clamp_min(1e-300), value)
             out[key] = value.to(first.dtype)
         return out
-
-
-def _zipped(
-    spec: PermutationSpec,
-    models: Sequence[Params],
-    weights: Sequence[float],
-    slots: Slots,
-    visited: Sequence[int],
-    renormalise: bool,
-) -> Params:
-    """The visited models' weights mapped into their slots and averaged (see the module)."""
-    sums = _Sums(renormalise)
-    for m in visited:
-        sums.add(spec, models[m], weights[m], _slots_of(slots, m))
-    return sums.merged(models[visited[0]])
 
 
 def _slots_of(slots: Slots, m: int) -> dict[str, torch.Tensor]:
