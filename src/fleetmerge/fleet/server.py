@@ -17,6 +17,7 @@ import torch
 
 from fleetmerge.fleet.config import UPDATE_BOUND, ServerOptConfig
 from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, fleet_method, merge_models
+from fleetmerge.fleet.probes import probe_round_bytes
 from fleetmerge.fleet.robot import Update
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.merge import AlignConfig, MergeInputError, Probe, check_models, fedavg
@@ -286,7 +287,7 @@ def merge_updates(
     :func:`screen_updates`. ``aggregate`` other than ``mean`` combines the aligned updates by that
     rule instead of the merger's weighted mean (``fleetmerge.merge.robust``). A probe merger reads
     each accepted robot's data through ``probes[robot]``; ``info["probe_bytes"]`` is what that moved
-    beyond the updates (:func:`probe_round_bytes`).
+    beyond the updates (``fleet.probes.probe_round_bytes``).
     """
     screened = screen_updates(spec, anchor, updates, known_samples, screen=screen, bound=bound)
     good, rejected = screened.good, screened.rejected
@@ -312,18 +313,6 @@ def merge_updates(
         aligned = aligned_models(spec, models, result)
         params, info["aggregate"] = robust_average(aligned, weights, rule=aggregate, anchor=anchor)
     return ServerResult(params, [u.robot for u in good], rejected, info, screened.bounded, screened.max_ratio)
-
-
-def probe_round_bytes(
-    method: str, model: Mapping[str, torch.Tensor], info: Mapping[str, Any], robots: int
-) -> int:
-    """What a probe merger's round moves beyond the updates: the robots already hold the broadcast
-    they were matched to, so activation matching moves nothing more; RegMean's robots send the Gram
-    matrix of every weight it solved (float32); a zip moves what its steps did (``moved_bytes``)."""
-    extra = int(info.get("moved_bytes", 0))
-    if fleet_method(method).grams:
-        extra += robots * sum(4 * (model[key].shape[1] + 1) ** 2 for key in info.get("least_squares", []))
-    return extra
 
 
 ServerState = dict[str, torch.Tensor]
