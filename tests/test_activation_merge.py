@@ -14,7 +14,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleetmerge.merge import MERGERS, MergeInputError, fedavg
-from fleetmerge.merge.activations import Trace, activation_match, gram, match_units, regmean
+from fleetmerge.merge.activations import (
+    Trace,
+    activation_match,
+    align_to_anchor,
+    check_grams,
+    gram,
+    least_squares_merge,
+    match_units,
+    regmean,
+)
+from fleetmerge.merge.average import weighted_average
+from fleetmerge.merge.result import normalise_weights
 from fleetmerge.symmetry import apply_permutation, random_perms
 from fleetmerge.symmetry.spec import PermutationSpec
 from small_cores import CORE_CASES, TOLERANCE, output_gap, permuted_copies, probe_of, small_core
@@ -29,6 +40,51 @@ def test_permuted_copies_of_one_core_merge_back_to_it(case: dict) -> None:  # ty
     for merger in (activation_match, regmean):
         result = merger(spec, copies, probes=probes)
         assert output_gap(core, result.params, theta) < TOLERANCE, merger.__name__
+
+
+@settings(max_examples=12, deadline=None)
+@given(case=cases)
+def test_the_robots_halves_and_the_servers_solve_are_the_merger_around_the_anchor(case: dict) -> None:  # type: ignore[type-arg]
+    """A fleet's round of activation matching or RegMean runs on the robots (each aligns its update
+    to the broadcast on its own windows and computes its Gram matrices) and then on the server (the
+    average, or the solve). Bit for bit, that is the merger run on the robots' probes around the
+    anchor, for unrelated models as for permuted copies."""
+    anchor = small_core(case["kind"], case["layers"], case["pointnet"], case["seed"]).state_dict()
+    core = small_core(case["kind"], case["layers"], case["pointnet"], case["seed"] + 1)
+    spec = core.permutation_spec()
+    models = [
+        small_core(case["kind"], case["layers"], case["pointnet"], case["seed"] + 2 + i).state_dict()
+        for i in range(case["n"])
+    ]
+    probes = [probe_of(core, case["seed"] + i) for i in range(case["n"])]
+    weights = [float(i + 1) for i in range(case["n"])]
+    halves = [align_to_anchor(spec, m, anchor, p, grams=True) for m, p in zip(models, probes, strict=True)]
+    assert all(check_grams(anchor, h.grams) is None and h.grams for h in halves)
+    aligned, w = [h.params for h in halves], normalise_weights(weights, len(models))
+    merged, solved = least_squares_merge(spec, aligned, [h.grams for h in halves], w)
+    direct = regmean(spec, models, weights, probes=probes, anchor=anchor)
+    assert solved == direct.info["least_squares"]
+    assert all(torch.equal(merged[k], direct.params[k]) for k in direct.params)
+    averaged = weighted_average(aligned, w)
+    matched = activation_match(spec, models, weights, probes=probes, anchor=anchor)
+    assert all(torch.equal(averaged[k], matched.params[k]) for k in matched.params)
+
+
+def test_gram_matrices_a_least_squares_merge_cannot_use_are_named() -> None:
+    core = small_core("lstm", 1, False, 0)
+    anchor = core.state_dict()
+    good = align_to_anchor(core.permutation_spec(), anchor, anchor, probe_of(core, 0), grams=True).grams
+    key = "rnn.weight_hh_l0"
+    side = anchor[key].shape[1] + 1
+    for spoiled, words in (
+        ({"rnn.bias_hh_l0": torch.eye(3, dtype=torch.float64)}, "no 2-D weight"),
+        ({key: torch.eye(side)}, "expected float64"),
+        ({key: torch.eye(side + 1, dtype=torch.float64)}, "expected float64"),
+        ({key: torch.full((side, side), float("nan"), dtype=torch.float64)}, "NaN or inf"),
+        ({key: torch.triu(torch.ones(side, side, dtype=torch.float64))}, "not symmetric"),
+    ):
+        wrong = check_grams(anchor, {**good, **spoiled})
+        assert wrong is not None and words in wrong, (wrong, words)
 
 
 def test_the_negative_control_plain_averaging_misses_the_same_copies() -> None:
@@ -178,7 +234,14 @@ def test_the_probe_mergers_merge_a_fleets_rounds(tmp_path) -> None:  # type: ign
     assert later
     up = {m: sum(r["comm/bytes_up"] for r in later if r["method"] == m) for m in methods}
     assert up["activation_match"] == up["fedavg"]
-    assert up["regmean"] > up["fedavg"] and up["zip_merge"] > up["fedavg"]
+    # RegMean's robots send one float64 Gram matrix of each 2-D weight's inputs a round, as counted
+    from fleetmerge.fleet.probes import gram_bytes
+    from fleetmerge.policies import RecurrentCore
+
+    weights = RecurrentCore(make_benchmark(config).policy_config()).state_dict().values()
+    rounds = len({r["round"] for r in later})
+    assert up["regmean"] - up["fedavg"] == rounds * gram_bytes(weights, config.robots)
+    assert up["zip_merge"] > up["fedavg"]
     assert all(0.0 <= got[m]["score_mean"] <= 1.0 for m in methods)
 
 

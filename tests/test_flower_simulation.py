@@ -81,6 +81,25 @@ def test_flower_simulate_matches_fleetmerge_run(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+def test_flower_simulate_runs_regmean_on_the_nodes_as_fleetmerge_run_does(tmp_path: Path) -> None:
+    """Issue 28's probe mergers on Flower: each node aligns its update on its own windows and sends
+    its Gram matrices; the rounds' weights are the in-process run's bit for bit, and the Gram
+    matrices are in the bytes measured on the wire."""
+    common = ["--benchmark", "digits", "--preset", "smoke", "--robots", "3", "--rounds", "2", "--local-steps", "5",
+              "--seeds", "0,", "--methods", "regmean", "--device", "cpu", "--cache", str(tmp_path / "cache")]  # fmt: skip
+    assert main(["flower", "simulate", *common, "--out", str(tmp_path / "flower")]) == 0
+    assert main(["run", *common, "--out", str(tmp_path / "inproc")]) == 0
+    merged = RunStore(tmp_path / "flower").params("seed_0/regmean/round_0001")
+    local = RunStore(tmp_path / "inproc").params("seed_0/regmean/round_0001")
+    assert all(torch.equal(merged[k], local[k]) for k in local)
+    rows = [json.loads(line) for line in (tmp_path / "flower" / "metrics.jsonl").read_text().splitlines()]
+    ours = [json.loads(line) for line in (tmp_path / "inproc" / "metrics.jsonl").read_text().splitlines()]
+    for row, mine in zip(rows, ours, strict=True):
+        assert row["align/matched_correlation"] == mine["align/matched_correlation"]
+        assert mine["comm/bytes_up"] < row["comm/bytes_up"] < 1.05 * mine["comm/bytes_up"]
+
+
+@pytest.mark.slow
 def test_flower_simulate_with_fedadam_matches_fleetmerge_run(tmp_path: Path) -> None:
     cache = tmp_path / "cache"
     common = ["--benchmark", "digits", "--preset", "smoke", "--robots", "3", "--rounds", "3", "--local-steps", "2", "--seeds", "0,",

@@ -322,3 +322,52 @@ def test_a_fleet_short_of_nodes_is_told_what_to_change(caplog: pytest.LogCapture
     assert "--federation-config num-supernodes=3" in str(err.value) and "fleet.robots=2" in str(err.value)
     assert sum("still waiting for robots" in r.message for r in caplog.records) == 1
     assert wait_for_nodes(FakeGrid([101, 102, 103]), 3, timeout=1.0) == [101, 102, 103]  # type: ignore[arg-type]
+
+
+def test_a_regmean_round_on_flower_solves_on_the_gram_matrices_the_nodes_sent(core: RecurrentCore) -> None:
+    """Issue 28 on Flower: each node is told the seed of its windows, aligns its update there and
+    sends its Gram matrices beside its weights; the server solves on them (the in-process round's
+    own merge), and refuses a node whose Gram matrices are missing or not finite."""
+    from fleetmerge.fleet.probes import round_probe_seed
+    from fleetmerge.merge.activations import least_squares_merge
+    from fleetmerge.merge.result import normalise_weights
+
+    # Prepare: three robots' updates and their Grams (random symmetric matrices); robot 2 spoils its own
+    strategy, anchor = _strategy(core, "regmean"), _anchor(core)
+    sent = _round(strategy, anchor)
+    for node, robot in {101: 0, 102: 1, 103: 2}.items():
+        assert sent[node].content.config_records[CONFIG]["probe-seed"] == round_probe_seed(7, robot)
+    generator = torch.Generator().manual_seed(3)
+    updates = []
+    for robot in range(3):
+        params = {k: v + 0.1 * torch.randn(v.shape, generator=generator) for k, v in anchor.items()}
+        grams = {}
+        for key, weight in anchor.items():
+            if weight.dim() == 2:
+                x = torch.randn(40, weight.shape[1] + 1, generator=generator, dtype=torch.float64)
+                grams[key] = x.T @ x / 40
+        updates.append(Update(robot, params, 10 * (robot + 1), {}, grams))
+    spoiled = [updates[0], updates[1], Update(2, updates[2].params, 30, {}, {})]
+    replies = [Message(update_to_content(u), reply_to=sent[101 + u.robot]) for u in spoiled]
+    # Execute
+    arrays, metrics = strategy.aggregate_train(1, replies)
+    # Assert: the solve over robots 0 and 1, robot 2 refused with the reason, the Grams' bytes counted
+    assert arrays is not None and metrics is not None and metrics["rejected"] == 1
+    merged = record_to_params(arrays)
+    expected, solved = least_squares_merge(
+        core.permutation_spec(), [u.params for u in updates[:2]], [u.grams for u in updates[:2]],
+        normalise_weights([10.0, 20.0], 2),
+    )  # fmt: skip
+    assert solved and all(torch.equal(merged[k], expected[k]) for k in expected)
+    assert strategy.current is not None
+    record = strategy.current.record
+    assert "robot 2: sent no Gram matrices" in record["rejected"][0]["reason"]
+    gram_bytes = sum(g.numel() * 8 for g in updates[0].grams.values())
+    assert record["comm/per_robot"]["0"]["up"] > gram_bytes
+    nan = {k: torch.full_like(g, float("nan")) for k, g in updates[2].grams.items()}
+    reply = Message(update_to_content(Update(2, updates[2].params, 30, {}, nan)), reply_to=sent[103])
+    updates_back, rejected = strategy.decode_replies([reply])
+    assert not rejected and updates_back[0].grams.keys() == nan.keys()  # decoded; refused at the merge
+    strategy.configure_train(2, arrays, ConfigRecord(), FakeGrid([101, 102, 103]))
+    strategy.aggregate_train(2, [reply, *replies[:2]])
+    assert "robot 2: the Gram matrix of" in strategy.current.record["rejected"][0]["reason"]

@@ -12,7 +12,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from fleetmerge.fleet.config import MERGE_METHODS
+from fleetmerge.fleet.config import FLOWER_METHODS, MERGE_METHODS
 
 FLOWER_DEFAULT_METHODS = ",".join(MERGE_METHODS)
 
@@ -60,7 +60,7 @@ def add_flower_parser(sub: Any, add_fleet_options: Callable[[argparse.ArgumentPa
     _add_flower_options(app)
     app.add_argument("--app-dir", type=Path, required=True)
     app.add_argument("--seed", type=int, default=0)
-    app.add_argument("--method", choices=MERGE_METHODS, default="fleet_merge")
+    app.add_argument("--method", choices=FLOWER_METHODS, default="fleet_merge")
     register = commands.add_parser("register", help="register a SuperNode's public key with the SuperLink")
     register.add_argument("public_key", type=Path)
     register.add_argument("--superlink", required=True, help="host:port of the SuperLink")

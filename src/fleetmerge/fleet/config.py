@@ -26,9 +26,14 @@ PROBE_MERGERS = ("activation_match", "regmean", "fleet_merge_regmean", "zip_merg
 runs them as one merge of policies trained apart (``oneshot_activation_match``, ...)."""
 
 ROUND_PROBE_MERGERS = ("activation_match", "regmean", "zip_merge")
-"""Probe mergers that also merge a round's updates (on each robot's probe; in process only, not on
-Flower nor in the RL fleet). ``fleet_merge_regmean`` is one-shot only: in rounds its robots align
-their own updates, and the server would only average them."""
+"""Probe mergers that also merge a round's updates (not in the RL fleet). In a round of activation
+matching or RegMean each robot aligns its update to the broadcast on its own windows (and sends its
+Gram matrices for RegMean); the zip's steps run over the robots' probes in process only.
+``fleet_merge_regmean`` is one-shot only: in rounds its robots align their own updates, and the
+server would only average them."""
+
+FLOWER_METHODS = (*MERGE_METHODS, "activation_match", "regmean")
+"""The iterative methods Flower runs: each robot's half of the round runs on its node."""
 
 ITERATIVE_METHODS = (*MERGE_METHODS, *ROUND_PROBE_MERGERS)
 """Methods that merge in rounds."""

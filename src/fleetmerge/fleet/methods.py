@@ -52,6 +52,10 @@ class FleetMethod:
     """It sends a reference policy to every robot before they align (activation matching)."""
     grams: bool = False
     """Each robot sends the Gram matrices of its layers' inputs (a least-squares merge)."""
+    robot_round: bool = False
+    """In a round from the broadcast, each robot aligns its update to it on its own windows and
+    sends that (with its Gram matrices where ``grams``); the server only combines
+    (``fleet.server.merge_updates``), in process and on Flower alike."""
 
 
 def _fleet_merge_options(context: MergeContext) -> dict[str, Any]:
@@ -73,8 +77,12 @@ METHODS: Mapping[str, FleetMethod] = {
     "fedavg": FleetMethod("fedavg", lambda context: {}),
     "git_rebasin": FleetMethod("git_rebasin", lambda context: {"seed": context.seed}),
     "fleet_merge": FleetMethod("fleet_merge", _fleet_merge_options, data_alignment=True),
-    "activation_match": FleetMethod("activation_match", _probe_options, probes=True, reference_down=True),
-    "regmean": FleetMethod("regmean", _probe_options, probes=True, reference_down=True, grams=True),
+    "activation_match": FleetMethod(
+        "activation_match", _probe_options, probes=True, reference_down=True, robot_round=True
+    ),
+    "regmean": FleetMethod(
+        "regmean", _probe_options, probes=True, reference_down=True, grams=True, robot_round=True
+    ),
     "fleet_merge_regmean": FleetMethod(
         "fleet_merge_regmean",
         lambda context: {**_fleet_merge_options(context), "probes": context.probes},

@@ -23,7 +23,7 @@ from fleetmerge.data import dataset_info
 from fleetmerge.fleet.benchmark import Benchmark, FleetData
 from fleetmerge.fleet.config import FleetConfig
 from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, fleet_method, merge_models, uses_probes
-from fleetmerge.fleet.probes import probe_bytes, robot_probe
+from fleetmerge.fleet.probes import probe_bytes, robot_probe, round_probe_seed
 from fleetmerge.fleet.robot import (
     Robot,
     RoundConfig,
@@ -296,6 +296,9 @@ class BCRounds(Rounds[Fleet]):
     def robot_updates(self, r: int, chosen: list[int], global_params: Params) -> list[Update]:
         fleet, apart = self.fleet, self.apart(r)
         round_cfg = replace(self.round_cfg, align_on_robot=False) if apart else self.round_cfg
+        probes = None if apart or not fleet_method(self.method).robot_round else self.robot_probes()
+        if apart and fleet_method(self.method).robot_round:
+            round_cfg = replace(round_cfg, method="fedavg")  # trained apart: the server merges them
         return [
             robot_step(
                 fleet.robots[i],
@@ -304,6 +307,7 @@ class BCRounds(Rounds[Fleet]):
                 fleet.new_core("local", fleet.robots[i].robot).state_dict() if apart else global_params,
                 round_cfg,
                 derive_seed(fleet.seed, "round", r, i),
+                None if probes is None else probes[fleet.robots[i].robot],
             )
             for i in chosen
         ]
@@ -312,17 +316,21 @@ class BCRounds(Rounds[Fleet]):
         return {robot.robot: robot.num_samples for robot in self.fleet.robots}
 
     def probes(self) -> dict[int, Probe] | None:
-        """Each robot's probe over fixed windows of its own data, for a probe merger's rounds (built
-        once: a robot's windows stay the same in every round)."""
-        if not uses_probes(self.method):
+        """The robots' probes for a probe merger the server runs over them (the zip); the others'
+        robots align on their own probes (:meth:`robot_updates`)."""
+        if not uses_probes(self.method) or fleet_method(self.method).robot_round:
             return None
+        return self.robot_probes()
+
+    def robot_probes(self) -> dict[int, Probe]:
+        """Each robot's probe over fixed windows of its own data, for a probe merger's rounds (built
+        once: a robot's windows stay the same in every round; on Flower, a node draws the same
+        windows from the seed the server sends it)."""
         if self.round_probes is None:
             fleet = self.fleet
             config = fleet.benchmark.policy_config()
             self.round_probes = {
-                r.robot: robot_probe(
-                    r, config, fleet.device, derive_seed(fleet.seed, "rounds", "probe", r.robot)
-                )
+                r.robot: robot_probe(r, config, fleet.device, round_probe_seed(fleet.seed, r.robot))
                 for r in fleet.robots
             }
         return self.round_probes

@@ -8,14 +8,21 @@ from typing import Any
 
 import torch
 
-from fleetmerge.fleet.methods import FleetMethod, fleet_method
-from fleetmerge.fleet.robot import Robot
+from fleetmerge.fleet.methods import FleetMethod
+from fleetmerge.fleet.robot import Robot, Update, derive_seed
 from fleetmerge.merge import Probe, Trace
 from fleetmerge.policies import PolicyConfig, RecurrentCore
 from fleetmerge.policies.probe import trace_core
 from fleetmerge.symmetry.spec import Params
 
-__all__ = ["PROBE_WINDOWS", "gram_bytes", "probe_bytes", "probe_round_bytes", "robot_probe"]
+__all__ = [
+    "PROBE_WINDOWS",
+    "gram_bytes",
+    "probe_bytes",
+    "probe_round_bytes",
+    "robot_probe",
+    "round_probe_seed",
+]
 
 PROBE_WINDOWS = 256
 """Windows of its own data each robot runs the models over for a probe merger."""
@@ -41,10 +48,17 @@ def robot_probe(robot: Robot, config: PolicyConfig, device: torch.device, seed: 
     return probe
 
 
+def round_probe_seed(seed: int, robot: int) -> int:
+    """The seed of ``robot``'s windows for a probe merger's rounds in a run of ``seed`` (in process
+    and on Flower, where the server sends it to the node)."""
+    return derive_seed(seed, "rounds", "probe", robot)
+
+
 def gram_bytes(weights: Iterable[torch.Tensor], robots: int) -> int:
     """What ``robots`` robots send for a least-squares merge of ``weights``: one Gram matrix of each
-    2-D weight's inputs and a constant, float32."""
-    return robots * 4 * sum((w.shape[1] + 1) ** 2 for w in weights if w.dim() == 2)
+    2-D weight's inputs and a constant, float64 (as :func:`fleetmerge.merge.activations.input_grams`
+    makes it and a round's update carries it)."""
+    return robots * 8 * sum((w.shape[1] + 1) ** 2 for w in weights if w.dim() == 2)
 
 
 def probe_bytes(method: FleetMethod, config: PolicyConfig, param_bytes: int, robots: int) -> int:
@@ -57,13 +71,10 @@ def probe_bytes(method: FleetMethod, config: PolicyConfig, param_bytes: int, rob
     return extra
 
 
-def probe_round_bytes(
-    method: str, model: Mapping[str, torch.Tensor], info: Mapping[str, Any], robots: int
-) -> int:
-    """What a probe merger's round moves beyond the updates: the robots already hold the broadcast
-    they were matched to, so activation matching moves nothing more; RegMean's robots send the Gram
-    matrices of the weights it solved; a zip moves what its steps did (``moved_bytes``)."""
-    extra = int(info.get("moved_bytes", 0))
-    if fleet_method(method).grams:
-        extra += gram_bytes((model[key] for key in info.get("least_squares", [])), robots)
-    return extra
+def probe_round_bytes(info: Mapping[str, Any], updates: Iterable[Update]) -> int:
+    """What a probe merger's round moves beyond the updates' weights: the robots already hold the
+    broadcast they align to, so activation matching moves nothing more; RegMean's robots send their
+    Gram matrices (the bytes of those the updates carry); a zip moves what its steps did
+    (``moved_bytes``)."""
+    sent = sum(g.numel() * g.element_size() for u in updates for g in u.grams.values())
+    return int(info.get("moved_bytes", 0)) + sent

@@ -29,8 +29,9 @@ from fleetmerge.data import (
 )
 from fleetmerge.fleet.benchmark import LossKind, RobotDataset, bc_loss
 from fleetmerge.fleet.config import TrainConfig
-from fleetmerge.fleet.methods import aligns_on_robot
-from fleetmerge.merge import AlignConfig, aligned_model, soft_align
+from fleetmerge.fleet.methods import aligns_on_robot, fleet_method
+from fleetmerge.merge import AlignConfig, Probe, aligned_model, soft_align
+from fleetmerge.merge.activations import align_to_anchor
 from fleetmerge.policies import Normalizer, PolicyConfig, RecurrentCore
 from fleetmerge.symmetry import PermutationSpec, moved_fraction
 from fleetmerge.symmetry.spec import Params
@@ -64,6 +65,9 @@ class Update:
     params: Params
     num_samples: int
     metrics: dict[str, float] = field(default_factory=dict)
+    grams: dict[str, torch.Tensor] = field(default_factory=dict)
+    """A least-squares merger's round (RegMean): 2-D weight key -> the Gram matrix of its inputs on
+    this robot's data, in the aligned order (``fleetmerge.merge.activations.input_grams``)."""
 
 
 @dataclass
@@ -214,21 +218,39 @@ def robot_step(
     global_params: Mapping[str, torch.Tensor],
     config: RoundConfig,
     seed: int,
+    probe: Probe | None = None,
 ) -> Update:
     """One round on a robot: start from the global weights, train locally, align if asked.
 
     ``core`` is this robot's working module (its weights are overwritten with ``global_params``).
+    ``probe``: the robot's own windows behind ``probe(params) -> Trace``, for a probe merger's round
+    (activation matching, RegMean): the robot matches its units to the global model's on them, and
+    for RegMean adds the Gram matrices of its inputs to the update.
     """
     start = time.perf_counter()
     generator = torch.Generator().manual_seed(seed)
     core.load_state_dict({k: v.to(next(core.parameters()).device) for k, v in global_params.items()})
     metrics = train(core, robot, config.local_steps, config.train, generator)
     params = {k: v.detach().clone() for k, v in core.state_dict().items()}
+    grams: dict[str, torch.Tensor] = {}
     if aligns_on_robot(config.method, config.align_on_robot):
         params, align_metrics = align_on_robot(robot, core, spec, global_params, params, config.align, seed)
         metrics.update(align_metrics)
+    elif fleet_method(config.method).robot_round:
+        if probe is None:
+            raise ValueError(f"a {config.method} round aligns on the robot's own windows: pass its probe")
+        clock = time.perf_counter()
+        method = fleet_method(config.method)
+        found = align_to_anchor(spec, params, global_params, probe, grams=method.grams)
+        device = next(iter(params.values())).device
+        params, grams = {k: v.to(device) for k, v in found.params.items()}, found.grams
+        metrics |= {
+            "align/moved_fraction": moved_fraction(found.perms),
+            "align/matched_correlation": found.correlation,
+            "align/seconds": time.perf_counter() - clock,
+        }
     metrics["robot/seconds"] = time.perf_counter() - start
-    return Update(robot.robot, params, robot.num_samples, metrics)
+    return Update(robot.robot, params, robot.num_samples, metrics, grams)
 
 
 def fixed_batch_loss(

@@ -20,11 +20,13 @@ from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, fleet_method
 from fleetmerge.fleet.probes import probe_round_bytes
 from fleetmerge.fleet.robot import Update
 from fleetmerge.fleet.store import RunStore
-from fleetmerge.merge import AlignConfig, MergeInputError, Probe, check_models, fedavg
+from fleetmerge.merge import AlignConfig, MergeInputError, MergeResult, Probe, check_models, fedavg
+from fleetmerge.merge.activations import check_grams, least_squares_merge
 from fleetmerge.merge.average import distance, interpolate
+from fleetmerge.merge.result import normalise_weights
 from fleetmerge.merge.robust import aligned_models, robust_average
 from fleetmerge.symmetry import PermutationSpec
-from fleetmerge.symmetry.spec import Params
+from fleetmerge.symmetry.spec import Params, identity_perms
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +58,7 @@ ALIGN_METRICS = (
     "align/guard_rejected",
     "align/skipped",
     "align/start_fraction",
+    "align/matched_correlation",
 )
 """Robot-side alignment metrics a round record averages over its robots (``align/skipped``: the
 fraction whose weight-matching start was the identity, so no soft step ran)."""
@@ -122,7 +125,8 @@ def validate_update(spec: PermutationSpec, anchor: Mapping[str, torch.Tensor], u
         check_models(spec, [anchor, update.params])
     except MergeInputError as err:
         return f"robot {update.robot}: {str(err).removeprefix('model 1: ')}"
-    return None
+    wrong = check_grams(anchor, update.grams)
+    return None if wrong is None else f"robot {update.robot}: {wrong}"
 
 
 ABSURD_RATIO = 100.0
@@ -279,24 +283,36 @@ def merge_updates(
 ) -> ServerResult:
     """Merge the valid updates; an invalid one is rejected with a logged reason, the rest go on.
 
-    ``fleet_merge`` with ``align_on_robot``: the robots already aligned their weights to the
-    anchor on their own data, so the server takes the sample-weighted average. Without it, the
+    ``fleet_merge`` with ``align_on_robot``, and the probe mergers that robots run themselves in a
+    round (activation matching, RegMean: ``FleetMethod.robot_round``): the robots already aligned
+    their weights to the anchor on their own data, so the server takes the sample-weighted average,
+    or for RegMean solves each 2-D weight by least squares on the Gram matrices the robots sent
+    (:func:`robot_aligned_merge`). Without it, the
     server runs data-free FLEET-MERGE around the anchor (``anchor_mode="anchor"``) or each update
     around the mean of the others (``"leave_one_out"``, a fresh anchor). ``git_rebasin`` merges the updates by
     MergeMany weight matching; ``fedavg`` averages. What is screened out first:
     :func:`screen_updates`. ``aggregate`` other than ``mean`` combines the aligned updates by that
-    rule instead of the merger's weighted mean (``fleetmerge.merge.robust``). A probe merger reads
-    each accepted robot's data through ``probes[robot]``; ``info["probe_bytes"]`` is what that moved
-    beyond the updates (``fleet.probes.probe_round_bytes``).
+    rule instead of the merger's weighted mean (``fleetmerge.merge.robust``). A probe merger the
+    server runs (the zip) reads each accepted robot's data through ``probes[robot]``;
+    ``info["probe_bytes"]`` is what a probe merger moved beyond the updates' weights
+    (``fleet.probes.probe_round_bytes``: the Gram matrices sent, a zip's steps).
     """
     screened = screen_updates(spec, anchor, updates, known_samples, screen=screen, bound=bound)
     good, rejected = screened.good, screened.rejected
+    if fleet_method(method).robot_round and fleet_method(method).grams:
+        for update in (u for u in good if not u.grams):
+            reason = f"robot {update.robot}: sent no Gram matrices of its inputs for {method}'s solve"
+            log.warning("rejected update: %s", reason)
+            rejected.append(Rejection(update.robot, reason))
+        good = [u for u in good if u.grams]
     if not good:
         return ServerResult({k: v.clone() for k, v in anchor.items()}, [], rejected, {"skipped": True})
     models = [u.params for u in good]
     weights = [float(u.num_samples) for u in good]
     if aligns_on_robot(method, align_on_robot):  # the robots aligned to the anchor: average
         result = fedavg(spec, models, weights)
+    elif fleet_method(method).robot_round:
+        result = robot_aligned_merge(method, spec, good)
     else:
         centre = anchor if anchor_mode == "anchor" else None
         context = MergeContext(seed=seed, align=align, anchor=centre, anchor_mode=anchor_mode)
@@ -307,12 +323,33 @@ def merge_updates(
         result = merge_models(method, spec, models, weights, context)
     info: dict[str, Any] = {"merge": result.info}
     if fleet_method(method).probes:
-        info["probe_bytes"] = probe_round_bytes(method, models[0], result.info, len(good))
+        info["probe_bytes"] = probe_round_bytes(result.info, good)
     params = result.params
     if aggregate != "mean":  # align as the merger did, then combine by the robust rule
         aligned = aligned_models(spec, models, result)
         params, info["aggregate"] = robust_average(aligned, weights, rule=aggregate, anchor=anchor)
     return ServerResult(params, [u.robot for u in good], rejected, info, screened.bounded, screened.max_ratio)
+
+
+def robot_aligned_merge(method: str, spec: PermutationSpec, updates: Sequence[Update]) -> MergeResult:
+    """The server's half of a probe merger's round whose robots aligned their updates themselves:
+    the sample-weighted average (activation matching), or RegMean's least-squares solve on the Gram
+    matrices each robot sent (:func:`fleetmerge.merge.activations.least_squares_merge`), which is
+    :func:`fleetmerge.merge.activations.regmean` around the anchor, bit for bit."""
+    models = [u.params for u in updates]
+    weights = [float(u.num_samples) for u in updates]
+    if not fleet_method(method).grams:
+        return fedavg(spec, models, weights)
+    missing = [u.robot for u in updates if not u.grams]
+    if missing:
+        raise MergeInputError(f"{method}: robots {missing} sent no Gram matrices of their inputs")
+    device = next(iter(models[0].values())).device
+    merged, solved = least_squares_merge(
+        spec, [{k: v.cpu() for k, v in m.items()} for m in models], [u.grams for u in updates],
+        normalise_weights(weights, len(models)),
+    )  # fmt: skip
+    perms = [identity_perms(spec) for _ in models]  # already aligned (what a robust rule combines)
+    return MergeResult({k: v.to(device) for k, v in merged.items()}, perms, {"least_squares": solved})
 
 
 ServerState = dict[str, torch.Tensor]

@@ -7,8 +7,9 @@ A node says which data it holds through its node config:
   loopback tests; Flower's simulation engine sets ``partition-id`` itself).
 
 Message types: ``query`` (the robot's index and normalisation moments, asked once before round
-1), ``train`` (local training from the anchor, then FLEET-MERGE's alignment to the anchor on the
-same data: raw data never leaves the node), ``evaluate`` (the global model's loss on local data).
+1), ``train`` (local training from the anchor, then FLEET-MERGE's or activation matching's alignment
+to the anchor on the same data, with RegMean's Gram matrices of the inputs: raw data never leaves
+the node), ``evaluate`` (the global model's loss on local data).
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ from flwr.clientapp import ClientApp
 from fleetmerge.comm.channel import robot_encode, server_decode
 from fleetmerge.comm.settings import Compression
 from fleetmerge.fleet.benchmark import Benchmark, RobotDataset
+from fleetmerge.fleet.methods import fleet_method
+from fleetmerge.fleet.probes import robot_probe
 from fleetmerge.fleet.robot import (
     Robot,
     Update,
@@ -178,8 +181,11 @@ def train(msg: Message, context: Context, settings: FlowerSettings | None) -> Me
         else held_broadcast(context, arrays, *compressed, as_int(config["server-round"]) - 1)
     )
     round_config = record_to_round_config(config)
+    probe = None
+    if fleet_method(round_config.method).robot_round:  # the same windows as in process, every round
+        probe = robot_probe(robot, data.benchmark.policy_config(), device, as_int(config["probe-seed"]))
     update = robot_step(
-        robot, core, core.permutation_spec(), anchor, round_config, as_int(config["robot-seed"])
+        robot, core, core.permutation_spec(), anchor, round_config, as_int(config["robot-seed"]), probe
     )
     if compressed is not None:
         update = encoded_update(context, update, anchor, compressed[0])

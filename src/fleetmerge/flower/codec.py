@@ -4,7 +4,8 @@ A train instruction carries exactly one ``ArrayRecord`` (``arrays``: the anchor)
 ``ConfigRecord`` (``config``: the round, the robot's seed, the pooled normalisers), so Flower's
 client-side DP clipping mod can wrap the train handler. A train reply carries one ``ArrayRecord``
 (the robot's weights, aligned to the anchor when asked), one ``MetricRecord`` (``num-examples``
-and the robot's metrics) and one ``ConfigRecord`` (``robot``: its index).
+and the robot's metrics) and one ``ConfigRecord`` (``robot``: its index); in a RegMean round, a
+second ``ArrayRecord`` (``grams``: the Gram matrices of its inputs, float64).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ ARRAYS = "arrays"
 CONFIG = "config"
 METRICS = "metrics"
 ROBOT = "robot"
+GRAMS = "grams"
 WEIGHT_KEY = "num-examples"
 
 
@@ -126,13 +128,14 @@ def record_to_normalizer(prefix: str, record: Mapping[str, Any]) -> Normalizer |
 def update_to_content(update: Update) -> RecordDict:
     """A robot's :class:`Update` as the content of its train reply."""
     metrics = {k: float(v) for k, v in update.metrics.items() if math.isfinite(v)}
-    return RecordDict(
-        {
-            ARRAYS: params_to_record(update.params),
-            METRICS: MetricRecord({WEIGHT_KEY: int(update.num_samples), **metrics}),
-            ROBOT: ConfigRecord({"robot": int(update.robot)}),
-        }
-    )
+    records: dict[str, Any] = {
+        ARRAYS: params_to_record(update.params),
+        METRICS: MetricRecord({WEIGHT_KEY: int(update.num_samples), **metrics}),
+        ROBOT: ConfigRecord({"robot": int(update.robot)}),
+    }
+    if update.grams:
+        records[GRAMS] = params_to_record(update.grams)
+    return RecordDict(records)
 
 
 def reply_to_update(reply: Message, robot: int | None) -> Update:
@@ -145,10 +148,13 @@ def reply_to_update(reply: Message, robot: int | None) -> Update:
     if reply.has_error():
         raise MalformedReply(f"node {node} replied with an error: {reply.error.reason!s}")
     content = reply.content
-    if len(content.array_records) != 1 or len(content.metric_records) != 1:
+    arrays = dict(content.array_records)
+    gram_record = arrays.pop(GRAMS, None)
+    if len(arrays) != 1 or len(content.metric_records) != 1:
         raise MalformedReply(
-            f"node {node}: expected one ArrayRecord and one MetricRecord, got "
-            f"{len(content.array_records)} and {len(content.metric_records)}"
+            f"node {node}: expected one ArrayRecord of weights (and at most one of Gram matrices, "
+            f"'{GRAMS}') and one MetricRecord, got {len(content.array_records)} and "
+            f"{len(content.metric_records)}"
         )
     metrics = dict(next(iter(content.metric_records.values())))
     weight = metrics.pop(WEIGHT_KEY, None)
@@ -160,8 +166,9 @@ def reply_to_update(reply: Message, robot: int | None) -> Update:
     if not isinstance(sender, int):
         raise MalformedReply(f"node {node}: the reply names no robot")
     try:
-        params = record_to_params(next(iter(content.array_records.values())))
+        params = record_to_params(next(iter(arrays.values())))
+        grams = {} if gram_record is None else record_to_params(gram_record)
     except (ValueError, TypeError) as err:
         raise MalformedReply(f"node {node}: unreadable arrays ({err})") from err
     floats = {k: float(v) for k, v in metrics.items() if isinstance(v, int | float)}
-    return Update(sender, params, int(weight), floats)
+    return Update(sender, params, int(weight), floats, grams)

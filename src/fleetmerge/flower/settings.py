@@ -7,7 +7,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-from fleetmerge.fleet.config import MERGE_METHODS, FleetConfig
+from fleetmerge.fleet.config import FLOWER_METHODS, FleetConfig
 
 
 @dataclass(frozen=True)
@@ -19,7 +19,7 @@ class FlowerSettings:
     seed: int
     """Which of ``config.seeds`` this Flower run computes."""
     method: str
-    """Iterative merge method: fedavg, git_rebasin or fleet_merge."""
+    """Iterative merge method: one of :data:`fleetmerge.fleet.config.FLOWER_METHODS`."""
     out: str
     """Run directory on the server (checkpoints under ``out/state``)."""
     cache: str
@@ -40,8 +40,16 @@ class FlowerSettings:
     """Server-side DP clipping norm of each update ``params - anchor``."""
 
     def __post_init__(self) -> None:
-        if self.method not in MERGE_METHODS:
-            raise ValueError(f"Flower runs iterative methods {list(MERGE_METHODS)}, got {self.method!r}")
+        if self.method not in FLOWER_METHODS:
+            hint = (
+                ": the zip's steps move models between the server and the robots within a round; it "
+                "runs in-process (fleetmerge run)"
+                if self.method == "zip_merge"
+                else ""
+            )
+            raise ValueError(
+                f"Flower runs iterative methods {list(FLOWER_METHODS)}, got {self.method!r}{hint}"
+            )
         if self.seed not in self.config.seeds:
             raise ValueError(f"seed {self.seed} is not one of the run's seeds {list(self.config.seeds)}")
         if self.config.round_anchor != "broadcast":

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from fleetmerge.fleet.benchmark import Benchmark
-from fleetmerge.fleet.config import MERGE_METHODS, FleetConfig
+from fleetmerge.fleet.config import FLOWER_METHODS, FleetConfig
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.flower.settings import FlowerSettings
 from fleetmerge.flower.summary import write_summary
@@ -27,11 +27,12 @@ log = logging.getLogger(__name__)
 
 def check_methods(config: FleetConfig) -> tuple[str, ...]:
     """The iterative methods of ``config``; anything else raises with what to do instead."""
-    others = [m for m in config.methods if m not in MERGE_METHODS]
+    others = [m for m in config.methods if m not in FLOWER_METHODS]
     if others:
         raise ValueError(
-            f"flower simulate runs the iterative methods {list(MERGE_METHODS)}; {others} are "
-            "single-machine baselines: pass --methods with iterative ones, or use `fleetmerge run`"
+            f"flower simulate runs the iterative methods {list(FLOWER_METHODS)}; {others} run on one "
+            "machine (the baselines; the zip, whose steps move models within a round): pass --methods "
+            "with iterative ones, or use `fleetmerge run`"
         )
     return config.methods
 

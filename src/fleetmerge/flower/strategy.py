@@ -25,6 +25,8 @@ from fleetmerge.comm.channel import Channel, server_decode
 from fleetmerge.comm.codec import MalformedPayload, Payload
 from fleetmerge.comm.settings import Compression
 from fleetmerge.fleet.config import MergeSettings
+from fleetmerge.fleet.methods import fleet_method
+from fleetmerge.fleet.probes import round_probe_seed
 from fleetmerge.fleet.robot import RoundConfig, Update, derive_seed
 from fleetmerge.fleet.rounds import choose_robots, server_merge
 from fleetmerge.fleet.server import Rejection, ServerOptimiser, round_record
@@ -140,6 +142,8 @@ class FleetMergeStrategy(FedAvg):
             "robot": robot,
             "robot-seed": derive_seed(self.seed, "round", r, robot),
         }
+        if fleet_method(self.round_config.method).robot_round:  # the windows the robot aligns on
+            values["probe-seed"] = round_probe_seed(self.seed, robot)
         if self.normalizers is not None:
             values |= normalizer_to_record("obs", self.normalizers[0])
             values |= normalizer_to_record("act", self.normalizers[1])

@@ -10,7 +10,7 @@ from typing import Any
 
 from fleetmerge.data import dataset_info
 from fleetmerge.fleet.benchmark import Benchmark
-from fleetmerge.fleet.config import MERGE_METHODS, FleetConfig
+from fleetmerge.fleet.config import FLOWER_METHODS, FleetConfig
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies import RecurrentCore, write_json_atomic
 from fleetmerge.runs.run import resolve_device, summarise, what_was_run, write_outputs
@@ -37,7 +37,7 @@ def ensure_run_config(out: Path, config: FleetConfig) -> None:
 
 def iterative(config: FleetConfig) -> list[str]:
     """The methods of ``config`` that Flower runs."""
-    return [m for m in config.methods if m in MERGE_METHODS]
+    return [m for m in config.methods if m in FLOWER_METHODS]
 
 
 def flower_results(store: RunStore, config: FleetConfig) -> dict[int, list[dict[str, Any]]]:

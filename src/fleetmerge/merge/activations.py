@@ -18,6 +18,13 @@ robot; only permutations, weights and the Gram matrices of the inputs leave it.
   stable. Tensors that are no map's
   weight (``log_std``) are averaged.
 - :func:`fleet_merge_regmean`: FLEET-MERGE's alignment (on the robots' data), then RegMean's solve.
+
+In a fleet's rounds the robot does its half itself (:func:`align_to_anchor`: its update matched to
+the broadcast on its own windows, and the Gram matrices of its inputs in the aligned order,
+:func:`input_grams`), and the server only combines what the robots sent
+(:func:`least_squares_merge`, after :func:`check_grams`). The merges above run the same functions
+on the same numbers, so a round merged from the robots' halves equals the merger run on their
+probes bit for bit.
 """
 
 from __future__ import annotations
@@ -39,7 +46,8 @@ from fleetmerge.symmetry.spec import AxisPerm, Params, Perms, PermutationSpec, a
 from fleetmerge.threads import with_cpu_threads
 
 __all__ = [
-    "Probe", "Trace", "activation_match", "checked_probes", "fleet_merge_regmean", "gram", "match_units",
+    "Probe", "RobotAlignment", "Trace", "activation_match", "align_to_anchor", "check_grams",
+    "checked_probes", "fleet_merge_regmean", "gram", "input_grams", "least_squares_merge", "match_units",
     "on_cpu", "regmean",
 ]  # fmt: skip
 
@@ -116,6 +124,40 @@ def _aligned_perms(
         perms.append({name: p for name, (p, _) in matched.items()})
         scores.append(float(np.mean([c for _, c in matched.values()])))
     return perms, scores
+
+
+@dataclass
+class RobotAlignment:
+    """A robot's half of a probe merger's round: its update aligned to the anchor on its own data."""
+
+    params: Params
+    """Its model with its units in the anchor's order (on the CPU)."""
+    perms: Perms
+    correlation: float
+    """The mean matched correlation over its permutations."""
+    grams: dict[str, torch.Tensor]
+    """2-D weight key -> the Gram matrix of its inputs and a constant, in the aligned order
+    (:func:`input_grams`, float64); empty unless asked for (RegMean)."""
+
+
+def align_to_anchor(
+    spec: PermutationSpec,
+    model: Mapping[str, torch.Tensor],
+    anchor: Mapping[str, torch.Tensor],
+    probe: Probe,
+    *,
+    grams: bool = False,
+) -> RobotAlignment:
+    """Match ``model``'s units to ``anchor``'s on the robot's own data (``probe``), as
+    :func:`activation_match` and :func:`regmean` do for one model around an anchor, and with
+    ``grams`` the Gram matrices a least-squares merge needs from this robot."""
+    check_models(spec, [model, anchor])
+    mine = on_cpu(model)
+    trace = probe(dict(mine))
+    (perms,), (score,) = _aligned_perms(spec, [trace], [probe], on_cpu(anchor), None)
+    aligned = apply_permutation(spec, perms, mine)
+    found = input_grams(spec, trace.inputs, perms, mine) if grams else {}
+    return RobotAlignment(aligned, perms, score, found)
 
 
 def _reference(
@@ -324,42 +366,91 @@ def _solve(
 ) -> tuple[Params, list[str]]:
     """The aligned models' average with every 2-D weight that every probe saw solved by least squares."""
     aligned = [apply_permutation(spec, p, m) for p, m in zip(perms, models, strict=True)]
-    merged = weighted_average(aligned, weights)
+    grams = [input_grams(spec, x, p, m) for x, p, m in zip(inputs, perms, models, strict=True)]
+    return least_squares_merge(spec, aligned, grams, weights, alpha=alpha, ridge=ridge)
+
+
+def input_grams(
+    spec: PermutationSpec,
+    inputs: Mapping[str, torch.Tensor],
+    perms: Perms,
+    model: Mapping[str, torch.Tensor],
+) -> dict[str, torch.Tensor]:
+    """Weight key -> the Gram matrix (:func:`gram`) of what that 2-D weight of ``model`` multiplied
+    (``inputs``, from a probe) and a constant, its rows and columns put in the order the model takes
+    once permuted by ``perms``: ``(in_features + 1, in_features + 1)``, the constant last."""
+    out = {}
+    for key, x in inputs.items():
+        if key not in spec.axes or model[key].dim() != 2:
+            continue
+        width = model[key].shape[1]
+        if x.shape[1] != width:
+            raise MergeInputError(
+                f"{key}: a probe gave {x.shape[1]} input features, the weight takes {width}"
+            )
+        index = _input_index(spec, key, perms, width)
+        out[key] = gram(x)[index][:, index]
+    return out
+
+
+def check_grams(anchor: Mapping[str, torch.Tensor], grams: Mapping[str, torch.Tensor]) -> str | None:
+    """Why ``grams`` (what one robot sent) cannot enter a least-squares merge of models shaped like
+    ``anchor``, or ``None``: every key a 2-D weight of it, every matrix float64, square over its inputs
+    and a constant, finite and symmetric."""
+    for key, g in grams.items():
+        weight = anchor.get(key)
+        if weight is None or weight.dim() != 2:
+            return f"a Gram matrix for {key!r}, which is no 2-D weight of the policy"
+        side = weight.shape[1] + 1
+        if g.dtype != torch.float64 or tuple(g.shape) != (side, side):
+            return (
+                f"the Gram matrix of {key} is {g.dtype} {tuple(g.shape)}, expected float64 ({side}, {side})"
+            )
+        if not bool(torch.isfinite(g).all()):
+            return f"the Gram matrix of {key} holds NaN or inf"
+        if not torch.allclose(g, g.T, rtol=1e-6, atol=1e-9 * float(g.abs().max())):
+            return f"the Gram matrix of {key} is not symmetric"
+    return None
+
+
+def least_squares_merge(
+    spec: PermutationSpec,
+    aligned: Sequence[Mapping[str, torch.Tensor]],
+    grams: Sequence[Mapping[str, torch.Tensor]],
+    weights: Sequence[float],
+    *,
+    alpha: float = REGMEAN_ALPHA,
+    ridge: float = 1e-4,
+) -> tuple[Params, list[str]]:
+    """RegMean's solve on models already aligned: their weighted average, with every 2-D weight
+    that each model's ``grams`` (:func:`input_grams`) cover merged by least squares on its inputs.
+    Returns the merge and the keys solved."""
+    merged = weighted_average(aligned, list(weights))
     solved = []
-    for key in sorted(set.intersection(*(set(x) for x in inputs))):
+    for key in sorted(set.intersection(*(set(g) for g in grams))):
         if key not in spec.axes or merged[key].dim() != 2:
             continue
-        merged.update(
-            _least_squares(spec, key, aligned, perms, [x[key] for x in inputs], weights, alpha, ridge)
-        )
+        merged.update(_least_squares(key, aligned, [g[key] for g in grams], weights, alpha, ridge))
         solved.append(key)
     return merged, solved
 
 
 def _least_squares(
-    spec: PermutationSpec,
     key: str,
     aligned: Sequence[Mapping[str, torch.Tensor]],
-    perms: Sequence[Perms],
-    inputs: Sequence[torch.Tensor],
+    grams: Sequence[torch.Tensor],
     weights: Sequence[float],
     alpha: float,
     ridge: float,
 ) -> Params:
-    """The least-squares merge of weight ``key`` (and its bias) on each model's inputs."""
+    """The least-squares merge of weight ``key`` (and its bias) on each model's input Gram matrix."""
     bias_key = key.replace("weight", "bias")
     has_bias = bias_key != key and bias_key in aligned[0]
     width = aligned[0][key].shape[1]
     lhs_terms, rhs_terms, mean_terms = [], [], []
-    for model, p, x, wi in zip(aligned, perms, inputs, weights, strict=True):
-        if x.shape[1] != width:
-            raise MergeInputError(
-                f"{key}: a probe gave {x.shape[1]} input features, the weight takes {width}"
-            )
-        index = _input_index(spec, key, p, width)
+    for model, g, wi in zip(aligned, grams, weights, strict=True):
         if not has_bias:
-            index = index[:-1]  # no bias: no constant input
-        g = gram(x)[index][:, index]
+            g = g[:-1, :-1]  # no bias: no constant input
         g = alpha * g + (1 - alpha) * torch.diag(torch.diag(g))
         full = model[key].double()
         if has_bias:
