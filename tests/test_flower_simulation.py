@@ -194,6 +194,20 @@ def test_the_app_directorys_config_reads_back_through_flowers_own_flattening(tmp
     assert FlowerSettings.from_user_config(flatten_dict(app["tool"]["flwr"]["app"]["config"])) == settings
 
 
+def test_the_app_command_says_how_many_supernodes_a_local_flwr_run_needs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Plain `flwr run .` gets the local SuperLink's 2 virtual SuperNodes (Flower >= 1.32), and a
+    3-robot app then waits for a third: the app command prints the run line with the right size."""
+    argv = ["flower", "app", "--preset", "smoke", "--robots", "3", "--app-dir", str(tmp_path / "app"),
+            "--method", "regmean", "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache")]  # fmt: skip
+    assert main(argv) == 0
+    printed = capsys.readouterr()
+    assert printed.out.strip() == str(tmp_path / "app" / "pyproject.toml")
+    assert "flwr run . --federation-config num-supernodes=3" in printed.err
+    assert "flwr federation simulation-config --num-supernodes 3" in printed.err
+
+
 def test_a_flower_run_directory_is_refused_for_another_fleet_and_reported_while_partial(
     tmp_path: Path,
 ) -> None:

@@ -139,6 +139,7 @@ def command_flower(args: argparse.Namespace) -> int:
             config, args.seed, args.method, str(Path(out).resolve()), str(cache), **_flower_options(args)
         )
         print(deploy.write_app(args.app_dir, settings))
+        print(deploy.app_next_steps(args.app_dir, config.robots), file=sys.stderr)
         return 0
     if args.flower_command == "register":
         print(deploy.register_node(args.superlink, args.ca, args.public_key))

@@ -139,6 +139,22 @@ clientapp = "fleetmerge.flower.client_app:app"
     return path
 
 
+def app_next_steps(directory: Path, robots: int) -> str:
+    """How to run the app in ``directory`` (a fleet of ``robots``): on Flower's local simulation,
+    whose virtual SuperNodes belong to the local SuperLink (2 unless it is told otherwise, since
+    Flower 1.32), so a run gives it one per robot; or on a deployment."""
+    return "\n".join(
+        [
+            f"run it on Flower's local simulation, one virtual SuperNode per robot ({robots}):",
+            f"  cd {directory} && flwr run . --federation-config num-supernodes={robots} --stream",
+            f"or set the local SuperLink's size once (flwr federation simulation-config --num-supernodes "
+            f"{robots}), then plain `flwr run .`; the local SuperLink keeps running in the background "
+            "(stop it by its process id)",
+            f"on a deployment: fleetmerge flower submit {directory} --superlink HOST:PORT --ca ca.crt",
+        ]
+    )
+
+
 CONNECTION = "fleetmerge"
 """The name of the SuperLink connection in the Flower CLI configuration fleetmerge writes."""
 
