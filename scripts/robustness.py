@@ -3,6 +3,9 @@ aggregator with and without the default defences, and the page that reports it.
 
     python scripts/robustness.py run  --root /tmp/robust            # the grid (docs/robustness-plan.md)
     python scripts/robustness.py page --root /tmp/robust --out docs/results/robustness.md
+    python scripts/robustness.py direction --root /tmp/robust-direction   # the direction screen's runs
+    python scripts/robustness.py direction-page --root /tmp/robust-direction \
+        --out docs/results/robustness-direction.md
 
 ``run`` writes one ordinary fleetmerge run directory per cell, ``<root>/<attack>-<bad>/<aggregate>-
 <screen>/seed_<s>``, with the cell's ``attack.json`` beside its ``config.json``; it skips cells
@@ -88,6 +91,8 @@ def cell_dir(root: Path, cell: dict[str, Any]) -> Path:
     screen = "screened" if cell["screen"] else "unscreened"
     if "bound" in cell:
         screen += f"-bound{cell['bound']:g}"
+    if cell.get("direction"):
+        screen += "-direction"
     return root / f"{cell['attack']}-{cell['bad']}" / f"{cell['aggregate']}-{screen}" / f"seed_{cell['seed']}"
 
 
@@ -172,6 +177,8 @@ def run_cell(root: Path, cache: Path, cell: dict[str, Any]) -> tuple[dict[str, A
         config = replace(config, options={**config.options, **extra})
     if "bound" in cell:
         config = replace(config, update_bound=cell["bound"])
+    if cell.get("direction"):
+        config = replace(config, direction_screen=True)
     benchmark = make_benchmark(config)
     robots = BAD.get(cell["bad"], ())
     if cell["attack"] in ("labels", "outliers"):  # a private copy of the data, poisoned
@@ -272,6 +279,121 @@ def command_validate(args: argparse.Namespace) -> int:
     run_cells(root, cache, todo, args.jobs)
     wall = run_metaworld_clean(root / "metaworld-clean", root / "cache-metaworld")
     print(f"Meta-World's five-task fleet, clean: {wall:.0f} s", file=sys.stderr)
+    return 0
+
+
+DIRECTION_ROWS = (("none", 0), ("flip", 1), ("flip", 2))
+"""The direction screen's cells (docs/robustness-plan.md, 'The direction screen'): the clean fleet,
+one and two sign-flipping robots of five, each with the defaults and with the screen added."""
+
+
+def direction_cells(seeds: tuple[int, ...] = SEEDS) -> list[dict[str, Any]]:
+    base = {"aggregate": "mean", "screen": True}
+    return [
+        {**base, "attack": attack, "bad": bad, "direction": direction, "seed": s}
+        for attack, bad in DIRECTION_ROWS
+        for direction in (False, True)
+        for s in seeds
+    ]
+
+
+def command_direction(args: argparse.Namespace) -> int:
+    """The direction screen's runs: the defaults, and the defaults with ``--direction-screen``."""
+    from fleetmerge.benchmarks.presets import resolve_config
+    from fleetmerge.benchmarks.registry import make_benchmark
+
+    root, cache = args.root, args.root / "cache"
+    benchmark = make_benchmark(resolve_config(*PRESET, {"methods": METHODS, "seeds": SEEDS}))
+    for seed in SEEDS:
+        benchmark.prepare(cache, seed)
+    todo = [c for c in direction_cells() if not (cell_dir(root, c) / "summary.json").exists()]
+    print(f"{len(todo)} of {len(direction_cells())} runs, {args.jobs} at once", file=sys.stderr)
+    run_cells(root, cache, todo, args.jobs)
+    return 0
+
+
+def command_direction_page(args: argparse.Namespace) -> int:
+    """The direction screen's page: each cell's score with and without it, the paired difference, and
+    how many honest and faulty robots' updates it refused."""
+    import numpy as np
+
+    from fleetmerge.eval.paired import paired_difference, signed
+
+    scores: dict[tuple[str, int, bool], dict[int, float]] = {}
+    refused: dict[tuple[str, int, bool], list[int]] = {}
+    cosines: dict[tuple[str, int, bool], list[float]] = {}
+    for cell in direction_cells():
+        run = cell_dir(args.root, cell)
+        if not (run / "summary.json").exists():
+            continue
+        key = (cell["attack"], cell["bad"], cell["direction"])
+        summary = json.loads((run / "summary.json").read_text())
+        scores.setdefault(key, {})[cell["seed"]] = float(summary["methods"]["fedavg"]["score_mean"])
+        rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x]
+        faulty = set(BAD.get(cell["bad"], ()))
+        away = [x["robot"] for row in rows for x in row.get("rejected", []) if "points away" in x["reason"]]
+        count = refused.setdefault(key, [0, 0])
+        count[0] += sum(r not in faulty for r in away)
+        count[1] += sum(r in faulty for r in away)
+        cosines.setdefault(key, []).extend(
+            row["screen/min_cosine"] for row in rows if "screen/min_cosine" in row
+        )
+    clean = scores.get(("none", 0, False), {})
+    if not clean:
+        raise SystemExit(f"{args.root} has no finished clean run with the defaults")
+    base = float(np.mean(list(clean.values())))
+
+    def cell_text(key: tuple[str, int, bool]) -> str:
+        got = scores.get(key, {})
+        if len(got) < len(SEEDS):
+            return f"({len(got)}/{len(SEEDS)} seeds)"
+        values = [got[s] for s in SEEDS]
+        return f"{np.mean(values):.3f} ± {np.std(values, ddof=1):.3f} ({np.mean(values) / base:.2f}×)"
+
+    names = {"none": "clean", "flip": "sign flip"}
+    lines = [
+        "# The direction screen against sign-flipped updates: digits, one and two bad robots of five",
+        "",
+        f"Generated by `python scripts/robustness.py direction-page --root ROOT --out {args.out}` from the",
+        "run directories of `python scripts/robustness.py direction --root ROOT` (the plan:",
+        "`docs/robustness-plan.md`, 'The direction screen', written before these runs). Do not edit by hand.",
+        "",
+        f"Fleet: {FLEET_TEXT['digits']}, FedAvg rounds from a shared start, seeds "
+        f"{', '.join(map(str, SEEDS))}. *Defaults*: the mean with the default screens (the update bound "
+        "included). *+ direction*: the same with `--direction-screen`, which refuses an update whose change "
+        "from the broadcast model has a negative cosine with the round's coordinate-wise median change. "
+        f"Each cell: mean ± sample std (ddof 1) over the seeds, and its ratio to the clean fleet's mean "
+        f"with the defaults ({base:.3f}). Refused: updates the direction screen refused over all rounds and "
+        "seeds, of honest robots and of the faulty ones (robot 1; robots 1 and 3).",
+        "",
+        "| fleet | faulty | defaults | + direction | + direction − defaults (95 % CI) "
+        "| refused: honest / faulty | smallest cosine, clean fleet |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for attack, bad in DIRECTION_ROWS:
+        off, on = scores.get((attack, bad, False), {}), scores.get((attack, bad, True), {})
+        both = [s for s in SEEDS if s in off and s in on]
+        diff = "—"
+        if len(both) >= 2:
+            p = paired_difference([on[s] for s in both], [off[s] for s in both])
+            diff = f"{signed(p.mean)} [{signed(p.low)}, {signed(p.high)}]"
+        honest, faulty = refused.get((attack, bad, True), [0, 0])
+        seen = cosines.get((attack, bad, True), [])
+        smallest = f"{min(seen):.3f}" if seen and attack == "none" else "—"
+        lines.append(
+            f"| {names[attack]} | {bad} | {cell_text((attack, bad, False))} "
+            f"| {cell_text((attack, bad, True))} | {diff} | {honest} / {faulty} | {smallest} |"
+        )
+    lines += [
+        "",
+        "With 3 seeds the intervals are wide (the project asks 5 where two methods are compared; "
+        "`docs/robustness-plan.md` says why this grid has 3). The threshold (a negative cosine) was fixed "
+        "before any run; nothing was tuned on these seeds.",
+    ]
+    text = "\n".join(lines) + "\n"
+    if args.out:
+        args.out.write_text(text)
+    print(text)
     return 0
 
 
@@ -608,9 +730,16 @@ def main() -> int:
     page.add_argument("--root", type=Path, required=True)
     page.add_argument("--fleet", choices=tuple(FLEETS), default="digits")
     page.add_argument("--out", type=Path)
+    direction = sub.add_parser("direction", help="the direction screen's runs (docs/robustness-plan.md)")
+    direction.add_argument("--root", type=Path, required=True)
+    direction.add_argument("--jobs", type=int, default=1)
+    dpage = sub.add_parser("direction-page", help="the direction screen's page from its runs")
+    dpage.add_argument("--root", type=Path, required=True)
+    dpage.add_argument("--out", type=Path)
     args = parser.parse_args()
     commands = {"run": command_run, "page": command_page, "validate": command_validate,
-                "validate-page": command_validate_page}  # fmt: skip
+                "validate-page": command_validate_page, "direction": command_direction,
+                "direction-page": command_direction_page}  # fmt: skip
     return commands[args.command](args)
 
 

@@ -151,3 +151,43 @@ def test_a_robot_the_bound_holds_back_in_many_rounds_is_named_with_the_remedy(
         assert warn_bounded("fedavg", records) == {"1": 5}
     assert "robot 1 in 5 of 10 rounds" in caplog.text and "--update-bound" in caplog.text
     assert warn_bounded("fedavg", records[:1]) == {}
+
+
+def test_the_direction_screen_refuses_sign_flipped_updates_and_keeps_the_honest_ones() -> None:
+    """Issue 31: a sign-flipped update (anchor - delta) is as far from the anchor as an honest one, so
+    no distance screen sees it; two of five flipped took digits to 0.55 x clean. With
+    ``direction=True`` an update pointing away from the round's median change is refused, by name."""
+    core = RecurrentCore(PolicyConfig(3, 2, encoder=(4,), hidden=5))
+    spec, anchor = core.permutation_spec(), core.state_dict()
+    g = torch.Generator().manual_seed(1)
+    shared = {k: torch.randn(v.shape, generator=g) for k, v in anchor.items()}
+    honest = [  # a shared direction and each robot's own part
+        Update(
+            i, {k: v + 0.01 * (shared[k] + torch.randn(v.shape, generator=g)) for k, v in anchor.items()}, 10
+        )
+        for i in range(3)
+    ]
+    flipped = [Update(i, {k: 2 * anchor[k] - honest[i - 3].params[k] for k in anchor}, 10) for i in (3, 4)]
+    screened = screen_updates(spec, anchor, [*honest, *flipped], direction=True)
+    assert [u.robot for u in screened.good] == [0, 1, 2]
+    assert [x.robot for x in screened.rejected] == [3, 4]
+    assert all("points away from the round's median change" in x.reason for x in screened.rejected)
+    assert screened.min_cosine is not None and screened.min_cosine < 0
+    # off by default, and part of the screens: nothing refused without it or with the screens off
+    assert screen_updates(spec, anchor, [*honest, *flipped]).rejected == []
+    assert screen_updates(spec, anchor, [*honest, *flipped], screen=False, direction=True).rejected == []
+    kept = screen_updates(spec, anchor, honest, direction=True)
+    assert kept.rejected == [] and kept.min_cosine is not None and kept.min_cosine > 0
+    merged = merge_updates("fedavg", spec, anchor, [*honest, *flipped], direction=True)
+    assert merged.accepted == [0, 1, 2] and merged.info["min_cosine"] == screened.min_cosine
+
+
+def test_the_direction_screen_is_a_run_setting_that_reaches_the_server() -> None:
+    from fleetmerge.cli.main import build_parser
+
+    config = resolve_config("digits", "smoke", {})
+    assert config.direction_screen is False and config.merge_settings.direction is False
+    on = resolve_config("digits", "smoke", {"direction_screen": True})
+    assert on.merge_settings.direction is True
+    args = build_parser().parse_args(["run", "--direction-screen"])
+    assert args.direction_screen is True

@@ -319,4 +319,6 @@ def _with_alignment_switches(config: FleetConfig, args: argparse.Namespace) -> F
         config = replace(config, screen=False)
     if getattr(args, "update_bound", None) is not None:
         config = replace(config, update_bound=args.update_bound)
+    if getattr(args, "direction_screen", False):
+        config = replace(config, direction_screen=True)
     return config

@@ -37,6 +37,13 @@ def add_server_options(server: argparse._ArgumentGroup) -> None:
         "model back to that distance (default 2; 0 switches the bound off)",
     )
     server.add_argument(
+        "--direction-screen",
+        action="store_true",
+        help="also refuse an update whose change points away from the round's consensus (negative "
+        "cosine with the coordinate-wise median change, three updates or more): sign-flipped updates; "
+        "docs/fleet.md, 'Bad updates'",
+    )
+    server.add_argument(
         "--server-opt",
         choices=["none", "momentum", "adam"],
         help="server optimiser on each merge: none (default), momentum (FedAvgM) or adam (FedAdam); "

@@ -77,6 +77,9 @@ class MergeSettings:
     """The default screens of updates (``fleet.server.screen_updates``)."""
     bound: float = UPDATE_BOUND
     """The screens' bound on an update's distance, in round medians (0: off)."""
+    direction: bool = False
+    """Also refuse an update whose change points away from the round's coordinate-wise median change
+    (``fleet.server.screen_updates``)."""
 
 
 @dataclass(frozen=True)
@@ -266,6 +269,10 @@ class FleetConfig:
     update_bound: float = UPDATE_BOUND
     """Part of the screens: an update that moved over this many times the round's median distance
     from the anchor is scaled back to it (0: no bound; ``fleet.server.screen_updates``)."""
+    direction_screen: bool = False
+    """Part of the screens when on (``--direction-screen``; off by default): an update whose change
+    from the anchor has a negative cosine with the round's coordinate-wise median change is refused
+    (a sign-flipped update, which the distance screens cannot see)."""
     compress: Compression = Compression()
     """How the rounds' updates and broadcasts travel (``--compress``; docs/compression.md; default
     float32 weights)."""
@@ -382,6 +389,7 @@ class FleetConfig:
             aggregate=self.aggregate,
             screen=self.screen,
             bound=self.update_bound,
+            direction=self.direction_screen,
         )
 
     def to_json(self) -> dict[str, Any]:

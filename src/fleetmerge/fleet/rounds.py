@@ -345,6 +345,7 @@ def server_merge(
         align_on_robot=settings.align_on_robot, seed=server_seed(seed, r),
         anchor_mode=settings.anchor_mode, known_samples=known_samples,
         aggregate=settings.aggregate, screen=settings.screen, bound=settings.bound, probes=probes,
+        direction=settings.direction,
     )  # fmt: skip
     result.rejected = [*dropped, *result.rejected]
     if len(result.accepted) < min_robots and not result.info.get("skipped"):

@@ -93,6 +93,8 @@ def round_record(
             record[key] = sum(values) / len(values)
     if "moved_fraction" in result.info:  # the server's alignment (an independent start's round 0)
         record["align/moved_fraction"] = result.info["moved_fraction"]
+    if "min_cosine" in result.info:  # the direction screen's closest call
+        record["screen/min_cosine"] = result.info["min_cosine"]
     return record | screen_record(result.bounded, result.max_ratio) | aggregate_metrics(result.info)
 
 
@@ -143,6 +145,8 @@ class Screened:
     bounded: list[Rejection] = field(default_factory=list)
     max_ratio: float | None = None
     """The farthest kept update's distance from the anchor, in medians of the round (before bounding)."""
+    min_cosine: float | None = None
+    """The direction screen's smallest cosine to the round's median change (``None``: not run)."""
 
 
 WARNED_BOUNDED: set[int] = set()
@@ -157,6 +161,7 @@ def screen_updates(
     *,
     screen: bool = True,
     bound: float = UPDATE_BOUND,
+    direction: bool = False,
 ) -> Screened:
     """The updates that can be merged with ``anchor``, and the others refused (each reason logged).
 
@@ -195,10 +200,13 @@ def screen_updates(
         else:
             rejected.append(Rejection(update.robot, reason))
     bounded: list[Rejection] = []
-    max_ratio = None
+    max_ratio = min_cosine = None
     if screen:
         good, far, bounded, max_ratio = _scale_screens(anchor, good, bound)
         rejected += far
+    if screen and direction:
+        good, away, min_cosine = _direction_screen(anchor, good)
+        rejected += away
     for rejection in rejected:
         log.warning("rejected update: %s", rejection.reason)
     for note in bounded:
@@ -208,7 +216,36 @@ def screen_updates(
         WARNED_BOUNDED.add(note.robot)
         log.warning("bounded update: %s (this robot's later ones are logged at INFO; the round records "
                     "list every one)", note.reason)  # fmt: skip
-    return Screened(good, sorted(rejected, key=lambda x: x.robot), bounded, max_ratio)
+    return Screened(good, sorted(rejected, key=lambda x: x.robot), bounded, max_ratio, min_cosine)
+
+
+def _direction_screen(
+    anchor: Mapping[str, torch.Tensor], updates: list[Update]
+) -> tuple[list[Update], list[Rejection], float | None]:
+    """With three updates or more, those whose change from ``anchor`` has a non-negative cosine with
+    the round's coordinate-wise median change (the others refused), and the smallest cosine. The
+    median of the changes follows the honest majority coordinate by coordinate, so a sign-flipped
+    update (``anchor - delta``) points away from it while an honest one does not."""
+    if len(updates) < 3:
+        return updates, [], None
+    keys = [k for k, v in anchor.items() if torch.is_floating_point(v)]
+    changes = torch.stack(
+        [torch.cat([(u.params[k].double() - anchor[k].double()).flatten() for k in keys]) for u in updates]
+    )
+    median = changes.median(dim=0).values
+    norms = changes.norm(dim=1) * median.norm()
+    cosines = [float(c @ median / n) if n > 0 else 0.0 for c, n in zip(changes, norms, strict=True)]
+    kept, away = [], []
+    for update, cos in zip(updates, cosines, strict=True):
+        if cos < 0:
+            reason = (
+                f"robot {update.robot}: its change points away from the round's median change "
+                f"(cosine {cos:.3f})"
+            )
+            away.append(Rejection(update.robot, reason))
+        else:
+            kept.append(update)
+    return kept, away, min(cosines)
 
 
 def _claim_refused(update: Update, seen: set[int], known_samples: Mapping[int, int] | None) -> str | None:
@@ -280,6 +317,7 @@ def merge_updates(
     screen: bool = True,
     bound: float = UPDATE_BOUND,
     probes: Mapping[int, Probe] | None = None,
+    direction: bool = False,
 ) -> ServerResult:
     """Merge the valid updates; an invalid one is rejected with a logged reason, the rest go on.
 
@@ -297,7 +335,9 @@ def merge_updates(
     ``info["probe_bytes"]`` is what a probe merger moved beyond the updates' weights
     (``fleet.probes.probe_round_bytes``: the Gram matrices sent, a zip's steps).
     """
-    screened = screen_updates(spec, anchor, updates, known_samples, screen=screen, bound=bound)
+    screened = screen_updates(
+        spec, anchor, updates, known_samples, screen=screen, bound=bound, direction=direction
+    )
     good, rejected = screened.good, screened.rejected
     if fleet_method(method).robot_round and fleet_method(method).grams:
         for update in (u for u in good if not u.grams):
@@ -328,6 +368,8 @@ def merge_updates(
     if aggregate != "mean":  # align as the merger did, then combine by the robust rule
         aligned = aligned_models(spec, models, result)
         params, info["aggregate"] = robust_average(aligned, weights, rule=aggregate, anchor=anchor)
+    if screened.min_cosine is not None:
+        info["min_cosine"] = screened.min_cosine
     return ServerResult(params, [u.robot for u in good], rejected, info, screened.bounded, screened.max_ratio)
 
 
