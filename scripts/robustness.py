@@ -332,9 +332,10 @@ def command_direction_page(args: argparse.Namespace) -> int:
         rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x]
         faulty = set(BAD.get(cell["bad"], ()))
         away = [x["robot"] for row in rows for x in row.get("rejected", []) if "points away" in x["reason"]]
-        count = refused.setdefault(key, [0, 0])
+        count = refused.setdefault(key, [0, 0, 0])
         count[0] += sum(r not in faulty for r in away)
         count[1] += sum(r in faulty for r in away)
+        count[2] += len(faulty) * sum(row["round"] > 0 for row in rows)  # flipped: rounds 1 on (_hook)
         cosines.setdefault(key, []).extend(
             row["screen/min_cosine"] for row in rows if "screen/min_cosine" in row
         )
@@ -377,13 +378,22 @@ def command_direction_page(args: argparse.Namespace) -> int:
         if len(both) >= 2:
             p = paired_difference([on[s] for s in both], [off[s] for s in both])
             diff = f"{signed(p.mean)} [{signed(p.low)}, {signed(p.high)}]"
-        honest, faulty = refused.get((attack, bad, True), [0, 0])
+        honest, faulty, _ = refused.get((attack, bad, True), [0, 0, 0])
         seen = cosines.get((attack, bad, True), [])
         smallest = f"{min(seen):.3f}" if seen and attack == "none" else "—"
         lines.append(
             f"| {names[attack]} | {bad} | {cell_text((attack, bad, False))} "
             f"| {cell_text((attack, bad, True))} | {diff} | {honest} / {faulty} | {smallest} |"
         )
+    for attack, bad in DIRECTION_ROWS[1:]:
+        _, faulty, sent = refused.get((attack, bad, True), [0, 0, 0])
+        if sent:
+            lines += [
+                "",
+                f"With {bad} flipping robot{'s' if bad > 1 else ''}, the screen refused {faulty} of the "
+                f"{sent} flipped updates (rounds 1 on; round 0's are honest: the flip needs the round "
+                "before's model). The rest passed with a non-negative cosine.",
+            ]
     lines += [
         "",
         "With 3 seeds the intervals are wide (the project asks 5 where two methods are compared; "
