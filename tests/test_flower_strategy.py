@@ -371,3 +371,25 @@ def test_a_regmean_round_on_flower_solves_on_the_gram_matrices_the_nodes_sent(co
     strategy.configure_train(2, arrays, ConfigRecord(), FakeGrid([101, 102, 103]))
     strategy.aggregate_train(2, [reply, *replies[:2]])
     assert "robot 2: the Gram matrix of" in strategy.current.record["rejected"][0]["reason"]
+
+
+def test_the_direction_screen_refuses_a_flipped_reply_on_flower(core: RecurrentCore) -> None:
+    """``--direction-screen`` reaches the strategy through the run's merge settings."""
+    anchor = _anchor(core)
+    generator = torch.Generator().manual_seed(2)
+    shared = {k: torch.randn(v.shape, generator=generator) for k, v in anchor.items()}
+    moved = [
+        {k: v + 0.01 * (shared[k] + torch.randn(v.shape, generator=generator)) for k, v in anchor.items()}
+        for _ in range(2)
+    ]
+    flipped = {k: anchor[k] - 0.01 * shared[k] for k in anchor}
+    for direction, refused in ((False, 0), (True, 1)):
+        strategy = _strategy(core, merge=MergeSettings(direction=direction))
+        sent = _round(strategy, anchor)
+        replies = [_reply(sent[101], moved[0], 0, 10), _reply(sent[102], moved[1], 1, 10),
+                   _reply(sent[103], flipped, 2, 10)]  # fmt: skip
+        _, metrics = strategy.aggregate_train(1, replies)
+        assert metrics is not None and metrics["rejected"] == refused
+    assert strategy.current is not None
+    assert "robot 2: its change points away" in strategy.current.record["rejected"][0]["reason"]
+    assert strategy.current.record["screen/min_cosine"] < 0
