@@ -78,7 +78,7 @@ def test_gram_matrices_a_least_squares_merge_cannot_use_are_named() -> None:
     side = anchor[key].shape[1] + 1
     for spoiled, words in (
         ({"rnn.bias_hh_l0": torch.eye(3, dtype=torch.float64)}, "no 2-D weight"),
-        ({key: torch.eye(side)}, "expected float64"),
+        ({key: torch.eye(side, dtype=torch.float16)}, "expected float64"),
         ({key: torch.eye(side + 1, dtype=torch.float64)}, "expected float64"),
         ({key: torch.full((side, side), float("nan"), dtype=torch.float64)}, "NaN or inf"),
         ({key: torch.triu(torch.ones(side, side, dtype=torch.float64))}, "not symmetric"),

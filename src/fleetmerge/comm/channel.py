@@ -65,6 +65,13 @@ def server_decode(
     return applied(reference, decode(payload, compression, reference))
 
 
+def compact_grams(grams: Mapping[str, torch.Tensor]) -> Params:
+    """A robot's Gram matrices (RegMean's round) as they travel in a compressed round: float32, half
+    the float64 bytes; the server solves in float64 all the same. Uncompressed rounds send them in
+    float64, so that a round equals the merger run on the robots' probes bit for bit."""
+    return {k: v.float() for k, v in grams.items()}
+
+
 @dataclass
 class Channel:
     """A run's messages under ``compression``: the server's side (the broadcast, who holds it) and,
@@ -127,7 +134,8 @@ class Channel:
             if residual is not None:
                 self.residuals[update.robot] = residual
             total += payload_bytes(payload)
-            out.append(replace(update, params=server_decode(payload, reference, self.compression)))
+            decoded = server_decode(payload, reference, self.compression)
+            out.append(replace(update, params=decoded, grams=compact_grams(update.grams)))
         return out, total
 
     def forget(self) -> None:

@@ -25,7 +25,7 @@ import torch
 from flwr.app import ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
-from fleetmerge.comm.channel import robot_encode, server_decode
+from fleetmerge.comm.channel import compact_grams, robot_encode, server_decode
 from fleetmerge.comm.settings import Compression
 from fleetmerge.fleet.benchmark import Benchmark, RobotDataset
 from fleetmerge.fleet.methods import fleet_method
@@ -225,7 +225,7 @@ def encoded_update(context: Context, update: Update, anchor: Params, compression
     payload, residual = robot_encode(update.params, anchor, residual, compression)
     if residual is not None:
         state[RESIDUAL] = params_to_record(residual)
-    return replace(update, params=payload)
+    return replace(update, params=payload, grams=compact_grams(update.grams))
 
 
 def evaluate(msg: Message, context: Context, settings: FlowerSettings | None) -> Message:

@@ -395,20 +395,21 @@ def input_grams(
 
 def check_grams(anchor: Mapping[str, torch.Tensor], grams: Mapping[str, torch.Tensor]) -> str | None:
     """Why ``grams`` (what one robot sent) cannot enter a least-squares merge of models shaped like
-    ``anchor``, or ``None``: every key a 2-D weight of it, every matrix float64, square over its inputs
-    and a constant, finite and symmetric."""
+    ``anchor``, or ``None``: every key a 2-D weight of it, every matrix float64 (float32 in a
+    compressed round), square over its inputs and a constant, finite and symmetric."""
     for key, g in grams.items():
         weight = anchor.get(key)
         if weight is None or weight.dim() != 2:
             return f"a Gram matrix for {key!r}, which is no 2-D weight of the policy"
         side = weight.shape[1] + 1
-        if g.dtype != torch.float64 or tuple(g.shape) != (side, side):
+        if g.dtype not in (torch.float64, torch.float32) or tuple(g.shape) != (side, side):
             return (
-                f"the Gram matrix of {key} is {g.dtype} {tuple(g.shape)}, expected float64 ({side}, {side})"
+                f"the Gram matrix of {key} is {g.dtype} {tuple(g.shape)}, expected float64 or float32 "
+                f"({side}, {side})"
             )
         if not bool(torch.isfinite(g).all()):
             return f"the Gram matrix of {key} holds NaN or inf"
-        if not torch.allclose(g, g.T, rtol=1e-6, atol=1e-9 * float(g.abs().max())):
+        if not torch.allclose(g, g.T, rtol=1e-5, atol=1e-7 * float(g.abs().max())):
             return f"the Gram matrix of {key} is not symmetric"
     return None
 
@@ -449,6 +450,7 @@ def _least_squares(
     width = aligned[0][key].shape[1]
     lhs_terms, rhs_terms, mean_terms = [], [], []
     for model, g, wi in zip(aligned, grams, weights, strict=True):
+        g = g.double()  # a compressed round's Gram matrices travel in float32
         if not has_bias:
             g = g[:-1, :-1]  # no bias: no constant input
         g = alpha * g + (1 - alpha) * torch.diag(torch.diag(g))
