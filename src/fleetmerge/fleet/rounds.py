@@ -123,8 +123,9 @@ class Rounds(Generic[F]):
         return {}
 
     def probes(self) -> Mapping[int, Probe] | None:
-        """Robot -> its probe (its own windows behind ``probe(params) -> Trace``) when the method
-        reads the robots' data in every round (the probe mergers); ``None`` (the default): it does not."""
+        """Robot -> its probe (its own windows behind ``probe(params) -> Trace``) when the server's
+        merge reads the robots' data in every round (the zip; activation matching's and RegMean's
+        robots align on their own probes in ``robot_updates``); ``None`` (the default): it does not."""
         return None
 
     def known_samples(self) -> Mapping[int, int] | None:
