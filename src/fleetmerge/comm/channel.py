@@ -135,7 +135,9 @@ class Channel:
                 self.residuals[update.robot] = residual
             total += payload_bytes(payload)
             decoded = server_decode(payload, reference, self.compression)
-            out.append(replace(update, params=decoded, grams=compact_grams(update.grams)))
+            grams = getattr(update, "grams", None)  # RegMean's round; any update with weights travels
+            extra = {"grams": compact_grams(grams)} if grams else {}
+            out.append(replace(update, params=decoded, **extra))
         return out, total
 
     def forget(self) -> None:
