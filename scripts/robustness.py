@@ -282,9 +282,12 @@ def command_validate(args: argparse.Namespace) -> int:
     return 0
 
 
-DIRECTION_ROWS = (("none", 0), ("flip", 1), ("flip", 2))
+DIRECTION_ROWS = (
+    ("none", 0), ("flip", 1), ("flip", 2), ("random", 1), ("random", 2), ("labels", 1), ("labels", 2),
+)  # fmt: skip
 """The direction screen's cells (docs/robustness-plan.md, 'The direction screen'): the clean fleet,
-one and two sign-flipping robots of five, each with the defaults and with the screen added."""
+one and two sign-flipping robots of five, then random weights and wrong labels from one and two,
+each with the defaults and with the screen added."""
 
 
 def direction_cells(seeds: tuple[int, ...] = SEEDS) -> list[dict[str, Any]]:
@@ -351,7 +354,7 @@ def command_direction_page(args: argparse.Namespace) -> int:
         values = [got[s] for s in SEEDS]
         return f"{np.mean(values):.3f} ± {np.std(values, ddof=1):.3f} ({np.mean(values) / base:.2f}×)"
 
-    names = {"none": "clean", "flip": "sign flip"}
+    names = {"none": "clean", "flip": "sign flip", "random": "random weights", "labels": "wrong labels"}
     lines = [
         "# The direction screen against sign-flipped updates: digits, one and two bad robots of five",
         "",
@@ -385,7 +388,7 @@ def command_direction_page(args: argparse.Namespace) -> int:
             f"| {names[attack]} | {bad} | {cell_text((attack, bad, False))} "
             f"| {cell_text((attack, bad, True))} | {diff} | {honest} / {faulty} | {smallest} |"
         )
-    for attack, bad in DIRECTION_ROWS[1:]:
+    for attack, bad in (row for row in DIRECTION_ROWS if row[0] == "flip"):
         _, faulty, sent = refused.get((attack, bad, True), [0, 0, 0])
         if sent:
             lines += [
