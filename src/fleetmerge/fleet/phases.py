@@ -295,10 +295,9 @@ class BCRounds(Rounds[Fleet]):
 
     def robot_updates(self, r: int, chosen: list[int], global_params: Params) -> list[Update]:
         fleet, apart = self.fleet, self.apart(r)
-        round_cfg = replace(self.round_cfg, align_on_robot=False) if apart else self.round_cfg
+        # trained apart, the robots only train (no broadcast to align to): the server merges them
+        round_cfg = replace(self.round_cfg, method="fedavg") if apart else self.round_cfg
         probes = None if apart or not fleet_method(self.method).robot_round else self.robot_probes()
-        if apart and fleet_method(self.method).robot_round:
-            round_cfg = replace(round_cfg, method="fedavg")  # trained apart: the server merges them
         return [
             robot_step(
                 fleet.robots[i],

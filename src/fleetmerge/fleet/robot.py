@@ -236,11 +236,10 @@ def robot_step(
     if aligns_on_robot(config.method, config.align_on_robot):
         params, align_metrics = align_on_robot(robot, core, spec, global_params, params, config.align, seed)
         metrics.update(align_metrics)
-    elif fleet_method(config.method).robot_round:
+    elif (method := fleet_method(config.method)).robot_round:
         if probe is None:
             raise ValueError(f"a {config.method} round aligns on the robot's own windows: pass its probe")
         clock = time.perf_counter()
-        method = fleet_method(config.method)
         found = align_to_anchor(spec, params, global_params, probe, grams=method.grams)
         device = next(iter(params.values())).device
         params, grams = {k: v.to(device) for k, v in found.params.items()}, found.grams

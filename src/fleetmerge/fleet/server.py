@@ -377,14 +377,12 @@ def robot_aligned_merge(method: str, spec: PermutationSpec, updates: Sequence[Up
     """The server's half of a probe merger's round whose robots aligned their updates themselves:
     the sample-weighted average (activation matching), or RegMean's least-squares solve on the Gram
     matrices each robot sent (:func:`fleetmerge.merge.activations.least_squares_merge`), which is
-    :func:`fleetmerge.merge.activations.regmean` around the anchor, bit for bit."""
+    :func:`fleetmerge.merge.activations.regmean` around the anchor, bit for bit. For RegMean every
+    update carries its Gram matrices (:func:`merge_updates` refuses those that do not)."""
     models = [u.params for u in updates]
     weights = [float(u.num_samples) for u in updates]
     if not fleet_method(method).grams:
         return fedavg(spec, models, weights)
-    missing = [u.robot for u in updates if not u.grams]
-    if missing:
-        raise MergeInputError(f"{method}: robots {missing} sent no Gram matrices of their inputs")
     device = next(iter(models[0].values())).device
     merged, solved = least_squares_merge(
         spec, [{k: v.cpu() for k, v in m.items()} for m in models], [u.grams for u in updates],
