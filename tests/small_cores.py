@@ -71,3 +71,23 @@ def permuted_copies(
     case["order"].shuffle(copies)
     probes = [probe_of(core, case["seed"] + i) for i in range(len(copies))]
     return core, spec, theta, copies, probes
+
+
+def gram_updates(
+    anchor: dict[str, torch.Tensor], generator: torch.Generator, step: float, counts: list[int]
+) -> list[Any]:
+    """One ``Update`` a robot (``counts``: their sample counts) that moved every weight of ``anchor``
+    by ``step`` times Gaussian noise and carries a random Gram matrix (of 50 random samples and a
+    constant) for each 2-D weight: a RegMean round's replies, by hand."""
+    from fleetmerge.fleet.robot import Update
+
+    updates = []
+    for robot, count in enumerate(counts):
+        params = {k: v + step * torch.randn(v.shape, generator=generator) for k, v in anchor.items()}
+        grams = {}
+        for key, weight in anchor.items():
+            if weight.dim() == 2:
+                x = torch.randn(50, weight.shape[1] + 1, generator=generator, dtype=torch.float64)
+                grams[key] = x.T @ x / 50
+        updates.append(Update(robot, params, count, {}, grams))
+    return updates

@@ -22,6 +22,7 @@ from fleetmerge.comm.codec import MalformedPayload, decode, encode, payload_byte
 from fleetmerge.comm.settings import Compression
 from fleetmerge.fleet.config import FleetConfig
 from fleetmerge.runs.run import run_fleet
+from small_cores import gram_updates
 from tiny import TINY_FLEET
 
 CODECS = [
@@ -266,22 +267,12 @@ def test_compression_flags_reach_the_configuration_and_a_setting_without_a_codec
 def test_a_compressed_round_carries_regmeans_gram_matrices_in_float32_and_the_server_solves_on_them() -> None:
     """Issue 32: RegMean's float64 Gram matrices were more than the int8 updates they travel with
     (digits, docs/results/trained-apart-rounds-shared.md). In a compressed round they go as float32."""
-    from fleetmerge.fleet.robot import Update
     from fleetmerge.fleet.server import merge_updates
     from fleetmerge.policies import PolicyConfig, RecurrentCore
 
     core = RecurrentCore(PolicyConfig(3, 2, encoder=(4,), hidden=5))
     anchor, spec = core.state_dict(), core.permutation_spec()
-    generator = torch.Generator().manual_seed(0)
-    updates = []
-    for robot in range(3):
-        params = {k: v + 0.01 * torch.randn(v.shape, generator=generator) for k, v in anchor.items()}
-        grams = {}
-        for key, w in anchor.items():
-            if w.dim() == 2:
-                x = torch.randn(50, w.shape[1] + 1, generator=generator, dtype=torch.float64)
-                grams[key] = x.T @ x / 50
-        updates.append(Update(robot, params, 10, {}, grams))
+    updates = gram_updates(anchor, torch.Generator().manual_seed(0), 0.01, [10, 10, 10])
     sent, _ = Channel(Compression("int8"), 0).up(updates, anchor)
     assert all(g.dtype == torch.float32 for u in sent for g in u.grams.values())
     assert all(torch.equal(g, updates[0].grams[k].float()) for k, g in sent[0].grams.items())

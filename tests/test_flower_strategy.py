@@ -33,6 +33,7 @@ from fleetmerge.flower.strategy import FleetMergeStrategy
 from fleetmerge.merge import AlignConfig
 from fleetmerge.policies import PolicyConfig, RecurrentCore
 from flower_fakes import FakeGrid, task_identity  # noqa: F401  (task_identity: autouse)
+from small_cores import gram_updates
 
 pytestmark = pytest.mark.flower
 
@@ -337,16 +338,7 @@ def test_a_regmean_round_on_flower_solves_on_the_gram_matrices_the_nodes_sent(co
     sent = _round(strategy, anchor)
     for node, robot in {101: 0, 102: 1, 103: 2}.items():
         assert sent[node].content.config_records[CONFIG]["probe-seed"] == round_probe_seed(7, robot)
-    generator = torch.Generator().manual_seed(3)
-    updates = []
-    for robot in range(3):
-        params = {k: v + 0.1 * torch.randn(v.shape, generator=generator) for k, v in anchor.items()}
-        grams = {}
-        for key, weight in anchor.items():
-            if weight.dim() == 2:
-                x = torch.randn(40, weight.shape[1] + 1, generator=generator, dtype=torch.float64)
-                grams[key] = x.T @ x / 40
-        updates.append(Update(robot, params, 10 * (robot + 1), {}, grams))
+    updates = gram_updates(anchor, torch.Generator().manual_seed(3), 0.1, [10, 20, 30])
     spoiled = [updates[0], updates[1], Update(2, updates[2].params, 30, {}, {})]
     replies = [Message(update_to_content(u), reply_to=sent[101 + u.robot]) for u in spoiled]
     # Execute
