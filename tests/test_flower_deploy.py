@@ -12,8 +12,9 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import pytest
@@ -30,6 +31,7 @@ from fleetmerge.flower.server_app import PID_FILE
 from fleetmerge.flower.settings import FlowerSettings
 from fleetmerge.merge import AlignConfig
 from fleetmerge.runs.run import run_fleet
+from robomimic_files import robomimic_file
 
 pytestmark = [pytest.mark.flower, pytest.mark.slow]
 HOST = "127.0.0.1"
@@ -99,12 +101,15 @@ class Deployment:
         )  # fmt: skip
         _wait_port(self.port)
 
+    node_config: Callable[[int], str] = lambda robot: f"partition-id={robot}"
+    """A robot's ``--node-config``: by default, its partition of the run's benchmark."""
+
     def start_node(self, robot: int) -> None:
         c = self.certs
         self.nodes[robot] = self._spawn(
             ["flower-supernode", "--superlink", self.address, "--root-certificates", str(c / "ca.crt"),
              "--auth-supernode-private-key", str(c / "nodes" / f"robot_{robot}"),
-             "--node-config", f"partition-id={robot}", "--host", HOST, "--port", str(_free_port())],
+             "--node-config", self.node_config(robot), "--host", HOST, "--port", str(_free_port())],
             f"supernode_{robot}.log",
         )  # fmt: skip
 
@@ -115,12 +120,15 @@ class Deployment:
             _stop(self.link)
 
 
-@pytest.fixture
-def deployment(tmp_path: Path) -> Iterator[Deployment]:
+@contextmanager
+def deployed(tmp_path: Path, node_config: Callable[[int], str] | None = None) -> Iterator[Deployment]:
+    """A SuperLink and two registered SuperNodes, stopped when the block ends."""
     bin_dir = str(Path(sys.executable).parent)
     env = {**os.environ, "FLWR_HOME": str(tmp_path / "flwr_home"), "PATH": f"{bin_dir}:{os.environ['PATH']}"}
     os.environ["FLWR_HOME"] = env["FLWR_HOME"]  # the control client in this process too
     dep = Deployment(tmp_path, _free_port(), env)
+    if node_config is not None:
+        dep.node_config = node_config
     deploy.write_tls_certificates(dep.certs, hosts=(HOST, "localhost"))
     keys = deploy.write_node_keys(dep.certs / "nodes", 2)
     try:
@@ -132,6 +140,12 @@ def deployment(tmp_path: Path) -> Iterator[Deployment]:
     finally:
         dep.stop_all()
         os.environ.pop("FLWR_HOME", None)
+
+
+@pytest.fixture
+def deployment(tmp_path: Path) -> Iterator[Deployment]:
+    with deployed(tmp_path) as dep:
+        yield dep
 
 
 def _settings(tmp_path: Path, **kw: object) -> FlowerSettings:
@@ -205,3 +219,43 @@ def test_a_killed_supernode_and_a_restarted_serverapp(deployment: Deployment, tm
     assert result["rounds"] == 4
     assert (Path(settings.out) / "state" / f"{key(0)}.json").read_bytes() == first
     assert store.record(key(3))["accepted"]  # type: ignore[index]
+
+
+def test_robots_holding_their_own_robomimic_files_train_and_score_as_the_in_process_fleet(
+    tmp_path: Path,
+) -> None:
+    """The server holds no data: every SuperNode names its robot's robomimic file; the widths come
+    from the nodes, and the nodes score the final policy on their held-out demos."""
+    files = [tmp_path / "robots" / f"lift_{robot}.hdf5" for robot in range(2)]
+    files[0].parent.mkdir()
+    for robot, path in enumerate(files):
+        robomimic_file(path, robot)
+    options = {"obs_keys": "robot0_eef_pos,object", "filter_key": "train", "valid_filter": "valid"}
+    fleet = {"robots": 2, "rounds": 2, "local_steps": 5, "seeds": (0,), "train": TrainConfig(batch_size=16),
+             "methods": ("fedavg",), "device": "cpu", "options": options}  # fmt: skip
+    config = resolve_config("hdf5", "smoke", fleet)
+    settings = FlowerSettings(config, 0, "fedavg", str(tmp_path / "run"), str(tmp_path / "server-cache"))
+    own = lambda robot: f'dataset="{files[robot]}" robot={robot} cache="{tmp_path / f"node{robot}"}"'  # noqa: E731
+    with deployed(tmp_path, own) as dep:
+        app = deploy.write_app(tmp_path / "app", settings)
+        deploy.submit_run(app.parent, dep.address, dep.certs / "ca.crt")
+        store = RunStore(Path(settings.out))
+        result = _wait_record(store, settings.key("fedavg", "flower_result"), 300, dep)
+        out = Path(settings.out)
+        deadline = time.monotonic() + 120
+        while not (out / "summary.json").exists() and time.monotonic() < deadline:
+            time.sleep(0.5)
+    assert not (tmp_path / "server-cache").exists()  # the server read no robot's file
+    here = replace(config, options={**options, "data": ",".join(map(str, files))})
+    run_fleet(here, make_benchmark(here), tmp_path / "inproc", cache_dir=tmp_path / "cache")
+    flower = store.params(settings.key("fedavg", "round_0001"))
+    local = RunStore(tmp_path / "inproc").params("seed_0/fedavg/round_0001")
+    assert max(float((flower[k] - local[k]).abs().max()) for k in local) < 1e-5
+    inproc = json.loads((tmp_path / "inproc" / "summary.json").read_text())["methods"]["fedavg"]
+    assert result["per_task"] == pytest.approx(inproc["per_task"], abs=1e-5)  # scored on the nodes
+    summary = json.loads((out / "summary.json").read_text())
+    assert (
+        summary["pooling_bytes"]
+        == json.loads((tmp_path / "inproc" / "summary.json").read_text())["pooling_bytes"]
+    )
+    assert main(["report", str(out)]) == 0

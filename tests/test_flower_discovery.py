@@ -55,7 +55,7 @@ class LossyGrid:
                 continue
             robot = ROBOT_OF_NODE[node]
             norm = Normalizer(torch.full((3,), float(robot)), torch.ones(3), 10)
-            values = {"robot": robot, "num-samples": 10}
+            values = {"robot": robot, "num-samples": 10, "obs-dim": 3, "action-dim": 3, "pooling-bytes": 240}
             values |= normalizer_to_record("obs", norm) | normalizer_to_record("act", norm)
             replies.append(Message(RecordDict({"robot": ConfigRecord(values)}), reply_to=msg))
         return replies
@@ -71,7 +71,7 @@ def test_a_node_that_lost_the_first_query_is_asked_again_and_joins() -> None:
     replies = ask_nodes(grid, [101, 102, 103], timeout=1.0)  # type: ignore[arg-type]
     assert [r.metadata.src_node_id for r in replies] == [101, 102, 103]
     assert grid.asked == [101, 102, 103, 102]  # only the silent node is asked twice
-    robot_of_node, norms, _ = discover_robots(LossyGrid({102: 1}), _settings(), "mse")  # type: ignore[arg-type]
+    robot_of_node, norms, _, _ = discover_robots(LossyGrid({102: 1}), _settings(), "mse")  # type: ignore[arg-type]
     assert robot_of_node == ROBOT_OF_NODE
     assert norms is not None and torch.allclose(
         norms[0].mean, torch.full((3,), 1.0)

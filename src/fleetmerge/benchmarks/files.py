@@ -17,7 +17,10 @@ def data_files(data: str) -> list[Path]:
     """The robots' sources: the sorted ``*.hdf5`` / ``*.h5`` files and LeRobot dataset folders of a
     directory, or comma-separated files, folders and globs in the order given."""
     if not data:
-        raise ValueError("the hdf5 benchmark needs its data: --data DIR or --data a.hdf5,b.hdf5")
+        raise ValueError(
+            "the hdf5 benchmark needs its data: --data DIR or --data a.hdf5,b.hdf5 (on Flower, where each "
+            "robot's SuperNode holds its own file, --robots N and no --data: docs/flower.md)"
+        )
     root = Path(data)
     if root.is_dir() and not _lerobot(root):
         files = sorted(

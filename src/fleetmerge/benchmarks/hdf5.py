@@ -12,12 +12,18 @@ There is no simulator to score in, so a policy is scored offline on each robot's
 the coefficient of determination of its actions, ``1 - MSE / Var`` over the normalised action
 dimensions (1: every held-out action reproduced; 0: no better than the mean action; clipped at 0).
 A task is a file (its stem), owned by its robot.
+
+On Flower the robots can hold their files themselves (docs/flower.md, "Your own files on the
+robots"): a fleet with no ``data`` and ``robots=N`` is *on the robots*. Each SuperNode names its own
+file in its node config and reads it through :meth:`HDF5Fleet.for_node` with the run's options;
+the server learns the policy's widths and the task names from the nodes' replies
+(:meth:`HDF5Fleet.joined`), and the nodes score the global policy on their held-out demos.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import ClassVar, Literal
 
@@ -38,7 +44,13 @@ from fleetmerge.data.lerobot import is_lerobot, lerobot_episodes, lerobot_featur
 from fleetmerge.fleet.benchmark import FleetData, LossKind, RobotDataset, dataset_key
 from fleetmerge.policies import PolicyConfig, RecurrentPolicy
 
-__all__ = ["HDF5Fleet"]
+__all__ = ["ON_ROBOTS", "HDF5Fleet"]
+
+ON_ROBOTS = (
+    "this hdf5 fleet has no --data: its robots hold their files, which only a Flower run reads (each "
+    "SuperNode names its own with --node-config 'dataset=\"FILE\" robot=I', docs/flower.md); to run "
+    "it here, give the files with --data DIR or --data a.hdf5,b.hdf5"
+)
 
 
 def _stamp(path: Path) -> dict[str, object]:
@@ -123,8 +135,14 @@ class HDF5Fleet:
     loss_kind: LossKind = "mse"
     _widths: tuple[int, int] | None = field(default=None, repr=False)
     _sources: list[_Source] = field(default_factory=list, repr=False)
+    _first: int = field(default=0, repr=False)
+    """The robot index of the first source (a SuperNode's one file is robot ``_first``)."""
+    _names: tuple[str, ...] = field(default=(), repr=False)
+    """A fleet on the robots: its tasks, as the nodes reported them (:meth:`joined`)."""
 
     def __post_init__(self) -> None:
+        if not self.data and self.robots >= 1:  # on the robots: their files are not here
+            return
         files = data_files(self.data)
         if self.robots not in (0, len(files)):
             raise ValueError(f"--robots {self.robots}, but --data holds {len(files)} sources (one per robot)")
@@ -151,8 +169,36 @@ class HDF5Fleet:
         return self.seq_length
 
     @property
+    def on_robots(self) -> bool:
+        """Whether the robots hold the files (no ``data`` here: a Flower run's server)."""
+        return not self.data
+
+    def for_node(self, path: Path | str, robot: int) -> HDF5Fleet:
+        """The fleet of one SuperNode: its own file ``path`` as robot ``robot``, read with this
+        fleet's options (keys, filters, held-out demos, widths from the file)."""
+        if robot < 0:
+            raise ValueError(f"a node's robot index must be >= 0, got {robot}")
+        return replace(self, robots=0, data=str(path), _first=robot, _widths=None, _names=())
+
+    def joined(self, widths: tuple[int, int], tasks: Sequence[str]) -> HDF5Fleet:
+        """This fleet on the robots, with the widths and the task of each robot (in robot order)
+        that their nodes reported."""
+        if not self.on_robots:
+            raise ValueError("only a fleet on the robots (no --data) takes its widths from the nodes")
+        if len(tasks) != self.robots or len(set(tasks)) != len(tasks):
+            raise DatasetError(
+                f"the {self.robots} robots report the tasks {list(tasks)}: one file per robot, each "
+                "with its own name (tasks are named by file), so rename the files that share a name"
+            )
+        return replace(self, _widths=(int(widths[0]), int(widths[1])), _names=tuple(tasks))
+
+    @property
     def tasks(self) -> list[str]:
         """One task per source, named by the source (a file's or a dataset folder's stem)."""
+        if self.on_robots:
+            if not self._names:
+                raise ValueError(ON_ROBOTS)
+            return list(self._names)
         return [source.path.stem for source in self._sources]
 
     def keys(self, source: _Source) -> list[str]:
@@ -172,7 +218,8 @@ class HDF5Fleet:
         return keys
 
     def policy_config(self) -> PolicyConfig:
-        assert self._widths is not None
+        if self._widths is None:
+            raise ValueError(ON_ROBOTS)
         obs_dim, action_dim = self._widths
         return PolicyConfig(obs_dim, action_dim, encoder=(self.hidden,), hidden=self.hidden)
 
@@ -211,12 +258,17 @@ class HDF5Fleet:
         return out
 
     def prepare(self, cache_dir: Path, seed: int) -> FleetData:
+        if self.on_robots:
+            raise ValueError(ON_ROBOTS)
         stamps = [_stamp(source.path) for source in self._sources]
-        params = {"sources": stamps, "obs_keys": self.obs_keys, "filter_key": self.filter_key,
-                  "valid_filter": self.valid_filter, "valid_fraction": self.valid_fraction}  # fmt: skip
+        params: dict[str, object] = {"sources": stamps, "obs_keys": self.obs_keys,
+                  "filter_key": self.filter_key, "valid_filter": self.valid_filter,
+                  "valid_fraction": self.valid_fraction}  # fmt: skip
+        if self._first:  # a node's one file, read as robot _first (the files record it)
+            params["first"] = self._first
         root = Path(cache_dir) / self.name / dataset_key(self.name, params)
         robots = []
-        for i, source in enumerate(self._sources):
+        for i, source in enumerate(self._sources, start=self._first):
             train_path, held_path = root / f"robot_{i}.hdf5", root / f"robot_{i}_held_out.hdf5"
             if not (train_path.exists() and held_path.exists()):
                 keys = self.keys(source)
@@ -226,8 +278,8 @@ class HDF5Fleet:
                 write_episodes(held_path, [episodes[j] for j in held], env_meta={**meta, "split": "held_out"})
                 write_episodes(train_path, [episodes[j] for j in train], env_meta={**meta, "split": "train"})
             dataset_info(train_path)
-            robots.append(RobotDataset(i, train_path, (self.tasks[i],)))
-        owner = {task: i for i, task in enumerate(self.tasks)}
+            robots.append(RobotDataset(i, train_path, (source.path.stem,)))
+        owner = {d.tasks[0]: d.robot for d in robots}
         return FleetData(tuple(robots), owner, {"seed": seed, "root": str(root), **params})
 
     def evaluate(self, policy: RecurrentPolicy, tasks: Sequence[str], data: FleetData) -> dict[str, float]:

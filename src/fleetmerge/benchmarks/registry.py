@@ -31,3 +31,13 @@ def make_benchmark(config: FleetConfig) -> Benchmark:
     check_options(cls, config.options, config.benchmark, fixed=("robots",))
     benchmark: Benchmark = cls(robots=config.robots, **dict(config.options))
     return benchmark
+
+
+def local_benchmark(benchmark: Benchmark) -> Benchmark:
+    """``benchmark``, refused (``ValueError``) when its data is not on this machine: an hdf5 fleet
+    without ``--data``, whose robots hold their files, runs only on Flower's SuperNodes."""
+    from fleetmerge.benchmarks.hdf5 import ON_ROBOTS, HDF5Fleet
+
+    if isinstance(benchmark, HDF5Fleet) and benchmark.on_robots:
+        raise ValueError(ON_ROBOTS)
+    return benchmark

@@ -90,7 +90,7 @@ def _config(args: argparse.Namespace) -> Any:
 
 
 def command_simulate(args: argparse.Namespace) -> int:
-    from fleetmerge.benchmarks.registry import make_benchmark
+    from fleetmerge.benchmarks.registry import local_benchmark, make_benchmark
     from fleetmerge.data.cache import default_cache
     from fleetmerge.eval.report import format_table
     from fleetmerge.flower.simulation import simulate_fleet
@@ -102,8 +102,9 @@ def command_simulate(args: argparse.Namespace) -> int:
         or Path("runs") / f"flower-{config.benchmark}-{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
     )
     try:
+        benchmark = local_benchmark(make_benchmark(config))
         summary = simulate_fleet(
-            config, make_benchmark(config), out, cache_dir=args.cache or default_cache(), resume=args.resume,
+            config, benchmark, out, cache_dir=args.cache or default_cache(), resume=args.resume,
             progress=lambda label: print(f"done: {label}", file=sys.stderr), **_flower_options(args),
             cpus_per_robot=args.cpus_per_robot, gpus_per_robot=args.gpus_per_robot,
         )  # fmt: skip
@@ -139,7 +140,8 @@ def command_flower(args: argparse.Namespace) -> int:
             config, args.seed, args.method, str(Path(out).resolve()), str(cache), **_flower_options(args)
         )
         print(deploy.write_app(args.app_dir, settings))
-        print(deploy.app_next_steps(args.app_dir, config.robots), file=sys.stderr)
+        on_robots = config.benchmark == "hdf5" and not config.options.get("data")
+        print(deploy.app_next_steps(args.app_dir, config.robots, on_robots), file=sys.stderr)
         return 0
     if args.flower_command == "register":
         print(deploy.register_node(args.superlink, args.ca, args.public_key))

@@ -128,7 +128,7 @@ def _checked_loggers(args: argparse.Namespace) -> list[str]:
 def _checked_benchmark(config: FleetConfig, args: argparse.Namespace) -> Benchmark | None:
     """The data benchmark ``config`` names (``None`` for online RL), once its options are accepted:
     what can be refused is refused before anything starts."""
-    from fleetmerge.benchmarks.registry import make_benchmark
+    from fleetmerge.benchmarks.registry import local_benchmark, make_benchmark
 
     rl = config.benchmark in RL_BENCHMARKS  # online RL: robots learn from their own environments
     for flag, given in (("--jobs", args.jobs not in (None, 1)), ("--extend", args.extend)):
@@ -140,7 +140,7 @@ def _checked_benchmark(config: FleetConfig, args: argparse.Namespace) -> Benchma
 
             check_config(config)
             return None
-        return make_benchmark(config)
+        return local_benchmark(make_benchmark(config))
     except (ValueError, ImportError) as err:
         raise SystemExit(f"fleetmerge run: {err}") from None
 

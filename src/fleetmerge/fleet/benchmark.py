@@ -42,8 +42,12 @@ class Benchmark(Protocol):
     """A fleet benchmark: data generation (cached), the policy it needs, the loss and the score."""
 
     name: str
-    window: int
-    """Training window length (steps)."""
+
+    @property
+    def window(self) -> int:
+        """Training window length (steps)."""
+        ...
+
     window_starts: Literal["all", "episode"]
     """Windows start at every step (robomimic BC-RNN) or only at episode starts."""
     loss_kind: LossKind

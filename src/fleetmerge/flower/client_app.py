@@ -2,14 +2,18 @@
 
 A node says which data it holds through its node config:
 
-- ``dataset="/path/robot_3.hdf5" robot=3``: a real robot's HDF5 file (the project's format);
+- ``dataset="/path/robot_3.hdf5" robot=3``: a real robot's HDF5 file (the project's format; with
+  ``--benchmark hdf5``, a robomimic-layout file or LeRobot dataset read with the run's keys, filters
+  and held-out demos, prepared in the node's ``cache=DIR``, default ``~/.cache/fleetmerge``);
 - ``partition-id=3``: robot 3 of the run's benchmark, prepared in the run's cache (simulation and
   loopback tests; Flower's simulation engine sets ``partition-id`` itself).
 
 Message types: ``query`` (the robot's index and normalisation moments, asked once before round
 1), ``train`` (local training from the anchor, then FLEET-MERGE's or activation matching's alignment
 to the anchor on the same data, with RegMean's Gram matrices of the inputs: raw data never leaves
-the node), ``evaluate`` (the global model's loss on local data).
+the node), ``evaluate`` (the global model's loss on local data; with ``score`` in its
+configuration, the benchmark's score on the node's held-out demos, for a fleet whose robots hold
+their files).
 """
 
 from __future__ import annotations
@@ -27,7 +31,8 @@ from flwr.clientapp import ClientApp
 
 from fleetmerge.comm.channel import compact_grams, robot_encode, server_decode
 from fleetmerge.comm.settings import Compression
-from fleetmerge.fleet.benchmark import Benchmark, RobotDataset
+from fleetmerge.data import dataset_info
+from fleetmerge.fleet.benchmark import Benchmark, FleetData, RobotDataset
 from fleetmerge.fleet.methods import fleet_method
 from fleetmerge.fleet.probes import robot_probe
 from fleetmerge.fleet.robot import (
@@ -44,6 +49,7 @@ from fleetmerge.flower.codec import (
     ARRAYS,
     CONFIG,
     METRICS,
+    SCORE,
     WEIGHT_KEY,
     as_int,
     normalizer_to_record,
@@ -55,7 +61,7 @@ from fleetmerge.flower.codec import (
     update_to_content,
 )
 from fleetmerge.flower.settings import FlowerSettings
-from fleetmerge.policies import RecurrentCore
+from fleetmerge.policies import RecurrentCore, RecurrentPolicy
 from fleetmerge.runs.run import resolve_device
 from fleetmerge.symmetry.spec import Params
 
@@ -72,11 +78,16 @@ class NodeData:
     dataset: RobotDataset
     benchmark: Benchmark
     settings: FlowerSettings
+    prepared: FleetData | None = None
+    """The node's own fleet of one robot (an hdf5 node's file read with the run's options), which
+    its held-out scoring reads; ``None`` for a file in the project's format."""
 
 
 def node_data(context: Context, settings: FlowerSettings | None) -> NodeData:
     """The node's data from its node config (``dataset``+``robot``, or ``partition-id``)."""
+    from fleetmerge.benchmarks.hdf5 import HDF5Fleet
     from fleetmerge.benchmarks.registry import make_benchmark
+    from fleetmerge.data.cache import default_cache
 
     settings = settings or FlowerSettings.from_user_config(context.run_config)
     benchmark = make_benchmark(settings.config)
@@ -88,7 +99,21 @@ def node_data(context: Context, settings: FlowerSettings | None) -> NodeData:
         path = Path(str(node["dataset"])).expanduser()
         if not path.exists():
             raise FileNotFoundError(f"node config dataset={path} does not exist on this node")
-        return NodeData(robot, RobotDataset(robot, path, ()), benchmark, settings)
+        if not isinstance(benchmark, HDF5Fleet):
+            return NodeData(robot, RobotDataset(robot, path, ()), benchmark, settings)
+        own = benchmark.for_node(path, robot)  # the run's keys, filters and held-out demos
+        cache = Path(str(node["cache"])).expanduser() if "cache" in node else default_cache()
+        key: tuple[Any, ...] = (
+            "node",
+            str(path),
+            source_stamp(path),
+            robot,
+            str(cache),
+            settings.seed,
+            repr(own),
+        )
+        prepared = remembered(PREPARED, key, lambda: own.prepare(cache, settings.seed))
+        return NodeData(robot, prepared.robots[0], own, settings, prepared)
     if "partition-id" not in node:
         raise ValueError("node config needs dataset=<file> robot=<index>, or partition-id=<index>")
     robot = int(node["partition-id"])
@@ -118,6 +143,12 @@ def file_stamp(path: Path) -> tuple[int, int]:
     """A file's modification time and size: a dataset that changed on disk is read again."""
     stat = path.stat()
     return stat.st_mtime_ns, stat.st_size
+
+
+def source_stamp(path: Path) -> tuple[tuple[str, int, int], ...]:
+    """:func:`file_stamp` of a file, or of every file in a dataset folder (a LeRobot dataset)."""
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    return tuple((str(f), *file_stamp(f)) for f in files)
 
 
 def load_robot(data: NodeData, config: ConfigRecord, device: torch.device) -> Robot:
@@ -155,11 +186,17 @@ def load_robot(data: NodeData, config: ConfigRecord, device: torch.device) -> Ro
 
 
 def query(msg: Message, context: Context, settings: FlowerSettings | None) -> Message:
-    """The robot's index and its local normalisation moments (count, mean, var)."""
+    """The robot's index, its local normalisation moments (count, mean, var), the widths of its
+    policy, its tasks and the bytes its training data would take to pool."""
     data = node_data(context, settings)
-    check_fleet_data([data.dataset], data.benchmark.policy_config(), data.benchmark.loss_kind)
+    policy = data.benchmark.policy_config()
+    check_fleet_data([data.dataset], policy, data.benchmark.loss_kind)
     obs, act = local_moments(data.dataset)
     values: dict[str, Any] = {"robot": data.robot, "num-samples": int(obs.count)}
+    values |= {"obs-dim": policy.obs_dim, "action-dim": policy.action_dim}
+    values |= {"pooling-bytes": dataset_info(data.dataset.path).raw_nbytes}
+    if data.dataset.tasks:  # a record's list is never empty
+        values["tasks"] = list(data.dataset.tasks)
     values |= normalizer_to_record("obs", obs) | normalizer_to_record("act", act)
     return Message(RecordDict({"robot": ConfigRecord(values)}), reply_to=msg)
 
@@ -229,9 +266,12 @@ def encoded_update(context: Context, update: Update, anchor: Params, compression
 
 
 def evaluate(msg: Message, context: Context, settings: FlowerSettings | None) -> Message:
-    """Mean BC loss of the broadcast weights on up to 8 local batches (fixed seed)."""
+    """Mean BC loss of the broadcast weights on up to 8 local batches (fixed seed); with
+    :data:`SCORE` in the instruction, the benchmark's score on the node's held-out demos."""
     data = node_data(context, settings)
     config = msg.content.config_records[CONFIG]
+    if SCORE in config:
+        return Message(RecordDict({SCORE: held_out_scores(data, msg)}), reply_to=msg)
     robot = load_robot(data, config, torch.device("cpu"))
     core = RecurrentCore(data.benchmark.policy_config())
     params = record_to_params(msg.content.array_records[ARRAYS])
@@ -241,6 +281,26 @@ def evaluate(msg: Message, context: Context, settings: FlowerSettings | None) ->
         losses = [float(robot.loss(core, params, robot.sample(batch_size, generator))) for _ in range(8)]
     metrics = MetricRecord({WEIGHT_KEY: robot.num_samples, "eval/loss": sum(losses) / len(losses)})
     return Message(RecordDict({METRICS: metrics}), reply_to=msg)
+
+
+def held_out_scores(data: NodeData, msg: Message) -> ConfigRecord:
+    """The broadcast policy's score on each of the node's tasks, on its held-out demos."""
+    if data.prepared is None:
+        raise ValueError(
+            "this node holds a file in the project's format, which has no held-out demos to score on; "
+            "its fleet is scored on the server (central evaluation)"
+        )
+    config = msg.content.config_records[CONFIG]
+    obs_norm = record_to_normalizer("obs", config)
+    if obs_norm is None:
+        raise ValueError("the score instruction carries no 'obs' normaliser")
+    core = RecurrentCore(data.benchmark.policy_config())
+    core.load_state_dict(record_to_params(msg.content.array_records[ARRAYS]))
+    core.eval()
+    policy = RecurrentPolicy(core, obs_norm, record_to_normalizer("act", config))
+    tasks = sorted(data.prepared.task_owner)
+    scores = data.benchmark.evaluate(policy, tasks, data.prepared)
+    return ConfigRecord({"robot": data.robot, "tasks": tasks, "scores": [float(scores[t]) for t in tasks]})
 
 
 def make_client_app(settings: FlowerSettings | None = None) -> ClientApp:

@@ -31,6 +31,9 @@ METRICS = "metrics"
 ROBOT = "robot"
 GRAMS = "grams"
 WEIGHT_KEY = "num-examples"
+SCORE = "score"
+"""An evaluate instruction with this key asks a node for the benchmark's score on its held-out
+demos; the reply's ``score`` record holds ``robot``, ``tasks`` and their ``scores``."""
 
 
 class MalformedReply(ValueError):

@@ -139,10 +139,20 @@ clientapp = "fleetmerge.flower.client_app:app"
     return path
 
 
-def app_next_steps(directory: Path, robots: int) -> str:
+def app_next_steps(directory: Path, robots: int, on_robots: bool = False) -> str:
     """How to run the app in ``directory`` (a fleet of ``robots``): on Flower's local simulation,
     whose virtual SuperNodes belong to the local SuperLink (2 unless it is told otherwise, since
-    Flower 1.32), so a run gives it one per robot; or on a deployment."""
+    Flower 1.32), so a run gives it one per robot; or on a deployment. A fleet ``on_robots`` (its
+    robots hold their files) runs on a deployment only, each SuperNode naming its file."""
+    submit = f"fleetmerge flower submit {directory} --superlink HOST:PORT --ca ca.crt"
+    if on_robots:
+        return "\n".join(
+            [
+                f"the {robots} robots hold their files: start one SuperNode per robot i with its own file,",
+                "  flower-supernode ... --node-config 'dataset=\"/path/to/file.hdf5\" robot=i'",
+                f"then: {submit}",
+            ]
+        )
     return "\n".join(
         [
             f"run it on Flower's local simulation, one virtual SuperNode per robot ({robots}):",
@@ -150,7 +160,7 @@ def app_next_steps(directory: Path, robots: int) -> str:
             f"or set the local SuperLink's size once (flwr federation simulation-config --num-supernodes "
             f"{robots}), then plain `flwr run .`; the local SuperLink keeps running in the background "
             "(stop it by its process id)",
-            f"on a deployment: fleetmerge flower submit {directory} --superlink HOST:PORT --ca ca.crt",
+            f"on a deployment: {submit}",
         ]
     )
 

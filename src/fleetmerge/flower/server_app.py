@@ -16,6 +16,8 @@ from __future__ import annotations
 import logging
 import os
 import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +35,9 @@ from fleetmerge.fleet.rounds import eval_due, store_round, stored_rounds, totals
 from fleetmerge.fleet.server import ServerOptimiser
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.flower.codec import (
+    ARRAYS,
+    CONFIG,
+    SCORE,
     as_int,
     normalizer_to_record,
     params_to_record,
@@ -92,8 +97,16 @@ QUERY_ATTEMPTS = 2
 """Times the server asks a node that has not answered the first query (a slow or restarted node)."""
 
 
-def ask_nodes(grid: Grid, nodes: list[int], timeout: float, attempts: int = QUERY_ATTEMPTS) -> list[Message]:
-    """Each node's reply to the query, asking again those that did not answer within ``timeout``.
+def ask_nodes(
+    grid: Grid,
+    nodes: list[int],
+    timeout: float,
+    attempts: int = QUERY_ATTEMPTS,
+    content: Callable[[], RecordDict] = lambda: RecordDict({"config": ConfigRecord()}),
+    kind: str = MessageType.QUERY,
+) -> list[Message]:
+    """Each node's reply to the query (or to a message of ``kind`` with ``content()``), asking
+    again those that did not answer within ``timeout``.
 
     A node that drops the message (restarted, or its worker lost it) or that is still starting
     (a simulation's actors on a saturated machine) gets another query and another ``timeout``
@@ -106,21 +119,34 @@ def ask_nodes(grid: Grid, nodes: list[int], timeout: float, attempts: int = QUER
             break
         if attempt:
             log.warning(
-                "nodes %s did not answer the query within %.0f s: asking them again", waiting, timeout
+                "nodes %s did not answer the %s within %.0f s: asking them again", waiting, kind, timeout
             )
-        asks = [Message(RecordDict({"config": ConfigRecord()}), n, MessageType.QUERY) for n in waiting]
+        asks = [Message(content(), n, kind) for n in waiting]
         for reply in grid.send_and_receive(asks, timeout=timeout):
             replies.setdefault(reply.metadata.src_node_id, reply)
     return [replies[n] for n in nodes if n in replies]
 
 
+@dataclass(frozen=True)
+class RobotInfo:
+    """What a node said of its robot's data in its reply to the query."""
+
+    obs_dim: int
+    action_dim: int
+    tasks: tuple[str, ...]
+    """Its tasks, for a node that holds its own file of an hdf5 fleet (else none)."""
+    pooling_bytes: int
+    """The bytes its training data would take to pool."""
+
+
 def discover_robots(
     grid: Grid, settings: FlowerSettings, loss_kind: str, *, wait_for: int | None = None
-) -> tuple[dict[int, int], tuple[Normalizer, Normalizer | None] | None, dict[int, int]]:
+) -> tuple[dict[int, int], tuple[Normalizer, Normalizer | None] | None, dict[int, int], dict[int, RobotInfo]]:
     """Ask every node which robot it holds and its moments; pool them in robot order.
 
-    Returns the node -> robot map, the pooled moments and each robot's sample count as it reported
-    it (the server refuses an update that later claims more: ``fleet.server.screen_updates``).
+    Returns the node -> robot map, the pooled moments, each robot's sample count as it reported
+    it (the server refuses an update that later claims more: ``fleet.server.screen_updates``) and
+    what each said of its data (:class:`RobotInfo`).
 
     With ``wait_for`` (a resumed run) only that many nodes must be connected, and the pooled
     moments are ``None`` unless every robot answered.
@@ -130,6 +156,7 @@ def discover_robots(
     replies = ask_nodes(grid, nodes, settings.connect_timeout)
     robot_of_node: dict[int, int] = {}
     moments: dict[int, tuple[Normalizer, Normalizer]] = {}
+    infos: dict[int, RobotInfo] = {}
     for reply in replies:
         if reply.has_error():
             raise RuntimeError(f"node {reply.metadata.src_node_id} failed the query: {reply.error.reason}")
@@ -143,6 +170,10 @@ def discover_robots(
         assert obs is not None and act is not None
         robot_of_node[reply.metadata.src_node_id] = robot
         moments[robot] = (obs, act)
+        infos[robot] = RobotInfo(
+            as_int(info["obs-dim"]), as_int(info["action-dim"]),
+            tuple(str(t) for t in info.get("tasks", [])), as_int(info["pooling-bytes"]),  # type: ignore[union-attr]
+        )  # fmt: skip
     missing = sorted(set(range(robots)) - set(moments))
     if missing and wait_for is None:
         raise RuntimeError(
@@ -152,14 +183,14 @@ def discover_robots(
         )
     samples = {robot: obs.count for robot, (obs, _) in moments.items()}
     if missing:
-        return robot_of_node, None, samples
+        return robot_of_node, None, samples, infos
     ordered = [moments[i] for i in range(robots)]
     labels, screen = [f"robot {i}" for i in range(robots)], settings.config.screen
     obs_norm, _ = pool_fleet_moments("observation", [m[0] for m in ordered], labels, screen=screen)
     act_norm = None
     if loss_kind != "ce_last":
         act_norm, _ = pool_fleet_moments("action", [m[1] for m in ordered], labels, screen=screen)
-    return robot_of_node, (obs_norm, act_norm), samples
+    return robot_of_node, (obs_norm, act_norm), samples, infos
 
 
 def completed_rounds(store: RunStore, settings: FlowerSettings) -> list[dict[str, Any]]:
@@ -172,20 +203,121 @@ def completed_rounds(store: RunStore, settings: FlowerSettings) -> list[dict[str
 
 def fleet_normalizers(
     grid: Grid, settings: FlowerSettings, store: RunStore, loss_kind: str, *, resumed: bool
-) -> tuple[dict[int, int], tuple[Normalizer, Normalizer | None], dict[int, int]]:
-    """Node -> robot map, the pooled normalisers (stored at the first start, reloaded on resume) and
-    each connected robot's sample count."""
+) -> tuple[dict[int, int], tuple[Normalizer, Normalizer | None], dict[int, int], dict[int, RobotInfo]]:
+    """Node -> robot map, the pooled normalisers (stored at the first start, reloaded on resume),
+    each connected robot's sample count and what it said of its data."""
     name = settings.key(settings.method, "flower_normalizers")
     saved = store.record(name)
     wait_for = settings.min_robots if resumed and saved is not None else None
-    robot_of_node, norms, samples = discover_robots(grid, settings, loss_kind, wait_for=wait_for)
+    robot_of_node, norms, samples, infos = discover_robots(grid, settings, loss_kind, wait_for=wait_for)
     if saved is not None:
         obs = record_to_normalizer("obs", saved)
         assert obs is not None
-        return robot_of_node, (obs, record_to_normalizer("act", saved)), samples
+        return robot_of_node, (obs, record_to_normalizer("act", saved)), samples, infos
     assert norms is not None
     store.save(name, None, normalizer_to_record("obs", norms[0]) | normalizer_to_record("act", norms[1]))
-    return robot_of_node, norms, samples
+    return robot_of_node, norms, samples, infos
+
+
+FLEET_RECORD = "flower_fleet"
+"""A fleet on the robots: the widths, tasks and pooling bytes its nodes reported (per seed and
+method, stored at the first start, reread on resume and for the summary)."""
+
+
+def fleet_on_nodes(
+    benchmark: Benchmark, infos: dict[int, RobotInfo], store: RunStore, settings: FlowerSettings
+) -> Benchmark:
+    """The benchmark the server runs. An hdf5 fleet whose robots hold their files (no ``--data``)
+    takes its widths and tasks from its nodes' replies; an hdf5 fleet with data here is checked
+    against them (a node's own file of other widths is refused by name); others are as they are."""
+    from fleetmerge.benchmarks.hdf5 import HDF5Fleet
+
+    if not isinstance(benchmark, HDF5Fleet):
+        return benchmark
+    name = settings.key(settings.method, FLEET_RECORD)
+    if not benchmark.on_robots:
+        policy = benchmark.policy_config()
+        for robot, info in sorted(infos.items()):
+            if (info.obs_dim, info.action_dim) != (policy.obs_dim, policy.action_dim):
+                raise ValueError(
+                    f"robot {robot}'s node holds observations {info.obs_dim} wide and actions "
+                    f"{info.action_dim} wide, but the fleet's files here give {policy.obs_dim} and "
+                    f"{policy.action_dim}: the node's file has other keys (--obs-keys) than the server's"
+                )
+        return benchmark
+    saved = store.record(name)
+    if saved is None:
+        robots = range(benchmark.robots)
+        widths = {(infos[i].obs_dim, infos[i].action_dim) for i in robots}
+        if len(widths) > 1:
+            each = {i: (infos[i].obs_dim, infos[i].action_dim) for i in robots}
+            raise ValueError(
+                f"the robots' files give (observation, action) widths {each}: one policy reads them "
+                "all; choose keys every file has (--obs-keys)"
+            )
+        tasks = [infos[i].tasks[0] if infos[i].tasks else "" for i in robots]
+        saved = {"widths": list(widths.pop()), "tasks": tasks,
+                 "pooling_bytes": sum(infos[i].pooling_bytes for i in robots)}  # fmt: skip
+        joined = benchmark.joined(tuple(saved["widths"]), tasks)
+        store.save(name, None, saved)
+        return joined
+    return benchmark.joined(tuple(saved["widths"]), saved["tasks"])
+
+
+def fleet_reported(store: RunStore, settings: FlowerSettings) -> dict[str, Any] | None:
+    """What the nodes of a fleet on the robots reported: ``widths``, ``tasks`` and
+    ``pooling_bytes`` (``None``: the fleet's data is here)."""
+    return store.record(settings.key(settings.method, FLEET_RECORD))
+
+
+Scores = Callable[[Params], dict[str, float]]
+"""A global model -> its score on each task it was scored on."""
+
+
+class NodeScores:
+    """A global model scored by the nodes, each on its own held-out demos (a fleet whose robots
+    hold their files): every connected node is asked, again if it does not answer."""
+
+    def __init__(
+        self,
+        grid: Grid,
+        robot_of_node: dict[int, int],
+        norms: tuple[Normalizer, Normalizer | None],
+        timeout: float,
+        tasks: Sequence[str],
+    ) -> None:
+        self.grid, self.robot_of_node, self.norms, self.timeout = grid, robot_of_node, norms, timeout
+        self.tasks = list(tasks)
+
+    def __call__(self, params: Params) -> dict[str, float]:
+        moments = normalizer_to_record("obs", self.norms[0]) | normalizer_to_record("act", self.norms[1])
+
+        def content() -> RecordDict:
+            config = ConfigRecord({SCORE: True, **moments})
+            return RecordDict({ARRAYS: params_to_record(params), CONFIG: config})
+
+        nodes = sorted(self.robot_of_node)
+        scores: dict[str, float] = {}
+        for reply in ask_nodes(self.grid, nodes, self.timeout, content=content, kind=MessageType.EVALUATE):
+            node = reply.metadata.src_node_id
+            if reply.has_error():
+                log.warning("node %d did not score the policy: %s", node, reply.error.reason)
+                continue
+            record = reply.content.config_records[SCORE]
+            if as_int(record["robot"]) != self.robot_of_node[node]:
+                log.warning("node %d scored as robot %s, not its own: dropped", node, record["robot"])
+                continue
+            scores |= dict(zip(map(str, record["tasks"]), map(float, record["scores"]), strict=True))  # type: ignore[arg-type]
+        return scores
+
+    def require_all(self, scores: dict[str, float]) -> None:
+        """Refuse a final score that misses a task: its node did not answer."""
+        missing = sorted(set(self.tasks) - set(scores))
+        if missing:
+            raise RuntimeError(
+                f"the final policy has no score on tasks {missing}: their robots' nodes did not answer; "
+                "start them and submit the run again (it resumes after its last round and asks again)"
+            )
 
 
 class Evaluator:
@@ -210,7 +342,7 @@ class Checkpointer:
         settings: FlowerSettings,
         store: RunStore,
         strategy: FleetMergeStrategy,
-        evaluator: Evaluator | None,
+        evaluator: Scores | None,
     ) -> None:
         self.settings, self.store, self.strategy, self.evaluator = settings, store, strategy, evaluator
 
@@ -262,8 +394,9 @@ def build_strategy(
     )
 
 
-def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
-    """The whole run of one seed and method; returns (and stores) its result record."""
+def run_server(grid: Grid, settings: FlowerSettings) -> tuple[dict[str, Any], Benchmark]:
+    """The whole run of one seed and method; returns (and stores) its result record, with the
+    benchmark it ran (a fleet on the robots: joined from what their nodes reported)."""
     from fleetmerge.benchmarks.registry import make_benchmark
 
     out = Path(settings.out)
@@ -272,9 +405,10 @@ def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
     cfg, store = settings.config, RunStore(out)
     benchmark = make_benchmark(cfg)
     done = completed_rounds(store, settings)
-    robot_of_node, norms, samples = fleet_normalizers(
+    robot_of_node, norms, samples, infos = fleet_normalizers(
         grid, settings, store, benchmark.loss_kind, resumed=bool(done)
     )
+    benchmark = fleet_on_nodes(benchmark, infos, store, settings)
     if done:
         params = store.params(settings.key(settings.method, f"round_{len(done) - 1:04d}"))
         log.info("resuming %s after round %d", settings.method, len(done) - 1)
@@ -295,7 +429,12 @@ def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
     )  # fmt: skip
     if done and base.channel is not None:
         resume_channel(store, settings, base.channel, len(done) - 1)
-    evaluator = Evaluator(benchmark, benchmark.prepare(Path(settings.cache), settings.seed), norms)
+    evaluator: Scores
+    reported = fleet_reported(store, settings)
+    if reported is not None:  # the robots hold the data: they score
+        evaluator = NodeScores(grid, robot_of_node, norms, settings.round_timeout, reported["tasks"])
+    else:
+        evaluator = Evaluator(benchmark, benchmark.prepare(Path(settings.cache), settings.seed), norms)
     checkpoint = Checkpointer(settings, store, base, evaluator if settings.central_eval else None)
     if len(done) < cfg.rounds:
         result = build_strategy(settings, base).start(
@@ -306,16 +445,18 @@ def run_server(grid: Grid, settings: FlowerSettings) -> dict[str, Any]:
     rounds = completed_rounds(store, settings)
     if rounds:
         params = store.params(settings.key(settings.method, f"round_{len(rounds) - 1:04d}"))
-    return finish(settings, store, evaluator, params)
+    return finish(settings, store, evaluator, params), benchmark
 
 
-def finish(settings: FlowerSettings, store: RunStore, evaluator: Evaluator, params: Params) -> dict[str, Any]:
-    """The method's result record (the in-process ``run_iterative`` record), stored."""
+def finish(settings: FlowerSettings, store: RunStore, evaluator: Scores, params: Params) -> dict[str, Any]:
+    """The method's result record (the in-process ``run_iterative`` record), stored; refused while
+    a task has no score (a node that did not answer: the run's resubmission asks again)."""
     rounds = completed_rounds(store, settings)
     comm, wall = totals(rounds)
-    record = method_record(
-        settings.method, evaluator(params), comm, wall, rounds=len(rounds), engine="flower"
-    )
+    scores = evaluator(params)
+    if isinstance(evaluator, NodeScores):
+        evaluator.require_all(scores)
+    record = method_record(settings.method, scores, comm, wall, rounds=len(rounds), engine="flower")
     store.save(settings.key(settings.method, "flower_result"), params, record)
     return record
 
@@ -331,11 +472,14 @@ def make_server_app(settings: FlowerSettings | None = None) -> ServerApp:
             return
         deployed = FlowerSettings.from_user_config(context.run_config)
         ensure_run_config(Path(deployed.out), deployed.config)
-        run_server(grid, deployed)
-        from fleetmerge.benchmarks.registry import make_benchmark
-
-        cfg = deployed.config
-        if write_summary(Path(deployed.out), cfg, make_benchmark(cfg), Path(deployed.cache)) is None:
+        benchmark = run_server(grid, deployed)[1]
+        store = RunStore(Path(deployed.out))
+        reported = fleet_reported(store, deployed)
+        pooled = None if reported is None else int(reported["pooling_bytes"])
+        summary = write_summary(
+            Path(deployed.out), deployed.config, benchmark, Path(deployed.cache), pooling_bytes=pooled
+        )
+        if summary is None:
             log.info(
                 "%s: seeds or methods are still to run; fleetmerge report shows what is done", deployed.out
             )

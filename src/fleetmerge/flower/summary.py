@@ -60,11 +60,17 @@ def round_rows(store: RunStore, config: FleetConfig, seed: int, method: str) -> 
 
 
 def write_summary(
-    out: Path, config: FleetConfig, benchmark: Benchmark, cache: Path, wall_s_total: float | None = None
+    out: Path,
+    config: FleetConfig,
+    benchmark: Benchmark,
+    cache: Path,
+    wall_s_total: float | None = None,
+    pooling_bytes: int | None = None,
 ) -> dict[str, Any] | None:
     """The run's summary and report once every seed and iterative method has a result (``None``,
     nothing written, before that: ``fleetmerge report`` shows a partial one). ``wall_s_total``: the
-    run's seconds (default: the sum of its methods' own)."""
+    run's seconds (default: the sum of its methods' own). ``pooling_bytes``: what the robots' data
+    would take to pool, as their nodes reported it (default: read from the fleet's files here)."""
     store = RunStore(Path(out))
     per_seed = flower_results(store, config)
     if any(len(rows) < len(iterative(config)) for rows in per_seed.values()):
@@ -72,13 +78,15 @@ def write_summary(
     metrics = [
         row for seed in config.seeds for m in iterative(config) for row in round_rows(store, config, seed, m)
     ]
-    data = benchmark.prepare(Path(cache), config.seeds[-1])
+    if pooling_bytes is None:
+        data = benchmark.prepare(Path(cache), config.seeds[-1])
+        pooling_bytes = sum(dataset_info(d.path).raw_nbytes for d in data.robots)
     core = RecurrentCore(benchmark.policy_config())
     wall = sum(float(r.get("wall_s", 0.0)) for rows in per_seed.values() for r in rows)
     extra: dict[str, Any] = {
         "device": str(resolve_device(config.device)),
         "engine": "flower",
-        "pooling_bytes": sum(dataset_info(d.path).raw_nbytes for d in data.robots),
+        "pooling_bytes": pooling_bytes,
         "param_bytes": sum(v.numel() * v.element_size() for v in core.state_dict().values()),
         "barriers": {str(seed): {} for seed in config.seeds},
         "wall_s_total": wall if wall_s_total is None else wall_s_total,
