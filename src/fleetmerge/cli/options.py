@@ -209,6 +209,12 @@ def _alignment(align: argparse._ArgumentGroup) -> None:
         "identity and the start)",
     )
     align.add_argument(
+        "--match-margin",
+        type=float,
+        help="activation matching and RegMean: a layer's units keep their order unless matching them "
+        "raises its mean activation correlation by at least this (default 0: always match)",
+    )
+    align.add_argument(
         "--soft-merge",
         action="store_true",
         help="average the soft-permuted models instead of their hard projections (the paper's "
@@ -302,11 +308,13 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
 
 
 def _with_alignment_switches(config: FleetConfig, args: argparse.Namespace) -> FleetConfig:
-    """``config`` with ``--round-anchor``, ``--no-align-skip``, ``--no-guard`` and ``--soft-merge``."""
+    """``config`` with ``--round-anchor``, ``--no-align-skip``, ``--no-guard``, ``--soft-merge`` and
+    ``--match-margin``."""
     switches = {
         "skip_matched": False if getattr(args, "no_align_skip", False) else None,
         "guard": False if getattr(args, "no_guard", False) else None,
         "hard": False if getattr(args, "soft_merge", False) else None,
+        "match_margin": getattr(args, "match_margin", None),
     }
     given: dict[str, Any] = {k: v for k, v in switches.items() if v is not None}
     if given:

@@ -70,7 +70,7 @@ def _fleet_merge_options(context: MergeContext) -> dict[str, Any]:
 
 
 def _probe_options(context: MergeContext) -> dict[str, Any]:
-    return {"probes": context.probes, "anchor": context.anchor}
+    return {"probes": context.probes, "anchor": context.anchor, "margin": context.align.match_margin}
 
 
 METHODS: Mapping[str, FleetMethod] = {

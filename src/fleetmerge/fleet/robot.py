@@ -240,7 +240,9 @@ def robot_step(
         if probe is None:
             raise ValueError(f"a {config.method} round aligns on the robot's own windows: pass its probe")
         clock = time.perf_counter()
-        found = align_to_anchor(spec, params, global_params, probe, grams=method.grams)
+        found = align_to_anchor(
+            spec, params, global_params, probe, grams=method.grams, margin=config.align.match_margin
+        )
         device = next(iter(params.values())).device
         params, grams = {k: v.to(device) for k, v in found.params.items()}, found.grams
         metrics |= {

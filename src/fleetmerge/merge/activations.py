@@ -72,17 +72,22 @@ Probe = Callable[[Params], Trace]
 
 
 def match_units(
-    reference: Sequence[torch.Tensor], model: Sequence[torch.Tensor]
+    reference: Sequence[torch.Tensor], model: Sequence[torch.Tensor], margin: float = 0.0
 ) -> tuple[torch.Tensor, float]:
     """The permutation ``p`` (``new unit j = old unit p[j]``) that matches ``model``'s units to
-    ``reference``'s by the summed correlation of their signals, and the mean matched correlation."""
+    ``reference``'s by the summed correlation of their signals, and the mean matched correlation;
+    the identity where the matching raises the mean correlation over it by less than ``margin``."""
     if len(reference) != len(model) or not reference:
         raise ValueError(f"{len(reference)} reference signals for {len(model)} model signals")
     corr = sum(_correlation(a, b) for a, b in zip(reference, model, strict=True)) / len(reference)
     assert isinstance(corr, torch.Tensor)
     rows, cols = linear_sum_assignment(corr.numpy(), maximize=True)
     perm = torch.as_tensor(cols[np.argsort(rows)], dtype=torch.long)
-    return perm, float(corr[torch.arange(len(perm)), perm].mean())
+    matched = float(corr[torch.arange(len(perm)), perm].mean())
+    kept = float(corr.diagonal().mean())
+    if matched - kept < margin:
+        return torch.arange(len(perm)), kept
+    return perm, matched
 
 
 def _correlation(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -104,10 +109,11 @@ def _aligned_perms(
     probes: Sequence[Probe],
     reference: Mapping[str, torch.Tensor],
     own: int | None,
+    margin: float = 0.0,
 ) -> tuple[list[Perms], list[float]]:
     """Each model's permutations onto ``reference`` (model ``own`` is the reference: identity),
-    solved on its own robot's data (``traces[i]``: model ``i`` on it), and each model's mean
-    matched correlation."""
+    solved on its own robot's data (``traces[i]``: model ``i`` on it; :func:`match_units` with
+    ``margin``), and each model's mean matched correlation."""
     perms, scores = [], []
     for i, (mine, probe) in enumerate(zip(traces, probes, strict=True)):
         if i == own:
@@ -120,7 +126,7 @@ def _aligned_perms(
             raise MergeInputError(
                 f"the probe of model {i} gives no activations for permutations {missing}", i
             )
-        matched = {name: match_units(theirs.units[name], mine.units[name]) for name in spec.sizes}
+        matched = {name: match_units(theirs.units[name], mine.units[name], margin) for name in spec.sizes}
         perms.append({name: p for name, (p, _) in matched.items()})
         scores.append(float(np.mean([c for _, c in matched.values()])))
     return perms, scores
@@ -147,14 +153,16 @@ def align_to_anchor(
     probe: Probe,
     *,
     grams: bool = False,
+    margin: float = 0.0,
 ) -> RobotAlignment:
     """Match ``model``'s units to ``anchor``'s on the robot's own data (``probe``), as
-    :func:`activation_match` and :func:`regmean` do for one model around an anchor, and with
-    ``grams`` the Gram matrices a least-squares merge needs from this robot."""
+    :func:`activation_match` and :func:`regmean` do for one model around an anchor (a layer keeps
+    its order unless matching gains ``margin`` in mean correlation), and with ``grams`` the Gram
+    matrices a least-squares merge needs from this robot."""
     check_models(spec, [model, anchor])
     mine = on_cpu(model)
     trace = probe(dict(mine))
-    (perms,), (score,) = _aligned_perms(spec, [trace], [probe], on_cpu(anchor), None)
+    (perms,), (score,) = _aligned_perms(spec, [trace], [probe], on_cpu(anchor), None, margin)
     aligned = apply_permutation(spec, perms, mine)
     found = input_grams(spec, trace.inputs, perms, mine) if grams else {}
     return RobotAlignment(aligned, perms, score, found)
@@ -229,6 +237,7 @@ def activation_match(
     *,
     probes: Sequence[Probe] | None = None,
     anchor: Mapping[str, torch.Tensor] | None = None,
+    margin: float = 0.0,
 ) -> MergeResult:
     """Align every model to a reference by the correlation of its units' activations on its own
     robot's data, then take the weighted average (see the module).
@@ -240,11 +249,13 @@ def activation_match(
         probes: one per model: its robot's data behind ``probe(params) -> Trace``.
         anchor: the reference every model is aligned to (the broadcast model); by default the model
             with the largest weight, which keeps its own order.
+        margin: a layer's units keep their order unless matching raises their mean correlation
+            with the reference's by at least this (0: always the best matching).
     """
     clock = time.perf_counter()
     given = _prepared(spec, models, weights, probes, anchor)
     reference, own = _reference(given.models, given.weights, given.anchor)
-    perms, scores = _aligned_perms(spec, given.traces, given.probes, reference, own)
+    perms, scores = _aligned_perms(spec, given.traces, given.probes, reference, own, margin)
     aligned = [apply_permutation(spec, p, m) for p, m in zip(perms, given.models, strict=True)]
     info = _info(spec, perms, scores, own, clock)
     return _on(given.device, MergeResult(weighted_average(aligned, given.weights), perms, info))
@@ -295,6 +306,7 @@ def regmean(
     ridge: float = 1e-4,
     iterations: int = 1,
     perms: Sequence[Perms] | None = None,
+    margin: float = 0.0,
 ) -> MergeResult:
     """Activation matching (unless ``align`` is off), then every 2-D weight and its bias merged by
     least squares on its inputs (see the module).
@@ -308,6 +320,7 @@ def regmean(
             activations are matched.
         ridge: added to the merged Gram's diagonal, relative to its mean diagonal, pulling the
             solution towards the weighted average where the inputs do not determine it.
+        margin: as :func:`activation_match`'s.
     """
     clock = time.perf_counter()
     if not 0.0 <= alpha <= 1.0 or ridge < 0 or iterations < 1:
@@ -327,7 +340,7 @@ def regmean(
             raise MergeInputError(f"{len(fixed)} permutation sets for {len(models)} models")
     for _ in range(iterations if match else 1):
         if match:
-            chosen, scores = _aligned_perms(spec, given.traces, given.probes, reference, own)
+            chosen, scores = _aligned_perms(spec, given.traces, given.probes, reference, own, margin)
         else:
             chosen = list(fixed)
         merged, solved = _solve(spec, given.models, chosen, inputs, given.weights, alpha, ridge)

@@ -60,6 +60,11 @@ class AlignConfig:
     from the anchor mixes units that the other robots did not swap — docs/merging.md."""
     guard_at: float = 0.5
     """The guard's interpolation weight ``g`` (0.5: the midpoint of the path)."""
+    match_margin: float = 0.0
+    """The probe mergers (activation matching, RegMean): a layer's units keep their order unless
+    matching them raises its mean activation correlation with the reference's by at least this
+    (0: always the best matching). Against an untrained broadcast, matching moves units that do
+    correspond (docs/algorithms/regmean.md)."""
 
     def __post_init__(self) -> None:
         if self.steps < 0 or self.sinkhorn_iters < 1:
@@ -74,5 +79,9 @@ class AlignConfig:
             raise ValueError(f"sinkhorn_tol must be >= 0, got {self.sinkhorn_tol}")
         if not 0.0 < self.guard_at <= 1.0:
             raise ValueError(f"guard_at must lie in (0, 1], got {self.guard_at}")
+        if not 0.0 <= self.match_margin <= 2.0:
+            raise ValueError(
+                f"match_margin is a gain in mean correlation, in [0, 2], got {self.match_margin}"
+            )
         if self.init not in ("identity", "weight_matching"):
             raise ValueError(f"init must be identity or weight_matching, got {self.init!r}")
