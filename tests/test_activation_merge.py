@@ -129,6 +129,49 @@ def test_match_units_recovers_a_shuffle_of_noisy_signals() -> None:
     assert torch.equal(shuffle[perm], torch.arange(9)) and score > 0.99
 
 
+def test_a_margin_keeps_the_order_where_matching_gains_less_and_matches_where_it_gains_more() -> None:
+    generator = torch.Generator().manual_seed(0)
+    a = torch.randn(500, 9, generator=generator)
+    near = a.clone()
+    near[:, [0, 1]] = 0.4 * a[:, [0, 1]] + 0.6 * a[:, [1, 0]]  # two units mostly swapped: a small gain
+    swapped, gain = match_units([a], [near])
+    kept, identity = match_units([a], [near], margin=gain - identity_of(a, near) + 1e-6)
+    assert not torch.equal(swapped, torch.arange(9)) and torch.equal(kept, torch.arange(9))
+    assert identity == pytest.approx(identity_of(a, near))
+    shuffle = torch.randperm(9, generator=generator)  # a real shuffle gains far more than 0.3
+    perm, _ = match_units([a], [a[:, shuffle]], margin=0.3)
+    assert torch.equal(shuffle[perm], torch.arange(9))
+    assert match_units([a], [near], margin=0.0)[0].tolist() == swapped.tolist()  # 0: the matching
+
+
+def identity_of(a: torch.Tensor, b: torch.Tensor) -> float:
+    """The mean correlation of each unit of ``a`` with the same unit of ``b``."""
+    a, b = a - a.mean(0), b - b.mean(0)
+    return float(((a * b).sum(0) / (a.norm(dim=0) * b.norm(dim=0))).mean())
+
+
+@settings(max_examples=10, deadline=None)
+@given(case=cases)
+def test_permuted_copies_merge_back_under_the_largest_margin_a_robot_would_use(case: dict) -> None:  # type: ignore[type-arg]
+    core, spec, theta, copies, probes = permuted_copies(case)
+    for merger in (activation_match, regmean):
+        result = merger(spec, copies, probes=probes, margin=0.15)
+        assert output_gap(core, result.params, theta) < TOLERANCE, merger.__name__
+
+
+def test_a_margin_keeps_a_robot_s_update_in_place_when_the_anchor_is_untrained() -> None:
+    """The case the margin is for: an update trained a little from a random broadcast. Matching
+    moves some of its units; a margin of 1 (more than any gain) keeps every one, so the aligned
+    update is the update itself."""
+    core = small_core("lstm", 1, False, 0)
+    spec, anchor = core.permutation_spec(), core.state_dict()
+    update = {k: v + 0.3 * torch.randn_like(v) for k, v in anchor.items()}
+    probe = probe_of(core, 0)
+    kept = align_to_anchor(spec, update, anchor, probe, margin=1.0)
+    assert all(torch.equal(kept.params[k], update[k]) for k in update)
+    assert all(torch.equal(p, torch.arange(len(p))) for p in kept.perms.values())
+
+
 def test_regmean_with_plain_least_squares_recovers_a_map_each_robot_saw_in_part() -> None:
     """Two robots fit y = W x on inputs that span different halves of x: each fit is wrong off its
     half, their mean is wrong everywhere, the least-squares merge of the two on their Grams is W."""

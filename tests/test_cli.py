@@ -154,7 +154,8 @@ def test_help_groups_the_options_and_lists_every_benchmarks_presets(capsys) -> N
 
 
 def test_alignment_switches_and_the_server_mixing_step() -> None:
-    """--no-align-skip, --no-guard, --soft-merge, --round-anchor and --server-mix set what they say;
+    """--no-align-skip, --no-guard, --soft-merge, --match-margin, --round-anchor and --server-mix set
+    what they say;
     --server-mix is FedAvgM with momentum 0, and --round-anchor fresh needs server-side alignment."""
     plain = _config("--benchmark", "digits")
     assert (plain.align.skip_matched, plain.align.guard, plain.align.hard, plain.round_anchor) == (
@@ -163,6 +164,10 @@ def test_alignment_switches_and_the_server_mixing_step() -> None:
     switched = _config("--benchmark", "digits", "--no-align-skip", "--no-guard", "--soft-merge")
     assert (switched.align.skip_matched, switched.align.guard, switched.align.hard) == (False, False, False)
     assert switched.round_align.guard is False  # the rounds' alignment takes them too
+    margin = _config("--benchmark", "digits", "--match-margin", "0.05")
+    assert (plain.align.match_margin, margin.round_align.match_margin) == (0.0, 0.05)
+    with pytest.raises(SystemExit, match=r"match_margin is a gain in mean correlation, in \[0, 2\]"):
+        _config("--benchmark", "digits", "--match-margin", "-1")
     fresh = _config("--benchmark", "digits", "--align-objective", "weights", "--round-anchor", "fresh")
     assert fresh.round_anchor == "fresh" and not fresh.align_on_robot
     with pytest.raises(SystemExit, match="needs --align-objective weights"):
