@@ -174,6 +174,8 @@ def test_the_server_takes_the_fleet_s_widths_and_tasks_from_its_nodes_and_refuse
     wide = {0: infos[0], 1: RobotInfo(7, 2, ("lift_1",), 10)}
     with pytest.raises(ValueError, match=r"widths \{0: \(5, 2\), 1: \(7, 2\)\}.*--obs-keys"):
         fleet_on_nodes(server, wide, RunStore(tmp_path / "other"), settings)
+    with pytest.raises(RuntimeError, match=r"robots \[1\] did not answer the query"):
+        fleet_on_nodes(server, {0: infos[0]}, RunStore(tmp_path / "none"), settings)
     twice = {0: infos[0], 1: RobotInfo(5, 2, ("lift_0",), 10)}
     with pytest.raises(DatasetError, match=r"tasks \['lift_0', 'lift_0'\].*rename"):
         fleet_on_nodes(server, twice, RunStore(tmp_path / "third"), settings)

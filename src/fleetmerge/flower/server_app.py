@@ -248,6 +248,12 @@ def fleet_on_nodes(
     saved = store.record(name)
     if saved is None:
         robots = range(benchmark.robots)
+        missing = [i for i in robots if i not in infos]
+        if missing:
+            raise RuntimeError(
+                f"robots {missing} did not answer the query, and a fleet on the robots takes its policy's "
+                "widths from every robot's file: start their SuperNodes and submit the run again"
+            )
         widths = {(infos[i].obs_dim, infos[i].action_dim) for i in robots}
         if len(widths) > 1:
             each = {i: (infos[i].obs_dim, infos[i].action_dim) for i in robots}
