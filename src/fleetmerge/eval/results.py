@@ -110,6 +110,8 @@ def _align_variants(c: dict[str, Any]) -> list[str]:
             labels.append(label)
     if c.get("round_anchor", "broadcast") != "broadcast":
         labels.append(f"round anchor {c['round_anchor']}")
+    if align.get("match_margin", 0.0):  # the probe mergers' margin (older runs: none)
+        labels.append(f"match margin {align['match_margin']:g}")
     return labels
 
 
