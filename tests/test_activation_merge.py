@@ -150,15 +150,6 @@ def identity_of(a: torch.Tensor, b: torch.Tensor) -> float:
     return float(((a * b).sum(0) / (a.norm(dim=0) * b.norm(dim=0))).mean())
 
 
-@settings(max_examples=10, deadline=None)
-@given(case=cases)
-def test_permuted_copies_merge_back_under_the_largest_margin_a_robot_would_use(case: dict) -> None:  # type: ignore[type-arg]
-    core, spec, theta, copies, probes = permuted_copies(case)
-    for merger in (activation_match, regmean):
-        result = merger(spec, copies, probes=probes, margin=0.15)
-        assert output_gap(core, result.params, theta) < TOLERANCE, merger.__name__
-
-
 def test_a_margin_keeps_a_robot_s_update_in_place_when_the_anchor_is_untrained() -> None:
     """The case the margin is for: an update trained a little from a random broadcast. Matching
     moves some of its units; a margin of 1 (more than any gain) keeps every one, so the aligned

@@ -28,7 +28,7 @@ def test_every_fleetmerge_run_line_of_the_readme_parses_to_a_configuration(
     import shlex
 
     from fleetmerge.cli.main import build_parser, config_from_args
-    from test_own_data import _robomimic_file
+    from robomimic_files import robomimic_file
 
     text = (ROOT / "README.md").read_text().replace("\\\n", " ")
     lines = [line.split("#")[0] for line in text.splitlines() if line.startswith("fleetmerge run")]
@@ -36,7 +36,7 @@ def test_every_fleetmerge_run_line_of_the_readme_parses_to_a_configuration(
     monkeypatch.chdir(tmp_path)  # the README's own demonstrations (--data demos/): two robots' files
     (tmp_path / "demos").mkdir()
     for robot in range(2):
-        _robomimic_file(tmp_path / "demos" / f"robot_{robot}.hdf5", robot)
+        robomimic_file(tmp_path / "demos" / f"robot_{robot}.hdf5", robot)
     for line in lines:
         args = build_parser().parse_args(shlex.split(line)[1:])
         if not args.resume:
