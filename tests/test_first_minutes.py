@@ -77,6 +77,9 @@ def test_the_reading_names_the_page_where_one_shot_alignment_does_not_pay() -> N
     assert "here aligning does not lift it" in text and "docs/results/alignment.md" in text
     assert "25% of joint training's 0.400" in text
     assert "FedAvg, FLEET-MERGE score alike on every seed" in text
+    with_regmean = {**summary["methods"], "regmean": {**method, "score_mean": 0.3}}
+    text = " ".join(reading({**summary, "methods": with_regmean}))
+    assert "the best merge (RegMean) scores 0.300: 75% of joint" in text  # a probe merger counts
 
 
 def test_report_and_results_show_what_an_unfinished_run_has_finished(

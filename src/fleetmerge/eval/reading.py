@@ -17,7 +17,17 @@ ALIGNMENT_PAGE = "docs/results/alignment.md"
 """The page that measures where alignment pays (named where a run cannot show it)."""
 
 ALIGNERS = ("fleet_merge", "git_rebasin")
-NAMES = {"fleet_merge": "FLEET-MERGE", "git_rebasin": "Git Re-Basin", "fedavg": "FedAvg"}
+PROBE_MERGERS = ("activation_match", "regmean", "zip_merge", "fleet_merge_regmean")
+"""The mergers that read each robot's data (opt-in): they count among the merges a run compares."""
+NAMES = {
+    "fleet_merge": "FLEET-MERGE",
+    "git_rebasin": "Git Re-Basin",
+    "fedavg": "FedAvg",
+    "activation_match": "activation matching",
+    "regmean": "RegMean",
+    "zip_merge": "the zip",
+    "fleet_merge_regmean": "FLEET-MERGE + RegMean",
+}
 
 
 def reading(summary: Mapping[str, Any]) -> list[str]:
@@ -33,8 +43,9 @@ def reading(summary: Mapping[str, Any]) -> list[str]:
     ]
     mean = {name: float(m["score_mean"]) for name, m in methods.items()}
     iterative = [m for m in ("fedavg", *ALIGNERS) if m in mean]
-    if iterative and "joint" in mean and mean["joint"] > 0:
-        best = max(iterative, key=lambda m: mean[m])
+    merges = [*iterative, *(m for m in PROBE_MERGERS if m in mean)]
+    if merges and "joint" in mean and mean["joint"] > 0:
+        best = max(merges, key=lambda m: mean[m])
         lines.append(
             f"Merging every round, the best merge ({NAMES[best]}) scores {mean[best]:.3f}: "
             f"{mean[best] / mean['joint']:.0%} of joint training's {mean['joint']:.3f}, without pooling "
@@ -51,7 +62,7 @@ def _one_shot(mean: Mapping[str, float]) -> list[str]:
     """Policies trained apart and merged once: does aligning lift the merge above averaging?"""
     if "oneshot_fedavg" not in mean:
         return []
-    aligned = [m for m in ALIGNERS if f"oneshot_{m}" in mean]
+    aligned = [m for m in (*ALIGNERS, *PROBE_MERGERS) if f"oneshot_{m}" in mean]
     if not aligned:
         return []
     best = max(aligned, key=lambda m: mean[f"oneshot_{m}"])
