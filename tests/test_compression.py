@@ -4,7 +4,7 @@ rounds under every codec, and a resume that keeps the robots' residuals."""
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -21,6 +21,7 @@ from fleetmerge.comm.channel import Channel, applied, difference
 from fleetmerge.comm.codec import MalformedPayload, decode, encode, payload_bytes, roundtrip
 from fleetmerge.comm.settings import Compression
 from fleetmerge.fleet.config import FleetConfig
+from fleetmerge.fleet.robot import Update
 from fleetmerge.runs.run import run_fleet
 from small_cores import gram_updates
 from tiny import TINY_FLEET
@@ -118,14 +119,6 @@ def test_a_topk_index_outside_the_entry_is_refused() -> None:
         decode(payload, compression, _model(1))
 
 
-@dataclass
-class _Update:
-    robot: int
-    params: dict[str, torch.Tensor]
-    num_samples: int = 1
-    metrics: dict[str, float] = field(default_factory=dict)
-
-
 def _quadratic(
     compression: Compression | None, rounds: int, fraction_seed: int | None = None
 ) -> dict[str, torch.Tensor]:
@@ -141,7 +134,7 @@ def _quadratic(
         )
         b = channel.down(r, theta, chosen)[0] if compression else theta
         lr = 0.5 / (1 + r / 5)
-        updates = [_Update(i, {k: b[k] - lr * (b[k] - optima[i][k]) for k in b}) for i in chosen]
+        updates = [Update(i, {k: b[k] - lr * (b[k] - optima[i][k]) for k in b}, 1) for i in chosen]
         if compression:
             updates = channel.up(updates, b)[0]
         mean = {k: torch.stack([u.params[k] for u in updates]).mean(0) for k in b}

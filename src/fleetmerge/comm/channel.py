@@ -125,7 +125,9 @@ class Channel:
         return self.broadcast, total
 
     def up(self, updates: Sequence[Any], reference: Mapping[str, torch.Tensor]) -> tuple[list[Any], int]:
-        """The robots' ``updates`` as the server decodes them, and the bytes they took."""
+        """The robots' ``updates`` as the server decodes them, and the bytes they took. An update
+        is a ``fleetmerge.fleet.robot.Update``: its ``robot``, its ``params`` and its ``grams`` (RegMean's
+        Gram matrices, empty for every other merger), which travel as float32."""
         out, total = [], 0
         for update in updates:
             payload, residual = robot_encode(
@@ -135,9 +137,7 @@ class Channel:
                 self.residuals[update.robot] = residual
             total += payload_bytes(payload)
             decoded = server_decode(payload, reference, self.compression)
-            grams = getattr(update, "grams", None)  # RegMean's round; any update with weights travels
-            extra = {"grams": compact_grams(grams)} if grams else {}
-            out.append(replace(update, params=decoded, **extra))
+            out.append(replace(update, params=decoded, grams=compact_grams(update.grams)))
         return out, total
 
     def forget(self) -> None:
