@@ -6,7 +6,7 @@ from __future__ import annotations
 import glob
 from pathlib import Path
 
-__all__ = ["data_files"]
+__all__ = ["data_files", "source_stamp"]
 
 
 def _lerobot(path: Path) -> bool:
@@ -47,3 +47,12 @@ def data_files(data: str) -> list[Path]:
             f"--data names files with the same name {[f.name for f in files]}: tasks are named by file"
         )
     return files
+
+
+def source_stamp(path: Path) -> dict[str, object]:
+    """What names a source's prepared copy: its path, and the size and time of every file in it (a
+    file, or a LeRobot dataset folder); a source that changed on disk is read again."""
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    stats = [(f.name if f == path else str(f.relative_to(path)), f.stat().st_size, f.stat().st_mtime_ns)
+             for f in files]  # fmt: skip
+    return {"source": str(path.resolve()), "files": stats}

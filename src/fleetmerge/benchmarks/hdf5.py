@@ -30,7 +30,7 @@ from typing import ClassVar, Literal
 import numpy as np
 import torch
 
-from fleetmerge.benchmarks.files import data_files
+from fleetmerge.benchmarks.files import data_files, source_stamp
 from fleetmerge.data import (
     DatasetError,
     Episode,
@@ -51,14 +51,6 @@ ON_ROBOTS = (
     "SuperNode names its own with --node-config 'dataset=\"FILE\" robot=I', docs/flower.md); to run "
     "it here, give the files with --data DIR or --data a.hdf5,b.hdf5"
 )
-
-
-def _stamp(path: Path) -> dict[str, object]:
-    """What names a source's cached copy: its path, and the size and time of every file in it."""
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    stats = [(f.name if f == path else str(f.relative_to(path)), f.stat().st_size, f.stat().st_mtime_ns)
-             for f in files]  # fmt: skip
-    return {"source": str(path.resolve()), "files": stats}
 
 
 @dataclass(frozen=True)
@@ -260,7 +252,7 @@ class HDF5Fleet:
     def prepare(self, cache_dir: Path, seed: int) -> FleetData:
         if self.on_robots:
             raise ValueError(ON_ROBOTS)
-        stamps = [_stamp(source.path) for source in self._sources]
+        stamps = [source_stamp(source.path) for source in self._sources]
         params: dict[str, object] = {"sources": stamps, "obs_keys": self.obs_keys,
                   "filter_key": self.filter_key, "valid_filter": self.valid_filter,
                   "valid_fraction": self.valid_fraction}  # fmt: skip

@@ -85,6 +85,7 @@ class NodeData:
 
 def node_data(context: Context, settings: FlowerSettings | None) -> NodeData:
     """The node's data from its node config (``dataset``+``robot``, or ``partition-id``)."""
+    from fleetmerge.benchmarks.files import source_stamp
     from fleetmerge.benchmarks.hdf5 import HDF5Fleet
     from fleetmerge.benchmarks.registry import make_benchmark
     from fleetmerge.data.cache import default_cache
@@ -106,7 +107,7 @@ def node_data(context: Context, settings: FlowerSettings | None) -> NodeData:
         key: tuple[Any, ...] = (
             "node",
             str(path),
-            source_stamp(path),
+            json.dumps(source_stamp(path)),
             robot,
             str(cache),
             settings.seed,
@@ -143,12 +144,6 @@ def file_stamp(path: Path) -> tuple[int, int]:
     """A file's modification time and size: a dataset that changed on disk is read again."""
     stat = path.stat()
     return stat.st_mtime_ns, stat.st_size
-
-
-def source_stamp(path: Path) -> tuple[tuple[str, int, int], ...]:
-    """:func:`file_stamp` of a file, or of every file in a dataset folder (a LeRobot dataset)."""
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    return tuple((str(f), *file_stamp(f)) for f in files)
 
 
 def load_robot(data: NodeData, config: ConfigRecord, device: torch.device) -> Robot:
