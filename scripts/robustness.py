@@ -305,12 +305,13 @@ def command_direction(args: argparse.Namespace) -> int:
     from fleetmerge.benchmarks.presets import resolve_config
     from fleetmerge.benchmarks.registry import make_benchmark
 
-    root, cache = args.root, args.root / "cache"
-    benchmark = make_benchmark(resolve_config(*PRESET, {"methods": METHODS, "seeds": SEEDS}))
-    for seed in SEEDS:
+    root, cache, seeds = args.root, args.root / "cache", tuple(args.seeds)
+    benchmark = make_benchmark(resolve_config(*PRESET, {"methods": METHODS, "seeds": seeds}))
+    for seed in seeds:
         benchmark.prepare(cache, seed)
-    todo = [c for c in direction_cells() if not (cell_dir(root, c) / "summary.json").exists()]
-    print(f"{len(todo)} of {len(direction_cells())} runs, {args.jobs} at once", file=sys.stderr)
+    every = direction_cells(seeds)
+    todo = [c for c in every if not (cell_dir(root, c) / "summary.json").exists()]
+    print(f"{len(todo)} of {len(every)} runs, {args.jobs} at once", file=sys.stderr)
     run_cells(root, cache, todo, args.jobs)
     return 0
 
@@ -325,7 +326,8 @@ def command_direction_page(args: argparse.Namespace) -> int:
     scores: dict[tuple[str, int, bool], dict[int, float]] = {}
     refused: dict[tuple[str, int, bool], list[int]] = {}
     cosines: dict[tuple[str, int, bool], list[float]] = {}
-    for cell in direction_cells():
+    seeds = tuple(args.seeds)
+    for cell in direction_cells(seeds):
         run = cell_dir(args.root, cell)
         if not (run / "summary.json").exists():
             continue
@@ -349,9 +351,9 @@ def command_direction_page(args: argparse.Namespace) -> int:
 
     def cell_text(key: tuple[str, int, bool]) -> str:
         got = scores.get(key, {})
-        if len(got) < len(SEEDS):
-            return f"({len(got)}/{len(SEEDS)} seeds)"
-        values = [got[s] for s in SEEDS]
+        if len(got) < len(seeds):
+            return f"({len(got)}/{len(seeds)} seeds)"
+        values = [got[s] for s in seeds]
         return f"{np.mean(values):.3f} ± {np.std(values, ddof=1):.3f} ({np.mean(values) / base:.2f}×)"
 
     names = {"none": "clean", "flip": "sign flip", "random": "random weights", "labels": "wrong labels"}
@@ -363,7 +365,7 @@ def command_direction_page(args: argparse.Namespace) -> int:
         "`docs/robustness-plan.md`, 'The direction screen', written before these runs). Do not edit by hand.",
         "",
         f"Fleet: {FLEET_TEXT['digits']}, FedAvg rounds from a shared start, seeds "
-        f"{', '.join(map(str, SEEDS))}. *Defaults*: the mean with the default screens (the update bound "
+        f"{', '.join(map(str, seeds))}. *Defaults*: the mean with the default screens (the update bound "
         "included). *+ direction*: the same with `--direction-screen`, which refuses an update whose change "
         "from the broadcast model has a negative cosine with the round's coordinate-wise median change. "
         f"Each cell: mean ± sample std (ddof 1) over the seeds, and its ratio to the clean fleet's mean "
@@ -376,7 +378,7 @@ def command_direction_page(args: argparse.Namespace) -> int:
     ]
     for attack, bad in DIRECTION_ROWS:
         off, on = scores.get((attack, bad, False), {}), scores.get((attack, bad, True), {})
-        both = [s for s in SEEDS if s in off and s in on]
+        both = [s for s in seeds if s in off and s in on]
         diff = "—"
         if len(both) >= 2:
             p = paired_difference([on[s] for s in both], [off[s] for s in both])
@@ -397,11 +399,17 @@ def command_direction_page(args: argparse.Namespace) -> int:
                 f"{sent} flipped updates (rounds 1 on; round 0's are honest: the flip needs the round "
                 "before's model). The rest passed with a non-negative cosine.",
             ]
+    spread = (
+        f"With {len(seeds)} seeds the intervals are wide (the project asks 5 where two methods are "
+        "compared; `docs/robustness-plan.md` says why this grid began with 3). "
+        if len(seeds) < 5
+        else f"{len(seeds)} seeds, paired seed by seed (seeds 3 and 4 were added after the first three; "
+        "`docs/robustness-plan.md` says when). "
+    )
     lines += [
         "",
-        "With 3 seeds the intervals are wide (the project asks 5 where two methods are compared; "
-        "`docs/robustness-plan.md` says why this grid has 3). The threshold (a negative cosine) was fixed "
-        "before any run; nothing was tuned on these seeds.",
+        spread + "The threshold (a negative cosine) was fixed before any run; nothing was tuned on these "
+        "seeds.",
     ]
     text = "\n".join(lines) + "\n"
     if args.out:
@@ -746,9 +754,11 @@ def main() -> int:
     direction = sub.add_parser("direction", help="the direction screen's runs (docs/robustness-plan.md)")
     direction.add_argument("--root", type=Path, required=True)
     direction.add_argument("--jobs", type=int, default=1)
+    direction.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     dpage = sub.add_parser("direction-page", help="the direction screen's page from its runs")
     dpage.add_argument("--root", type=Path, required=True)
     dpage.add_argument("--out", type=Path)
+    dpage.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     args = parser.parse_args()
     commands = {"run": command_run, "page": command_page, "validate": command_validate,
                 "validate-page": command_validate_page, "direction": command_direction,
