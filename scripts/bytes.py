@@ -68,27 +68,42 @@ def seed_bytes(run_dir: Path, method: str) -> dict[int, tuple[int, int]]:
     return out
 
 
-def load(run_dir: Path) -> dict[str, Any]:
-    """One codec's run: its label, seeds, FedAvg's scores and bytes by seed, joint's if it has it."""
+def load(spec: str) -> dict[str, Any]:
+    """One run, ``DIR`` (its FedAvg) or ``DIR:METHOD``: its label, seeds, the method's scores and
+    bytes by seed, and joint training's result if the run has it. A run of another method or
+    schedule than the grid's is labelled with them."""
+    path, _, method = spec.partition(":") if ":" in Path(spec).name else (spec, "", "")
+    run_dir, method = Path(path), method or "fedavg"
     summary = json.loads((run_dir / "summary.json").read_text())
     config = json.loads((run_dir / "config.json").read_text())["config"]
     compress = config.get("compress", {})
     label = compress.get("codec", "none")
     if label == "topk":
         label = f"topk {compress['topk']:g}"
+    schedule = (int(config["rounds"]), int(config["local_steps"]))
+    if method != "fedavg" or schedule != (2000, 1):
+        label = f"{method}, {schedule[0]} × {schedule[1]}, {config.get('start', 'shared')} start, {label}"
     seeds = list(config["seeds"])
-    fedavg = summary["methods"]["fedavg"]
-    by_seed = seed_bytes(run_dir, "fedavg")
+    if method not in summary["methods"]:
+        raise SystemExit(f"{run_dir} has no {method} result; its methods: {sorted(summary['methods'])}")
+    result = summary["methods"][method]
+    by_seed = seed_bytes(run_dir, method)
     missing = [s for s in seeds if s not in by_seed]
     if missing:
         raise SystemExit(
-            f"{run_dir}: metrics.jsonl has no fedavg rounds of seeds {missing}; rerun it with --resume"
+            f"{run_dir}: metrics.jsonl has no {method} rounds of seeds {missing}; rerun it with --resume"
         )
     return {
-        "name": run_dir.name, "label": label, "seeds": seeds, "scores": list(fedavg["per_seed"]),
+        "name": run_dir.name, "label": label, "seeds": seeds, "scores": list(result["per_seed"]),
         "up": [by_seed[s][0] for s in seeds], "down": [by_seed[s][1] for s in seeds],
-        "joint": summary["methods"].get("joint"),
+        "joint": summary["methods"].get("joint"), "grid": method == "fedavg" and schedule == (2000, 1),
     }  # fmt: skip
+
+
+def joint_of(run: dict[str, Any], joint: float) -> float:
+    """The joint training ``run`` is measured against: its own where it has it (a run of another
+    schedule scores with its own evaluation episodes), else the uncompressed grid run's."""
+    return float(np.mean(run["joint"]["per_seed"])) if run["joint"] is not None else joint
 
 
 def rows_of(runs: list[dict[str, Any]], joint: float, base: dict[str, Any]) -> list[list[str]]:
@@ -105,7 +120,7 @@ def rows_of(runs: list[dict[str, Any]], joint: float, base: dict[str, Any]) -> l
                 raise SystemExit(f"{r['name']} has seeds {r['seeds']}, the uncompressed run {base['seeds']}")
             d = paired_difference(r["scores"], base["scores"])
             diff = f"{signed(d.mean)} [{signed(d.low)}, {signed(d.high)}]"
-        share, fewer = scores.mean() / joint, base_total / total.mean()
+        share, fewer = scores.mean() / joint_of(r, joint), base_total / total.mean()
         met = share >= TARGET_SHARE and total.mean() <= TARGET_BYTES * base_total
         up, down = format_bytes(float(np.mean(r["up"]))), format_bytes(float(np.mean(r["down"])))
         rows.append([
@@ -122,15 +137,16 @@ def verdict(runs: list[dict[str, Any]], joint: float, base: dict[str, Any]) -> l
     def fewer(r: dict[str, Any]) -> float:
         return base_total / float(np.mean(np.add(r["up"], r["down"])))
 
-    skilled = [r for r in runs if np.mean(r["scores"]) >= TARGET_SHARE * joint]
+    skilled = [r for r in runs if np.mean(r["scores"]) >= TARGET_SHARE * joint_of(r, joint)]
     lean = [r for r in runs if fewer(r) >= 1 / TARGET_BYTES]
     both = [r for r in skilled if r in lean]
     said = ", ".join(f"`{r['label']}` (1/{fewer(r):.1f} of the bytes)" for r in skilled) or "none"
     lean_said = (
-        ", ".join(f"`{r['label']}` ({np.mean(r['scores']) / joint:.2f} × joint)" for r in lean) or "none"
+        ", ".join(f"`{r['label']}` ({np.mean(r['scores']) / joint_of(r, joint):.2f} × joint)" for r in lean)
+        or "none"
     )
     names = ", ".join("`" + r["label"] + "`" for r in both)
-    met = f"**Met** by {names}." if both else "**Not met**: no codec run does both."
+    met = f"**Met** by {names}." if both else "**Not met**: no run does both."
     return [
         f"Target: {met} At ≥ {TARGET_SHARE} × joint: {said}. At ≤ 1/{round(1 / TARGET_BYTES)} of the "
         f"uncompressed bytes: {lean_said}."
@@ -148,7 +164,7 @@ def plot(runs: list[dict[str, Any]], joint: float, pooled: float, path: Path) ->
     for i, r in enumerate(runs):
         total = np.add(r["up"], r["down"])
         ax.errorbar(total.mean(), np.mean(r["scores"]), yerr=np.std(r["scores"], ddof=1), fmt="o", capsize=3,
-                    color=f"C{i}", label=f"FedAvg, {r['label']}")  # fmt: skip
+                    color=f"C{i}", label=f"FedAvg, {r['label']}" if r["grid"] else r["label"])  # fmt: skip
     ax.axhline(joint, color="gray", linestyle="--", linewidth=1)
     ax.annotate("joint", (0.01, joint), xycoords=("axes fraction", "data"), fontsize=7, va="bottom")
     ax.axhline(TARGET_SHARE * joint, color="gray", linestyle=":", linewidth=1)
@@ -167,7 +183,7 @@ def plot(runs: list[dict[str, Any]], joint: float, pooled: float, path: Path) ->
 
 
 def page(args: argparse.Namespace) -> int:
-    runs = [load(Path(r)) for r in args.runs]
+    runs = [load(r) for r in args.runs]
     base = next((r for r in runs if r["label"] == "none"), None)
     if base is None or base["joint"] is None:
         raise SystemExit("the first run must be the uncompressed one, with joint training (bytes-mt10-none)")
@@ -202,7 +218,10 @@ def page(args: argparse.Namespace) -> int:
         "robots' updates; down: the broadcasts), as the rounds recorded them. *Fewer bytes* is the "
         "uncompressed run's total over the codec's. The difference is the codec's score less the "
         "uncompressed run's, paired by seed, with a 95 % t interval (sample std, ddof 1). *Target*: "
-        f"≥ {TARGET_SHARE} × joint with ≤ 1/{round(1 / TARGET_BYTES)} of the uncompressed bytes.",
+        f"≥ {TARGET_SHARE} × joint with ≤ 1/{round(1 / TARGET_BYTES)} of the uncompressed bytes. A row "
+        "named with another merger and schedule is that method of another run on the same seeds "
+        "(`DIR:METHOD`; `docs/bytes-plan.md` says why it is here), scored against its own run's joint "
+        "training (20 evaluation episodes per task) and paired with the uncompressed FedAvg rounds.",
         "",
         table := markdown_table(header, rows_of(runs, joint, base)),
         "",
