@@ -74,6 +74,9 @@ def test_flower_simulate_matches_fleetmerge_run(tmp_path: Path) -> None:
     assert weights < sent < 1.05 * weights
     for name in ("config.json", "metrics.jsonl", "report.md", "plots/scores.png", "plots/rounds.png"):
         assert (tmp_path / "flower" / name).exists(), name
+    for engine in ("flower", "inproc"):  # each round records its robots' own seconds apart from its wall time
+        record = RunStore(tmp_path / engine).record("seed_0/fleet_merge/round_0001")
+        assert record is not None and 0 < record["time/robot_max_s"] <= record["time/robots_s"], engine
     merged = RunStore(tmp_path / "flower").params("seed_0/fleet_merge/round_0001")
     local = RunStore(tmp_path / "inproc").params("seed_0/fleet_merge/round_0001")
     assert merged.keys() == local.keys()

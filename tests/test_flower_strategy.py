@@ -385,3 +385,34 @@ def test_the_direction_screen_refuses_a_flipped_reply_on_flower(core: RecurrentC
     assert strategy.current is not None
     assert "robot 2: its change points away" in strategy.current.record["rejected"][0]["reason"]
     assert strategy.current.record["screen/min_cosine"] < 0
+
+
+def test_the_round_record_holds_the_robots_own_seconds_apart_from_the_round(core: RecurrentCore) -> None:
+    strategy, anchor = _strategy(core), _anchor(core)
+    sent = _round(strategy, anchor)
+    replies = [
+        Message(update_to_content(Update(robot, anchor, 10, {"robot/seconds": s})), reply_to=sent[node])
+        for node, robot, s in ((101, 0, 0.25), (102, 1, 0.5), (103, 2, 1.0))
+    ]
+    strategy.aggregate_train(1, replies)
+    assert strategy.current is not None
+    record = strategy.current.record
+    assert record["time/robots_s"] == pytest.approx(1.75) and record["time/robot_max_s"] == pytest.approx(1.0)
+
+
+def test_the_simulation_server_looks_for_replies_every_few_milliseconds() -> None:
+    from flwr.superlink.grid import InMemoryGrid
+
+    from fleetmerge.flower.server_app import REPLY_POLL_S, prompt_replies
+
+    class NoState:  # the grid only asks its factory for a state when it is built
+        def state(self) -> None:
+            return None
+
+    grid = InMemoryGrid(NoState())  # type: ignore[arg-type]
+    assert grid.pull_interval == 0.1  # Flower's own: half of it, on average, after a round's last reply
+    prompt_replies(grid)
+    assert grid.pull_interval == REPLY_POLL_S < 0.01
+    slow = FakeGrid([101])  # a deployment's grid keeps Flower's interval
+    prompt_replies(slow)  # type: ignore[arg-type]
+    assert not hasattr(slow, "pull_interval") or slow.pull_interval != REPLY_POLL_S

@@ -74,7 +74,8 @@ def round_record(
     sent: int | None = None,
     received: int | None = None,
 ) -> dict[str, Any]:
-    """The per-round metrics every fleet loop records: who took part, rejections, bytes, alignment.
+    """The per-round metrics every fleet loop records: who took part, rejections, bytes, alignment,
+    and the robots' own seconds (``time/robots_s``, their sum; ``time/robot_max_s``, the slowest).
 
     ``sent`` and ``received``: the models that went down and came up (default: one per chosen
     robot and one per update; on Flower, the robots that were connected and the replies without
@@ -91,6 +92,9 @@ def round_record(
         values = [u.metrics[key] for u in updates if key in u.metrics]
         if values:
             record[key] = sum(values) / len(values)
+    seconds = [float(u.metrics["robot/seconds"]) for u in updates if "robot/seconds" in u.metrics]
+    if seconds:  # the robots' own time in the round: the rest of its wall time is the fleet's
+        record["time/robots_s"], record["time/robot_max_s"] = sum(seconds), max(seconds)
     if "moved_fraction" in result.info:  # the server's alignment (an independent start's round 0)
         record["align/moved_fraction"] = result.info["moved_fraction"]
     if "min_cosine" in result.info:  # the direction screen's closest call

@@ -467,6 +467,22 @@ def finish(settings: FlowerSettings, store: RunStore, evaluator: Scores, params:
     return record
 
 
+REPLY_POLL_S = 0.005
+"""How often the simulation's server looks for the robots' replies (Flower's in-memory grid looks
+every 0.1 s, so a round waited half of that on average for its last reply). The replies arrive in
+this process, so a look is a lookup in the in-memory state; measured by ``perf/flower_overhead.py
+--hops`` (``docs/results/flower_overhead.md``). A deployment's grid talks to the SuperLink over the
+network and keeps Flower's interval."""
+
+
+def prompt_replies(grid: Grid) -> None:
+    """Look for replies every :data:`REPLY_POLL_S` on the simulation's in-memory grid."""
+    from flwr.superlink.grid import InMemoryGrid
+
+    if isinstance(grid, InMemoryGrid):
+        grid.pull_interval = min(grid.pull_interval, REPLY_POLL_S)
+
+
 def make_server_app(settings: FlowerSettings | None = None) -> ServerApp:
     """A ``ServerApp``; ``settings=None`` reads them from the run config (deployment)."""
     app = ServerApp()
@@ -474,6 +490,7 @@ def make_server_app(settings: FlowerSettings | None = None) -> ServerApp:
     @app.main()
     def _main(grid: Grid, context: Context) -> None:
         if settings is not None:  # simulate_fleet writes the run's files itself
+            prompt_replies(grid)
             run_server(grid, settings)
             return
         deployed = FlowerSettings.from_user_config(context.run_config)
