@@ -100,10 +100,10 @@ class Hops:
 
         def on_push(push: Callable[..., Any]) -> Callable[..., Any]:
             def wrapped(grid_: Any, messages: Any) -> Any:
-                messages = list(messages)
+                messages, pushed = list(messages), time.time()  # before: a node may take one at once
                 ids = list(push(grid_, messages))
                 if any(m.metadata.message_type == "train" for m in messages):
-                    events.append(("push", time.time(), tuple(ids)))
+                    events.append(("push", pushed, tuple(ids)))
                 return ids
 
             return wrapped
