@@ -8,10 +8,10 @@ robots' own seconds in it (``time/robots_s`` and ``time/robot_max_s`` of the rou
 robot step itself), so that what the engine adds is told apart from slower robots.
 
 ``--hops`` also times every train message's path through Flower's engine (wrapping, in this process
-only, Flower 1.42's in-memory grid and Ray backend, and the ClientApp in the actors): the wait
-before a node's message is picked up (the engine's 0.1 s poll, and a free actor), Ray's dispatch,
-the ClientApp's handler, Ray's return, and the server's wait for the last reply (its 0.1 s poll).
-Prints a table and one JSON line per local-step count.
+only, Flower 1.42's in-memory grid and Ray backend, fleetmerge's grid and the ClientApp in the
+actors): the wait before a node's message is picked up (the engine's 0.1 s poll, and a free actor),
+Ray's dispatch, the ClientApp's handler, Ray's return, and the server's wait for the last reply (its
+``--reply-poll``). Prints a table and one JSON line per setting; ``--write-md`` writes the page.
 
     python perf/flower_overhead.py --robots 3 --rounds 6 --local-steps 1,5,20,50 --hops
 """
@@ -19,6 +19,7 @@ Prints a table and one JSON line per local-step count.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -33,7 +34,7 @@ import torch
 from fleetmerge.benchmarks.presets import resolve_config
 from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.fleet.store import RunStore
-from fleetmerge.flower import server_app
+from fleetmerge.flower.server_app import SIMULATED_REPLY_POLL_S
 from fleetmerge.flower.simulation import simulate_fleet
 from fleetmerge.runs.run import run_fleet
 
@@ -95,6 +96,7 @@ class Hops:
         import flwr.superlink.grid.inmemory_grid as grid
 
         import fleetmerge.flower.client_app as client_app
+        import fleetmerge.flower.server_app as server_app
 
         events, log = self.events, str(self.log)
 
@@ -130,7 +132,7 @@ class Hops:
             return lambda settings=None: TimedApp(make(settings), log)
 
         self.patch(grid.InMemoryGrid, "push_messages", on_push)
-        self.patch(grid.InMemoryGrid, "send_and_receive", on_receive)
+        self.patch(server_app.PromptGrid, "send_and_receive", on_receive)
         self.patch(raybackend.RayBackend, "process_message", on_process)
         self.patch(client_app, "make_client_app", on_make)
         return self
@@ -169,34 +171,85 @@ class Hops:
         return {h: round(statistics.median(v), 4) for h, v in hops.items() if v}
 
 
-def measure(args: argparse.Namespace, steps: int) -> dict[str, object]:
-    """Both engines at ``steps`` local steps a round, one after the other."""
-    overrides = {"robots": args.robots, "rounds": args.rounds, "local_steps": steps,
-                 "seeds": (0,), "methods": (args.method,), "device": "cpu", "eval_every": 10**6}  # fmt: skip
-    config = resolve_config("digits", "smoke", overrides)
+def measure(args: argparse.Namespace, steps: int, poll: float) -> dict[str, object]:
+    """Both engines at ``steps`` local steps a round, one after the other; the Flower server looks
+    for replies every ``poll`` seconds."""
+    config = resolve_config("digits", "smoke", overrides(args, steps))
     with tempfile.TemporaryDirectory() as tmp:
         root, cache = Path(tmp), Path(args.cache) if args.cache else Path(tmp) / "cache"
         start = time.perf_counter()
         run_fleet(config, make_benchmark(config), root / "inproc", cache_dir=cache)
         inproc_total = time.perf_counter() - start
-        hops = Hops(root / "handled.txt") if args.hops else None
+        hops = Hops(root / "handled.txt") if args.hops else contextlib.nullcontext()
         start = time.perf_counter()
-        if hops is not None:
-            with hops:
-                simulate_fleet(config, make_benchmark(config), root / "flower", cache_dir=cache,
-                               cpus_per_robot=args.cpus_per_robot)  # fmt: skip
-        else:
+        with hops:
             simulate_fleet(config, make_benchmark(config), root / "flower", cache_dir=cache,
-                           cpus_per_robot=args.cpus_per_robot)  # fmt: skip
+                           cpus_per_robot=args.cpus_per_robot, reply_poll=poll)  # fmt: skip
         flower_total = time.perf_counter() - start
         ours = round_records(root / "inproc", args.method, args.rounds)
         theirs = round_records(root / "flower", args.method, args.rounds)
-        hop_table = hops.table() if hops is not None else {}
+        hop_table = hops.table() if isinstance(hops, Hops) else {}
+    row = compare(args, steps, poll, ours, theirs, "simulation")
+    row |= {"inproc_total_s": round(inproc_total, 1), "flower_total_s": round(flower_total, 1)}
+    if hop_table:
+        row["flower_hops_s"] = hop_table
+    return row
+
+
+def measure_deployed(args: argparse.Namespace, steps: int, polls: list[float]) -> list[dict[str, object]]:
+    """The in-process fleet, then a deployment on loopback (a SuperLink and one SuperNode per robot,
+    TLS and node authentication on: :mod:`fleetmerge.flower.loopback`) running the same rounds once
+    per reply poll in ``polls``."""
+    from fleetmerge.flower import deploy
+    from fleetmerge.flower.loopback import loopback
+    from fleetmerge.flower.settings import FlowerSettings
+
+    config = resolve_config("digits", "smoke", overrides(args, steps))
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        root, cache = Path(tmp), Path(args.cache) if args.cache else Path(tmp) / "cache"
+        run_fleet(config, make_benchmark(config), root / "inproc", cache_dir=cache)
+        ours = round_records(root / "inproc", args.method, args.rounds)
+        with loopback(root / "link", robots=args.robots) as link:
+            for poll in polls:
+                out = root / f"deployed-{poll}"
+                settings = FlowerSettings(config, 0, args.method, str(out), str(cache), reply_poll=poll)
+                app = deploy.write_app(root / f"app-{poll}", settings)
+                deploy.submit_run(app.parent, link.address, link.certs / "ca.crt")
+                store, deadline = RunStore(out), time.monotonic() + args.deployed_timeout
+                while store.record(settings.key(args.method, "flower_result")) is None:
+                    if time.monotonic() > deadline:
+                        tail = (link.root / "superlink.log").read_text()[-2000:]
+                        raise TimeoutError(
+                            f"the deployed run did not finish in {args.deployed_timeout} s:\n{tail}"
+                        )
+                    time.sleep(0.5)
+                rows.append(
+                    compare(args, steps, poll, ours, round_records(out, args.method, args.rounds), "deployed")
+                )
+    return rows
+
+
+def overrides(args: argparse.Namespace, steps: int) -> dict[str, Any]:
+    return {"robots": args.robots, "rounds": args.rounds, "local_steps": steps,
+            "seeds": (0,), "methods": (args.method,), "device": "cpu", "eval_every": 10**6}  # fmt: skip
+
+
+def compare(
+    args: argparse.Namespace,
+    steps: int,
+    poll: float,
+    ours: list[dict[str, Any]],
+    theirs: list[dict[str, Any]],
+    engine: str,
+) -> dict[str, object]:
+    """One row: the in-process rounds (``ours``) against Flower's (``theirs``) on ``engine``."""
     inproc, flower = steady(ours, "wall_s"), steady(theirs, "wall_s")
-    row: dict[str, object] = {
-        "robots": args.robots, "rounds": args.rounds, "local_steps": steps, "method": args.method,
+    return {
+        "engine": engine, "robots": args.robots, "rounds": args.rounds, "local_steps": steps,
+        "method": args.method,
         "threads": args.threads, "cpus_per_robot": args.cpus_per_robot, "load_average": os.getloadavg()[0],
-        "reply_poll_s": server_app.REPLY_POLL_S,
+        "reply_poll_s": poll,
         "inproc_s_per_round": round(inproc, 3), "flower_s_per_round": round(flower, 3),
         "ratio_flower_over_inproc": round(flower / inproc, 2),
         "inproc_robots_s": round(steady(ours, "time/robots_s"), 3),
@@ -205,11 +258,7 @@ def measure(args: argparse.Namespace, steps: int) -> dict[str, object]:
         "flower_robot_max_s": round(steady(theirs, "time/robot_max_s"), 3),
         "inproc_round0_s": round(float(ours[0]["wall_s"]), 2),
         "flower_round0_s": round(float(theirs[0]["wall_s"]), 2),
-        "inproc_total_s": round(inproc_total, 1), "flower_total_s": round(flower_total, 1),
     }  # fmt: skip
-    if hop_table:
-        row["flower_hops_s"] = hop_table
-    return row
 
 
 def hop_cells(row: dict[str, Any]) -> str:
@@ -230,43 +279,48 @@ def markdown(rows: list[dict[str, Any]], argv: list[str]) -> str:
         f"fleet, {rows[0]['robots']} robots, `{rows[0]['method']}`, {rows[0]['rounds']} rounds a run; each "
         "figure is the median over the rounds after the first (round 0, each Ray actor's first torch "
         "steps, is reported apart). In process: one process, one torch thread, the robots one after the "
-        f"other. Flower: the simulation engine (Ray), {rows[0]['cpus_per_robot']} core per robot. Flower "
+        f"other. *simulation*: Flower's simulation engine (Ray), {rows[0]['cpus_per_robot']} core per robot; "
+        "*deployed*: a SuperLink and one SuperNode per robot on loopback, TLS and node authentication on "
+        "(`fleetmerge.flower.loopback`), the robots' ClientApps in processes of their own. Flower "
         f"{flwr.__version__}, torch {torch.__version__}, Python {platform.python_version()}, "
         f"{os.cpu_count()} cores; the load "
         "average when each row ended is beside it (other jobs were paused while it ran).",
         "",
         "*robots*: the robots' own seconds in a round (the robot step, summed over the robots). *reply "
-        "poll*: how often the simulation's server looks for the robots' replies (Flower's in-memory grid: "
-        "0.1 s; fleetmerge's default since 2026-12-24: `REPLY_POLL_S`). Hops (``--hops``), one train "
-        "message's median seconds: *pickup*, the server's push to the engine handing it to Ray (the "
-        "node-side 0.1 s poll, and "
+        "poll*: how often the server looks for the robots' replies (`--reply-poll`; Flower's own grids look "
+        "every 0.1 s simulated and every 3 s deployed; fleetmerge's defaults since 2026-12-24: 0.005 s "
+        "and 0.1 s). Hops, on the simulation engine "
+        "(``--hops``), one train message's median seconds: *pickup*, the server's push to the engine "
+        "handing it to Ray (the node-side 0.1 s poll, and "
         "the wait for a free actor); *dispatch*, to the ClientApp starting in the actor; *handler*, the "
         "ClientApp (the robot step, its decoding and encoding); *return*, back to the engine; *server wait*, "
         "from the round's last reply reaching the engine to the server holding it.",
         "",
-        "| reply poll s | local steps | in process s/round (robots) | Flower s/round (robots) | Flower / in "
-        "process | pickup | dispatch | handler | return | server wait | load |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| engine | reply poll s | local steps | in process s/round (robots) | Flower s/round (robots) "
+        "| Flower / in process | pickup | dispatch | handler | return | server wait | load |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         lines.append(
-            f"| {row['reply_poll_s']} | {row['local_steps']} | {row['inproc_s_per_round']:.3f} "
+            f"| {row['engine']} | {row['reply_poll_s']} | {row['local_steps']} "
+            f"| {row['inproc_s_per_round']:.3f} "
             f"({row['inproc_robots_s']:.3f}) | {row['flower_s_per_round']:.3f} "
             f"({row['flower_robots_s']:.3f}) "
             f"| {row['ratio_flower_over_inproc']:.2f} | {hop_cells(row)} | {row['load_average']:.2f} |"
         )
     lines += ["", "Medians over the repeats, per setting:", "",
-              "| reply poll s | local steps | runs | in process s/round | Flower s/round "
-              "| Flower / in process | server wait | target (≤ 1.5 × at 20 local steps) |",
-              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    for key in sorted({(r["reply_poll_s"], r["local_steps"]) for r in rows}, key=lambda k: (-k[0], k[1])):
-        group = [r for r in rows if (r["reply_poll_s"], r["local_steps"]) == key]
+              "| engine | reply poll s | local steps | runs | in process s/round | Flower s/round "
+              "| Flower / in process | server wait | target (simulation, ≤ 1.5 × at 20 local steps) |",
+              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    settings = {(r["engine"], r["reply_poll_s"], r["local_steps"]) for r in rows}
+    for key in sorted(settings, key=lambda k: (k[0] != "simulation", k[0], -k[1], k[2])):
+        group = [r for r in rows if (r["engine"], r["reply_poll_s"], r["local_steps"]) == key]
         ratio = statistics.median(r["ratio_flower_over_inproc"] for r in group)
         hops = [r.get("flower_hops_s", {}) for r in group]
         wait = [h["server_wait"] for h in hops if "server_wait" in h]
-        target = ("PASS" if ratio <= 1.5 else "FAIL") if key[1] == 20 else "–"
+        target = ("PASS" if ratio <= 1.5 else "FAIL") if key[0] == "simulation" and key[2] == 20 else "–"
         lines.append(
-            f"| {key[0]} | {key[1]} | {len(group)} "
+            f"| {key[0]} | {key[1]} | {key[2]} | {len(group)} "
             f"| {statistics.median(r['inproc_s_per_round'] for r in group):.3f} "
             f"| {statistics.median(r['flower_s_per_round'] for r in group):.3f} | {ratio:.2f} "
             f"| {f'{statistics.median(wait):.3f}' if wait else '–'} | {target} |"
@@ -289,25 +343,42 @@ def main() -> None:
     parser.add_argument(
         "--reply-poll",
         help="the simulation server's reply poll in s, one or a comma list, "
-        f"run in turn (default: fleetmerge's {server_app.REPLY_POLL_S}; Flower's own is 0.1)",
+        f"run in turn (default: fleetmerge's {SIMULATED_REPLY_POLL_S}; Flower's own is 0.1)",
     )
     parser.add_argument("--repeats", type=int, default=1, help="run every setting this many times, in turn")
+    parser.add_argument(
+        "--deployed",
+        action="store_true",
+        help="also a deployment on loopback (SuperLink + SuperNodes, TLS) per reply poll",
+    )
+    parser.add_argument(
+        "--deployed-polls",
+        default="3,0.1",
+        help="the deployed server's reply polls in s (Flower's own: 3; fleetmerge's: 0.1)",
+    )
+    parser.add_argument(
+        "--deployed-timeout", type=float, default=900.0, help="seconds a deployed run may take"
+    )
     parser.add_argument("--write-md", type=Path, help="write the results page here")  # fmt: skip
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    polls = [float(x) for x in args.reply_poll.split(",")] if args.reply_poll else [server_app.REPLY_POLL_S]
+    polls = [float(x) for x in args.reply_poll.split(",")] if args.reply_poll else [SIMULATED_REPLY_POLL_S]
     rows = []
     for _ in range(args.repeats):
         for poll in polls:
-            server_app.REPLY_POLL_S = poll
-            rows += [measure(args, int(steps)) for steps in args.local_steps.split(",")]
+            rows += [measure(args, int(steps), poll) for steps in args.local_steps.split(",")]
+        if args.deployed:
+            deployed = [float(x) for x in args.deployed_polls.split(",")]
+            for steps in args.local_steps.split(","):
+                rows += measure_deployed(args, int(steps), deployed)
     print(
-        "poll s | local steps | in process s/round (robots) | Flower s/round (robots) | Flower / in process"
-        "  (medians of the rounds after the first; robots: the robots' own seconds, summed)"
+        "    engine | poll s | local steps | in process s/round (robots) | Flower s/round (robots) | Flower "
+        "/ in process  (medians of the rounds after the first; robots: the robots' own seconds, summed)"
     )
     for row in rows:
         print(
-            f"{row['reply_poll_s']:>6} | {row['local_steps']:>11} | {row['inproc_s_per_round']:>8} "
+            f"{row['engine']:>10} | {row['reply_poll_s']:>6} | {row['local_steps']:>11} "
+            f"| {row['inproc_s_per_round']:>8} "
             f"({row['inproc_robots_s']:>6}) {'':>11}| {row['flower_s_per_round']:>8} "
             f"({row['flower_robots_s']:>6}) {'':>7}| {row['ratio_flower_over_inproc']:>5}"
         )

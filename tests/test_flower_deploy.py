@@ -8,13 +8,10 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -27,6 +24,7 @@ from fleetmerge.cli.main import main
 from fleetmerge.fleet.robot import TrainConfig
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.flower import deploy
+from fleetmerge.flower.loopback import Loopback, loopback, stop
 from fleetmerge.flower.server_app import PID_FILE
 from fleetmerge.flower.settings import FlowerSettings
 from fleetmerge.merge import AlignConfig
@@ -34,116 +32,17 @@ from fleetmerge.runs.run import run_fleet
 from robomimic_files import robomimic_file
 
 pytestmark = [pytest.mark.flower, pytest.mark.slow]
-HOST = "127.0.0.1"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind((HOST, 0))
-        return int(s.getsockname()[1])
-
-
-def _wait_port(port: int, timeout: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex((HOST, port)) == 0:
-                return
-        time.sleep(0.3)
-    raise TimeoutError(f"nothing listens on {HOST}:{port}")
-
-
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    """Stop ``proc`` and its children (its own session) by its process id."""
-    if proc.poll() is not None:
-        return
-    try:
-        os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-    except ProcessLookupError:
-        pass
-
-
-@dataclass
-class Deployment:
-    """A SuperLink and one SuperNode per robot, all on loopback, TLS and node auth on."""
-
-    root: Path
-    port: int
-    env: dict[str, str]
-    link: subprocess.Popen[bytes] | None = None
-    nodes: dict[int, subprocess.Popen[bytes]] = field(default_factory=dict)
-
-    @property
-    def address(self) -> str:
-        return f"{HOST}:{self.port}"
-
-    @property
-    def certs(self) -> Path:
-        return self.root / "secrets"
-
-    def _spawn(self, args: list[str], log: str) -> subprocess.Popen[bytes]:
-        out = open(self.root / log, "ab")  # noqa: SIM115 - closed with the process
-        return subprocess.Popen(
-            args, stdout=out, stderr=subprocess.STDOUT, env=self.env, start_new_session=True
-        )
-
-    def start_link(self) -> None:
-        c = self.certs
-        self.link = self._spawn(
-            ["flower-superlink", "--ssl-ca-certfile", str(c / "ca.crt"), "--ssl-certfile", str(c / "server.crt"),
-             "--ssl-keyfile", str(c / "server.key"), "--enable-supernode-auth",
-             "--disable-runtime-dependency-installation", "--host", HOST, "--port", str(self.port)],
-            "superlink.log",
-        )  # fmt: skip
-        _wait_port(self.port)
-
-    node_config: Callable[[int], str] = lambda robot: f"partition-id={robot}"
-    """A robot's ``--node-config``: by default, its partition of the run's benchmark."""
-
-    def start_node(self, robot: int) -> None:
-        c = self.certs
-        self.nodes[robot] = self._spawn(
-            ["flower-supernode", "--superlink", self.address, "--root-certificates", str(c / "ca.crt"),
-             "--auth-supernode-private-key", str(c / "nodes" / f"robot_{robot}"),
-             "--node-config", self.node_config(robot), "--host", HOST, "--port", str(_free_port())],
-            f"supernode_{robot}.log",
-        )  # fmt: skip
-
-    def stop_all(self) -> None:
-        for proc in self.nodes.values():
-            _stop(proc)
-        if self.link is not None:
-            _stop(self.link)
 
 
 @contextmanager
-def deployed(tmp_path: Path, node_config: Callable[[int], str] | None = None) -> Iterator[Deployment]:
+def deployed(tmp_path: Path, node_config: Callable[[int], str] | None = None) -> Iterator[Loopback]:
     """A SuperLink and two registered SuperNodes, stopped when the block ends."""
-    bin_dir = str(Path(sys.executable).parent)
-    env = {**os.environ, "FLWR_HOME": str(tmp_path / "flwr_home"), "PATH": f"{bin_dir}:{os.environ['PATH']}"}
-    os.environ["FLWR_HOME"] = env["FLWR_HOME"]  # the control client in this process too
-    dep = Deployment(tmp_path, _free_port(), env)
-    if node_config is not None:
-        dep.node_config = node_config
-    deploy.write_tls_certificates(dep.certs, hosts=(HOST, "localhost"))
-    keys = deploy.write_node_keys(dep.certs / "nodes", 2)
-    try:
-        dep.start_link()
-        for robot, (_, public) in enumerate(keys):
-            deploy.register_node(dep.address, dep.certs / "ca.crt", public, name=f"robot-{robot}")
-            dep.start_node(robot)
-        yield dep
-    finally:
-        dep.stop_all()
-        os.environ.pop("FLWR_HOME", None)
+    with loopback(tmp_path, 2, node_config) as link:
+        yield link
 
 
 @pytest.fixture
-def deployment(tmp_path: Path) -> Iterator[Deployment]:
+def deployment(tmp_path: Path) -> Iterator[Loopback]:
     with deployed(tmp_path) as dep:
         yield dep
 
@@ -156,7 +55,7 @@ def _settings(tmp_path: Path, **kw: object) -> FlowerSettings:
     return FlowerSettings(config, 0, "fleet_merge", str(tmp_path / "run"), str(tmp_path / "cache"), **kw)  # type: ignore[arg-type]
 
 
-def _wait_record(store: RunStore, name: str, timeout: float, dep: Deployment) -> dict[str, object]:
+def _wait_record(store: RunStore, name: str, timeout: float, dep: Loopback) -> dict[str, object]:
     deadline = time.monotonic() + timeout
     while (record := store.record(name)) is None:
         if time.monotonic() > deadline:
@@ -167,7 +66,7 @@ def _wait_record(store: RunStore, name: str, timeout: float, dep: Deployment) ->
 
 
 def test_two_rounds_of_fleet_merge_over_tls_match_the_in_process_fleet(
-    deployment: Deployment, tmp_path: Path
+    deployment: Loopback, tmp_path: Path
 ) -> None:
     settings = _settings(tmp_path)
     app = deploy.write_app(tmp_path / "app", settings)
@@ -197,7 +96,7 @@ def test_two_rounds_of_fleet_merge_over_tls_match_the_in_process_fleet(
     assert main(["report", str(out)]) == 0
 
 
-def test_a_killed_supernode_and_a_restarted_serverapp(deployment: Deployment, tmp_path: Path) -> None:
+def test_a_killed_supernode_and_a_restarted_serverapp(deployment: Loopback, tmp_path: Path) -> None:
     settings = _settings(tmp_path, fleet={"rounds": 4, "local_steps": 40}, round_timeout=60.0)
     app = deploy.write_app(tmp_path / "app", settings)
     ca = deployment.certs / "ca.crt"
@@ -205,7 +104,7 @@ def test_a_killed_supernode_and_a_restarted_serverapp(deployment: Deployment, tm
     store = RunStore(Path(settings.out))
     key = lambda r: settings.key("fleet_merge", f"round_{r:04d}")  # noqa: E731
     assert _wait_record(store, key(0), 300, deployment)["accepted"] == [0, 1]
-    _stop(deployment.nodes[1])  # robot 1 dies while round 1 trains
+    stop(deployment.nodes[1])  # robot 1 dies while round 1 trains
     assert _wait_record(store, key(1), 120, deployment)["accepted"] == [0]
     os.kill(int((Path(settings.out) / PID_FILE).read_text()), signal.SIGKILL)  # the ServerApp dies
     time.sleep(1.0)

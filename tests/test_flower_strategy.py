@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+import time
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -400,19 +402,50 @@ def test_the_round_record_holds_the_robots_own_seconds_apart_from_the_round(core
     assert record["time/robots_s"] == pytest.approx(1.75) and record["time/robot_max_s"] == pytest.approx(1.0)
 
 
-def test_the_simulation_server_looks_for_replies_every_few_milliseconds() -> None:
+class LateGrid(FakeGrid):
+    """A grid whose replies reach the SuperLink ``delays`` seconds after the push, one per message."""
+
+    def __init__(self, delays: list[float]) -> None:
+        super().__init__([101])
+        self.delays, self.pushed, self.pulls = delays, 0.0, 0
+
+    def push_messages(self, messages: Iterable[Message]) -> list[str]:
+        self.pushed = time.monotonic()
+        return [f"m{i}" for i, _ in enumerate(messages)]
+
+    def pull_messages(self, message_ids: Iterable[str]) -> list[Message]:
+        self.pulls += 1
+        ready = time.monotonic() - self.pushed
+        out = []
+        for m in message_ids:
+            if ready >= self.delays[int(m[1:])]:
+                reply = Message(RecordDict(), dst_node_id=101, message_type=MessageType.TRAIN)
+                reply.metadata.__dict__["_reply_to_message_id"] = m
+                out.append(reply)
+        return out
+
+
+def test_the_server_takes_a_rounds_replies_soon_after_the_last_arrives(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     from flwr.superlink.grid import InMemoryGrid
 
-    from fleetmerge.flower.server_app import REPLY_POLL_S, prompt_replies
+    from fleetmerge.flower.server_app import DEPLOYED_REPLY_POLL_S, SIMULATED_REPLY_POLL_S, prompt_grid
 
-    class NoState:  # the grid only asks its factory for a state when it is built
+    class NoState:  # the in-memory grid asks its factory for a state when it is built, nothing more
         def state(self) -> None:
             return None
 
-    grid = InMemoryGrid(NoState())  # type: ignore[arg-type]
-    assert grid.pull_interval == 0.1  # Flower's own: half of it, on average, after a round's last reply
-    prompt_replies(grid)
-    assert grid.pull_interval == REPLY_POLL_S < 0.01
-    slow = FakeGrid([101])  # a deployment's grid keeps Flower's interval
-    prompt_replies(slow)  # type: ignore[arg-type]
-    assert not hasattr(slow, "pull_interval") or slow.pull_interval != REPLY_POLL_S
+    assert prompt_grid(InMemoryGrid(NoState())).interval == SIMULATED_REPLY_POLL_S  # type: ignore[arg-type]
+    assert prompt_grid(LateGrid([0.0])).interval == DEPLOYED_REPLY_POLL_S == 0.1  # type: ignore[arg-type]
+    sleeps: list[float] = []
+    real_sleep = time.sleep
+    monkeypatch.setattr(time, "sleep", lambda s: (sleeps.append(s), real_sleep(s))[1])
+    late = LateGrid([0.05, 0.3])  # Flower's deployed grid would look again only after 3 s
+    grid = prompt_grid(late, 0.02)  # type: ignore[arg-type]
+    replies = grid.send_and_receive([Message(RecordDict(), 101, MessageType.TRAIN)] * 2, timeout=10)
+    assert sorted(r.metadata.reply_to_message_id for r in replies) == ["m0", "m1"]
+    assert set(sleeps) == {0.02} and late.pulls == len(sleeps) + 1  # looked every 20 ms, not every 3 s
+    assert grid.get_node_ids() == [101]  # everything else is the grid's own
+    never = prompt_grid(LateGrid([99.0]), 0.02)  # type: ignore[arg-type]
+    assert list(never.send_and_receive([Message(RecordDict(), 101, MessageType.TRAIN)], timeout=0.1)) == []

@@ -30,6 +30,12 @@ def _add_flower_options(parser: argparse.ArgumentParser) -> None:
         "--dp-noise", type=float, default=-1.0, help="server-side DP noise multiplier (<0: off)"
     )
     parser.add_argument("--dp-clip", type=float, default=10.0, help="server-side DP clipping norm")
+    parser.add_argument(
+        "--reply-poll",
+        type=float,
+        default=0.0,
+        help="seconds between the server's looks for a round's replies (0: 5 ms simulated, 0.1 s deployed)",
+    )
 
 
 def add_flower_parser(sub: Any, add_fleet_options: Callable[[argparse.ArgumentParser], object]) -> None:
@@ -78,6 +84,7 @@ def _flower_options(args: argparse.Namespace) -> dict[str, Any]:
         "connect_timeout": args.connect_timeout,
         "dp_noise": args.dp_noise,
         "dp_clip": args.dp_clip,
+        "reply_poll": args.reply_poll,
     }
 
 

@@ -64,6 +64,7 @@ from fleetmerge.flower.settings import FlowerSettings
 from fleetmerge.policies import RecurrentCore, RecurrentPolicy
 from fleetmerge.runs.run import resolve_device
 from fleetmerge.symmetry.spec import Params
+from fleetmerge.threads import cpu_threads
 
 log = logging.getLogger(__name__)
 
@@ -299,20 +300,28 @@ def held_out_scores(data: NodeData, msg: Message) -> ConfigRecord:
 
 
 def make_client_app(settings: FlowerSettings | None = None) -> ClientApp:
-    """A ``ClientApp``; ``settings=None`` reads them from the run config (deployment)."""
+    """A ``ClientApp``; ``settings=None`` reads them from the run config (deployment).
+
+    Each handler runs on fleetmerge's torch threads (one unless ``FLEETMERGE_THREADS`` says otherwise,
+    :mod:`fleetmerge.threads`), as ``fleetmerge run`` does: a deployed SuperNode's ClientApp process
+    would otherwise take torch's default, every core, which on a busy robot computer slows a small
+    policy's step many times over (``docs/flower.md``, "Measured here")."""
     app = ClientApp()
 
     @app.query()
     def _query(msg: Message, context: Context) -> Message:
-        return query(msg, context, settings)
+        with cpu_threads():
+            return query(msg, context, settings)
 
     @app.train()
     def _train(msg: Message, context: Context) -> Message:
-        return train(msg, context, settings)
+        with cpu_threads():
+            return train(msg, context, settings)
 
     @app.evaluate()
     def _evaluate(msg: Message, context: Context) -> Message:
-        return evaluate(msg, context, settings)
+        with cpu_threads():
+            return evaluate(msg, context, settings)
 
     return app
 

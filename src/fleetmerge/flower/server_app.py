@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -55,6 +55,7 @@ from fleetmerge.policies import (
 )
 from fleetmerge.policies.normalizer import pool_fleet_moments
 from fleetmerge.symmetry.spec import Params
+from fleetmerge.threads import with_cpu_threads
 
 log = logging.getLogger(__name__)
 
@@ -467,20 +468,75 @@ def finish(settings: FlowerSettings, store: RunStore, evaluator: Scores, params:
     return record
 
 
-REPLY_POLL_S = 0.005
-"""How often the simulation's server looks for the robots' replies (Flower's in-memory grid looks
-every 0.1 s, so a round waited half of that on average for its last reply). The replies arrive in
-this process, so a look is a lookup in the in-memory state; measured by ``perf/flower_overhead.py
---hops`` (``docs/results/flower_overhead.md``). A deployment's grid talks to the SuperLink over the
-network and keeps Flower's interval."""
+SIMULATED_REPLY_POLL_S = 0.005
+"""How often a server on Flower's simulation engine looks for a round's replies by default. They
+arrive in the same process, so a look is a lookup in memory (Flower's in-memory grid waits 0.1 s)."""
+DEPLOYED_REPLY_POLL_S = 0.1
+"""How often a deployed server looks for a round's replies by default: one request to the SuperLink
+(Flower's own grid waits 3 s between requests)."""
 
 
-def prompt_replies(grid: Grid) -> None:
-    """Look for replies every :data:`REPLY_POLL_S` on the simulation's in-memory grid."""
+class PromptGrid(Grid):
+    """``grid``, looking for a round's replies every ``interval`` seconds.
+
+    Flower's grids wait a fixed 0.1 s (simulation) or 3 s (deployed) between looks, so a round waited
+    half of that, on average, after its last reply reached the SuperLink (``perf/flower_overhead.py``,
+    ``docs/results/flower_overhead.md``). Everything else is ``grid``'s own."""
+
+    def __init__(self, grid: Grid, interval: float) -> None:
+        self.grid, self.interval = grid, interval
+
+    def set_run(self, run: Any) -> None:
+        self.grid.set_run(run)
+
+    @property
+    def run(self) -> Any:
+        return self.grid.run
+
+    def create_message(self, *args: Any, **kwargs: Any) -> Message:
+        return self.grid.create_message(*args, **kwargs)
+
+    def get_node_ids(self) -> Iterable[int]:
+        return self.grid.get_node_ids()
+
+    def get_nodes(self) -> Any:
+        return self.grid.get_nodes()
+
+    def push_messages(self, messages: Iterable[Message]) -> Iterable[str]:
+        return self.grid.push_messages(messages)
+
+    def pull_messages(self, message_ids: Iterable[str]) -> Iterable[Message]:
+        return self.grid.pull_messages(message_ids)
+
+    def send_and_receive(
+        self, messages: Iterable[Message], *, timeout: float | None = None
+    ) -> Iterable[Message]:
+        """Flower's ``send_and_receive`` (push, then pull until every reply is in or ``timeout``
+        passes), looking every ``interval`` seconds."""
+        waiting = set(self.push_messages(messages))
+        end = time.monotonic() + (timeout or 0.0)
+        replies: list[Message] = []
+        while waiting and (timeout is None or time.monotonic() < end):
+            got = list(self.pull_messages(waiting))
+            replies += got
+            waiting -= {m.metadata.reply_to_message_id for m in got}
+            if waiting:
+                time.sleep(self.interval)
+        return replies
+
+    def __getattr__(self, name: str) -> Any:  # whatever else a grid has (Flower's own helpers)
+        if name == "grid":  # not set yet (a copy being built): no recursion
+            raise AttributeError(name)
+        return getattr(self.grid, name)
+
+
+def prompt_grid(grid: Grid, interval: float = 0.0) -> PromptGrid:
+    """``grid`` looking for replies every ``interval`` seconds (0: the default for its kind)."""
     from flwr.superlink.grid import InMemoryGrid
 
-    if isinstance(grid, InMemoryGrid):
-        grid.pull_interval = min(grid.pull_interval, REPLY_POLL_S)
+    if interval <= 0:
+        interval = SIMULATED_REPLY_POLL_S if isinstance(grid, InMemoryGrid) else DEPLOYED_REPLY_POLL_S
+    return PromptGrid(grid, interval)
 
 
 def make_server_app(settings: FlowerSettings | None = None) -> ServerApp:
@@ -488,14 +544,14 @@ def make_server_app(settings: FlowerSettings | None = None) -> ServerApp:
     app = ServerApp()
 
     @app.main()
+    @with_cpu_threads  # fleetmerge's torch threads, as in fleetmerge run (fleetmerge.threads)
     def _main(grid: Grid, context: Context) -> None:
         if settings is not None:  # simulate_fleet writes the run's files itself
-            prompt_replies(grid)
-            run_server(grid, settings)
+            run_server(prompt_grid(grid, settings.reply_poll), settings)
             return
         deployed = FlowerSettings.from_user_config(context.run_config)
         ensure_run_config(Path(deployed.out), deployed.config)
-        benchmark = run_server(grid, deployed)[1]
+        benchmark = run_server(prompt_grid(grid, deployed.reply_poll), deployed)[1]
         store = RunStore(Path(deployed.out))
         reported = fleet_reported(store, deployed)
         pooled = None if reported is None else int(reported["pooling_bytes"])

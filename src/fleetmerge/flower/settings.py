@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
@@ -38,6 +39,9 @@ class FlowerSettings:
     """Server-side fixed-clipping DP noise multiplier (negative: DP off)."""
     dp_clip: float = 10.0
     """Server-side DP clipping norm of each update ``params - anchor``."""
+    reply_poll: float = 0.0
+    """Seconds between the server's looks for a round's replies (0: fleetmerge's default, 5 ms on
+    the simulation engine and 0.1 s deployed; Flower's own grids wait 0.1 s and 3 s)."""
 
     def __post_init__(self) -> None:
         if self.method not in FLOWER_METHODS:
@@ -62,6 +66,8 @@ class FlowerSettings:
                 "Flower rounds start every robot from the server's global policy; --start independent "
                 "runs in-process (fleetmerge run)"
             )
+        if not (math.isfinite(self.reply_poll) and self.reply_poll >= 0):
+            raise ValueError(f"reply_poll must be >= 0 seconds (0: the default), got {self.reply_poll}")
         if self.min_robots < 1:
             raise ValueError(f"min_robots must be >= 1, got {self.min_robots}")
         if self.connect_timeout <= 0 or self.round_timeout <= 0:
