@@ -359,6 +359,9 @@ def main() -> None:
     parser.add_argument(
         "--deployed-timeout", type=float, default=900.0, help="seconds a deployed run may take"
     )
+    parser.add_argument(
+        "--deployed-steps", default="20", help="local steps of the deployed runs (a comma list)"
+    )
     parser.add_argument("--write-md", type=Path, help="write the results page here")  # fmt: skip
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -367,10 +370,10 @@ def main() -> None:
     for _ in range(args.repeats):
         for poll in polls:
             rows += [measure(args, int(steps), poll) for steps in args.local_steps.split(",")]
-        if args.deployed:
-            deployed = [float(x) for x in args.deployed_polls.split(",")]
-            for steps in args.local_steps.split(","):
-                rows += measure_deployed(args, int(steps), deployed)
+    if args.deployed:  # once: each deployed run starts a process per robot and round
+        deployed = [float(x) for x in args.deployed_polls.split(",")]
+        for steps in args.deployed_steps.split(","):
+            rows += measure_deployed(args, int(steps), deployed)
     print(
         "    engine | poll s | local steps | in process s/round (robots) | Flower s/round (robots) | Flower "
         "/ in process  (medians of the rounds after the first; robots: the robots' own seconds, summed)"
