@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy import stats
 
 from fleetmerge.eval.paired import paired_difference, signed
 from fleetmerge.eval.report import format_bytes, markdown_table
@@ -147,10 +148,38 @@ def verdict(runs: list[dict[str, Any]], joint: float, base: dict[str, Any]) -> l
     )
     names = ", ".join("`" + r["label"] + "`" for r in both)
     met = f"**Met** by {names}." if both else "**Not met**: no run does both."
+    sure = []
+    for r in both:  # how far the seeds place the level: the mean's 95 % t interval, in joint's units
+        scores, share = np.asarray(r["scores"], dtype=float), joint_of(r, joint)
+        half = float(stats.t.ppf(0.975, len(scores) - 1) * scores.std(ddof=1) / np.sqrt(len(scores)))
+        low, high = (scores.mean() - half) / share, (scores.mean() + half) / share
+        resolved = "above" if low >= TARGET_SHARE else "not resolved above"
+        sure.append(
+            f"`{r['label']}`: its {len(scores)} seeds put the mean at {scores.mean() / share:.3f} × joint, "
+            f"95 % t interval [{low:.2f}, {high:.2f}] × joint: {resolved} {TARGET_SHARE} × joint."
+        )
     return [
         f"Target: {met} At ≥ {TARGET_SHARE} × joint: {said}. At ≤ 1/{round(1 / TARGET_BYTES)} of the "
-        f"uncompressed bytes: {lean_said}."
+        f"uncompressed bytes: {lean_said}." + (" " + " ".join(sure) if sure else "")
     ]
+
+
+def codec_pairs(runs: list[dict[str, Any]]) -> list[str]:
+    """Each compressed run of another method or schedule against its uncompressed twin (the same
+    label up to the codec), paired by seed."""
+    lines = []
+    for r in runs:
+        stem, _, codec = r["label"].rpartition(", ")
+        twin = next((t for t in runs if stem and t["label"] == f"{stem}, none"), None)
+        if twin is None or r is twin or codec == "none" or twin["seeds"] != r["seeds"]:
+            continue
+        d = paired_difference(r["scores"], twin["scores"])
+        fewer = np.sum(np.add(twin["up"], twin["down"])) / np.sum(np.add(r["up"], r["down"]))
+        lines.append(
+            f"`{r['label']}` − `{twin['label']}`, paired over {d.n} seeds: {signed(d.mean)} (95 % CI "
+            f"[{signed(d.low)}, {signed(d.high)}]), at 1/{fewer:.1f} of its bytes."
+        )
+    return ["", *lines] if lines else []
 
 
 def plot(runs: list[dict[str, Any]], joint: float, pooled: float, path: Path) -> None:
@@ -226,6 +255,7 @@ def page(args: argparse.Namespace) -> int:
         table := markdown_table(header, rows_of(runs, joint, base)),
         "",
         *verdict(runs, joint, base),
+        *codec_pairs(runs),
         "",
         f"![score against bytes]({out.stem}/{figure.name})",
         "",
