@@ -33,6 +33,10 @@ def test_settings_round_trip_through_flower_user_config(tmp_path: Path) -> None:
     assert FlowerSettings.from_user_config(user) == settings
     with pytest.raises(ValueError, match="unknown fleetmerge run config keys"):
         FlowerSettings.from_user_config({**user, "bogus": 1})
+    assert FlowerSettings.from_user_config({**user, "reply-poll": 0.5}).reply_poll == 0.5
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="reply_poll must be >= 0 seconds"):
+            settings.with_(reply_poll=bad)
 
 
 def test_non_iterative_methods_are_refused_with_advice() -> None:
