@@ -156,6 +156,10 @@ def test_robot_resources_ray_cannot_give_are_refused_before_the_run_directory(tm
     if not torch.cuda.is_available():
         with pytest.raises(SystemExit, match="torch sees no CUDA device on this machine: drop the option"):
             main([*base, "--gpus-per-robot", "0.5"])
+    for option, value, message in (("--reply-poll", "-1", "reply_poll must be >= 0"),
+                                   ("--min-robots", "0", "min_robots must be >= 1")):  # fmt: skip
+        with pytest.raises(SystemExit, match=message):  # the Flower settings too, before the directory
+            main([*base, option, value])
     assert not out.exists()
 
 
