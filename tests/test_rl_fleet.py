@@ -45,7 +45,10 @@ def _scores(summary: dict) -> dict:  # type: ignore[type-arg]
 
 def _metrics(run: Path) -> list[dict]:  # type: ignore[type-arg]
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    return [{k: v for k, v in row.items() if "seconds" not in k and k != "wall_s"} for row in rows]
+    return [
+        {k: v for k, v in row.items() if "seconds" not in k and k != "wall_s" and k[:5] != "time/"}
+        for row in rows
+    ]
 
 
 def test_rl_run_writes_the_fleet_summary_schema(tmp_path: Path) -> None:

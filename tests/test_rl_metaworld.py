@@ -95,7 +95,10 @@ def test_metaworld_smoke_preset_runs_and_an_interrupted_run_resumes_to_the_same_
     again = [json.loads(line) for line in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
 
     def timeless(table: list[dict]) -> list[dict]:  # type: ignore[type-arg]
-        return [{k: v for k, v in r.items() if "seconds" not in k and k != "wall_s"} for r in table]
+        return [
+            {k: v for k, v in r.items() if "seconds" not in k and k != "wall_s" and k[:5] != "time/"}
+            for r in table
+        ]
 
     assert timeless(again) == timeless(rows)
 

@@ -20,10 +20,13 @@ TINY_FLEET: dict[str, Any] = {
 
 
 def without_times(value: Any) -> Any:
-    """``value`` (a summary, record or metric rows) without its wall-clock entries: they differ between
-    any two runs, so runs that must agree are compared without them."""
+    """``value`` (a summary, record or metric rows) without its wall-clock entries (``wall_s``, and the
+    robots' own seconds, ``time/...``): they differ between any two runs, so runs that must agree are
+    compared without them."""
     if isinstance(value, dict):
-        return {k: without_times(v) for k, v in value.items() if "wall" not in k}
+        return {
+            k: without_times(v) for k, v in value.items() if "wall" not in k and not k.startswith("time/")
+        }
     if isinstance(value, list):
         return [without_times(v) for v in value]
     return value
