@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
 from fleetmerge.eval.paired import paired_difference, signed
 from fleetmerge.eval.report import format_bytes, markdown_table
@@ -151,8 +150,8 @@ def verdict(runs: list[dict[str, Any]], joint: float, base: dict[str, Any]) -> l
     sure = []
     for r in both:  # how far the seeds place the level: the mean's 95 % t interval, in joint's units
         scores, share = np.asarray(r["scores"], dtype=float), joint_of(r, joint)
-        half = float(stats.t.ppf(0.975, len(scores) - 1) * scores.std(ddof=1) / np.sqrt(len(scores)))
-        low, high = (scores.mean() - half) / share, (scores.mean() + half) / share
+        level = paired_difference(list(scores), [0.0] * len(scores))  # the mean's own t interval
+        low, high = level.low / share, level.high / share
         resolved = "above" if low >= TARGET_SHARE else "not resolved above"
         sure.append(
             f"`{r['label']}`: its {len(scores)} seeds put the mean at {scores.mean() / share:.3f} × joint, "

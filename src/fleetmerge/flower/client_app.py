@@ -64,7 +64,7 @@ from fleetmerge.flower.settings import FlowerSettings
 from fleetmerge.policies import RecurrentCore, RecurrentPolicy
 from fleetmerge.runs.run import resolve_device
 from fleetmerge.symmetry.spec import Params
-from fleetmerge.threads import cpu_threads
+from fleetmerge.threads import with_cpu_threads
 
 log = logging.getLogger(__name__)
 
@@ -309,19 +309,19 @@ def make_client_app(settings: FlowerSettings | None = None) -> ClientApp:
     app = ClientApp()
 
     @app.query()
+    @with_cpu_threads
     def _query(msg: Message, context: Context) -> Message:
-        with cpu_threads():
-            return query(msg, context, settings)
+        return query(msg, context, settings)
 
     @app.train()
+    @with_cpu_threads
     def _train(msg: Message, context: Context) -> Message:
-        with cpu_threads():
-            return train(msg, context, settings)
+        return train(msg, context, settings)
 
     @app.evaluate()
+    @with_cpu_threads
     def _evaluate(msg: Message, context: Context) -> Message:
-        with cpu_threads():
-            return evaluate(msg, context, settings)
+        return evaluate(msg, context, settings)
 
     return app
 

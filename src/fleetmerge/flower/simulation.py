@@ -98,8 +98,8 @@ def simulate_fleet(
     methods = check_methods(config)
     check_resources(cpus_per_robot, gpus_per_robot)
     out = Path(out)
-    FlowerSettings(config, config.seeds[0], methods[0], str(out), str(cache_dir), **options)  # refuses bad
-    # options (a negative --reply-poll, --min-robots 0) before the run directory is made
+    # every Flower option is checked (a negative --reply-poll, --min-robots 0) before the directory is made
+    FlowerSettings(config, config.seeds[0], methods[0], str(out), str(cache_dir), **options)
     with run_dir_lock(out, create=not resume):  # one process per run directory
         prepare_run_dir(out, config, resume)
         start = time.perf_counter()
