@@ -40,23 +40,46 @@ AGGREGATES = ("mean", "median", "trimmed", "clip")
 BAD = {1: (1,), 2: (1, 3)}
 SEEDS = (0, 1, 2)
 PRESET = ("digits", "default")
-FLEETS = {"digits": PRESET, "metaworld": ("metaworld", "default")}
-"""The grid's fleets: digits (every cell) and Meta-World's five tasks of MT10 (the defaults only)."""
+FLEETS = {
+    "digits": PRESET,
+    "metaworld": ("metaworld", "default"),
+    "metaworld-pairs": ("metaworld", "default"),
+}
+"""The grid's fleets: digits (every cell), Meta-World's five tasks of MT10 one robot each, and the same
+five tasks held by two robots each, at the MT10 recipe that learns them (the defaults only)."""
 FLEET_TEXT = {
     "digits": "digits `default` preset (5 robots, 10 rounds x 40 local steps)",
     "metaworld": "Meta-World `default` preset (5 robots, one MT10 task each: reach, push, pick-place, "
     "door-open, drawer-open; 5 rounds x 100 local steps; 10 evaluation episodes per task)",
+    "metaworld-pairs": "Meta-World's five MT10 tasks held by two robots each (5 robots, `tasks_per_robot=2`: "
+    "robot i holds tasks i and i + 1 of reach, push, pick-place, door-open, drawer-open; FedAdam after "
+    "every local step, 2 000 rounds of one SGD step of 0.1 on the robots and Adam 3e-3 on the server, "
+    "MT10's recipe; 10 evaluation episodes per task)",
 }
-FLEET_OPTIONS = {"metaworld": {"eval_episodes": 10}}
+FLEET_OPTIONS = {
+    "metaworld": {"eval_episodes": 10},
+    "metaworld-pairs": {"eval_episodes": 10, "tasks_per_robot": 2},
+}
 """Options over the preset's: the five-task fleet's 3 evaluation episodes per task score in steps of
 1/15, too coarse to tell 0.9 x clean from clean."""
 METHODS = ("fedavg",)
 
 
+def fleet_overrides(fleet: str) -> dict[str, Any]:
+    """A fleet's settings over its preset's (``docs/robustness-plan.md``): the pairs fleet runs MT10's
+    one-step FedAdam recipe (``docs/notes/metaworld.md``), chosen there and not tuned on this grid."""
+    if fleet != "metaworld-pairs":
+        return {}
+    from fleetmerge.fleet.config import ServerOptConfig
+
+    server = ServerOptConfig(name="adam", lr=3e-3, client_opt="sgd", client_lr=0.1)
+    return {"rounds": 2000, "local_steps": 1, "eval_every": 2000, "server": server}
+
+
 def cells(seeds: tuple[int, ...], fleet: str = "digits") -> list[dict[str, Any]]:
     """Every cell of the grid: the clean fleet, then one bad robot, then two. Meta-World's fleet
     (an hour of one core per ten runs) runs the defaults only, with one bad robot."""
-    if fleet == "metaworld":
+    if fleet != "digits":
         base = {"fleet": fleet, "aggregate": "mean", "screen": True}
         out = [{**base, "attack": "none", "bad": 0, "seed": s} for s in seeds]
         return out + [{**base, "attack": a, "bad": 1, "seed": s} for a in ATTACKS[1:] for s in seeds]
@@ -168,8 +191,9 @@ def run_cell(root: Path, cache: Path, cell: dict[str, Any]) -> tuple[dict[str, A
     out = cell_dir(root, cell)
     if (out / "summary.json").exists():
         return cell, 0.0
+    fleet = cell.get("fleet", "digits")
     config = resolve_config(
-        *FLEETS[cell.get("fleet", "digits")], {"methods": METHODS, "seeds": (cell["seed"],)}
+        *FLEETS[fleet], {**fleet_overrides(fleet), "methods": METHODS, "seeds": (cell["seed"],)}
     )
     config = replace(config, aggregate=cell["aggregate"], screen=cell["screen"])
     extra = FLEET_OPTIONS.get(cell.get("fleet", "digits"))
@@ -214,7 +238,12 @@ def command_run(args: argparse.Namespace) -> int:
 
     root, cache = args.root, args.root / "cache"
     seeds = tuple(args.seeds)
-    config = resolve_config(*FLEETS[args.fleet], {"methods": METHODS, "seeds": seeds})
+    config = resolve_config(
+        *FLEETS[args.fleet], {**fleet_overrides(args.fleet), "methods": METHODS, "seeds": seeds}
+    )
+    extra = FLEET_OPTIONS.get(args.fleet)
+    if extra:  # the data a fleet's options change (tasks_per_robot) is prepared as its cells read it
+        config = replace(config, options={**config.options, **extra})
     benchmark = make_benchmark(config)
     for seed in seeds:  # the clean data of every seed, once, before any process reads it
         benchmark.prepare(cache, seed)
@@ -648,8 +677,8 @@ def command_page(args: argparse.Namespace) -> int:
     first = {"attack": "none", "bad": 0, "aggregate": "mean", "screen": True, "seed": seeds[0]}
     saved = json.loads((cell_dir(args.root, first) / "config.json").read_text())
     bound = saved.get("config", saved).get("update_bound", 0)
-    score = {"digits": "balanced test accuracy", "metaworld": "success rate over the five tasks"}[fleet]
-    flag = "" if fleet == "digits" else " --fleet metaworld"
+    score = "balanced test accuracy" if fleet == "digits" else "success rate over the five tasks"
+    flag = "" if fleet == "digits" else f" --fleet {fleet}"
     lines = [
         f"# Robustness: {FLEET_TEXT[fleet].split(' `')[0]}, one bad robot of five"
         + (", then two (issue 31)" if fleet == "digits" else " (issue 31)"),
@@ -718,7 +747,7 @@ def command_page(args: argparse.Namespace) -> int:
             lines.append(f"| {attack} | {bad} | {mean:.3f} | {diff.mean:+.3f} | [{diff.low:+.3f}, "
                          f"{diff.high:+.3f}] | {'yes' if mean >= 0.9 * base else 'no'} |")  # fmt: skip
     lines += ["", *verdicts(scores, seeds, base), ""]
-    if fleet != "digits":
+    if fleet == "metaworld":  # each robot its own task: robot 1's task goes with it
         lines += absent_robot(scores, seeds, clean)
     robust = {a: scores.get(("none", 0, a, True), {}) for a in AGGREGATES if ("none", 0, a, True) in planned}
     if len(robust) > 1:

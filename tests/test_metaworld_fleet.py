@@ -79,3 +79,47 @@ def test_unknown_task_lists_the_valid_ones() -> None:
     config = resolve_config("metaworld", "smoke", {"options": {"tasks": "reach,flyy"}})
     with pytest.raises(ValueError, match="reach"):
         make_benchmark(config)
+
+
+def test_tasks_per_robot_deals_each_task_to_k_robots() -> None:
+    from fleetmerge.benchmarks.metaworld import MetaWorldFleet
+
+    fleet = MetaWorldFleet(robots=5, tasks_per_robot=2)
+    assert fleet.robot_tasks() == [
+        ("reach-v3", "push-v3"),
+        ("push-v3", "pick-place-v3"),
+        ("pick-place-v3", "door-open-v3"),
+        ("door-open-v3", "drawer-open-v3"),
+        ("drawer-open-v3", "reach-v3"),
+    ]
+    assert fleet.task_owner() == {t: i for i, (t, _) in enumerate(fleet.robot_tasks())}
+    one = MetaWorldFleet(robots=7)  # one task each, dealt round-robin as before
+    assert one.robot_tasks()[5:] == [("reach-v3",), ("push-v3",)]
+    assert one.task_owner()["reach-v3"] == 0
+    with pytest.raises(ValueError, match="held by no robot"):
+        MetaWorldFleet(robots=3)
+    with pytest.raises(ValueError, match="tasks_per_robot must be between 1 and"):
+        MetaWorldFleet(robots=5, tasks_per_robot=6)
+
+
+def test_tasks_per_robot_files_hold_disjoint_demonstrations_of_each_task(tmp_path: Path) -> None:
+    from fleetmerge.benchmarks.metaworld import MetaWorldFleet
+    from fleetmerge.data import dataset_info, read_episodes
+
+    fleet = MetaWorldFleet(robots=2, tasks="reach,drawer-close", tasks_per_robot=2, episodes=1, max_steps=150,
+                           workers=1)  # fmt: skip
+    data = fleet.prepare(tmp_path, 0)
+    assert [r.tasks for r in data.robots] == [
+        ("reach-v3", "drawer-close-v3"),
+        ("drawer-close-v3", "reach-v3"),
+    ]
+    assert data.task_owner == {"reach-v3": 0, "drawer-close-v3": 1}
+    starts = []
+    for robot in data.robots:
+        assert dataset_info(robot.path).env_meta["tasks"] == list(robot.tasks)
+        episodes = read_episodes(robot.path)
+        assert len(episodes) == 2  # one demonstration of each of its tasks
+        starts.append({ep.obs["state"][0].tobytes() for ep in episodes})
+    assert not starts[0] & starts[1]  # no demonstration is held by both robots
+    single = MetaWorldFleet(robots=2, tasks="reach,drawer-close", episodes=1, max_steps=150, workers=1)
+    assert single.prepare(tmp_path, 0).robots[0].path.parent != data.robots[0].path.parent

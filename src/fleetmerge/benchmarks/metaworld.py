@@ -34,8 +34,12 @@ class MetaWorldFleet:
     """Robots; the tasks are dealt round-robin (robots > tasks gives several robots per task)."""
     tasks: str = "reach,push,pick-place,door-open,drawer-open"
     """Task names, ``mt10`` or ``mt50`` (see ``fleetmerge.envs.metaworld.resolve_tasks``)."""
+    tasks_per_robot: int = 1
+    """Tasks each robot holds: robot ``i`` the ``k`` tasks ``i, i + 1, ..., i + k - 1`` of the list
+    (cyclically), ``episodes`` demonstrations of each. With ``k >= 2`` every task is held by ``k``
+    robots, so a robot that fails does not take a task with it (``docs/benchmarks/metaworld.md``)."""
     episodes: int = 20
-    """Successful expert demonstrations per robot."""
+    """Successful expert demonstrations per robot and task."""
     eval_episodes: int = 5
     """Evaluation episodes per task (fixed seeds, disjoint from the demonstrations')."""
     eval_first: int = 0
@@ -65,10 +69,34 @@ class MetaWorldFleet:
         if self.eval_first < 0:
             raise ValueError(f"eval_first must be >= 0, got {self.eval_first}")
         self.task_list = resolve_tasks(self.tasks)
+        if not 1 <= self.tasks_per_robot <= len(self.task_list):
+            raise ValueError(
+                f"tasks_per_robot must be between 1 and the number of tasks ({len(self.task_list)}), "
+                f"got {self.tasks_per_robot}"
+            )
+        held = {t for ts in self.robot_tasks() for t in ts}
+        if len(held) < len(self.task_list):
+            missing = [t for t in self.task_list if t not in held]
+            raise ValueError(
+                f"{len(missing)} task(s) are held by no robot ({', '.join(missing[:5])}): with "
+                f"{self.robots} robots and tasks_per_robot={self.tasks_per_robot}, raise --robots or "
+                "tasks_per_robot, or name fewer tasks"
+            )
         self.loss_kind = regression_loss(self.mixture)
 
-    def robot_tasks(self) -> list[str]:
-        return [self.task_list[i % len(self.task_list)] for i in range(self.robots)]
+    def robot_tasks(self) -> list[tuple[str, ...]]:
+        """Each robot's tasks, its own (round-robin) first."""
+        n, k = len(self.task_list), self.tasks_per_robot
+        return [tuple(self.task_list[(i + j) % n] for j in range(k)) for i in range(self.robots)]
+
+    def task_owner(self) -> dict[str, int]:
+        """The robot whose local policy is each task's local reference: the robot that holds it first
+        (round-robin), else the first that holds it at all."""
+        owner: dict[str, int] = {}
+        for j in range(self.tasks_per_robot):
+            for i, tasks in enumerate(self.robot_tasks()):
+                owner.setdefault(tasks[j], i)
+        return {t: owner[t] for t in self.task_list}
 
     def policy_config(self) -> PolicyConfig:
         from fleetmerge.envs.metaworld import obs_dim
@@ -86,7 +114,7 @@ class MetaWorldFleet:
         """Collect (once, cached) enough demonstrations per task, then deal them to the robots."""
         from fleetmerge.envs.metaworld import collect, demo_path
 
-        per_task = {t: self.robot_tasks().count(t) for t in self.task_list}
+        per_task = {t: sum(t in ts for ts in self.robot_tasks()) for t in self.task_list}
         needed = max(per_task.values()) * self.episodes
         demos = demo_dir(cache_dir, self.onehot, seed)
         stats = collect(self.task_list, episodes=needed, out_dir=demos, seed=seed, task_id_onehot=self.onehot,
@@ -99,19 +127,27 @@ class MetaWorldFleet:
             )
         params = {"robots": self.robots, "tasks": self.task_list, "episodes": self.episodes,
                   "onehot": self.onehot, "seed": seed}  # fmt: skip
+        if self.tasks_per_robot != 1:  # one task each keeps the key (and the cache) it always had
+            params["tasks_per_robot"] = self.tasks_per_robot
         root = Path(cache_dir) / self.name / dataset_key(self.name, params)
         seen: dict[str, int] = {}
         robots = []
-        for i, task in enumerate(self.robot_tasks()):
-            k = seen[task] = seen.get(task, -1) + 1
+        for i, tasks in enumerate(self.robot_tasks()):
             path = root / f"robot_{i}.hdf5"
+            # the demonstrations of a task are dealt in order: its first holder the first block, ...
+            blocks = {t: (seen.setdefault(t, -1) + 1) for t in tasks}
+            seen.update(blocks)
             if not path.exists():
-                episodes = read_episodes(demo_path(demos, task))[k * self.episodes : (k + 1) * self.episodes]
-                write_episodes(path, episodes, env_meta={"benchmark": "metaworld", "task": task, "robot": i})
+                episodes = []
+                for t, k in blocks.items():
+                    first = k * self.episodes
+                    episodes += read_episodes(demo_path(demos, t))[first : first + self.episodes]
+                held: dict[str, Any] = {"task": tasks[0]} if len(tasks) == 1 else {"tasks": list(tasks)}
+                meta = {"benchmark": "metaworld", **held, "robot": i}
+                write_episodes(path, episodes, env_meta=meta)
             dataset_info(path)
-            robots.append(RobotDataset(i, path, (task,)))
-        owner = {t: self.robot_tasks().index(t) for t in self.task_list}
-        return FleetData(tuple(robots), owner, {"seed": seed, **params})
+            robots.append(RobotDataset(i, path, tasks))
+        return FleetData(tuple(robots), self.task_owner(), {"seed": seed, **params})
 
     def evaluate(self, policy: RecurrentPolicy, tasks: Sequence[str], data: FleetData) -> dict[str, float]:
         from fleetmerge.envs.metaworld import Evaluator
