@@ -112,6 +112,18 @@ def test_an_attribute_name_hdf5_refuses_is_kept_in_the_json_only(tmp_path: Path)
         assert f["data/demo_0"].attrs["ok"] == 1 and "\x00" not in list(f["data/demo_0"].attrs)
 
 
+def test_a_string_value_hdf5_refuses_is_kept_in_the_json_only(tmp_path: Path) -> None:
+    # Prepare: found by the property test above; HDF5's variable-length strings cannot hold a NUL
+    episodes = [make_episode(3, 0, **{"0": "\x00", "name": "reach"})]
+    path = tmp_path / "robot.hdf5"
+    # Execute
+    write_episodes(path, episodes, env_meta=ENV)
+    # Assert
+    assert read_episodes(path) == episodes
+    with h5py.File(path, "r") as f:
+        assert f["data/demo_0"].attrs["name"] == "reach" and "0" not in f["data/demo_0"].attrs
+
+
 def test_layout_is_robomimic(tmp_path: Path) -> None:
     # Prepare
     episodes = [make_episode(4, 0, task="reach", success=True), make_episode(2, 1, rewards=False)]

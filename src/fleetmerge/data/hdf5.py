@@ -123,7 +123,7 @@ def _write_demo(data: h5py.Group, name: str, ep: Episode, compression: str | Non
     group.attrs["num_samples"] = ep.num_samples
     group.attrs["attrs_json"] = attrs_json(ep.attrs, where=f"{name} attrs")
     for key, value in ep.attrs.items():  # scalar copies for HDF5 viewers; attrs_json holds them all
-        if _mirrorable(key) and isinstance(value, str | int | float | bool):
+        if _mirrorable(key, value):
             group.attrs[key] = value
     obs = group.create_group("obs")
     for key, value in ep.obs.items():
@@ -136,10 +136,15 @@ def _write_demo(data: h5py.Group, name: str, ep: Episode, compression: str | Non
     group.create_dataset("dones", data=dones)
 
 
-def _mirrorable(key: str) -> bool:
+def _mirrorable(key: str, value: object) -> bool:
     """Whether an episode attribute can also be an HDF5 attribute of its demo group: not one of
-    ours, and a name HDF5 accepts (non-empty, no NUL; such keys live in ``attrs_json`` only)."""
-    return key not in _RESERVED_ATTRS and bool(key) and "\x00" not in key
+    ours, a name HDF5 accepts (non-empty, no NUL) and a scalar it stores (a string without NUL);
+    the others live in ``attrs_json`` only."""
+    if key in _RESERVED_ATTRS or not key or "\x00" in key:
+        return False
+    if isinstance(value, str):
+        return "\x00" not in value
+    return isinstance(value, int | float | bool)
 
 
 @contextmanager
