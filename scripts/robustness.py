@@ -673,6 +673,8 @@ def command_page(args: argparse.Namespace) -> int:
         raise SystemExit(f"{args.root} has no finished clean cell (none-0/mean-screened)")
     seeds = sorted(clean)
     base = float(np.mean([clean[s] for s in seeds]))
+    if base <= 0:
+        raise SystemExit(f"{args.root}: the clean fleet scored {base:.3f}; nothing to hold a share of")
     fleet = args.fleet
     first = {"attack": "none", "bad": 0, "aggregate": "mean", "screen": True, "seed": seeds[0]}
     saved = json.loads((cell_dir(args.root, first) / "config.json").read_text())
