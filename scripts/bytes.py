@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from fleetmerge.eval.paired import paired_difference, signed
+from fleetmerge.eval.paired import mean_interval, paired_difference, signed
 from fleetmerge.eval.report import format_bytes, markdown_table
 
 RECIPE = [
@@ -150,7 +150,7 @@ def verdict(runs: list[dict[str, Any]], joint: float, base: dict[str, Any]) -> l
     sure = []
     for r in both:  # how far the seeds place the level: the mean's 95 % t interval, in joint's units
         scores, share = np.asarray(r["scores"], dtype=float), joint_of(r, joint)
-        level = paired_difference(list(scores), [0.0] * len(scores))  # the mean's own t interval
+        level = mean_interval(scores)
         low, high = level.low / share, level.high / share
         resolved = "above" if low >= TARGET_SHARE else "not resolved above"
         sure.append(

@@ -14,6 +14,7 @@ from fleetmerge.cli.main import main
 from fleetmerge.fleet.robot import Update
 from fleetmerge.merge import AlignConfig
 from fleetmerge.runs.rl import run_rl_fleet
+from tiny import without_times
 
 TINY = {
     "methods": ("local", "fedavg", "fleet_merge", "oneshot_fleet_merge"),
@@ -45,10 +46,7 @@ def _scores(summary: dict) -> dict:  # type: ignore[type-arg]
 
 def _metrics(run: Path) -> list[dict]:  # type: ignore[type-arg]
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    return [
-        {k: v for k, v in row.items() if "seconds" not in k and k != "wall_s" and k[:5] != "time/"}
-        for row in rows
-    ]
+    return without_times(rows)
 
 
 def test_rl_run_writes_the_fleet_summary_schema(tmp_path: Path) -> None:

@@ -20,6 +20,7 @@ from fleetmerge.fleet.rl.learner import make_learner
 from fleetmerge.fleet.rl.metaworld import MetaWorldTask, training_seed
 from fleetmerge.fleet.rl.registry import resolve_rl
 from fleetmerge.runs.rl import run_rl_fleet
+from tiny import without_times
 
 pytestmark = pytest.mark.metaworld
 
@@ -94,13 +95,7 @@ def test_metaworld_smoke_preset_runs_and_an_interrupted_run_resumes_to_the_same_
     rows = [json.loads(line) for line in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
     again = [json.loads(line) for line in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
 
-    def timeless(table: list[dict]) -> list[dict]:  # type: ignore[type-arg]
-        return [
-            {k: v for k, v in r.items() if "seconds" not in k and k != "wall_s" and k[:5] != "time/"}
-            for r in table
-        ]
-
-    assert timeless(again) == timeless(rows)
+    assert without_times(again) == without_times(rows)
 
 
 @pytest.mark.slow

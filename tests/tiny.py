@@ -20,13 +20,15 @@ TINY_FLEET: dict[str, Any] = {
 
 
 def without_times(value: Any) -> Any:
-    """``value`` (a summary, record or metric rows) without its wall-clock entries (``wall_s``, and the
-    robots' own seconds, ``time/...``): they differ between any two runs, so runs that must agree are
-    compared without them."""
+    """``value`` (a summary, record or metric rows) without its wall-clock entries (``wall_s``, the
+    robots' own seconds ``time/...``, and ``...seconds``): they differ between any two runs, so runs
+    that must agree are compared without them."""
     if isinstance(value, dict):
-        return {
-            k: without_times(v) for k, v in value.items() if "wall" not in k and not k.startswith("time/")
-        }
+        return {k: without_times(v) for k, v in value.items() if not _timed(k)}
     if isinstance(value, list):
         return [without_times(v) for v in value]
     return value
+
+
+def _timed(key: str) -> bool:
+    return "wall" in key or "seconds" in key or key.startswith("time/")

@@ -93,8 +93,9 @@ class MetaWorldFleet:
         """The robot whose local policy is each task's local reference: the robot that holds it first
         (round-robin), else the first that holds it at all."""
         owner: dict[str, int] = {}
+        held = self.robot_tasks()
         for j in range(self.tasks_per_robot):
-            for i, tasks in enumerate(self.robot_tasks()):
+            for i, tasks in enumerate(held):
                 owner.setdefault(tasks[j], i)
         return {t: owner[t] for t in self.task_list}
 

@@ -101,7 +101,14 @@ def paired_difference(a: Sequence[float], b: Sequence[float], level: float = 0.9
     """``a − b`` seed by seed (both in the same seed order)."""
     if len(a) != len(b) or not a:
         raise ValueError(f"paired scores need the same seeds, got {len(a)} and {len(b)} values")
-    gains = np.subtract(a, b, dtype=float)
+    return mean_interval(list(np.subtract(a, b, dtype=float)), level)
+
+
+def mean_interval(values: Sequence[float], level: float = 0.95) -> Paired:
+    """The mean of ``values`` (one per seed), their sample std and the mean's Student-t interval."""
+    if not len(values):
+        raise ValueError("an interval needs at least one value")
+    gains = np.asarray(values, dtype=float)
     n, mean = len(gains), float(gains.mean())
     if n < 2:
         return Paired(n, mean, math.nan, math.nan, math.nan)
