@@ -205,8 +205,8 @@ def run_cell(root: Path, cache: Path, cell: dict[str, Any]) -> tuple[dict[str, A
     config = replace(config, aggregate=cell["aggregate"], screen=cell["screen"])
     if "bound" in cell:
         config = replace(config, update_bound=cell["bound"])
-    if cell.get("direction"):
-        config = replace(config, direction_screen=True)
+    if "direction" in cell:  # named: on or off whatever the default; absent: the default
+        config = replace(config, direction_screen=bool(cell["direction"]))
     benchmark = make_benchmark(config)
     robots = BAD.get(cell["bad"], ())
     if cell["attack"] in ("labels", "outliers"):  # a private copy of the data, poisoned
@@ -261,9 +261,15 @@ def command_run(args: argparse.Namespace) -> int:
 
 def run_cells(root: Path, cache: Path, todo: list[dict[str, Any]], jobs: int) -> None:
     """``todo``'s cells, ``jobs`` at once, each in its own process; a line as each finishes."""
+    run_jobs([(root, cache, c) for c in todo], jobs)
+
+
+def run_jobs(todo: list[tuple[Path, Path, dict[str, Any]]], jobs: int) -> None:
+    """Each ``(root, cache, cell)`` of ``todo``, ``jobs`` at once, each in its own process; a line as
+    each finishes."""
     start = time.perf_counter()
     with multiprocessing.get_context("spawn").Pool(jobs) as pool:
-        for i, (cell, wall) in enumerate(pool.imap_unordered(_run_star, [(root, cache, c) for c in todo])):
+        for i, (cell, wall) in enumerate(pool.imap_unordered(_run_star, todo)):
             done = time.perf_counter() - start
             print(f"[{i + 1}/{len(todo)}] {cell} {wall:.0f} s (elapsed {done / 60:.1f} min)", file=sys.stderr)
 
@@ -438,6 +444,159 @@ def command_direction_page(args: argparse.Namespace) -> int:
         spread + "The threshold (a negative cosine) was fixed before any run; nothing was tuned on these "
         "seeds.",
     ]
+    text = "\n".join(lines) + "\n"
+    if args.out:
+        args.out.write_text(text)
+    print(text)
+    return 0
+
+
+DIRECTION_VALIDATION = {
+    "metaworld-pairs": (("none", 0), ("flip", 1)),
+    "metaworld": (("none", 0),),
+    "digits": (("none", 0), ("flip", 1)),
+}
+"""Whether the direction screen should be on by default, on validation seeds (docs/robustness-plan.md,
+'The direction screen as a default?'): its cost on three clean fleets, the five-task one among them
+(each robot its own task, where an honest update may point away from the others'), and what it buys
+against one sign-flipping robot where the defaults fail (every task on two robots) and on digits."""
+
+
+def direction_validation_cells(seeds: tuple[int, ...] = VALIDATION_SEEDS) -> list[dict[str, Any]]:
+    base = {"aggregate": "mean", "screen": True}
+    return [
+        {**base, "fleet": fleet, "attack": attack, "bad": bad, "direction": direction, "seed": s}
+        for fleet, rows in DIRECTION_VALIDATION.items()
+        for attack, bad in rows
+        for direction in (False, True)
+        for s in seeds
+    ]
+
+
+def command_direction_validate(args: argparse.Namespace) -> int:
+    """The direction screen's validation runs, each fleet under ``<root>/<fleet>`` with its own cache."""
+    from fleetmerge.benchmarks.registry import make_benchmark
+
+    todo = []
+    for fleet in DIRECTION_VALIDATION:
+        root = args.root / fleet
+        benchmark = make_benchmark(fleet_config(fleet, VALIDATION_SEEDS))
+        for seed in VALIDATION_SEEDS:
+            benchmark.prepare(root / "cache", seed)
+        todo += [
+            (root, root / "cache", c)
+            for c in direction_validation_cells()
+            if c["fleet"] == fleet and not (cell_dir(root, c) / "summary.json").exists()
+        ]
+    print(f"{len(todo)} of {len(direction_validation_cells())} validation runs, {args.jobs} at once",
+          file=sys.stderr)  # fmt: skip
+    run_jobs(todo, args.jobs)
+    return 0
+
+
+def direction_counts(run: Path, faulty: set[int]) -> dict[str, Any]:
+    """A run's score and its direction screen's record: updates refused of honest and faulty robots,
+    updates of each, and the smallest cosine of any round."""
+    summary = json.loads((run / "summary.json").read_text())
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x]
+    away = [x["robot"] for row in rows for x in row.get("rejected", []) if "points away" in x["reason"]]
+    sent = [r for row in rows for r in row["robots"]]
+    cosines = [row["screen/min_cosine"] for row in rows if row.get("screen/min_cosine") is not None]
+    return {
+        "score": float(summary["methods"]["fedavg"]["score_mean"]),
+        "honest_refused": sum(r not in faulty for r in away),
+        "honest_sent": sum(r not in faulty for r in sent),
+        "faulty_refused": sum(r in faulty for r in away),
+        "faulty_sent": sum(r in faulty for row in rows if row["round"] > 0 for r in row["robots"]),
+        "min_cosine": min(cosines) if cosines else None,
+    }
+
+
+def direction_verdict(got: dict[tuple[str, str, bool], list[dict[str, Any]]]) -> tuple[bool, list[str]]:
+    """The plan's rule, fixed before the runs: on by default if on every clean fleet the screen refuses
+    at most 1 % of the honest updates and, where it refuses any, costs the clean mean at most 0.02; and
+    if with it one flipping robot keeps >= 0.9 x the clean mean on the pairs fleet and loses at most
+    0.01 against the defaults on digits."""
+    import numpy as np
+
+    def mean(fleet: str, attack: str, direction: bool) -> float:
+        return float(np.mean([c["score"] for c in got[(fleet, attack, direction)]]))
+
+    checks = []
+    for fleet in DIRECTION_VALIDATION:
+        runs = got[(fleet, "none", True)]
+        refused = sum(c["honest_refused"] for c in runs)
+        sent = sum(c["honest_sent"] for c in runs)
+        cost = mean(fleet, "none", False) - mean(fleet, "none", True)
+        ok = refused <= 0.01 * sent and (refused == 0 or cost <= 0.02)
+        with_it, without = mean(fleet, "none", True), mean(fleet, "none", False)
+        text = f"{fleet}, clean: {refused} of {sent} honest updates refused, clean mean {with_it:.3f} with it"
+        checks.append((ok, f"{text} against {without:.3f}"))
+    clean = mean("metaworld-pairs", "none", False)
+    flip = mean("metaworld-pairs", "flip", True)
+    text = f"metaworld-pairs, one flipping robot: {flip:.3f} with it, {flip / clean:.2f} x the clean mean"
+    checks.append((flip >= 0.9 * clean, f"{text} {clean:.3f} (needs 0.90)"))
+    on, off = mean("digits", "flip", True), mean("digits", "flip", False)
+    checks.append((on >= off - 0.01, f"digits, one flipping robot: {on:.3f} with it, {off:.3f} without"))
+    return all(ok for ok, _ in checks), [f"- {'passes' if ok else 'fails'}: {text}" for ok, text in checks]
+
+
+def command_direction_validate_page(args: argparse.Namespace) -> int:
+    """The validation runs' table and the rule's verdict (validation seeds: no results page reports
+    them)."""
+    import numpy as np
+
+    got: dict[tuple[str, str, bool], list[dict[str, Any]]] = {}
+    missing = 0
+    for cell in direction_validation_cells():
+        run = cell_dir(args.root / cell["fleet"], cell)
+        if not (run / "summary.json").exists():
+            missing += 1
+            continue
+        faulty = set(BAD.get(cell["bad"], ()))
+        key = (cell["fleet"], cell["attack"], cell["direction"])
+        got.setdefault(key, []).append(direction_counts(run, faulty))
+    lines = [
+        "# The direction screen as a default? Validation seeds 100, 101, 102 (not results)",
+        "",
+        "Generated by `python scripts/robustness.py direction-validate-page --root ROOT --out "
+        f"{args.out}` from the run directories of",
+        "`python scripts/robustness.py direction-validate --root ROOT` (the plan and its rule:",
+        "`docs/robustness-plan.md`, 'The direction screen as a default?', written before these",
+        "runs). Do not edit by hand. These seeds choose a default; no results page reports them.",
+        "",
+        "Each cell: FedAvg with the mean and the default screens, without and with `--direction-screen`; "
+        "mean ± sample std (ddof 1) over the seeds. Refused: updates the direction screen refused, of "
+        "honest robots (of all theirs) and of the flipping robot 1 (of its flipped ones, rounds 1 on).",
+        "",
+        "| fleet | attack | defaults | + direction | honest refused | flipped refused | smallest cosine |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for fleet, rows in DIRECTION_VALIDATION.items():
+        for attack, bad in rows:
+            off, on = got.get((fleet, attack, False), []), got.get((fleet, attack, True), [])
+
+            def text(cs: list[dict[str, Any]]) -> str:
+                if len(cs) < len(VALIDATION_SEEDS):
+                    return f"({len(cs)}/{len(VALIDATION_SEEDS)} seeds)"
+                v = [c["score"] for c in cs]
+                return f"{np.mean(v):.3f} ± {np.std(v, ddof=1):.3f}"
+
+            honest = f"{sum(c['honest_refused'] for c in on)} / {sum(c['honest_sent'] for c in on)}"
+            flipped = f"{sum(c['faulty_refused'] for c in on)} / {sum(c['faulty_sent'] for c in on)}"
+            cos = [c["min_cosine"] for c in on if c["min_cosine"] is not None]
+            smallest = f"{min(cos):.3f}" if cos else "—"
+            lines.append(
+                f"| {fleet} | {attack} | {text(off)} | {text(on)} | {honest} | {flipped if bad else '—'} "
+                f"| {smallest} |"
+            )
+    lines.append("")
+    if missing:
+        lines.append(f"{missing} of {len(direction_validation_cells())} runs have not finished: no verdict.")
+    else:
+        on, checks = direction_verdict(got)
+        verdict = "goes on by default" if on else "stays off by default"
+        lines += ["The rule:", "", *checks, "", f"**Verdict: the direction screen {verdict}.**"]
     text = "\n".join(lines) + "\n"
     if args.out:
         args.out.write_text(text)
@@ -891,6 +1050,12 @@ def main() -> int:
     dpage.add_argument("--root", type=Path, required=True)
     dpage.add_argument("--out", type=Path)
     dpage.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
+    dval = sub.add_parser("direction-validate", help="whether the direction screen should be a default")
+    dval.add_argument("--root", type=Path, required=True)
+    dval.add_argument("--jobs", type=int, default=2)
+    dvpage = sub.add_parser("direction-validate-page", help="the direction screen's validation and verdict")
+    dvpage.add_argument("--root", type=Path, required=True)
+    dvpage.add_argument("--out", type=Path)
     onestep = sub.add_parser("onestep-page", help="the default update bound on a one-step recipe's run")
     onestep.add_argument("--bound", type=Path, required=True, help="the run with the defaults")
     onestep.add_argument("--off", type=Path, required=True, help="the same recipe with --update-bound 0")
@@ -899,7 +1064,9 @@ def main() -> int:
     args = parser.parse_args()
     commands = {"run": command_run, "page": command_page, "validate": command_validate,
                 "validate-page": command_validate_page, "direction": command_direction,
-                "direction-page": command_direction_page, "onestep-page": command_onestep_page}  # fmt: skip
+                "direction-page": command_direction_page, "onestep-page": command_onestep_page,
+                "direction-validate": command_direction_validate,
+                "direction-validate-page": command_direction_validate_page}  # fmt: skip
     return commands[args.command](args)
 
 
