@@ -62,6 +62,12 @@ FLEET_TITLE = {
     "metaworld-pairs": "Meta-World, every task on two robots",
 }
 """Each fleet's name in its page's title."""
+CUTS = {
+    "metaworld": "two bad robots were cut too, before any run.",
+    "metaworld-pairs": "two bad robots (robots 1 and 3) come after seeds 3 and 4, as time allows, and "
+    "have not run.",
+}
+"""What each Meta-World page says of the cells it does not have."""
 FLEET_OPTIONS = {
     "metaworld": {"eval_episodes": 10},
     "metaworld-pairs": {"eval_episodes": 10, "tasks_per_robot": 2},
@@ -462,6 +468,34 @@ DIRECTION_VALIDATION = {
 against one sign-flipping robot where the defaults fail (every task on two robots) and on digits."""
 
 
+MT10_RUNS = {
+    "mt10-onestep": ["--rounds", "2000", "--local-steps", "1", "--server-opt", "adam", "--server-lr", "3e-3",
+                     "--client-opt", "sgd", "--client-lr", "0.1", "--eval-every", "2000"],
+    "mt10-10x120": ["--rounds", "10", "--local-steps", "120", "--eval-every", "10"],
+}  # fmt: skip
+"""MT10 (ten robots, each its own task) at its one-step recipe and at 10 x 120, clean, FedAvg with the
+direction screen, validation seed 100: whether the screen refuses an honest robot of the project's main
+fleet. Nothing refused, the run is the defaults' bit for bit, so only the screen's side runs."""
+
+
+def run_mt10_direction(root: Path, name: str) -> float:
+    """One of :data:`MT10_RUNS` through the command line (``<root>/<name>-direction``), skipped when
+    finished and resumed when interrupted."""
+    import subprocess
+
+    out = root / f"{name}-direction"
+    if (out / "summary.json").exists():
+        return 0.0
+    argv = [sys.executable, "-m", "fleetmerge.cli.main", "run", "--benchmark", "metaworld", "--preset",
+            "mt10", *MT10_RUNS[name], "--methods", "fedavg", "--seeds", str(VALIDATION_SEEDS[0]),
+            "--direction-screen", "--out", str(out)]  # fmt: skip
+    if (out / "config.json").exists():
+        argv.append("--resume")
+    start = time.perf_counter()
+    subprocess.run(argv, check=True)
+    return time.perf_counter() - start
+
+
 def direction_validation_cells(seeds: tuple[int, ...] = VALIDATION_SEEDS) -> list[dict[str, Any]]:
     base = {"aggregate": "mean", "screen": True}
     return [
@@ -491,6 +525,11 @@ def command_direction_validate(args: argparse.Namespace) -> int:
     print(f"{len(todo)} of {len(direction_validation_cells())} validation runs, {args.jobs} at once",
           file=sys.stderr)  # fmt: skip
     run_jobs(todo, args.jobs)
+    for name in MT10_RUNS:
+        print(
+            f"MT10, {name}, with the direction screen: {run_mt10_direction(args.root, name):.0f} s",
+            file=sys.stderr,
+        )
     return 0
 
 
@@ -532,6 +571,11 @@ def direction_verdict(got: dict[tuple[str, str, bool], list[dict[str, Any]]]) ->
         with_it, without = mean(fleet, "none", True), mean(fleet, "none", False)
         text = f"{fleet}, clean: {refused} of {sent} honest updates refused, clean mean {with_it:.3f} with it"
         checks.append((ok, f"{text} against {without:.3f}"))
+    for name in MT10_RUNS:
+        c = got[(name, "none", True)][0]
+        refused, sent = c["honest_refused"], c["honest_sent"]
+        text = f"MT10 {name}, clean, seed {VALIDATION_SEEDS[0]}: {refused} of {sent} honest updates refused"
+        checks.append((refused <= 0.01 * sent, f"{text} (score {c['score']:.3f} with it)"))
     clean = mean("metaworld-pairs", "none", False)
     flip = mean("metaworld-pairs", "flip", True)
     text = f"metaworld-pairs, one flipping robot: {flip:.3f} with it, {flip / clean:.2f} x the clean mean"
@@ -556,6 +600,12 @@ def command_direction_validate_page(args: argparse.Namespace) -> int:
         faulty = set(BAD.get(cell["bad"], ()))
         key = (cell["fleet"], cell["attack"], cell["direction"])
         got.setdefault(key, []).append(direction_counts(run, faulty))
+    for name in MT10_RUNS:
+        run = args.root / f"{name}-direction"
+        if (run / "summary.json").exists():
+            got[(name, "none", True)] = [direction_counts(run, set())]
+        else:
+            missing += 1
     lines = [
         "# The direction screen as a default? Validation seeds 100, 101, 102 (not results)",
         "",
@@ -590,9 +640,20 @@ def command_direction_validate_page(args: argparse.Namespace) -> int:
                 f"| {fleet} | {attack} | {text(off)} | {text(on)} | {honest} | {flipped if bad else '—'} "
                 f"| {smallest} |"
             )
+    for name in MT10_RUNS:
+        for c in got.get((name, "none", True), []):
+            smallest = "—" if c["min_cosine"] is None else f"{c['min_cosine']:.3f}"
+            lines.append(
+                f"| MT10, {name} (seed {VALIDATION_SEEDS[0]}) | none | (not run: the same run when "
+                f"nothing is refused) | {c['score']:.3f} | {c['honest_refused']} / {c['honest_sent']} | — "
+                f"| {smallest} |"
+            )
     lines.append("")
     if missing:
-        lines.append(f"{missing} of {len(direction_validation_cells())} runs have not finished: no verdict.")
+        lines.append(
+            f"{missing} of {len(direction_validation_cells()) + len(MT10_RUNS)} runs have not finished: "
+            "no verdict."
+        )
     else:
         on, checks = direction_verdict(got)
         verdict = "goes on by default" if on else "stays off by default"
@@ -870,6 +931,12 @@ def command_page(args: argparse.Namespace) -> int:
         "*Defences on* is the default: the screens (a second update, an inflated sample count, an update "
         "over 100 × the round's median distance refused"
         + (f", one over {bound:g} × it scaled back: the update bound" if bound else ", no update bound")
+        + (
+            "; and the direction screen, an update whose change points away from the round's median "
+            "change refused"
+            if saved.get("config", saved).get("direction_screen")
+            else "; the direction screen off"
+        )
         + ") and the pooled normaliser's screen.",
         "",
         "Each cell: mean score over the seeds ± sample std (ddof 1), and its ratio to the clean fleet's "
@@ -883,8 +950,8 @@ def command_page(args: argparse.Namespace) -> int:
         if fleet == "digits"
         else f"**Seeds and cuts.** {len(seeds)} seeds, as issue 31 asks; each attack is paired by seed with "
         "the clean fleet (95 % t intervals, sample std, ddof 1). Only the defaults run on this fleet: "
-        "the other aggregators, the defences off and two bad robots were cut for time before any run "
-        "(`docs/robustness-plan.md`), and are on the digits page.",
+        "the other aggregators and the defences off were cut for time before any run "
+        "(`docs/robustness-plan.md`), and are on the digits page; " + CUTS[fleet],
         "",
     ]
     planned = {(c["attack"], c["bad"], c["aggregate"], c["screen"]) for c in cells(SEEDS, fleet)}
