@@ -997,8 +997,8 @@ def command_page(args: argparse.Namespace) -> int:
             "those tasks alone, and the three robots that do not hold them have nothing to say about "
             "them. One against one, the server cannot tell which holder is right without a reference "
             "of its own (held-out demonstrations, or a third holder): on those tasks' weights a "
-            "majority rule or a median sees a tie (an argument, not a measurement). A sign flip is different in kind: it negates the robot's whole "
-            "change, the part it shares with every robot included, which a direction screen can see "
+            "majority rule or a median sees a tie (an argument, not a measurement). A sign flip is "
+            "different in kind: it negates the robot's whole change, the part it shares with every robot included, which a direction screen can see "
             "(`docs/results/robustness-direction.md`).",
             "",
         ]
