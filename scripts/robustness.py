@@ -68,6 +68,18 @@ CUTS = {
     "have not run.",
 }
 """What each Meta-World page says of the cells it does not have."""
+TIES = (
+    "**Why the data attacks are ties.** Robot 1's tasks, push and pick-place, have one other holder each",
+    "(robots 0 and 2). A robot that trains honestly on negated actions, or on an observation out of all",
+    "scale, sends an update that disagrees with the other holder on those tasks alone, and the three",
+    "robots that do not hold them have nothing to say about them. One against one, the server cannot",
+    "tell which holder is right without a reference of its own (held-out demonstrations, or a third",
+    "holder): on those tasks' weights a majority rule or a median sees a tie (an argument, not a",
+    "measurement). A sign flip is different in kind: it negates the robot's whole change, the part it",
+    "shares with every robot included, which a direction screen can see",
+    "(`docs/results/robustness-direction.md`).",
+)
+"""The pairs page's reading of its data attacks."""
 FLEET_OPTIONS = {
     "metaworld": {"eval_episodes": 10},
     "metaworld-pairs": {"eval_episodes": 10, "tasks_per_robot": 2},
@@ -990,18 +1002,7 @@ def command_page(args: argparse.Namespace) -> int:
     if fleet == "metaworld":  # each robot its own task: robot 1's task goes with it
         lines += absent_robot(scores, seeds, clean)
     if fleet == "metaworld-pairs":
-        lines += [
-            "**Why the data attacks are ties.** Robot 1's tasks, push and pick-place, have one other "
-            "holder each (robots 0 and 2). A robot that trains honestly on negated actions, or on an "
-            "observation out of all scale, sends an update that disagrees with the other holder on "
-            "those tasks alone, and the three robots that do not hold them have nothing to say about "
-            "them. One against one, the server cannot tell which holder is right without a reference "
-            "of its own (held-out demonstrations, or a third holder): on those tasks' weights a "
-            "majority rule or a median sees a tie (an argument, not a measurement). A sign flip is "
-            "different in kind: it negates the robot's whole change, the part it shares with every robot included, which a direction screen can see "
-            "(`docs/results/robustness-direction.md`).",
-            "",
-        ]
+        lines += [" ".join(TIES), ""]
     robust = {a: scores.get(("none", 0, a, True), {}) for a in AGGREGATES if ("none", 0, a, True) in planned}
     if len(robust) > 1:
         lines += ["## What a robust rule costs on the clean fleet", "",
