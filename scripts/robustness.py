@@ -1113,30 +1113,28 @@ def main() -> int:
     run.add_argument("--aggregates", nargs="+", choices=AGGREGATES, help="only these aggregators' cells")
     run.add_argument("--defences", choices=("on", "off", "both"), default="both",
                      help="only the cells with the defences on (or off); the clean fleet always")  # fmt: skip
-    validate = sub.add_parser("validate", help="the runs that choose the update bound (validation seeds)")
-    validate.add_argument("--root", type=Path, required=True)
-    validate.add_argument("--jobs", type=int, default=2)
-    vpage = sub.add_parser("validate-page", help="the validation runs' table and the bound they pick")
-    vpage.add_argument("--root", type=Path, required=True)
-    vpage.add_argument("--out", type=Path)
+
+    def runs(name: str, help: str, jobs: int = 2, seeds: bool = False) -> None:
+        """A subcommand that runs (``--jobs``) or one that writes a page (``jobs=0``: ``--out``)."""
+        command = sub.add_parser(name, help=help)
+        command.add_argument("--root", type=Path, required=True)
+        if jobs:
+            command.add_argument("--jobs", type=int, default=jobs)
+        else:
+            command.add_argument("--out", type=Path)
+        if seeds:
+            command.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
+
+    runs("validate", "the runs that choose the update bound (validation seeds)")
+    runs("validate-page", "the validation runs' table and the bound they pick", jobs=0)
     page = sub.add_parser("page", help="write the results page from the grid's run directories")
     page.add_argument("--root", type=Path, required=True)
     page.add_argument("--fleet", choices=tuple(FLEETS), default="digits")
     page.add_argument("--out", type=Path)
-    direction = sub.add_parser("direction", help="the direction screen's runs (docs/robustness-plan.md)")
-    direction.add_argument("--root", type=Path, required=True)
-    direction.add_argument("--jobs", type=int, default=1)
-    direction.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
-    dpage = sub.add_parser("direction-page", help="the direction screen's page from its runs")
-    dpage.add_argument("--root", type=Path, required=True)
-    dpage.add_argument("--out", type=Path)
-    dpage.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
-    dval = sub.add_parser("direction-validate", help="whether the direction screen should be a default")
-    dval.add_argument("--root", type=Path, required=True)
-    dval.add_argument("--jobs", type=int, default=2)
-    dvpage = sub.add_parser("direction-validate-page", help="the direction screen's validation and verdict")
-    dvpage.add_argument("--root", type=Path, required=True)
-    dvpage.add_argument("--out", type=Path)
+    runs("direction", "the direction screen's runs (docs/robustness-plan.md)", jobs=1, seeds=True)
+    runs("direction-page", "the direction screen's page from its runs", jobs=0, seeds=True)
+    runs("direction-validate", "whether the direction screen should be a default")
+    runs("direction-validate-page", "the direction screen's validation and verdict", jobs=0)
     onestep = sub.add_parser("onestep-page", help="the default update bound on a one-step recipe's run")
     onestep.add_argument("--bound", type=Path, required=True, help="the run with the defaults")
     onestep.add_argument("--off", type=Path, required=True, help="the same recipe with --update-bound 0")
