@@ -1,0 +1,62 @@
+"""The direction screen's rule in ``scripts/robustness.py`` (docs/robustness-plan.md, 'The direction
+screen as a default?'): it turns the screen on only when every check passes, and each check can fail
+on its own."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "robustness.py"
+
+
+@pytest.fixture(scope="module")
+def robustness() -> Any:
+    spec = importlib.util.spec_from_file_location("robustness_script", SCRIPT)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(score: float, honest_refused: int = 0, honest_sent: int = 1000) -> dict[str, Any]:
+    return {"score": score, "honest_refused": honest_refused, "honest_sent": honest_sent,
+            "faulty_refused": 0, "faulty_sent": 0, "min_cosine": 0.1}  # fmt: skip
+
+
+def _passing(robustness: Any) -> dict[tuple[str, str, bool], list[dict[str, Any]]]:
+    got = {}
+    for fleet, rows in robustness.DIRECTION_VALIDATION.items():
+        for attack, _ in rows:
+            for direction in (False, True):
+                got[(fleet, attack, direction)] = [_run(0.8 if attack == "none" else 0.78)] * 3
+    for name in robustness.MT10_RUNS:
+        got[(name, "none", True)] = [_run(0.8)]
+    return got
+
+
+def test_the_rule_turns_the_screen_on_only_when_every_check_passes(robustness: Any) -> None:
+    on, checks = robustness.direction_verdict(_passing(robustness))
+    assert on and all(line.startswith("- passes") for line in checks)
+    # Each failure on its own keeps it off: honest MT10 robots refused over 1 %, ...
+    got = _passing(robustness)
+    got[("mt10-onestep", "none", True)] = [_run(0.8, honest_refused=11, honest_sent=1000)]
+    on, checks = robustness.direction_verdict(got)
+    assert not on and sum(line.startswith("- fails") for line in checks) == 1
+    # ... a clean fleet that loses more than 0.02 where the screen refused anything, ...
+    got = _passing(robustness)
+    got[("metaworld-pairs", "none", True)] = [_run(0.7, honest_refused=1)] * 3
+    assert not robustness.direction_verdict(got)[0]
+    # ... while refusing nothing makes the clean run the defaults' own (a difference is not charged)
+    got = _passing(robustness)
+    got[("digits", "none", True)] = [_run(0.7)] * 3
+    assert robustness.direction_verdict(got)[0]
+    # ... and a flipping robot kept under 0.9 x clean on the pairs fleet
+    got = _passing(robustness)
+    got[("metaworld-pairs", "flip", True)] = [_run(0.7)] * 3
+    assert not robustness.direction_verdict(got)[0]
