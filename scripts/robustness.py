@@ -6,6 +6,9 @@ aggregator with and without the default defences, and the page that reports it.
     python scripts/robustness.py direction --root /tmp/robust-direction   # the direction screen's runs
     python scripts/robustness.py direction-page --root /tmp/robust-direction \
         --out docs/results/robustness-direction.md
+    python scripts/robustness.py direction-validate --root /tmp/robust-dirval   # the screen as a default?
+    python scripts/robustness.py direction-validate-page --root /tmp/robust-dirval \
+        --out docs/results/robustness-direction-validation.md
 
 ``run`` writes one ordinary fleetmerge run directory per cell, ``<root>/<attack>-<bad>/<aggregate>-
 <screen>/seed_<s>``, with the cell's ``attack.json`` beside its ``config.json``; it skips cells
