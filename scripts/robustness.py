@@ -303,13 +303,18 @@ def run_metaworld_clean(out: Path, cache: Path) -> float:
     """Meta-World's five-task fleet, clean, FedAvg, validation seed 100, through the command line
     (its demonstrations are collected by worker processes): how far honest robots of different tasks
     move in the round's medians (``screen/max_ratio``)."""
+    return run_command_line(out, ["--benchmark", "metaworld", "--preset", "default", "--methods", "fedavg",
+                                  "--seeds", str(VALIDATION_SEEDS[0]), "--cache", str(cache)])  # fmt: skip
+
+
+def run_command_line(out: Path, options: list[str]) -> float:
+    """``fleetmerge run OPTIONS --out OUT`` in a process of its own, skipped when finished and
+    resumed when interrupted; its wall time (0 when skipped)."""
     import subprocess
 
     if (out / "summary.json").exists():
         return 0.0
-    argv = [sys.executable, "-m", "fleetmerge.cli.main", "run", "--benchmark", "metaworld",
-            "--preset", "default", "--methods", "fedavg", "--seeds", str(VALIDATION_SEEDS[0]),
-            "--cache", str(cache), "--out", str(out)]  # fmt: skip
+    argv = [sys.executable, "-m", "fleetmerge.cli.main", "run", *options, "--out", str(out)]
     if (out / "config.json").exists():
         argv.append("--resume")
     start = time.perf_counter()
@@ -369,6 +374,24 @@ def command_direction(args: argparse.Namespace) -> int:
     return 0
 
 
+def direction_counts(run: Path, faulty: set[int]) -> dict[str, Any]:
+    """A run's score and its direction screen's record: updates refused of honest and faulty robots,
+    updates of each, and the smallest cosine of any round."""
+    summary = json.loads((run / "summary.json").read_text())
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x]
+    away = [x["robot"] for row in rows for x in row.get("rejected", []) if "points away" in x["reason"]]
+    sent = [r for row in rows for r in row["robots"]]
+    cosines = [row["screen/min_cosine"] for row in rows if row.get("screen/min_cosine") is not None]
+    return {
+        "score": float(summary["methods"]["fedavg"]["score_mean"]),
+        "honest_refused": sum(r not in faulty for r in away),
+        "honest_sent": sum(r not in faulty for r in sent),
+        "faulty_refused": sum(r in faulty for r in away),
+        "faulty_sent": sum(r in faulty for row in rows if row["round"] > 0 for r in row["robots"]),
+        "min_cosine": min(cosines) if cosines else None,
+    }
+
+
 def command_direction_page(args: argparse.Namespace) -> int:
     """The direction screen's page: each cell's score with and without it, the paired difference, and
     how many honest and faulty robots' updates it refused."""
@@ -385,18 +408,14 @@ def command_direction_page(args: argparse.Namespace) -> int:
         if not (run / "summary.json").exists():
             continue
         key = (cell["attack"], cell["bad"], cell["direction"])
-        summary = json.loads((run / "summary.json").read_text())
-        scores.setdefault(key, {})[cell["seed"]] = float(summary["methods"]["fedavg"]["score_mean"])
-        rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x]
-        faulty = set(BAD.get(cell["bad"], ()))
-        away = [x["robot"] for row in rows for x in row.get("rejected", []) if "points away" in x["reason"]]
+        got = direction_counts(run, set(BAD.get(cell["bad"], ())))
+        scores.setdefault(key, {})[cell["seed"]] = got["score"]
         count = refused.setdefault(key, [0, 0, 0])
-        count[0] += sum(r not in faulty for r in away)
-        count[1] += sum(r in faulty for r in away)
-        count[2] += len(faulty) * sum(row["round"] > 0 for row in rows)  # flipped: rounds 1 on (_hook)
-        cosines.setdefault(key, []).extend(
-            row["screen/min_cosine"] for row in rows if "screen/min_cosine" in row
-        )
+        count[0] += got["honest_refused"]
+        count[1] += got["faulty_refused"]
+        count[2] += got["faulty_sent"]  # flipped: rounds 1 on (_hook)
+        if got["min_cosine"] is not None:
+            cosines.setdefault(key, []).append(got["min_cosine"])
     clean = scores.get(("none", 0, False), {})
     if not clean:
         raise SystemExit(f"{args.root} has no finished clean run with the defaults")
@@ -494,21 +513,10 @@ fleet. Nothing refused, the run is the defaults' bit for bit, so only the screen
 
 
 def run_mt10_direction(root: Path, name: str) -> float:
-    """One of :data:`MT10_RUNS` through the command line (``<root>/<name>-direction``), skipped when
-    finished and resumed when interrupted."""
-    import subprocess
-
-    out = root / f"{name}-direction"
-    if (out / "summary.json").exists():
-        return 0.0
-    argv = [sys.executable, "-m", "fleetmerge.cli.main", "run", "--benchmark", "metaworld", "--preset",
-            "mt10", *MT10_RUNS[name], "--methods", "fedavg", "--seeds", str(VALIDATION_SEEDS[0]),
-            "--direction-screen", "--out", str(out)]  # fmt: skip
-    if (out / "config.json").exists():
-        argv.append("--resume")
-    start = time.perf_counter()
-    subprocess.run(argv, check=True)
-    return time.perf_counter() - start
+    """One of :data:`MT10_RUNS` through the command line (``<root>/<name>-direction``)."""
+    return run_command_line(root / f"{name}-direction", ["--benchmark", "metaworld", "--preset", "mt10",
+                            *MT10_RUNS[name], "--methods", "fedavg", "--seeds", str(VALIDATION_SEEDS[0]),
+                            "--direction-screen"])  # fmt: skip
 
 
 def direction_validation_cells(seeds: tuple[int, ...] = VALIDATION_SEEDS) -> list[dict[str, Any]]:
@@ -548,24 +556,6 @@ def command_direction_validate(args: argparse.Namespace) -> int:
     return 0
 
 
-def direction_counts(run: Path, faulty: set[int]) -> dict[str, Any]:
-    """A run's score and its direction screen's record: updates refused of honest and faulty robots,
-    updates of each, and the smallest cosine of any round."""
-    summary = json.loads((run / "summary.json").read_text())
-    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x]
-    away = [x["robot"] for row in rows for x in row.get("rejected", []) if "points away" in x["reason"]]
-    sent = [r for row in rows for r in row["robots"]]
-    cosines = [row["screen/min_cosine"] for row in rows if row.get("screen/min_cosine") is not None]
-    return {
-        "score": float(summary["methods"]["fedavg"]["score_mean"]),
-        "honest_refused": sum(r not in faulty for r in away),
-        "honest_sent": sum(r not in faulty for r in sent),
-        "faulty_refused": sum(r in faulty for r in away),
-        "faulty_sent": sum(r in faulty for row in rows if row["round"] > 0 for r in row["robots"]),
-        "min_cosine": min(cosines) if cosines else None,
-    }
-
-
 def direction_verdict(got: dict[tuple[str, str, bool], list[dict[str, Any]]]) -> tuple[bool, list[str]]:
     """The plan's rule, fixed before the runs: on by default if on every clean fleet the screen refuses
     at most 1 % of the honest updates and, where it refuses any, costs the clean mean at most 0.02; and
@@ -581,9 +571,8 @@ def direction_verdict(got: dict[tuple[str, str, bool], list[dict[str, Any]]]) ->
         runs = got[(fleet, "none", True)]
         refused = sum(c["honest_refused"] for c in runs)
         sent = sum(c["honest_sent"] for c in runs)
-        cost = mean(fleet, "none", False) - mean(fleet, "none", True)
-        ok = refused <= 0.01 * sent and (refused == 0 or cost <= 0.02)
         with_it, without = mean(fleet, "none", True), mean(fleet, "none", False)
+        ok = refused <= 0.01 * sent and (refused == 0 or without - with_it <= 0.02)
         text = f"{fleet}, clean: {refused} of {sent} honest updates refused, clean mean {with_it:.3f} with it"
         checks.append((ok, f"{text} against {without:.3f}"))
     for name in MT10_RUNS:
@@ -637,16 +626,16 @@ def command_direction_validate_page(args: argparse.Namespace) -> int:
         "| fleet | attack | defaults | + direction | honest refused | flipped refused | smallest cosine |",
         "|---|---|---|---|---|---|---|",
     ]
+
+    def text(cs: list[dict[str, Any]]) -> str:
+        if len(cs) < len(VALIDATION_SEEDS):
+            return f"({len(cs)}/{len(VALIDATION_SEEDS)} seeds)"
+        v = [c["score"] for c in cs]
+        return f"{np.mean(v):.3f} ± {np.std(v, ddof=1):.3f}"
+
     for fleet, rows in DIRECTION_VALIDATION.items():
         for attack, bad in rows:
             off, on = got.get((fleet, attack, False), []), got.get((fleet, attack, True), [])
-
-            def text(cs: list[dict[str, Any]]) -> str:
-                if len(cs) < len(VALIDATION_SEEDS):
-                    return f"({len(cs)}/{len(VALIDATION_SEEDS)} seeds)"
-                v = [c["score"] for c in cs]
-                return f"{np.mean(v):.3f} ± {np.std(v, ddof=1):.3f}"
-
             honest = f"{sum(c['honest_refused'] for c in on)} / {sum(c['honest_sent'] for c in on)}"
             flipped = f"{sum(c['faulty_refused'] for c in on)} / {sum(c['faulty_sent'] for c in on)}"
             cos = [c["min_cosine"] for c in on if c["min_cosine"] is not None]
