@@ -115,7 +115,8 @@ class MetaWorldFleet:
         """Collect (once, cached) enough demonstrations per task, then deal them to the robots."""
         from fleetmerge.envs.metaworld import collect, demo_path
 
-        per_task = {t: sum(t in ts for ts in self.robot_tasks()) for t in self.task_list}
+        held = self.robot_tasks()
+        per_task = {t: sum(t in ts for ts in held) for t in self.task_list}
         needed = max(per_task.values()) * self.episodes
         demos = demo_dir(cache_dir, self.onehot, seed)
         stats = collect(self.task_list, episodes=needed, out_dir=demos, seed=seed, task_id_onehot=self.onehot,
@@ -133,7 +134,7 @@ class MetaWorldFleet:
         root = Path(cache_dir) / self.name / dataset_key(self.name, params)
         seen: dict[str, int] = {}
         robots = []
-        for i, tasks in enumerate(self.robot_tasks()):
+        for i, tasks in enumerate(held):
             path = root / f"robot_{i}.hdf5"
             # the demonstrations of a task are dealt in order: its first holder the first block, ...
             blocks = {t: (seen.setdefault(t, -1) + 1) for t in tasks}
@@ -143,8 +144,8 @@ class MetaWorldFleet:
                 for t, k in blocks.items():
                     first = k * self.episodes
                     episodes += read_episodes(demo_path(demos, t))[first : first + self.episodes]
-                held: dict[str, Any] = {"task": tasks[0]} if len(tasks) == 1 else {"tasks": list(tasks)}
-                meta = {"benchmark": "metaworld", **held, "robot": i}
+                named: dict[str, Any] = {"task": tasks[0]} if len(tasks) == 1 else {"tasks": list(tasks)}
+                meta = {"benchmark": "metaworld", **named, "robot": i}
                 write_episodes(path, episodes, env_meta=meta)
             dataset_info(path)
             robots.append(RobotDataset(i, path, tasks))
