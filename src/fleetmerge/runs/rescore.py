@@ -293,6 +293,7 @@ def write_page(results: Sequence[dict[str, Any]], out: Path, title: str, command
     from fleetmerge.eval.report import markdown_table
 
     lines = page_header(title, command)
+    lines += ["± after a mean is the population standard deviation over seeds (numpy's default, ddof 0).", ""]
     lines += [markdown_table(HEADER, [r for result in results for r in rows(result)]), ""]
     for result in results:
         lines += [f"## `{result['run']}`: {result['episodes']} evaluation episodes per task", ""]
