@@ -212,7 +212,10 @@ def test_a_run_assembled_from_another_runs_state_reuses_it_and_adds_methods(
         main(["run", "--benchmark", "digits", "--preset", "smoke", "--seeds", "0", "--out", str(other)])
 
 
-def test_the_bar_measures_its_rate_from_the_first_seed_that_starts_training() -> None:
+def test_the_bar_measures_its_rate_from_the_first_seed_that_starts_training(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import re
     import time
 
     from fleetmerge.cli.progress import progress_bar
@@ -228,3 +231,5 @@ def test_the_bar_measures_its_rate_from_the_first_seed_that_starts_training() ->
     progress(STARTED)  # a later seed's start changes nothing
     assert bar.n == 5
     bar.close()
+    shown = capsys.readouterr().err  # a resumed run never shows a negative rate or time left
+    assert "2/10" in shown and not re.search(r"<-|-[0-9.]+\w*/s", shown), shown

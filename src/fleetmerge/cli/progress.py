@@ -111,8 +111,7 @@ def progress_bar(
         if isinstance(label, Started):  # the first seed's data is ready: the rate counts from here
             if not started:
                 started = True
-                bar.reset(total=total)  # the clock restarts; the steps already done stay done
-                bar.update(initial)
+                bar.unpause()  # the clock skips the preparation; the steps already done stay done
             return
         if isinstance(label, ScoreLine):  # a method of a seed finished: its score above the bar
             bar.write(str(label), file=sys.stderr)
