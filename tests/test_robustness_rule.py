@@ -60,3 +60,16 @@ def test_the_rule_turns_the_screen_on_only_when_every_check_passes(robustness: A
     got = _passing(robustness)
     got[("metaworld-pairs", "flip", True)] = [_run(0.7)] * 3
     assert not robustness.direction_verdict(got)[0]
+
+
+def test_the_pairs_fleet_runs_two_bad_robots_and_every_task_keeps_an_honest_holder(robustness: Any) -> None:
+    from fleetmerge.benchmarks.registry import make_benchmark
+
+    pairs = robustness.cells((0,), "metaworld-pairs")
+    assert {c["bad"] for c in pairs} == {0, 1, 2} and len(pairs) == 1 + 2 * (len(robustness.ATTACKS) - 1)
+    assert {c["bad"] for c in robustness.cells((0,), "metaworld")} == {0, 1}  # the five-task fleet: one
+    fleet = make_benchmark(robustness.fleet_config("metaworld-pairs", (0,)))
+    held = fleet.robot_tasks()
+    for bad in robustness.BAD.values():
+        honest = {task for robot, tasks in enumerate(held) if robot not in bad for task in tasks}
+        assert honest == set(fleet.task_list), bad
