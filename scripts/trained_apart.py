@@ -233,10 +233,13 @@ NEW = ("oneshot_activation_match", "oneshot_regmean", "oneshot_fleet_merge_regme
 """The probe mergers' one-shot methods (issue 28)."""
 
 TARGETS = (
-    ("digits", "oneshot_regmean", "local", 0.85, "merged / mean local"),
-    ("metaworld", "oneshot_regmean", "joint", 0.5, "merged / joint"),
+    ("digits", None, "local", 0.85, "merged / mean local"),
+    ("metaworld", "mt10", "joint", 0.5, "merged / joint"),
+    ("metaworld", "default", None, 0.3, "merged"),
+    ("tools", None, None, 0.4, "merged"),
 )
-"""(benchmark, method, reference, ratio, what): the issue's targets this page can check."""
+"""(benchmark, preset or any, reference or none, level, what): issue 28's one-merge targets, each
+fleet's own: a share of a reference's score, or a score (the default Meta-World fleet, the wrench)."""
 
 
 def _targets(run_dirs: list[Path]) -> list[str]:
@@ -245,17 +248,20 @@ def _targets(run_dirs: list[Path]) -> list[str]:
     for run in run_dirs:
         summary = json.loads((run / "summary.json").read_text())
         config = json.loads((run / "config.json").read_text())["config"]
-        methods, benchmark = summary["methods"], config["benchmark"]
+        methods, benchmark, preset = summary["methods"], config["benchmark"], config.get("preset")
         news = [m for m in NEW if m in methods]
         if not news:
             continue
         best = max(news, key=lambda m: methods[m]["score_mean"])
         score = methods[best]["score_mean"]
-        for bench, _, reference, ratio, what in TARGETS:
-            if bench == benchmark and reference in methods:
-                measured = score / methods[reference]["score_mean"]
-                met = "yes" if measured >= ratio else "no"
-                lines.append(f"| `{run.name}` | {what} ≥ {ratio} | {best} | {measured:.2f} | {met} |")
+        for bench, fleet, reference, level, what in TARGETS:
+            if bench != benchmark or fleet not in (None, preset):
+                continue
+            if reference is not None and reference not in methods:
+                continue
+            measured = score / methods[reference]["score_mean"] if reference else score
+            met = "yes" if measured >= level else "no"
+            lines.append(f"| `{run.name}` | {what} ≥ {level} | {best} | {measured:.2f} | {met} |")
         after = [m for m in methods if "+fedavg" in m]
         if after and "joint" in methods:
             top = max(after, key=lambda m: methods[m]["score_mean"])

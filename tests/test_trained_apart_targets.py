@@ -1,0 +1,48 @@
+"""The targets table of ``scripts/trained_apart.py page``: each fleet is held to issue 28's own
+target (a share of joint or local training, or a score of its own)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "trained_apart.py"
+
+
+@pytest.fixture(scope="module")
+def trained_apart() -> Any:
+    spec = importlib.util.spec_from_file_location("trained_apart_script", SCRIPT)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(root: Path, name: str, benchmark: str, preset: str, scores: dict[str, float]) -> Path:
+    run = root / name
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"config": {"benchmark": benchmark, "preset": preset}}))
+    methods = {m: {"score_mean": v, "per_seed": [v]} for m, v in scores.items()}
+    (run / "summary.json").write_text(json.dumps({"methods": methods}))
+    return run
+
+
+def test_each_fleet_meets_or_misses_its_own_target(trained_apart: Any, tmp_path: Path) -> None:
+    default = _run(tmp_path, "mw-default", "metaworld", "default",
+                   {"oneshot_regmean": 0.34, "oneshot_fedavg": 0.01, "joint": 0.68})  # fmt: skip
+    mt10 = _run(tmp_path, "mt10", "metaworld", "mt10",
+                {"oneshot_regmean": 0.36, "oneshot_fedavg": 0.10, "joint": 0.87})  # fmt: skip
+    wrench = _run(tmp_path, "wrench", "tools", "dart", {"oneshot_regmean": 0.39, "joint": 0.57})
+    rows = [line for line in trained_apart._targets([default, mt10, wrench]) if line.startswith("| `")]
+    assert (
+        "| `mw-default` | merged ≥ 0.3 | oneshot_regmean | 0.34 | yes |" in rows
+    )  # a score, not 0.5 × joint
+    assert "| `mt10` | merged / joint ≥ 0.5 | oneshot_regmean | 0.41 | no |" in rows
+    assert "| `wrench` | merged ≥ 0.4 | oneshot_regmean | 0.39 | no |" in rows
+    assert not any("mw-default` | merged / joint" in row for row in rows)
