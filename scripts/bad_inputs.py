@@ -70,12 +70,21 @@ def no_steps(path: Path) -> None:
             demo[key] = empty
 
 
-def widen(path: Path) -> None:
+def rewrite_states(path: Path, change: Callable[[np.ndarray], np.ndarray]) -> None:
+    """Every demo's ``obs/state`` of ``path`` replaced by ``change`` of it."""
     with h5py.File(path, "r+") as f:
         for name in [n for n in f["data"] if n.startswith("demo_")]:
             state = f[f"data/{name}/obs/state"][()]
             del f[f"data/{name}/obs/state"]
-            f[f"data/{name}/obs/state"] = np.concatenate([state, state[:, :1]], axis=1)
+            f[f"data/{name}/obs/state"] = change(state)
+
+
+def widen(path: Path) -> None:
+    rewrite_states(path, lambda state: np.concatenate([state, state[:, :1]], axis=1))
+
+
+def rescale(path: Path, factor: float) -> None:
+    rewrite_states(path, lambda state: state * factor)
 
 
 @contextlib.contextmanager
@@ -141,6 +150,10 @@ def cases(finished: Path) -> list[Case]:
         (
             "one observation of 1e30 in robot 1's file (the run goes on)",
             data(lambda fs: set_obs(fs[1], 1e30)),
+        ),
+        (
+            "every observation of robot 1's file a million times the others' (another unit)",
+            data(lambda fs: rescale(fs[1], 1e6)),
         ),
     ]
 

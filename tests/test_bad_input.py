@@ -7,6 +7,7 @@ from __future__ import annotations
 import errno
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -19,12 +20,13 @@ from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.cli.errors import describe_error, expected_error
 from fleetmerge.cli.main import main
 from fleetmerge.data import DatasetError, Episode, read_episodes, write_episodes
-from fleetmerge.fleet.benchmark import RobotDataset
-from fleetmerge.fleet.phases import build_fleet
+from fleetmerge.fleet.benchmark import Benchmark, FleetData, RobotDataset
+from fleetmerge.fleet.config import FleetConfig
+from fleetmerge.fleet.phases import Fleet, build_fleet
 from fleetmerge.fleet.robot import check_fleet_data, local_moments
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.policies import Normalizer, PolicyConfig
-from fleetmerge.policies.normalizer import outlying_parts, pool_normalizers, pool_screened
+from fleetmerge.policies.normalizer import out_of_scale, outlying_parts, pool_normalizers, pool_screened
 from fleetmerge.runs.rundir import run_dir_lock
 
 
@@ -125,28 +127,74 @@ def test_robots_that_differ_within_reason_are_pooled_as_they_are() -> None:
     assert pool_screened(parts)[1] == []
 
 
-def test_a_fleet_with_one_robots_observation_at_1e30_pools_the_others_and_records_it(tmp_path: Path) -> None:
-    # Prepare: the linear smoke fleet's data, one observation of robot 1 set to 1e30 (before: the
-    # run exited 0 with every robot's local score wrecked by the pooled normaliser)
-    config = resolve_config("linear", "smoke", {"options": {"episodes": 8, "eval_episodes": 4}})
-    benchmark = make_benchmark(config)
-    data = benchmark.prepare(tmp_path / "cache", 0)
-    path = data.robots[1].path
+def _scaled_robot_file(path: Path, scale: float, first_only: bool) -> None:
+    """Rewrite a robot's file with its first observation value (or every value) of episode 0 (or of
+    every episode) multiplied by ``scale``."""
     episodes = read_episodes(path)
-    state = episodes[0].obs["state"].copy()
-    state[2, 0] = 1e30
-    episodes[0] = Episode(obs={"state": state}, actions=episodes[0].actions, attrs=episodes[0].attrs)
+    for i, ep in enumerate(episodes[:1] if first_only else episodes):
+        state = ep.obs["state"].copy()
+        if first_only:
+            state[2, 0] = scale
+        else:
+            state *= scale
+        episodes[i] = Episode(obs={"state": state}, actions=ep.actions, attrs=ep.attrs)
     with h5py.File(path) as f:
         meta = json.loads(f["data"].attrs["env_args"])
     write_episodes(path, episodes, env_meta=meta)
-    # Execute
-    fleet = build_fleet(
+
+
+def _linear_fleet(tmp_path: Path) -> tuple[FleetConfig, Benchmark, FleetData]:
+    config = resolve_config("linear", "smoke", {"options": {"episodes": 8, "eval_episodes": 4}})
+    benchmark = make_benchmark(config)
+    return config, benchmark, benchmark.prepare(tmp_path / "cache", 0)
+
+
+def _built(config: FleetConfig, benchmark: Benchmark, tmp_path: Path) -> Fleet:
+    return build_fleet(
         config, benchmark, 0, cache_dir=tmp_path / "cache", store=RunStore(tmp_path / "run"), device=torch.device("cpu")
     )  # fmt: skip
-    # Assert: the others' moments, and a note naming the robot and its file
+
+
+def test_a_fleet_with_one_robots_observation_at_1e30_pools_the_others_and_records_it(tmp_path: Path) -> None:
+    # Prepare: the linear smoke fleet's data, one observation of robot 1 set to 1e30 (before: the
+    # run exited 0 with every robot's local score wrecked by the pooled normaliser, and then robot 1
+    # trained on a normalised value of about 1e30 in every batch that held it)
+    config, benchmark, data = _linear_fleet(tmp_path)
+    path = data.robots[1].path
+    _scaled_robot_file(path, 1e30, first_only=True)
+    # Execute
+    fleet = _built(config, benchmark, tmp_path)
+    # Assert: the others' moments, a note naming the robot and its file, and a second naming the
+    # episode left out of robot 1's training (its other seven train; the other robots lose none)
     clean = pool_normalizers([local_moments(data.robots[i])[0] for i in (0, 2)])
     assert torch.equal(fleet.obs_norm.mean, clean.mean) and torch.equal(fleet.obs_norm.var, clean.var)
-    assert len(fleet.notes) == 1 and fleet.notes[0].startswith(f"robot 1 ({path}): its observations are out")
+    notes = fleet.notes
+    assert len(notes) == 2 and notes[0].startswith(f"robot 1 ({path}): its observations are out")
+    assert notes[1].startswith(f"robot 1 ({path}): 1 of 8 episodes left out of its training")
+    assert "data/demo_0 (obs['state'][2, 0] = 1e+30)" in notes[1]
+    assert [r.num_episodes for r in fleet.robots] == [8, 7, 8]
+    # --no-screen trains on every episode as it is (what the screen defends against)
+    unscreened = _built(replace(config, screen=False), benchmark, tmp_path / "off")
+    assert unscreened.notes == [] and [r.num_episodes for r in unscreened.robots] == [8, 8, 8]
+
+
+def test_a_robot_whose_every_episode_is_out_of_scale_is_refused_naming_its_file(tmp_path: Path) -> None:
+    config, benchmark, data = _linear_fleet(tmp_path)
+    path = data.robots[1].path
+    _scaled_robot_file(path, 1e6, first_only=False)  # another unit, a million times the others'
+    with pytest.raises(DatasetError, match=r"robot_1.*\(robot 1\): every episode holds values out of scale"):
+        _built(config, benchmark, tmp_path)
+
+
+def test_out_of_scale_finds_the_first_value_over_the_bound_and_nothing_in_honest_data() -> None:
+    pooled = _fit(1.0, 0)
+    x = np.random.default_rng(1).normal(size=(500, 3)) * 5.0  # five times the fleet's spread: honest
+    assert out_of_scale(x, pooled) is None
+    x[9, 2], x[40, 0] = 500.0, -5e3  # under the bound (1 000x the feature's rms, about 1), then over
+    assert out_of_scale(x, pooled) == (40, 0)
+    assert out_of_scale(x, pooled, ratio=1e4) is None
+    flag = Normalizer(torch.tensor([0.0, 0.0, 0.0]), torch.tensor([1.0, 1.0, 0.0]), 200)
+    assert out_of_scale(np.array([[0.0, 0.0, 1.0]]), flag) is None  # a feature the pool never used
 
 
 def _fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
@@ -222,3 +270,30 @@ def test_debug_shows_the_traceback_of_what_was_refused(tmp_path: Path) -> None:
             "--out", "/sys/fleetmerge-test/run"]  # fmt: skip
     with pytest.raises(PermissionError):
         main([*argv, "--debug"])
+
+
+def test_a_flower_node_leaves_out_the_episode_the_in_process_fleet_leaves_out(tmp_path: Path) -> None:
+    pytest.importorskip("flwr")
+    from flwr.app import ConfigRecord
+
+    from fleetmerge.flower.client_app import NodeData, load_robot
+    from fleetmerge.flower.codec import normalizer_to_record
+    from fleetmerge.flower.settings import FlowerSettings
+
+    config, benchmark, data = _linear_fleet(tmp_path)
+    path = data.robots[1].path
+    _scaled_robot_file(path, 1e30, first_only=True)
+    fleet = _built(config, benchmark, tmp_path)
+    sent = {**normalizer_to_record("obs", fleet.obs_norm)}
+    if fleet.act_norm is not None:
+        sent |= normalizer_to_record("act", fleet.act_norm)
+    for screen, episodes in ((True, 7), (False, 8)):
+        settings = FlowerSettings(replace(config, screen=screen), 0, "fedavg", str(tmp_path / "run"), "cache")
+        node = NodeData(1, data.robots[1], benchmark, settings)
+        robot = load_robot(node, ConfigRecord(sent), torch.device("cpu"))
+        assert robot.num_episodes == episodes, screen
+        if screen:  # what the in-process fleet's robot 1 trains on
+            assert (robot.num_samples, robot.raw_bytes) == (
+                fleet.robots[1].num_samples,
+                fleet.robots[1].raw_bytes,
+            )

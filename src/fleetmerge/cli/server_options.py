@@ -26,8 +26,9 @@ def add_server_options(server: argparse._ArgumentGroup) -> None:
     server.add_argument(
         "--no-screen",
         action="store_true",
-        help="switch off the server's default screens (a robot's second update, an inflated sample "
-        "count, an update over 100x the round's median); only to measure what they defend against",
+        help="switch off the default screens (a robot's second update, an inflated sample count, an "
+        "update over 100x the round's median; a robot or an episode whose data is out of all scale); "
+        "only to measure what they defend against",
     )
     server.add_argument(
         "--update-bound",

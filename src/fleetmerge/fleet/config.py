@@ -263,9 +263,10 @@ class FleetConfig:
     screen: bool = True
     """The default defences: the server's screens of a round's updates (a robot's second update, a
     sample count above what the robot holds, an update out of all scale;
-    ``fleet.server.screen_updates``) and the pooled normaliser's (a robot out of all scale is left
-    out). Off only to measure what they defend against; malformed and non-finite updates are
-    refused always."""
+    ``fleet.server.screen_updates``), the pooled normaliser's (a robot out of all scale is left
+    out) and each robot's (an episode out of all scale is left out of its training;
+    ``fleet.robot.read_normalised``). Off only to measure what they defend against; malformed and
+    non-finite updates are refused always."""
     update_bound: float = UPDATE_BOUND
     """Part of the screens: an update that moved over this many times the round's median distance
     from the anchor is scaled back to it (0: no bound; ``fleet.server.screen_updates``)."""

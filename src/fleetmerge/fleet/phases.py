@@ -133,17 +133,20 @@ def build_fleet(
             "action", [m[1] for m in moments], labels, screen=config.screen
         )
         notes += act_notes
-    robots = [
-        make_robot(
-            d.robot,
-            read_normalised(d, obs_norm, act_norm),
-            window=benchmark.window,
-            window_starts=benchmark.window_starts,
-            loss_kind=benchmark.loss_kind,
-            device=device,
+    robots = []
+    for d in data.robots:
+        episodes, left_out = read_normalised(d, obs_norm, act_norm, screen=config.screen)
+        notes += left_out
+        robots.append(
+            make_robot(
+                d.robot,
+                episodes,
+                window=benchmark.window,
+                window_starts=benchmark.window_starts,
+                loss_kind=benchmark.loss_kind,
+                device=device,
+            )
         )
-        for d in data.robots
-    ]
     spec = RecurrentCore(benchmark.policy_config()).permutation_spec()
     return Fleet(config, benchmark, data, robots, obs_norm, act_norm, spec, seed, device, store, notes)
 
@@ -381,7 +384,12 @@ def run_joint(fleet: Fleet) -> tuple[Params, dict[str, Any]]:
         fleet.progress("joint")
         return fleet.store.params(name, fleet.device), done
     start = time.perf_counter()
-    episodes = [ep for d in fleet.data.robots for ep in read_normalised(d, fleet.obs_norm, fleet.act_norm)]
+    screen = fleet.config.screen  # the episodes each robot left out stay out of the pool (noted once, above)
+    episodes = [
+        ep
+        for d in fleet.data.robots
+        for ep in read_normalised(d, fleet.obs_norm, fleet.act_norm, screen=screen)[0]
+    ]
     pooled = make_robot(
         -1,
         episodes,

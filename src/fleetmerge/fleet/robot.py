@@ -8,6 +8,7 @@ seed) and returns a serialisable :class:`Update`, so the in-process fleet and th
 from __future__ import annotations
 
 import hashlib
+import logging
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -24,6 +25,7 @@ from fleetmerge.data import (
     SequenceWindows,
     WindowBatch,
     dataset_info,
+    demo_names,
     raw_nbytes,
     read_episodes,
 )
@@ -33,8 +35,11 @@ from fleetmerge.fleet.methods import aligns_on_robot, fleet_method
 from fleetmerge.merge import AlignConfig, Probe, aligned_model, soft_align
 from fleetmerge.merge.activations import align_to_anchor
 from fleetmerge.policies import Normalizer, PolicyConfig, RecurrentCore
+from fleetmerge.policies.normalizer import OUTLIER_RATIO, out_of_scale
 from fleetmerge.symmetry import PermutationSpec, moved_fraction
 from fleetmerge.symmetry.spec import Params
+
+log = logging.getLogger(__name__)
 
 
 def derive_seed(*parts: Any) -> int:
@@ -139,21 +144,81 @@ def _flat_obs(ep: Episode) -> np.ndarray:
     return np.concatenate([ep.obs[k].reshape(ep.num_samples, -1) for k in sorted(ep.obs)], axis=1)
 
 
+SHOWN_EPISODES = 5
+"""How many left-out episodes a note names (then a count)."""
+
+
 def read_normalised(
-    dataset: RobotDataset, obs_norm: Normalizer, act_norm: Normalizer | None
-) -> list[Episode]:
-    """A robot's episodes with observations (and regression actions) normalised fleet-wide."""
+    dataset: RobotDataset, obs_norm: Normalizer, act_norm: Normalizer | None, *, screen: bool = True
+) -> tuple[list[Episode], list[str]]:
+    """A robot's episodes with observations (and regression actions) normalised fleet-wide, and a
+    note if any were left out.
+
+    With ``screen`` (the default defences), an episode holding an observation (or a regressed
+    action) out of all scale with the fleet's, over ``OUTLIER_RATIO`` times the pooled
+    root-mean-square of its feature (:func:`fleetmerge.policies.normalizer.out_of_scale`), is left
+    out of the robot's training: normalised, one such value would dominate every batch it falls in.
+    The note names the file, the demos, the key, the feature and the value. A file whose every
+    episode is out of scale is refused (its units, most likely, are not the fleet's).
+    """
 
     def norm(x: np.ndarray, n: Normalizer) -> np.ndarray:
         return n.normalize(torch.as_tensor(x, dtype=torch.float32)).numpy()
 
-    return [
-        Episode(
-            obs={"state": norm(_flat_obs(ep), obs_norm)},
-            actions=ep.actions if act_norm is None else norm(ep.actions, act_norm),
+    episodes = read_episodes(dataset.path)
+    kept, odd = [], []
+    for i, ep in enumerate(episodes):
+        obs = _flat_obs(ep)
+        found = _first_out_of_scale(ep, obs, obs_norm, act_norm) if screen else None
+        if found is not None:
+            odd.append((i, *found))
+            continue
+        actions = ep.actions if act_norm is None else norm(ep.actions, act_norm)
+        kept.append(Episode(obs={"state": norm(obs, obs_norm)}, actions=actions))
+    if not odd:
+        return kept, []
+    names = demo_names(dataset.path)
+    shown = ", ".join(
+        f"data/{names[i]} ({key}[{step}, {feature}] = {value:.3g})"
+        for i, key, step, feature, value in odd[:SHOWN_EPISODES]
+    )
+    if len(odd) > SHOWN_EPISODES:
+        shown += f" and {len(odd) - SHOWN_EPISODES} more"
+    scale = f"over {OUTLIER_RATIO:g}x the fleet's root-mean-square of that feature"
+    if not kept:
+        raise DatasetError(
+            f"{dataset.path} (robot {dataset.robot}): every episode holds values out of scale with the "
+            f"other robots' data ({scale}; {shown}): check the file's units against the fleet's, or "
+            "replace the file; --no-screen trains on it as it is"
         )
-        for ep in read_episodes(dataset.path)
-    ]
+    note = (
+        f"robot {dataset.robot} ({dataset.path}): {len(odd)} of {len(episodes)} episodes left out of its "
+        f"training, each holding a value out of scale with the fleet's data ({scale}): {shown}"
+    )
+    log.warning(note)
+    return kept, [note]
+
+
+def _first_out_of_scale(
+    ep: Episode, obs: np.ndarray, obs_norm: Normalizer, act_norm: Normalizer | None
+) -> tuple[str, int, int, float] | None:
+    """``(key, step, index, value)`` of an episode's first observation (then regressed action) out of
+    scale with the fleet's moments, or ``None``; ``obs`` is ``ep``'s flattened observation, and the
+    key and index name the value in the episode's own arrays (``obs['state']``, ``actions``)."""
+    for name, x, pooled in (("obs", obs, obs_norm), ("actions", ep.actions, act_norm)):
+        where = None if pooled is None else out_of_scale(x, pooled)
+        if where is None:
+            continue
+        step, feature = where
+        value = float(x[step, feature])
+        if name == "actions":
+            return "actions", step, feature, value
+        for key in sorted(ep.obs):  # the flattened columns, key by key (as ``_flat_obs`` lays them)
+            width = math.prod(ep.obs[key].shape[1:])
+            if feature < width:
+                return f"obs[{key!r}]", step, feature, value
+            feature -= width
+    return None
 
 
 def make_robot(

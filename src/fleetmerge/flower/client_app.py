@@ -165,10 +165,11 @@ def load_robot(data: NodeData, config: ConfigRecord, device: torch.device) -> Ro
         b.loss_kind,
         repr(moments),
         str(device),
+        data.settings.config.screen,
     )
 
-    def make() -> Robot:
-        episodes = read_normalised(data.dataset, obs_norm, act_norm)
+    def make() -> Robot:  # an episode out of scale is left out (and logged) as in process
+        episodes, _ = read_normalised(data.dataset, obs_norm, act_norm, screen=data.settings.config.screen)
         return make_robot(
             data.robot,
             episodes,

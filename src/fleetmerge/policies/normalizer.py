@@ -122,6 +122,21 @@ def pool_screened(parts: Sequence[Normalizer], ratio: float = OUTLIER_RATIO) -> 
     return pool_normalizers([p for i, p in enumerate(parts) if i not in odd]), odd
 
 
+def out_of_scale(x: np.ndarray, pooled: Normalizer, ratio: float = OUTLIER_RATIO) -> tuple[int, int] | None:
+    """The first ``(row, feature)`` of ``x`` ``(N, D)`` whose magnitude is over ``ratio`` times the
+    pooled root-mean-square ``sqrt(var + mean²)`` of its feature, floored at the median of the
+    per-feature root-mean-squares (the scale :func:`outlying_parts` measures a robot against), or
+    ``None``: a value no honest sample of the fleet's data comes near (a robot's episode holding one
+    is left out of its training, ``fleetmerge.fleet.robot.read_normalised``)."""
+    rms = (pooled.var.double().clamp_min(0) + pooled.mean.double() ** 2).sqrt().numpy()
+    bound = ratio * np.maximum(rms, max(float(np.median(rms)), pooled.eps))
+    over = np.abs(np.asarray(x, dtype=np.float64)) > bound
+    if not over.any():
+        return None
+    row, feature = np.argwhere(over)[0]
+    return int(row), int(feature)
+
+
 def pool_fleet_moments(
     what: str, parts: Sequence[Normalizer], labels: Sequence[str], *, screen: bool = True
 ) -> tuple[Normalizer, list[str]]:
