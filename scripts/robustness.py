@@ -151,6 +151,8 @@ def cell_dir(root: Path, cell: dict[str, Any]) -> Path:
         screen += f"-bound{cell['bound']:g}"
     if cell.get("direction"):
         screen += "-direction"
+    if cell.get("memory"):
+        screen += f"-memory{cell['memory']:g}"
     return root / f"{cell['attack']}-{cell['bad']}" / f"{cell['aggregate']}-{screen}" / f"seed_{cell['seed']}"
 
 
@@ -231,6 +233,8 @@ def run_cell(root: Path, cache: Path, cell: dict[str, Any]) -> tuple[dict[str, A
         config = replace(config, update_bound=cell["bound"])
     if "direction" in cell:  # named: on or off whatever the default; absent: the default
         config = replace(config, direction_screen=bool(cell["direction"]))
+    if cell.get("memory"):
+        config = replace(config, direction_memory=float(cell["memory"]))
     benchmark = make_benchmark(config)
     robots = BAD.get(cell["bad"], ())
     if cell["attack"] in ("labels", "outliers"):  # a private copy of the data, poisoned
@@ -516,17 +520,28 @@ direction screen, validation seed 100: whether the screen refuses an honest robo
 fleet. Nothing refused, the run is the defaults' bit for bit, so only the screen's side runs."""
 
 
-def run_mt10_direction(root: Path, name: str) -> float:
-    """One of :data:`MT10_RUNS` through the command line (``<root>/<name>-direction``)."""
-    return run_command_line(root / f"{name}-direction", ["--benchmark", "metaworld", "--preset", "mt10",
-                            *MT10_RUNS[name], "--methods", "fedavg", "--seeds", str(VALIDATION_SEEDS[0]),
-                            "--direction-screen"])  # fmt: skip
+def mt10_direction_dir(root: Path, name: str, memory: float = 0.0) -> Path:
+    """Where :func:`run_mt10_direction` writes ``name``'s run (with ``memory``: its own)."""
+    return root / (f"{name}-direction" + (f"-memory{memory:g}" if memory else ""))
 
 
-def direction_validation_cells(seeds: tuple[int, ...] = VALIDATION_SEEDS) -> list[dict[str, Any]]:
+def run_mt10_direction(root: Path, name: str, memory: float = 0.0) -> float:
+    """One of :data:`MT10_RUNS` through the command line, with the direction screen (and ``memory``)."""
+    extra = ["--direction-memory", f"{memory:g}"] if memory else []
+    argv = ["--benchmark", "metaworld", "--preset", "mt10", *MT10_RUNS[name], "--methods", "fedavg",
+            "--seeds", str(VALIDATION_SEEDS[0]), "--direction-screen", *extra]  # fmt: skip
+    return run_command_line(mt10_direction_dir(root, name, memory), argv)
+
+
+def direction_validation_cells(
+    seeds: tuple[int, ...] = VALIDATION_SEEDS, memory: float = 0.0
+) -> list[dict[str, Any]]:
+    """The validation runs: each fleet's rows without and with the direction screen (with ``memory``,
+    the screen judges running means, ``--direction-memory``; the runs without it are the same)."""
     base = {"aggregate": "mean", "screen": True}
     return [
         {**base, "fleet": fleet, "attack": attack, "bad": bad, "direction": direction, "seed": s}
+        | ({"memory": memory} if memory and direction else {})
         for fleet, rows in DIRECTION_VALIDATION.items()
         for attack, bad in rows
         for direction in (False, True)
@@ -546,17 +561,15 @@ def command_direction_validate(args: argparse.Namespace) -> int:
             benchmark.prepare(root / "cache", seed)
         todo += [
             (root, root / "cache", c)
-            for c in direction_validation_cells()
+            for c in direction_validation_cells(memory=args.memory)
             if c["fleet"] == fleet and not (cell_dir(root, c) / "summary.json").exists()
         ]
     print(f"{len(todo)} of {len(direction_validation_cells())} validation runs, {args.jobs} at once",
           file=sys.stderr)  # fmt: skip
     run_jobs(todo, args.jobs)
     for name in MT10_RUNS:
-        print(
-            f"MT10, {name}, with the direction screen: {run_mt10_direction(args.root, name):.0f} s",
-            file=sys.stderr,
-        )
+        wall = run_mt10_direction(args.root, name, args.memory)
+        print(f"MT10, {name}, with the direction screen: {wall:.0f} s", file=sys.stderr)
     return 0
 
 
@@ -600,7 +613,7 @@ def command_direction_validate_page(args: argparse.Namespace) -> int:
 
     got: dict[tuple[str, str, bool], list[dict[str, Any]]] = {}
     missing = 0
-    for cell in direction_validation_cells():
+    for cell in direction_validation_cells(memory=args.memory):
         run = cell_dir(args.root / cell["fleet"], cell)
         if not (run / "summary.json").exists():
             missing += 1
@@ -609,21 +622,24 @@ def command_direction_validate_page(args: argparse.Namespace) -> int:
         key = (cell["fleet"], cell["attack"], cell["direction"])
         got.setdefault(key, []).append(direction_counts(run, faulty))
     for name in MT10_RUNS:
-        run = args.root / f"{name}-direction"
+        run = mt10_direction_dir(args.root, name, args.memory)
         if (run / "summary.json").exists():
             got[(name, "none", True)] = [direction_counts(run, set())]
         else:
             missing += 1
+    flag = f" --memory {args.memory:g}" if args.memory else ""
+    screen = "the direction screen" + (f" with a memory of {args.memory:g}" if args.memory else "")
+    option = "`--direction-screen`" + (f" `--direction-memory {args.memory:g}`" if args.memory else "")
     lines = [
-        "# The direction screen as a default? Validation seeds 100, 101, 102 (not results)",
+        f"# {screen[0].upper()}{screen[1:]} as a default? Validation seeds 100, 101, 102 (not results)",
         "",
-        "Generated by `python scripts/robustness.py direction-validate-page --root ROOT --out "
+        f"Generated by `python scripts/robustness.py direction-validate-page{flag} --root ROOT --out "
         f"{args.out}` from the run directories of",
-        "`python scripts/robustness.py direction-validate --root ROOT` (the plan and its rule:",
+        f"`python scripts/robustness.py direction-validate{flag} --root ROOT` (the plan and its rule:",
         "`docs/robustness-plan.md`, 'The direction screen as a default?', written before these",
         "runs). Do not edit by hand. These seeds choose a default; no results page reports them.",
         "",
-        "Each cell: FedAvg with the mean and the default screens, without and with `--direction-screen`; "
+        f"Each cell: FedAvg with the mean and the default screens, without and with {option}; "
         "mean ± sample std (ddof 1) over the seeds. Refused: updates the direction screen refused, of "
         "honest robots (of all theirs) and of the flipping robot 1 (of its flipped ones, rounds 1 on).",
         "",
@@ -665,7 +681,7 @@ def command_direction_validate_page(args: argparse.Namespace) -> int:
     else:
         on, checks = direction_verdict(got)
         verdict = "goes on by default" if on else "stays off by default"
-        lines += ["The rule:", "", *checks, "", f"**Verdict: the direction screen {verdict}.**"]
+        lines += ["The rule:", "", *checks, "", f"**Verdict: {screen} {verdict}.**"]
     text = "\n".join(lines) + "\n"
     if args.out:
         args.out.write_text(text)
@@ -1133,6 +1149,13 @@ def main() -> int:
     runs("direction-page", "the direction screen's page from its runs", jobs=0, seeds=True)
     runs("direction-validate", "whether the direction screen should be a default")
     runs("direction-validate-page", "the direction screen's validation and verdict", jobs=0)
+    for name in ("direction-validate", "direction-validate-page"):
+        sub.choices[name].add_argument(
+            "--memory",
+            type=float,
+            default=0.0,
+            help="the screen with --direction-memory BETA (shares the runs without it)",
+        )
     onestep = sub.add_parser("onestep-page", help="the default update bound on a one-step recipe's run")
     onestep.add_argument("--bound", type=Path, required=True, help="the run with the defaults")
     onestep.add_argument("--off", type=Path, required=True, help="the same recipe with --update-bound 0")

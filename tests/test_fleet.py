@@ -10,7 +10,7 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pytest
@@ -23,6 +23,7 @@ from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.cli.progress import expected_steps
 from fleetmerge.data import DatasetError
 from fleetmerge.fleet.robot import TrainConfig, Update
+from fleetmerge.fleet.rounds import UpdateHook
 from fleetmerge.fleet.seed import Note, ScoreLine, Started
 from fleetmerge.runs.processes import SeedProcessError, bound_cpu_heap
 from fleetmerge.runs.run import RunDirError, run_fleet
@@ -363,6 +364,56 @@ def test_what_a_bad_robot_sends_is_refused_by_default_and_the_honest_robots_merg
 
     clean = run_fleet(config, make_benchmark(config), tmp_path / "clean", cache_dir=cache, update_hook=silent)
     assert summary["methods"]["fedavg"]["per_task"] == clean["methods"]["fedavg"]["per_task"]
+
+
+def test_the_direction_memory_refuses_a_flipping_robot_and_an_interrupted_run_resumes_it(
+    cache: Path, tmp_path: Path
+) -> None:
+    """Issue 31: ``--direction-memory`` keeps each robot's running mean of changes across rounds in
+    the run's state, so a run interrupted mid-way judges a flipping robot as an uninterrupted one
+    (the flattened changes are laid out in one key order, whether the model came from memory or
+    from a checkpoint, whose keys safetensors sorts: before, the resumed memory was scrambled)."""
+    from fleetmerge.fleet.store import RunStore
+
+    config = _config(methods=("fedavg",), rounds=6, direction_screen=True, direction_memory=0.9)
+
+    def flipper(out: Path, crash_at: int | None = None) -> UpdateHook:
+        def hook(method: str, r: int, updates: list[Update]) -> list[Update]:
+            if r == crash_at:
+                raise Interrupt
+            if r == 0:  # the model the robots started from is on disk from round 1 on
+                return updates
+            anchor = RunStore(out).params(f"seed_0/{method}/round_{r - 1:04d}")
+            bad = updates[1]
+            flipped = {
+                k: 2 * anchor[k] - v if torch.is_floating_point(v) else v for k, v in bad.params.items()
+            }
+            updates[1] = Update(bad.robot, flipped, bad.num_samples, bad.metrics)
+            return updates
+
+        return hook
+
+    straight = run_fleet(config, make_benchmark(config), tmp_path / "a", cache_dir=cache,
+                         update_hook=flipper(tmp_path / "a"))  # fmt: skip
+    with pytest.raises(Interrupt):
+        run_fleet(config, make_benchmark(config), tmp_path / "b", cache_dir=cache,
+                  update_hook=flipper(tmp_path / "b", crash_at=3))  # fmt: skip
+    resumed = run_fleet(config, make_benchmark(config), tmp_path / "b", cache_dir=cache,
+                        update_hook=flipper(tmp_path / "b"), resume=True)  # fmt: skip
+    assert resumed["methods"]["fedavg"]["per_task"] == straight["methods"]["fedavg"]["per_task"]
+    rows = [json.loads(line) for line in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    again = [json.loads(line) for line in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["screen/min_cosine"] for r in rows] == [r["screen/min_cosine"] for r in again]
+    # the memory is what the screen judged (a run without it sees other cosines), and only the last
+    # two rounds' memories are kept (the unit test of fleet.server.DirectionMemory holds what it refuses)
+    plain = replace(config, direction_memory=0.0)
+    run_fleet(
+        plain, make_benchmark(plain), tmp_path / "c", cache_dir=cache, update_hook=flipper(tmp_path / "c")
+    )
+    alone = [json.loads(line) for line in (tmp_path / "c" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["screen/min_cosine"] for r in alone][1:] != [r["screen/min_cosine"] for r in rows][1:]
+    kept = sorted(p.name for p in (tmp_path / "a" / "state" / "seed_0" / "fedavg").glob("direction_*.json"))
+    assert kept == ["direction_0004.json", "direction_0005.json"]
 
 
 def test_random_weights_from_one_robot_are_bounded_by_default_and_cost_less_than_unbounded(

@@ -389,6 +389,31 @@ def test_the_direction_screen_refuses_a_flipped_reply_on_flower(core: RecurrentC
     assert strategy.current.record["screen/min_cosine"] < 0
 
 
+def test_the_direction_memory_reaches_the_strategy_and_judges_the_running_means(core: RecurrentCore) -> None:
+    """``--direction-memory``: the strategy's server half remembers every robot's change, as in process."""
+    from fleetmerge.fleet.server import DirectionMemory
+
+    anchor = _anchor(core)
+    generator = torch.Generator().manual_seed(2)
+    shared = {k: torch.randn(v.shape, generator=generator) for k, v in anchor.items()}
+    moved = [
+        {k: v + 0.01 * (shared[k] + torch.randn(v.shape, generator=generator)) for k, v in anchor.items()}
+        for _ in range(2)
+    ]
+    flipped = {k: anchor[k] - 0.01 * shared[k] for k in anchor}
+    memory = DirectionMemory(0.9)
+    strategy = _strategy(core, merge=MergeSettings(direction=True), memory=memory)
+    sent = _round(strategy, anchor)
+    replies = [_reply(sent[101], moved[0], 0, 10), _reply(sent[102], moved[1], 1, 10),
+               _reply(sent[103], flipped, 2, 10)]  # fmt: skip
+    _, metrics = strategy.aggregate_train(1, replies)
+    assert metrics is not None and metrics["rejected"] == 1 and memory.counts == {0: 1, 1: 1, 2: 1}
+    assert strategy.current is not None
+    assert (
+        "robot 2: its running mean of changes points away" in strategy.current.record["rejected"][0]["reason"]
+    )
+
+
 def test_the_round_record_holds_the_robots_own_seconds_apart_from_the_round(core: RecurrentCore) -> None:
     strategy, anchor = _strategy(core), _anchor(core)
     sent = _round(strategy, anchor)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -180,6 +182,66 @@ def test_the_direction_screen_refuses_sign_flipped_updates_and_keeps_the_honest_
     assert kept.rejected == [] and kept.min_cosine is not None and kept.min_cosine > 0
     merged = merge_updates("fedavg", spec, anchor, [*honest, *flipped], direction=True)
     assert merged.accepted == [0, 1, 2] and merged.info["min_cosine"] == screened.min_cosine
+
+
+def _noisy_rounds(rounds: int, noise: float) -> tuple[object, dict[str, torch.Tensor], list[list[Update]]]:
+    """Rounds of five robots' one-step-like updates: a small shared direction under much larger noise
+    of each robot's own, robot 4 sending its honest update sign-flipped every round."""
+    core = RecurrentCore(PolicyConfig(3, 2, encoder=(4,), hidden=5))
+    spec, anchor = core.permutation_spec(), core.state_dict()
+    g = torch.Generator().manual_seed(3)
+    shared = {k: torch.randn(v.shape, generator=g) for k, v in anchor.items()}
+    out = []
+    for _ in range(rounds):
+        changes = [{k: 0.01 * (shared[k] + noise * torch.randn(v.shape, generator=g)) for k, v in anchor.items()}
+                   for _ in range(5)]  # fmt: skip
+        changes[4] = {k: -v for k, v in changes[4].items()}
+        out.append([Update(i, {k: anchor[k] + c[k] for k in anchor}, 10) for i, c in enumerate(changes)])
+    return spec, anchor, out
+
+
+def test_the_direction_memory_tells_a_robot_that_flips_every_round_from_noisy_honest_ones(
+    tmp_path: Path,
+) -> None:
+    """Issue 31: at one local step a round an honest change is noise around a small shared direction,
+    and a flipped one passes the direction screen (its own noise outweighs the shared part; on the
+    pairs fleet it caught 1 043 of 5 997). Judged by its running mean of changes, the robot that
+    flips every round points away from the median of the means: the noise averages out."""
+    from fleetmerge.fleet.server import DirectionMemory
+    from fleetmerge.fleet.store import RunStore
+
+    spec, anchor, rounds = _noisy_rounds(60, noise=8.0)
+    alone = [screen_updates(spec, anchor, u, direction=True) for u in rounds]
+    memory = DirectionMemory(0.97)
+    judged = [screen_updates(spec, anchor, u, direction=True, memory=memory) for u in rounds]
+    late = judged[20:]  # after some rounds of memory
+    assert sum(any(x.robot == 4 for x in s.rejected) for s in alone) < 10  # alone: the flipper passes
+    assert all([x.robot for x in s.rejected] == [4] for s in late)  # every round: the flipper, only
+    assert not any(x.robot != 4 for s in judged for x in s.rejected)  # no honest update, ever
+    assert all("its running mean of changes points away" in s.rejected[0].reason for s in late)
+    # checkpointed and resumed: the memory after round 29 judges round 30 as the uninterrupted one did
+    store = RunStore(tmp_path / "run")
+    saved = DirectionMemory(0.97, store, lambda r: f"direction_{r:04d}")
+    for r, updates in enumerate(rounds[:30]):
+        screen_updates(spec, anchor, updates, direction=True, memory=saved)
+        saved.save(r)
+    assert store.record("direction_0027") is None and store.record("direction_0029") is not None
+    resumed = DirectionMemory(0.97, store, lambda r: f"direction_{r:04d}")
+    resumed.resume(30)
+    assert resumed.counts == {i: 30 for i in range(5)}
+    again = screen_updates(spec, anchor, rounds[30], direction=True, memory=resumed)
+    assert again.min_cosine == judged[30].min_cosine
+
+
+def test_the_direction_memory_is_a_run_setting_that_needs_the_direction_screen() -> None:
+    from fleetmerge.cli.main import build_parser
+
+    with pytest.raises(ValueError, match="give --direction-screen too"):
+        resolve_config("digits", "smoke", {"direction_memory": 0.9})
+    with pytest.raises(ValueError, match=r"in \[0, 1\)"):
+        resolve_config("digits", "smoke", {"direction_memory": 1.0, "direction_screen": True})
+    args = build_parser().parse_args(["run", "--direction-screen", "--direction-memory", "0.99"])
+    assert args.direction_memory == 0.99
 
 
 def test_the_direction_screen_is_a_run_setting_that_reaches_the_server() -> None:

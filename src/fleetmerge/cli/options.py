@@ -329,4 +329,6 @@ def _with_alignment_switches(config: FleetConfig, args: argparse.Namespace) -> F
         config = replace(config, update_bound=args.update_bound)
     if getattr(args, "direction_screen", False):
         config = replace(config, direction_screen=True)
+    if getattr(args, "direction_memory", None) is not None:
+        config = replace(config, direction_memory=args.direction_memory)
     return config

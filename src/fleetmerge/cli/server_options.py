@@ -45,6 +45,14 @@ def add_server_options(server: argparse._ArgumentGroup) -> None:
         "docs/fleet.md, 'Bad updates'",
     )
     server.add_argument(
+        "--direction-memory",
+        type=float,
+        metavar="BETA",
+        help="with --direction-screen: judge each robot by the running mean of the changes it sent "
+        "(m <- BETA m + (1 - BETA) change; 0.99 remembers about a hundred rounds) instead of by this "
+        "round's change alone; for rounds of one or a few local steps, whose single changes are noise",
+    )
+    server.add_argument(
         "--server-opt",
         choices=["none", "momentum", "adam"],
         help="server optimiser on each merge: none (default), momentum (FedAvgM) or adam (FedAdam); "

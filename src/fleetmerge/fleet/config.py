@@ -274,6 +274,13 @@ class FleetConfig:
     """Part of the screens when on (``--direction-screen``; off by default): an update whose change
     from the anchor has a negative cosine with the round's coordinate-wise median change is refused
     (a sign-flipped update, which the distance screens cannot see)."""
+    direction_memory: float = 0.0
+    """With the direction screen (``--direction-memory β``): each robot is judged by the running
+    mean of the changes it has sent, ``m ← β m + (1 − β) Δ`` (bias-corrected), against the
+    coordinate-wise median of the round's robots' means, instead of by this round's change alone.
+    At one local step a round an honest change is one noisy gradient step whose cosine with the
+    median scatters around zero; a robot that flips every round keeps pointing away on average
+    (``fleet.server.DirectionMemory``). 0 (the default): this round's change alone."""
     compress: Compression = Compression()
     """How the rounds' updates and broadcasts travel (``--compress``; docs/compression.md; default
     float32 weights)."""
@@ -337,6 +344,16 @@ class FleetConfig:
         if self.aggregate != "mean" and not self.align.hard:
             raise ValueError(
                 f"--aggregate {self.aggregate} combines hard-aligned models unit by unit: drop --soft-merge"
+            )
+        if not 0 <= self.direction_memory < 1:
+            raise ValueError(
+                "direction_memory (--direction-memory) is the running mean's weight on the past, in "
+                f"[0, 1), got {self.direction_memory}"
+            )
+        if self.direction_memory and not (self.direction_screen and self.screen):
+            raise ValueError(
+                "--direction-memory is the direction screen's memory: give --direction-screen too "
+                "(and not --no-screen)"
             )
         if not (self.update_bound == 0 or self.update_bound >= 1) or not math.isfinite(self.update_bound):
             raise ValueError(

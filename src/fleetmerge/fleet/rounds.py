@@ -24,6 +24,7 @@ from fleetmerge.comm.channel import Channel
 from fleetmerge.fleet.config import FleetConfig, MergeSettings
 from fleetmerge.fleet.robot import Update, derive_seed
 from fleetmerge.fleet.server import (
+    DirectionMemory,
     Rejection,
     ServerOptimiser,
     ServerResult,
@@ -193,10 +194,13 @@ def run_rounds(rounds: Rounds[Any]) -> tuple[Params, dict[str, Any]]:
         cfg.server, fleet.store, lambda r: fleet.key(method, f"server_{r:04d}"), cfg.rounds
     )
     server.resume(start_round)
+    memory = direction_memory(
+        cfg, fleet.store, lambda r: fleet.key(method, f"direction_{r:04d}"), start_round
+    )
     channel = open_channel(fleet, method, start_round)
     for r in range(start_round, cfg.rounds):
         start = time.perf_counter()
-        global_params, record = one_round(rounds, r, global_params, server, channel)
+        global_params, record = one_round(rounds, r, global_params, server, channel, memory)
         record["wall_s"] = time.perf_counter() - start
         rounds.save_robots(r)
         if channel is not None:
@@ -248,6 +252,18 @@ def warn_bounded(method: str, records: Sequence[Mapping[str, Any]]) -> dict[str,
     return {str(i): n for i, n in often.items()}
 
 
+def direction_memory(
+    cfg: FleetConfig, store: RunStore, key: Callable[[int], str], start_round: int
+) -> DirectionMemory | None:
+    """The direction screen's memory of a run (``--direction-memory``), after round
+    ``start_round - 1`` when resuming; ``None`` without one."""
+    if not cfg.direction_memory:
+        return None
+    memory = DirectionMemory(cfg.direction_memory, store, key)
+    memory.resume(start_round)
+    return memory
+
+
 def open_channel(fleet: RoundFleet, method: str, start_round: int) -> Channel | None:
     """The run's :class:`Channel` under ``--compress`` (its state after round ``start_round - 1``
     when resuming); ``None`` without compression."""
@@ -271,9 +287,11 @@ def one_round(
     global_params: Params,
     server: ServerOptimiser,
     channel: Channel | None = None,
+    memory: DirectionMemory | None = None,
 ) -> tuple[Params, dict[str, Any]]:
     """Round ``r``: sample, the robots' updates, the server's merge and step, the round's record.
-    With a ``channel`` the robots start from its broadcast and their updates travel compressed."""
+    With a ``channel`` the robots start from its broadcast and their updates travel compressed;
+    ``memory``: the direction screen's (``--direction-memory``)."""
     fleet, method, cfg = rounds.fleet, rounds.method, rounds.fleet.config
     chosen = choose_robots(fleet.seed, rounds.robot_count, cfg.fraction, r)
     broadcast, down, up = global_params, None, 0
@@ -294,7 +312,7 @@ def one_round(
     else:
         params, result = server_merge(
             method, fleet.spec, r, fleet.seed, broadcast, updates, cfg.merge_settings, server,
-            known_samples=rounds.known_samples(), base=global_params, probes=rounds.probes(),
+            known_samples=rounds.known_samples(), base=global_params, probes=rounds.probes(), memory=memory,
         )  # fmt: skip
     record = round_record(r, chosen, updates, result, fleet.param_bytes)
     record["comm/bytes_up"] += extra // 2
@@ -330,6 +348,7 @@ def server_merge(
     dropped: Sequence[Rejection] = (),
     base: Params | None = None,
     probes: Mapping[int, Probe] | None = None,
+    memory: DirectionMemory | None = None,
 ) -> tuple[Params, ServerResult]:
     """The server's half of round ``r``, in process and on Flower alike: screen and merge the updates
     around the global model (:func:`merge_updates` with ``settings``), then the server optimiser's
@@ -338,7 +357,8 @@ def server_merge(
     unreadable replies), listed first among the round's rejections. ``base``: the server's model
     when the robots started from a compressed broadcast ``global_params`` of it: the merge's move
     from the broadcast is applied to ``base`` (what the broadcast missed is kept, not lost).
-    ``probes``: robot -> its probe, for a probe merger.
+    ``probes``: robot -> its probe, for a probe merger. ``memory``: the direction screen's running
+    means of each robot's changes (``--direction-memory``), checkpointed after the merge.
 
     Returns the next global model and the merge (``accepted``, ``rejected``, ``info``)."""
     result = merge_updates(
@@ -346,8 +366,10 @@ def server_merge(
         align_on_robot=settings.align_on_robot, seed=server_seed(seed, r),
         anchor_mode=settings.anchor_mode, known_samples=known_samples,
         aggregate=settings.aggregate, screen=settings.screen, bound=settings.bound, probes=probes,
-        direction=settings.direction,
+        direction=settings.direction, memory=memory,
     )  # fmt: skip
+    if memory is not None:
+        memory.save(r)
     result.rejected = [*dropped, *result.rejected]
     if len(result.accepted) < min_robots and not result.info.get("skipped"):
         log.error(

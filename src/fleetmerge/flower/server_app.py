@@ -31,7 +31,7 @@ from fleetmerge.comm.channel import Channel
 from fleetmerge.fleet.benchmark import Benchmark, FleetData
 from fleetmerge.fleet.phases import method_record
 from fleetmerge.fleet.robot import RoundConfig, derive_seed
-from fleetmerge.fleet.rounds import eval_due, store_round, stored_rounds, totals
+from fleetmerge.fleet.rounds import direction_memory, eval_due, store_round, stored_rounds, totals
 from fleetmerge.fleet.server import ServerOptimiser
 from fleetmerge.fleet.store import RunStore
 from fleetmerge.flower.codec import (
@@ -428,11 +428,15 @@ def run_server(grid: Grid, settings: FlowerSettings) -> tuple[dict[str, Any], Be
         cfg.server, store, lambda r: settings.key(settings.method, f"server_{r:04d}"), cfg.rounds
     )
     server.resume(len(done))
+    memory = direction_memory(
+        cfg, store, lambda r: settings.key(settings.method, f"direction_{r:04d}"), len(done)
+    )
     base = FleetMergeStrategy(
         RecurrentCore(benchmark.policy_config()).permutation_spec(), round_cfg, seed=settings.seed,
         num_robots=cfg.robots, fraction=cfg.fraction, robot_of_node=robot_of_node, normalizers=norms,
         round_offset=len(done), min_robots=settings.min_robots, fraction_evaluate=settings.fraction_evaluate,
         server=server, known_samples=samples, merge=cfg.merge_settings, compression=cfg.compress,
+        memory=memory,
     )  # fmt: skip
     if done and base.channel is not None:
         resume_channel(store, settings, base.channel, len(done) - 1)

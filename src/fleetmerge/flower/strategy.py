@@ -29,7 +29,7 @@ from fleetmerge.fleet.methods import fleet_method
 from fleetmerge.fleet.probes import round_probe_seed
 from fleetmerge.fleet.robot import RoundConfig, Update, derive_seed
 from fleetmerge.fleet.rounds import choose_robots, server_merge
-from fleetmerge.fleet.server import Rejection, ServerOptimiser, round_record
+from fleetmerge.fleet.server import DirectionMemory, Rejection, ServerOptimiser, round_record
 from fleetmerge.flower.codec import (
     ARRAYS,
     CONFIG,
@@ -86,6 +86,8 @@ class FleetMergeStrategy(FedAvg):
         compression: how the instructions and replies carry weights (``FleetConfig.compress``;
             ``None``: float32 weights). The strategy keeps the server's side of the in-process
             :class:`~fleetmerge.comm.channel.Channel`; the nodes keep theirs in ``Context.state``.
+        memory: the direction screen's running means of each robot's changes
+            (``--direction-memory``; ``fleet.server.DirectionMemory``), checkpointed every round.
     """
 
     def __init__(
@@ -105,6 +107,7 @@ class FleetMergeStrategy(FedAvg):
         known_samples: Mapping[int, int] | None = None,
         merge: MergeSettings | None = None,
         compression: Compression | None = None,
+        memory: DirectionMemory | None = None,
     ) -> None:
         super().__init__(
             fraction_train=fraction,
@@ -124,6 +127,7 @@ class FleetMergeStrategy(FedAvg):
         self.round_offset = round_offset
         self.min_robots = min_robots
         self.server = server
+        self.memory = memory
         self.known_samples = dict(known_samples) if known_samples is not None else None
         self.merge = merge or MergeSettings(round_config.align, round_config.align_on_robot)
         self.anchor: ArrayRecord | None = None
@@ -234,7 +238,7 @@ class FleetMergeStrategy(FedAvg):
         params, result = server_merge(
             self.round_config.method, self.spec, r, self.seed, broadcast, updates,
             self.merge, self.server, known_samples=self.known_samples, min_robots=self.min_robots,
-            dropped=dropped, base=anchor,
+            dropped=dropped, base=anchor, memory=self.memory,
         )  # fmt: skip
         state = self.current or RoundState(r, [], {}, time.perf_counter())
         loss = [u.metrics.get("train/loss", np.nan) for u in updates]
