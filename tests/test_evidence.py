@@ -31,16 +31,14 @@ the test fails for both seed pairs.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from collections.abc import Iterator
-from pathlib import Path
 from types import ModuleType
 
 import pytest
 import torch
 
-DEMO_PATH = Path(__file__).resolve().parents[1] / "examples" / "barrier_demo.py"
+from script_module import load_script
+
 SEED_PAIRS = [(100, 101), (104, 105)]
 MIN_UNALIGNED = 0.5  # measured minimum 0.856
 MAX_RATIO = 0.5  # measured maximum 0.252
@@ -49,12 +47,7 @@ MIN_GAP = 0.4  # measured minimum 0.640
 
 def load_demo() -> ModuleType:
     """Import ``examples/barrier_demo.py`` (examples are scripts, not a package)."""
-    spec = importlib.util.spec_from_file_location("barrier_demo", DEMO_PATH)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve their module through sys.modules
-    spec.loader.exec_module(module)
-    return module
+    return load_script("examples/barrier_demo.py", "barrier_demo")
 
 
 @pytest.fixture(scope="module")

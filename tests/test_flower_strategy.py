@@ -367,8 +367,8 @@ def test_a_regmean_round_on_flower_solves_on_the_gram_matrices_the_nodes_sent(co
     assert "robot 2: the Gram matrix of" in strategy.current.record["rejected"][0]["reason"]
 
 
-def test_the_direction_screen_refuses_a_flipped_reply_on_flower(core: RecurrentCore) -> None:
-    """``--direction-screen`` reaches the strategy through the run's merge settings."""
+def _flipped_replies(strategy: FleetMergeStrategy, core: RecurrentCore) -> list[Message]:
+    """Round 1's replies: robots 0 and 1 moved along a shared direction, robot 2 against it."""
     anchor = _anchor(core)
     generator = torch.Generator().manual_seed(2)
     shared = {k: torch.randn(v.shape, generator=generator) for k, v in anchor.items()}
@@ -377,12 +377,19 @@ def test_the_direction_screen_refuses_a_flipped_reply_on_flower(core: RecurrentC
         for _ in range(2)
     ]
     flipped = {k: anchor[k] - 0.01 * shared[k] for k in anchor}
+    sent = _round(strategy, anchor)
+    return [
+        _reply(sent[101], moved[0], 0, 10),
+        _reply(sent[102], moved[1], 1, 10),
+        _reply(sent[103], flipped, 2, 10),
+    ]
+
+
+def test_the_direction_screen_refuses_a_flipped_reply_on_flower(core: RecurrentCore) -> None:
+    """``--direction-screen`` reaches the strategy through the run's merge settings."""
     for direction, refused in ((False, 0), (True, 1)):
         strategy = _strategy(core, merge=MergeSettings(direction=direction))
-        sent = _round(strategy, anchor)
-        replies = [_reply(sent[101], moved[0], 0, 10), _reply(sent[102], moved[1], 1, 10),
-                   _reply(sent[103], flipped, 2, 10)]  # fmt: skip
-        _, metrics = strategy.aggregate_train(1, replies)
+        _, metrics = strategy.aggregate_train(1, _flipped_replies(strategy, core))
         assert metrics is not None and metrics["rejected"] == refused
     assert strategy.current is not None
     assert "robot 2: its change points away" in strategy.current.record["rejected"][0]["reason"]
@@ -393,20 +400,9 @@ def test_the_direction_memory_reaches_the_strategy_and_judges_the_running_means(
     """``--direction-memory``: the strategy's server half remembers every robot's change, as in process."""
     from fleetmerge.fleet.server import DirectionMemory
 
-    anchor = _anchor(core)
-    generator = torch.Generator().manual_seed(2)
-    shared = {k: torch.randn(v.shape, generator=generator) for k, v in anchor.items()}
-    moved = [
-        {k: v + 0.01 * (shared[k] + torch.randn(v.shape, generator=generator)) for k, v in anchor.items()}
-        for _ in range(2)
-    ]
-    flipped = {k: anchor[k] - 0.01 * shared[k] for k in anchor}
     memory = DirectionMemory(0.9)
     strategy = _strategy(core, merge=MergeSettings(direction=True), memory=memory)
-    sent = _round(strategy, anchor)
-    replies = [_reply(sent[101], moved[0], 0, 10), _reply(sent[102], moved[1], 1, 10),
-               _reply(sent[103], flipped, 2, 10)]  # fmt: skip
-    _, metrics = strategy.aggregate_train(1, replies)
+    _, metrics = strategy.aggregate_train(1, _flipped_replies(strategy, core))
     assert metrics is not None and metrics["rejected"] == 1 and memory.counts == {0: 1, 1: 1, 2: 1}
     assert strategy.current is not None
     assert (

@@ -4,24 +4,16 @@ on its own."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 from typing import Any
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "robustness.py"
+from script_module import load_script
 
 
 @pytest.fixture(scope="module")
 def robustness() -> Any:
-    spec = importlib.util.spec_from_file_location("robustness_script", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script("scripts/robustness.py", "robustness_script")
 
 
 def _run(score: float, honest_refused: int = 0, honest_sent: int = 1000) -> dict[str, Any]:

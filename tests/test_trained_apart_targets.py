@@ -3,25 +3,18 @@ target (a share of joint or local training, or a score of its own)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "trained_apart.py"
+from script_module import load_script
 
 
 @pytest.fixture(scope="module")
 def trained_apart() -> Any:
-    spec = importlib.util.spec_from_file_location("trained_apart_script", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script("scripts/trained_apart.py", "trained_apart_script")
 
 
 def _run(root: Path, name: str, benchmark: str, preset: str, scores: dict[str, float]) -> Path:

@@ -28,11 +28,11 @@ from fleetmerge.fleet.robot import (
     Robot,
     RoundConfig,
     Update,
+    benchmark_robot,
     check_fleet_data,
     derive_seed,
     fixed_batch_loss,
     local_moments,
-    make_robot,
     read_normalised,
     robot_step,
     train,
@@ -137,16 +137,7 @@ def build_fleet(
     for d in data.robots:
         episodes, left_out = read_normalised(d, obs_norm, act_norm, screen=config.screen)
         notes += left_out
-        robots.append(
-            make_robot(
-                d.robot,
-                episodes,
-                window=benchmark.window,
-                window_starts=benchmark.window_starts,
-                loss_kind=benchmark.loss_kind,
-                device=device,
-            )
-        )
+        robots.append(benchmark_robot(benchmark, d.robot, episodes, device))
     spec = RecurrentCore(benchmark.policy_config()).permutation_spec()
     return Fleet(config, benchmark, data, robots, obs_norm, act_norm, spec, seed, device, store, notes)
 
@@ -390,14 +381,7 @@ def run_joint(fleet: Fleet) -> tuple[Params, dict[str, Any]]:
         for d in fleet.data.robots
         for ep in read_normalised(d, fleet.obs_norm, fleet.act_norm, screen=screen)[0]
     ]
-    pooled = make_robot(
-        -1,
-        episodes,
-        window=fleet.benchmark.window,
-        window_starts=fleet.benchmark.window_starts,
-        loss_kind=fleet.benchmark.loss_kind,
-        device=fleet.device,
-    )
+    pooled = benchmark_robot(fleet.benchmark, -1, episodes, fleet.device)
     core = fleet.new_core("joint")
     generator = torch.Generator().manual_seed(derive_seed(fleet.seed, "joint"))
     train(core, pooled, fleet.config.resolved_joint_steps, fleet.config.train, generator)

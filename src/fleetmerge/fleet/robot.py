@@ -29,7 +29,7 @@ from fleetmerge.data import (
     raw_nbytes,
     read_episodes,
 )
-from fleetmerge.fleet.benchmark import LossKind, RobotDataset, bc_loss
+from fleetmerge.fleet.benchmark import Benchmark, LossKind, RobotDataset, bc_loss
 from fleetmerge.fleet.config import TrainConfig
 from fleetmerge.fleet.methods import aligns_on_robot, fleet_method
 from fleetmerge.merge import AlignConfig, Probe, aligned_model, soft_align
@@ -219,6 +219,20 @@ def _first_out_of_scale(
                 return f"obs[{key!r}]", step, feature, value
             feature -= width
     return None
+
+
+def benchmark_robot(
+    benchmark: Benchmark, robot: int, episodes: list[Episode], device: torch.device | str = "cpu"
+) -> Robot:
+    """:func:`make_robot` with ``benchmark``'s windows, window starts and loss."""
+    return make_robot(
+        robot,
+        episodes,
+        window=benchmark.window,
+        window_starts=benchmark.window_starts,
+        loss_kind=benchmark.loss_kind,
+        device=device,
+    )
 
 
 def make_robot(

@@ -38,10 +38,10 @@ from fleetmerge.fleet.probes import robot_probe
 from fleetmerge.fleet.robot import (
     Robot,
     Update,
+    benchmark_robot,
     check_fleet_data,
     derive_seed,
     local_moments,
-    make_robot,
     read_normalised,
     robot_step,
 )
@@ -170,14 +170,7 @@ def load_robot(data: NodeData, config: ConfigRecord, device: torch.device) -> Ro
 
     def make() -> Robot:  # an episode out of scale is left out (and logged) as in process
         episodes, _ = read_normalised(data.dataset, obs_norm, act_norm, screen=data.settings.config.screen)
-        return make_robot(
-            data.robot,
-            episodes,
-            window=b.window,
-            window_starts=b.window_starts,
-            loss_kind=b.loss_kind,
-            device=device,
-        )
+        return benchmark_robot(b, data.robot, episodes, device)
 
     return remembered(ROBOTS, key, make)
 
