@@ -72,15 +72,18 @@ CUTS = {
 }
 """What each Meta-World page says of the cells it does not have."""
 TIES = (
-    "**Why the data attacks are ties.** Robot 1's tasks, push and pick-place, have one other holder each",
-    "(robots 0 and 2). A robot that trains honestly on negated actions, or on an observation out of all",
-    "scale, sends an update that disagrees with the other holder on those tasks alone, and the three",
-    "robots that do not hold them have nothing to say about them. One against one, the server cannot",
+    "**Why wrong actions are a tie.** Robot 1's tasks, push and pick-place, have one other holder each",
+    "(robots 0 and 2). A robot that trains honestly on negated actions sends an update that disagrees",
+    "with the other holder on those tasks alone, and the three robots that do not hold them have",
+    "nothing to say about them. One against one, the server cannot",
     "tell which holder is right without a reference of its own (held-out demonstrations, or a third",
     "holder): on those tasks' weights a majority rule or a median sees a tie (an argument, not a",
     "measurement). A sign flip is different in kind: it negates the robot's whole change, the part it",
     "shares with every robot included, which a direction screen can see",
-    "(`docs/results/robustness-direction.md`).",
+    "(`docs/results/robustness-direction.md`). An observation out of all scale no longer reaches the",
+    "server at all: robot 1 leaves the episode that holds it out of its own training (the robots'",
+    "episode screen, `docs/data.md`, a default since 2026-12-24; the outlier row ran with it, and the",
+    "row before it, 0.653 or 0.84 x clean, is in `docs/robustness-plan.md`).",
 )
 """The pairs page's reading of its data attacks."""
 FLEET_OPTIONS = {
