@@ -139,3 +139,31 @@ def test_a_variant_run_is_paired_with_the_fedavg_and_the_default_of_a_same_fleet
         ("`variant`", "oneshot_fleet_merge − oneshot_fedavg of `base`"): "+0.400",
         ("`variant`", "oneshot_fleet_merge − oneshot_fleet_merge of `base`"): "-0.100",
     }
+
+
+def test_a_variant_that_returned_another_mergers_weights_is_named_with_it(tmp_path: Path) -> None:
+    """Row 4's fresh anchor returned the base run's Git Re-Basin weights bit for bit on every seed:
+    the page says so, across runs of one fleet, and leaves the FedAvg every run of it shares alone."""
+    from safetensors.torch import save_file
+
+    from fleetmerge.eval.paired import FEDAVG_KEYS, identical_weights
+
+    fleet = {"config": dict.fromkeys(FEDAVG_KEYS, 1)}
+    g = torch.Generator().manual_seed(0)
+    weights = {m: [{"w": torch.randn(3, 2, generator=g)} for _ in range(2)] for m in ("fedavg", "git", "fm")}
+    layout = {"base": {"fedavg": "fedavg", "git_rebasin": "git", "fleet_merge": "fm"},
+              "variant": {"fedavg": "fedavg", "fleet_merge": "git"}}  # fmt: skip
+    runs = []
+    for name, methods in layout.items():
+        for method, source in methods.items():
+            for seed in (0, 1):
+                folder = tmp_path / name / "state" / f"seed_{seed}" / method
+                folder.mkdir(parents=True)
+                save_file(weights[source][seed], str(folder / "round_0001.safetensors"))
+        runs.append((name, {"seeds": [0, 1], "methods": {key: {} for key in methods}}, fleet))
+    lines = identical_weights([tmp_path / "base", tmp_path / "variant"], runs)
+    assert [x for x in lines if x.startswith("- ")] == ["- `base` git_rebasin = `variant` fleet_merge"]
+    other = {"config": {**fleet["config"], "rounds": 2}}  # another fleet: never the same merge
+    assert (
+        identical_weights([tmp_path / "base", tmp_path / "variant"], [runs[0], (*runs[1][:2], other)]) == []
+    )

@@ -8,6 +8,7 @@ one seed there is no interval.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from collections.abc import Sequence
@@ -16,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from safetensors.torch import load_file
 from scipy import stats
 
@@ -213,18 +215,60 @@ def alignment_cost(run_dir: Path, summary: dict[str, Any]) -> dict[str, Any] | N
     }
 
 
+def final_fingerprint(run_dir: Path, summary: dict[str, Any], method: str) -> tuple[str, ...] | None:
+    """A digest of ``method``'s last global model on each seed (key, dtype, shape and bytes of every
+    tensor), or ``None`` when a seed kept no round of it: two methods whose fingerprints are equal
+    returned the same weights, tensor by tensor, on every seed."""
+    digests = []
+    for seed in summary["seeds"]:
+        last = sorted((Path(run_dir) / "state" / f"seed_{seed}" / method).glob("round_*.safetensors"))
+        if not last:
+            return None
+        tensors = load_file(str(last[-1]))
+        digest = hashlib.sha256()
+        for key in sorted(tensors):
+            tensor = tensors[key].contiguous()
+            digest.update(f"{key}|{tensor.dtype}|{tuple(tensor.shape)}|".encode())
+            digest.update(tensor.view(-1).view(torch.uint8).numpy().tobytes() if tensor.numel() else b"")
+        digests.append(digest.hexdigest())
+    return tuple(digests)
+
+
 def _same_final_weights(run_dir: Path, summary: dict[str, Any]) -> bool | None:
     """Whether FLEET-MERGE's last global model equals FedAvg's, tensor by tensor, on every seed."""
-    for seed in summary["seeds"]:
-        pair = []
-        for method in ("fedavg", "fleet_merge"):
-            last = sorted((run_dir / "state" / f"seed_{seed}" / method).glob("round_*.safetensors"))
-            if not last:
-                return None
-            pair.append(load_file(str(last[-1])))
-        if pair[0].keys() != pair[1].keys() or any(not pair[0][k].equal(pair[1][k]) for k in pair[0]):
-            return False
-    return True
+    pair = [final_fingerprint(run_dir, summary, method) for method in ("fedavg", "fleet_merge")]
+    return None if None in pair else pair[0] == pair[1]
+
+
+def identical_weights(
+    run_dirs: Sequence[Path], runs: Sequence[tuple[str, dict[str, Any], dict[str, Any]]]
+) -> list[str]:
+    """Markdown lines: the iterative methods, across the page's runs of one fleet and seeds
+    (:func:`same_fleet`), whose last global models are one another's bit for bit on every seed, so
+    that a variant that reduced to another merger says so (empty when none did)."""
+    groups: dict[tuple[Any, ...], list[str]] = {}
+    for run_dir, (name, summary, config) in zip(run_dirs, runs, strict=True):
+        for method in summary["methods"]:
+            found = final_fingerprint(Path(run_dir), summary, method)
+            if found is None:
+                continue
+            fleet = json.dumps(
+                {k: config.get("config", {}).get(k) for k in FEDAVG_KEYS}, sort_keys=True, default=str
+            )
+            members = groups.setdefault((fleet, tuple(summary["seeds"]), found), [])
+            if method == "fedavg" and any(m.endswith(" fedavg") for m in members):
+                continue  # FedAvg is the same in every run of one fleet: that is how runs pair
+            members.append(f"`{name}` {method}")
+    same = [" = ".join(members) for members in groups.values() if len(members) > 1]
+    if not same:
+        return []
+    return [
+        "Identical final weights (the last global model of each, tensor by tensor, on every seed: one "
+        "merge under several names):",
+        "",
+        *(f"- {line}" for line in same),
+        "",
+    ]
 
 
 Costs = Sequence[dict[str, Any] | None]
