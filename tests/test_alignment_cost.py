@@ -146,7 +146,7 @@ def test_a_variant_that_returned_another_mergers_weights_is_named_with_it(tmp_pa
     the page says so, across runs of one fleet, and leaves the FedAvg every run of it shares alone."""
     from safetensors.torch import save_file
 
-    from fleetmerge.eval.paired import FEDAVG_KEYS, identical_weights
+    from fleetmerge.eval.paired import FEDAVG_KEYS, identical_groups, identical_weights, plain_words
 
     fleet = {"config": dict.fromkeys(FEDAVG_KEYS, 1)}
     g = torch.Generator().manual_seed(0)
@@ -161,9 +161,12 @@ def test_a_variant_that_returned_another_mergers_weights_is_named_with_it(tmp_pa
                 folder.mkdir(parents=True)
                 save_file(weights[source][seed], str(folder / "round_0001.safetensors"))
         runs.append((name, {"seeds": [0, 1], "methods": {key: {} for key in methods}}, fleet))
-    lines = identical_weights([tmp_path / "base", tmp_path / "variant"], runs)
-    assert [x for x in lines if x.startswith("- ")] == ["- `base` git_rebasin = `variant` fleet_merge"]
+    same = identical_groups([tmp_path / "base", tmp_path / "variant"], runs)
+    assert same == ["`base` git_rebasin = `variant` fleet_merge"]
+    assert "- `base` git_rebasin = `variant` fleet_merge" in identical_weights(same)
+    summaries = [(name, {"seeds": [0, 1], "methods": {}}, config) for name, _, config in runs]
+    opening = "\n".join(plain_words(summaries, [None, None], same))
+    assert "One merge under several names (the same final weights on every seed): `base` git_rebasin" in opening
     other = {"config": {**fleet["config"], "rounds": 2}}  # another fleet: never the same merge
-    assert (
-        identical_weights([tmp_path / "base", tmp_path / "variant"], [runs[0], (*runs[1][:2], other)]) == []
-    )
+    assert identical_groups([tmp_path / "base", tmp_path / "variant"], [runs[0], (*runs[1][:2], other)]) == []
+    assert identical_weights([]) == []

@@ -240,12 +240,12 @@ def _same_final_weights(run_dir: Path, summary: dict[str, Any]) -> bool | None:
     return None if None in pair else pair[0] == pair[1]
 
 
-def identical_weights(
+def identical_groups(
     run_dirs: Sequence[Path], runs: Sequence[tuple[str, dict[str, Any], dict[str, Any]]]
 ) -> list[str]:
-    """Markdown lines: the iterative methods, across the page's runs of one fleet and seeds
-    (:func:`same_fleet`), whose last global models are one another's bit for bit on every seed, so
-    that a variant that reduced to another merger says so (empty when none did)."""
+    """The iterative methods, across the page's runs of one fleet and seeds (:data:`FEDAVG_KEYS`),
+    whose last global models are one another's bit for bit on every seed, each group as
+    ``"`run` method = `run` method ..."`` (FedAvg, the same in every run of a fleet, named once)."""
     groups: dict[tuple[Any, ...], list[str]] = {}
     for run_dir, (name, summary, config) in zip(run_dirs, runs, strict=True):
         for method in summary["methods"]:
@@ -259,7 +259,11 @@ def identical_weights(
             if method == "fedavg" and any(m.endswith(" fedavg") for m in members):
                 continue  # FedAvg is the same in every run of one fleet: that is how runs pair
             members.append(f"`{name}` {method}")
-    same = [" = ".join(members) for members in groups.values() if len(members) > 1]
+    return [" = ".join(members) for members in groups.values() if len(members) > 1]
+
+
+def identical_weights(same: Sequence[str]) -> list[str]:
+    """Markdown lines listing :func:`identical_groups` (empty when no method returned another's)."""
     if not same:
         return []
     return [
@@ -316,7 +320,9 @@ def cost_table(runs: Sequence[tuple[str, dict[str, Any], dict[str, Any]]], costs
     ]
 
 
-def plain_words(runs: Sequence[tuple[str, dict[str, Any], dict[str, Any]]], costs: Costs) -> list[str]:
+def plain_words(
+    runs: Sequence[tuple[str, dict[str, Any], dict[str, Any]]], costs: Costs, identical: Sequence[str] = ()
+) -> list[str]:
     """A page's opening paragraph, generated: where an aligning merger beats FedAvg with a 95 %
     interval above zero, where it falls below, where the seeds do not resolve it, and where
     FLEET-MERGE returned FedAvg's weights bit for bit (nothing to align: FedAvg is enough)."""
@@ -343,6 +349,11 @@ def plain_words(runs: Sequence[tuple[str, dict[str, Any], dict[str, Any]]], cost
         + (", ".join(same) if same else "no run on this page")
         + "."
     )
+    others = [group for group in identical if " fedavg" not in group]  # those with FedAvg: just above
+    if others:
+        lines.append(
+            "One merge under several names (the same final weights on every seed): " + "; ".join(others) + "."
+        )
     return [
         "In plain words (generated from the paired differences below):",
         "",

@@ -14,6 +14,7 @@ from fleetmerge.eval.paired import (
     STD_NOTE,
     alignment_cost,
     cost_table,
+    identical_groups,
     identical_weights,
     paired_table,
     plain_words,
@@ -280,8 +281,9 @@ def write_results(
     lines = page_header(title, command)
     runs = load_runs(run_dirs) if runs is None else runs
     costs = [alignment_cost(Path(d), summary) for d, (_, summary, _) in zip(run_dirs, runs, strict=True)]
-    lines += [*plain_words(runs, costs), STD_NOTE, "", *overview_table(runs)]
-    lines += [*paired_table(runs), *cost_table(runs, costs), *identical_weights(run_dirs, runs)]
+    identical = identical_groups(run_dirs, runs)
+    lines += [*plain_words(runs, costs, identical), STD_NOTE, "", *overview_table(runs)]
+    lines += [*paired_table(runs), *cost_table(runs, costs), *identical_weights(identical)]
     for run_dir, (name, summary, config) in zip(run_dirs, runs, strict=True):
         lines += [
             f"## {summary['benchmark']} / {summary['preset']} — `{name}`",
