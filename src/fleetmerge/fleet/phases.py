@@ -379,7 +379,7 @@ def run_joint(fleet: Fleet) -> tuple[Params, dict[str, Any]]:
     episodes = [
         ep
         for d in fleet.data.robots
-        for ep in read_normalised(d, fleet.obs_norm, fleet.act_norm, screen=screen)[0]
+        for ep in read_normalised(d, fleet.obs_norm, fleet.act_norm, screen=screen, warn=False)[0]
     ]
     pooled = benchmark_robot(fleet.benchmark, -1, episodes, fleet.device)
     core = fleet.new_core("joint")

@@ -149,7 +149,12 @@ SHOWN_EPISODES = 5
 
 
 def read_normalised(
-    dataset: RobotDataset, obs_norm: Normalizer, act_norm: Normalizer | None, *, screen: bool = True
+    dataset: RobotDataset,
+    obs_norm: Normalizer,
+    act_norm: Normalizer | None,
+    *,
+    screen: bool = True,
+    warn: bool = True,
 ) -> tuple[list[Episode], list[str]]:
     """A robot's episodes with observations (and regression actions) normalised fleet-wide, and a
     note if any were left out.
@@ -158,8 +163,9 @@ def read_normalised(
     action) out of all scale with the fleet's, over ``OUTLIER_RATIO`` times the pooled
     root-mean-square of its feature (:func:`fleetmerge.policies.normalizer.out_of_scale`), is left
     out of the robot's training: normalised, one such value would dominate every batch it falls in.
-    The note names the file, the demos, the key, the feature and the value. A file whose every
-    episode is out of scale is refused (its units, most likely, are not the fleet's).
+    The note names the file, the demos, the key, the feature and the value, and is logged as a
+    warning unless ``warn`` is off (a second read of the same file). A file whose every episode is
+    out of scale is refused (its units, most likely, are not the fleet's).
     """
 
     def norm(x: np.ndarray, n: Normalizer) -> np.ndarray:
@@ -195,7 +201,8 @@ def read_normalised(
         f"robot {dataset.robot} ({dataset.path}): {len(odd)} of {len(episodes)} episodes left out of its "
         f"training, each holding a value out of scale with the fleet's data ({scale}): {shown}"
     )
-    log.warning(note)
+    if warn:
+        log.warning(note)
     return kept, [note]
 
 
