@@ -166,7 +166,9 @@ def test_a_variant_that_returned_another_mergers_weights_is_named_with_it(tmp_pa
     assert "- `base` git_rebasin = `variant` fleet_merge" in identical_weights(same)
     summaries = [(name, {"seeds": [0, 1], "methods": {}}, config) for name, _, config in runs]
     opening = "\n".join(plain_words(summaries, [None, None], same))
-    assert "One merge under several names (the same final weights on every seed): `base` git_rebasin" in opening
+    assert (
+        "One merge under several names (the same final weights on every seed): `base` git_rebasin" in opening
+    )
     other = {"config": {**fleet["config"], "rounds": 2}}  # another fleet: never the same merge
     assert identical_groups([tmp_path / "base", tmp_path / "variant"], [runs[0], (*runs[1][:2], other)]) == []
     assert identical_weights([]) == []
