@@ -66,10 +66,12 @@ def same_fleet(a: dict[str, Any], b: dict[str, Any]) -> bool:
     return all(k in c and k in o and c[k] == o[k] for k in FEDAVG_KEYS)
 
 
+POPULATION_STD = "± after a mean is the population standard deviation over seeds (numpy's default, ddof = 0)"
+"""What a page's ± is (every generated page says it)."""
+
 STD_NOTE = (
-    "± after a mean is the population standard deviation over seeds (numpy's default, ddof = 0); "
-    "the paired differences below give the sample standard deviation (ddof = 1) and a 95 % "
-    "confidence interval from Student's t."
+    f"{POPULATION_STD}; the paired differences below give the sample standard deviation (ddof = 1) "
+    "and a 95 % confidence interval from Student's t."
 )
 """The sentence every generated page states about its spreads."""
 

@@ -87,6 +87,15 @@ OUTLIER_RATIO = 1e3
 pooled moments (:func:`pool_screened`)."""
 
 
+def feature_scale(moments: Normalizer) -> torch.Tensor:
+    """Each feature's root-mean-square ``sqrt(var + mean²)`` (float64), floored at the median
+    feature's (and ``eps``): the scale a robot's moments (:func:`outlying_parts`) and an episode's
+    values (:func:`out_of_scale`) are measured against, so that a feature the data never uses, such
+    as another robot's one-hot task flag, is measured against the data's typical scale, not 0."""
+    rms = (moments.var.double().clamp_min(0) + moments.mean.double() ** 2).sqrt()
+    return rms.clamp_min(max(float(rms.median()), moments.eps))
+
+
 def outlying_parts(parts: Sequence[Normalizer], ratio: float = OUTLIER_RATIO) -> list[int]:
     """Indices of the parts whose moments the others' cannot explain (empty below three parts).
 
@@ -101,10 +110,8 @@ def outlying_parts(parts: Sequence[Normalizer], ratio: float = OUTLIER_RATIO) ->
     odd = []
     for i, part in enumerate(parts):
         others = pool_normalizers([p for j, p in enumerate(parts) if j != i])
-        rms_others = (others.var.double() + others.mean.double() ** 2).sqrt()
-        floor = max(float(rms_others.median()), part.eps)
         rms = (part.var.double() + part.mean.double() ** 2).sqrt()
-        if not bool(torch.isfinite(rms).all()) or bool((rms > ratio * rms_others.clamp_min(floor)).any()):
+        if not bool(torch.isfinite(rms).all()) or bool((rms > ratio * feature_scale(others)).any()):
             odd.append(i)
     return odd
 
@@ -124,13 +131,10 @@ def pool_screened(parts: Sequence[Normalizer], ratio: float = OUTLIER_RATIO) -> 
 
 def out_of_scale(x: np.ndarray, pooled: Normalizer, ratio: float = OUTLIER_RATIO) -> tuple[int, int] | None:
     """The first ``(row, feature)`` of ``x`` ``(N, D)`` whose magnitude is over ``ratio`` times the
-    pooled root-mean-square ``sqrt(var + mean²)`` of its feature, floored at the median of the
-    per-feature root-mean-squares (the scale :func:`outlying_parts` measures a robot against), or
-    ``None``: a value no honest sample of the fleet's data comes near (a robot's episode holding one
-    is left out of its training, ``fleetmerge.fleet.robot.read_normalised``)."""
-    rms = (pooled.var.double().clamp_min(0) + pooled.mean.double() ** 2).sqrt().numpy()
-    bound = ratio * np.maximum(rms, max(float(np.median(rms)), pooled.eps))
-    over = np.abs(np.asarray(x, dtype=np.float64)) > bound
+    pooled moments' :func:`feature_scale`, or ``None``: a value no honest sample of the fleet's data
+    comes near (a robot's episode holding one is left out of its training,
+    ``fleetmerge.fleet.robot.read_normalised``)."""
+    over = np.abs(np.asarray(x, dtype=np.float64)) > ratio * feature_scale(pooled).numpy()
     if not over.any():
         return None
     row, feature = np.argwhere(over)[0]

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from fleetmerge.eval.paired import POPULATION_STD
 from fleetmerge.eval.report import resume_hint
 from fleetmerge.eval.results import SOLVED, page_header
 from fleetmerge.fleet.benchmark import Benchmark
@@ -293,7 +294,7 @@ def write_page(results: Sequence[dict[str, Any]], out: Path, title: str, command
     from fleetmerge.eval.report import markdown_table
 
     lines = page_header(title, command)
-    lines += ["± after a mean is the population standard deviation over seeds (numpy's default, ddof 0).", ""]
+    lines += [f"{POPULATION_STD}.", ""]
     lines += [markdown_table(HEADER, [r for result in results for r in rows(result)]), ""]
     for result in results:
         lines += [f"## `{result['run']}`: {result['episodes']} evaluation episodes per task", ""]
