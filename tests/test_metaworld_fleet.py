@@ -44,6 +44,18 @@ def test_metaworld_fleet_runs_end_to_end(tmp_path: Path) -> None:
     again = rescore_run(tmp_path / "run", 1, cache_dir=tmp_path / "cache", make_benchmark=make_benchmark)
     for name, method in on_disk["methods"].items():
         assert again["methods"][name]["per_task"] == method["per_task"], name
+    # later episodes on a page: beside the run's own first ones (read back), paired over the seeds
+    from fleetmerge.cli.main import main
+
+    page = tmp_path / "later.md"
+    argv = ["evaluate", str(tmp_path / "run"), "--episodes", "1", "--first-episode", "1"]
+    argv += ["--methods", "fedavg,joint", "--cache", str(tmp_path / "cache"), "--out", str(page)]
+    assert main(argv) == 0
+    text = page.read_text()
+    assert "## Later episodes against the run's own" in text and "episodes from 1" in text
+    own = json.loads((tmp_path / "run" / "evaluations" / "episodes_1.json").read_text())
+    assert own["methods"]["fedavg"]["per_task"] == on_disk["methods"]["fedavg"]["per_task"]
+    assert "| task | fedavg | fedavg, the run's | joint | joint, the run's |" in text  # per task, both
 
 
 def test_evaluation_keeps_the_suite_and_one_subset_of_environments() -> None:

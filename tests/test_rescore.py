@@ -13,7 +13,7 @@ from fleetmerge.benchmarks.presets import resolve_config
 from fleetmerge.benchmarks.registry import make_benchmark
 from fleetmerge.cli.main import main
 from fleetmerge.fleet.config import FleetConfig
-from fleetmerge.runs.rescore import rescore_run
+from fleetmerge.runs.rescore import against_own, rescore_run
 from fleetmerge.runs.run import run_fleet
 from tiny import TINY_FLEET
 
@@ -128,3 +128,28 @@ def test_seeds_evaluated_in_processes_score_as_in_this_one(tmp_path: Path) -> No
     assert here["methods"] == apart["methods"] and labels == ["seed 0: fedavg", "seed 1: fedavg"]
     with pytest.raises(ValueError, match="jobs must be at least 1"):
         rescore_run(run, 6, cache_dir=cache, make_benchmark=make_benchmark, jobs=0)
+
+
+def _scoring(first: int, per_seed: list[float], solved: list[int]) -> dict[str, object]:
+    method = {"per_seed": per_seed, "score_mean": sum(per_seed) / len(per_seed), "score_std": 0.0,
+              "solved_on_mean": max(solved), "solved_per_seed": solved, "tasks": 50}  # fmt: skip
+    return {
+        "run": "r",
+        "seeds": [0, 1, 2],
+        "episodes": 20,
+        "first_episode": first,
+        "methods": {"fedavg": method},
+    }
+
+
+def test_later_episodes_are_paired_with_the_runs_own_seed_by_seed() -> None:
+    own = _scoring(0, [0.80, 0.70, 0.90], [45, 40, 47])
+    later = _scoring(1000, [0.75, 0.60, 0.88], [43, 38, 47])
+    [row] = against_own(later, own)
+    assert row[:4] == ["r", "fedavg", "0.800 ± 0.000", "0.743 ± 0.000"]
+    # differences -0.05, -0.10, -0.02: mean -0.057, sample std 0.040, t(2) 4.303 -> half 0.100
+    assert row[4] == "-0.057 [-0.157, +0.044]"
+    assert row[5] == "47 / 50; 45, 40, 47" and row[6] == "47 / 50; 43, 38, 47"
+    assert row[7].startswith("-1.3 [")  # tasks: -2, -2, 0
+    with pytest.raises(ValueError, match="same seeds and episode count"):
+        against_own({**later, "seeds": [0, 1]}, own)

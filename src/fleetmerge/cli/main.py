@@ -188,32 +188,51 @@ def command_evaluate(args: argparse.Namespace) -> int:
     from fleetmerge.data.cache import default_cache
     from fleetmerge.eval.report import plain_table
     from fleetmerge.runs.processes import SeedProcessError
-    from fleetmerge.runs.rescore import HEADER, episodes_label, rescore_run, rows, write_page
+    from fleetmerge.runs.rescore import (
+        AGAINST_OWN,
+        HEADER,
+        against_own,
+        episodes_label,
+        rescore_run,
+        rows,
+        write_page,
+    )
 
     if args.policy is not None:
         return _score_policy(args)
     if args.episodes is None:
         raise SystemExit("fleetmerge evaluate: --episodes N (evaluation episodes per task) is required")
-    results = []
+    # Later episodes on a page are compared with the run's own first ones at the same count (read
+    # back, not scored, where the run itself evaluated that many: its evaluations are stored).
+    firsts = [args.first_episode] + ([0] if args.first_episode and args.out is not None else [])
+    results: dict[int, list[dict[str, Any]]] = {first: [] for first in firsts}
     try:
-        for run_dir in args.run_dirs:
-            bar, progress = progress_bar(f"evaluate {run_dir.name}", unit="policy")
-            with bar:
-                results.append(
-                    rescore_run(
-                        run_dir,
-                        args.episodes,
-                        cache_dir=args.cache or default_cache(),
-                        make_benchmark=make_benchmark,
-                        methods=args.methods,
-                        progress=progress,
-                        jobs=args.jobs,
-                        first_episode=args.first_episode,
+        for first in firsts:
+            for run_dir in args.run_dirs:
+                mine = " (its own episodes)" if first != args.first_episode else ""
+                what = f"evaluate {run_dir.name}{mine}"
+                bar, progress = progress_bar(what, unit="policy")
+                with bar:
+                    results[first].append(
+                        rescore_run(
+                            run_dir,
+                            args.episodes,
+                            cache_dir=args.cache or default_cache(),
+                            make_benchmark=make_benchmark,
+                            methods=args.methods,
+                            progress=progress,
+                            jobs=args.jobs,
+                            first_episode=first,
+                        )
                     )
-                )
     except (FileNotFoundError, ValueError, SeedProcessError) as err:
         raise SystemExit(f"fleetmerge evaluate: {err}") from None
-    print(plain_table(HEADER, [r for result in results for r in rows(result)]))
+    later = results[args.first_episode]
+    own = results.get(0, []) if args.first_episode else []
+    print(plain_table(HEADER, [r for result in later for r in rows(result)]))
+    if own:
+        pairs = [r for a, b in zip(later, own, strict=True) for r in against_own(a, b)]
+        print(plain_table(AGAINST_OWN, pairs))
     label = episodes_label(args.episodes, args.first_episode)
     for run_dir in args.run_dirs:
         print(f"evaluations: {run_dir / 'evaluations' / f'{label}.json'}")
@@ -223,7 +242,7 @@ def command_evaluate(args: argparse.Namespace) -> int:
         command += f" --first-episode {args.first_episode}" if args.first_episode else ""
         command += f" --methods {','.join(args.methods)}" if args.methods else ""
         command += f" --out {args.out} --title {shlex.quote(args.title)}"
-        print(write_page(results, args.out, args.title, command))
+        print(write_page(later, args.out, args.title, command, own))
     return 0
 
 

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from fleetmerge.eval.paired import POPULATION_STD
+from fleetmerge.eval.paired import POPULATION_STD, paired_difference, signed
 from fleetmerge.eval.report import resume_hint
 from fleetmerge.eval.results import SOLVED, page_header
 from fleetmerge.fleet.benchmark import Benchmark
@@ -289,13 +289,85 @@ def rows(result: dict[str, Any]) -> list[list[str]]:
     return out
 
 
-def write_page(results: Sequence[dict[str, Any]], out: Path, title: str, command: str) -> Path:
-    """A ``docs/results`` page: the table of every run, then each run's per-task means."""
+AGAINST_OWN = [
+    "run",
+    "method",
+    "the run's episodes",
+    "later episodes",
+    "later − the run's, 95 % CI",
+    f"tasks >= {SOLVED}, the run's (mean; per seed)",
+    "later (mean; per seed)",
+    "later − the run's, tasks per seed, 95 % CI",
+]
+
+
+def _interval(values_a: Sequence[float], values_b: Sequence[float], digits: int = 3) -> str:
+    d = paired_difference(values_a, values_b)
+    if digits == 3:
+        text = signed(d.mean)
+        return text if d.n < 2 else f"{text} [{signed(d.low)}, {signed(d.high)}]"
+    return f"{d.mean:+.1f}" if d.n < 2 else f"{d.mean:+.1f} [{d.low:+.1f}, {d.high:+.1f}]"
+
+
+def against_own(later: dict[str, Any], own: dict[str, Any]) -> list[list[str]]:
+    """Rows comparing a re-scoring on later episodes (``first_episode > 0``) with the same count of the
+    run's own first episodes, per method both hold: each score, their difference paired over seeds
+    (Student-t on the sample std), and the tasks at success >= 0.5 on each."""
+    if later["seeds"] != own["seeds"] or later["episodes"] != own["episodes"]:
+        raise ValueError(
+            f"{later['run']}: the two scorings need the same seeds and episode count, got seeds "
+            f"{later['seeds']} / {own['seeds']} and {later['episodes']} / {own['episodes']} episodes"
+        )
+    out = []
+    for method, m in later["methods"].items():
+        if method not in own["methods"]:
+            continue
+        o = own["methods"][method]
+        out.append(
+            [
+                later["run"],
+                method,
+                f"{o['score_mean']:.3f} ± {o['score_std']:.3f}",
+                f"{m['score_mean']:.3f} ± {m['score_std']:.3f}",
+                _interval(m["per_seed"], o["per_seed"]),
+                f"{o['solved_on_mean']} / {o['tasks']}; " + ", ".join(map(str, o["solved_per_seed"])),
+                f"{m['solved_on_mean']} / {m['tasks']}; " + ", ".join(map(str, m["solved_per_seed"])),
+                _interval(m["solved_per_seed"], o["solved_per_seed"], digits=1),
+            ]
+        )
+    return out
+
+
+def write_page(
+    results: Sequence[dict[str, Any]],
+    out: Path,
+    title: str,
+    command: str,
+    own: Sequence[dict[str, Any]] = (),
+) -> Path:
+    """A ``docs/results`` page: the table of every run, then each run's per-task means. ``own``: the
+    same runs scored on their own first episodes (same count), compared with ``results`` on later ones."""
     from fleetmerge.eval.report import markdown_table
 
     lines = page_header(title, command)
     lines += [f"{POPULATION_STD}.", ""]
     lines += [markdown_table(HEADER, [r for result in results for r in rows(result)]), ""]
+    if own:
+        first = results[0].get("first_episode", 0)
+        paired = [r for a, b in zip(results, own, strict=True) for r in against_own(a, b)]
+        lines += [
+            "## Later episodes against the run's own",
+            "",
+            f"The same final weights scored on the run's own first {results[0]['episodes']} episodes "
+            f"per task (episodes 0 to {results[0]['episodes'] - 1}, the ones its figures were read "
+            f"on) and on episodes from {first} (none of which any page had scored); the differences "
+            "are later − the run's, paired seed by seed, with the sample std (ddof = 1) and a 95 % "
+            "Student-t interval (a single seed has none).",
+            "",
+            markdown_table(AGAINST_OWN, paired),
+            "",
+        ]
+    theirs = {r["run"]: r for r in own}
     for result in results:
         lines += [f"## `{result['run']}`: {result['episodes']} evaluation episodes per task", ""]
         first = result.get("first_episode", 0)
@@ -312,8 +384,13 @@ def write_page(results: Sequence[dict[str, Any]], out: Path, title: str, command
         if not methods:
             continue
         tasks = sorted(result["methods"][methods[0]]["per_task"])
-        body = [[t, *(f"{result['methods'][m]['per_task'][t]:.2f}" for m in methods)] for t in tasks]
-        lines += [markdown_table(["task", *methods], body), ""]
+        columns = [(m, result["methods"][m]["per_task"]) for m in methods]
+        if result["run"] in theirs:  # each method's score on the run's own episodes beside it
+            mine = theirs[result["run"]]["methods"]
+            beside = {m: [(f"{m}, the run's", mine[m]["per_task"])] for m in methods if m in mine}
+            columns = [c for m, v in columns for c in [(m, v), *beside.get(m, [])]]
+        body = [[t, *(f"{v[t]:.2f}" for _, v in columns)] for t in tasks]
+        lines += [markdown_table(["task", *(name for name, _ in columns)], body), ""]
         for method, why in result["not_rescored"].items():
             lines += [f"{method}: not evaluated again ({why}).", ""]
     write_text_atomic("\n".join(lines), out)
