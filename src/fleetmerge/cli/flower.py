@@ -93,6 +93,11 @@ def _config(args: argparse.Namespace) -> Any:
 
     if args.methods is None:
         args.methods = tuple(FLOWER_DEFAULT_METHODS.split(","))
+    if getattr(args, "grouped_robots", False):
+        raise SystemExit(
+            "fleetmerge flower: --grouped-robots batches robots that train in one process, and a Flower "
+            "node is one robot: drop it (fleetmerge run takes it)"
+        )
     return config_from_args(args)
 
 

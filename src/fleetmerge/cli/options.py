@@ -231,6 +231,13 @@ def _output_and_machine(out: argparse._ArgumentGroup) -> None:
         "--device", choices=["auto", "cpu", "cuda"], help="where torch runs (default auto: CUDA when present)"
     )
     out.add_argument(
+        "--grouped-robots",
+        action="store_true",
+        help="train the robots of a round (and the local policies) as one batched computation: the "
+        "same training up to floating-point rounding, much faster for many small robots (in process "
+        "only; docs/fleet.md, 'Grouped training')",
+    )
+    out.add_argument(
         "--threads",
         type=int,
         default=1,
@@ -331,4 +338,6 @@ def _with_alignment_switches(config: FleetConfig, args: argparse.Namespace) -> F
         config = replace(config, direction_screen=True)
     if getattr(args, "direction_memory", None) is not None:
         config = replace(config, direction_memory=args.direction_memory)
+    if getattr(args, "grouped_robots", False):
+        config = replace(config, grouped_robots=True)
     return config

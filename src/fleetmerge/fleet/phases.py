@@ -22,6 +22,8 @@ import torch
 from fleetmerge.data import dataset_info
 from fleetmerge.fleet.benchmark import Benchmark, FleetData
 from fleetmerge.fleet.config import FleetConfig
+from fleetmerge.fleet.grouped import supported as grouped_supported
+from fleetmerge.fleet.grouped import train_grouped
 from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, fleet_method, merge_models, uses_probes
 from fleetmerge.fleet.probes import probe_bytes, robot_probe, round_probe_seed
 from fleetmerge.fleet.robot import (
@@ -156,8 +158,35 @@ def method_record(
     }
 
 
+def grouped_applies(fleet: Fleet, robots: int) -> bool:
+    """Whether ``robots`` robots of this fleet train grouped (``--grouped-robots``, more than one
+    robot, and an architecture :mod:`fleetmerge.fleet.grouped` covers)."""
+    return fleet.config.grouped_robots and robots > 1 and grouped_supported(fleet.benchmark.policy_config())
+
+
+def _local_grouped(fleet: Fleet) -> None:
+    """``--grouped-robots``: every robot whose local policy is not stored yet trains it in one
+    batched computation, each from its own initialisation and with its own generator (as
+    :func:`run_local` trains them one by one); each robot's record gets an equal share of the wall."""
+    missing = [r for r in fleet.robots if fleet.store.record(fleet.key("local", f"robot_{r.robot}")) is None]
+    if not grouped_applies(fleet, len(missing)):
+        return
+    clock = time.perf_counter()
+    starts = [fleet.new_core("local", r.robot).state_dict() for r in missing]
+    generators = [torch.Generator().manual_seed(derive_seed(fleet.seed, "local", r.robot)) for r in missing]
+    config = fleet.benchmark.policy_config()
+    trained = train_grouped(
+        config, starts, missing, fleet.config.resolved_oneshot_steps, fleet.config.train, generators
+    )
+    share = (time.perf_counter() - clock) / len(missing)
+    for robot, (params, metrics) in zip(missing, trained, strict=True):
+        name = fleet.key("local", f"robot_{robot.robot}")
+        fleet.store.save(name, params, {"metrics": metrics, "wall_s": share, "grouped": True})
+
+
 def run_local(fleet: Fleet) -> list[Params]:
     """Each robot trains its own, independently initialised policy on its own data."""
+    _local_grouped(fleet)
     out = []
     for robot in fleet.robots:
         name = fleet.key("local", f"robot_{robot.robot}")
@@ -292,18 +321,44 @@ class BCRounds(Rounds[Fleet]):
         # trained apart, the robots only train (no broadcast to align to): the server merges them
         round_cfg = replace(self.round_cfg, method="fedavg") if apart else self.round_cfg
         probes = None if apart or not fleet_method(self.method).robot_round else self.robot_probes()
+        starts = {
+            i: fleet.new_core("local", fleet.robots[i].robot).state_dict() if apart else global_params
+            for i in chosen
+        }
+        seeds = {i: derive_seed(fleet.seed, "round", r, i) for i in chosen}
+        trained = self.grouped_training(chosen, starts, seeds, round_cfg)
         return [
             robot_step(
                 fleet.robots[i],
                 self.work,
                 fleet.spec,
-                fleet.new_core("local", fleet.robots[i].robot).state_dict() if apart else global_params,
+                starts[i],
                 round_cfg,
-                derive_seed(fleet.seed, "round", r, i),
+                seeds[i],
                 None if probes is None else probes[fleet.robots[i].robot],
+                trained=trained.get(i),
             )
             for i in chosen
         ]
+
+    def grouped_training(
+        self, chosen: list[int], starts: dict[int, Params], seeds: dict[int, int], round_cfg: RoundConfig
+    ) -> dict[int, tuple[Params, dict[str, float], float]]:
+        """With ``--grouped-robots``: the chosen robots' local steps of this round as one batched
+        computation (``fleet.grouped``), each with the generator :func:`robot_step` would seed; an
+        empty map otherwise (each robot trains in :func:`robot_step`)."""
+        fleet = self.fleet
+        if not grouped_applies(fleet, len(chosen)):
+            return {}
+        clock = time.perf_counter()
+        generators = [torch.Generator().manual_seed(seeds[i]) for i in chosen]
+        robots = [fleet.robots[i] for i in chosen]
+        config = fleet.benchmark.policy_config()
+        out = train_grouped(
+            config, [starts[i] for i in chosen], robots, round_cfg.local_steps, round_cfg.train, generators
+        )
+        share = (time.perf_counter() - clock) / len(chosen)
+        return {i: (params, metrics, share) for i, (params, metrics) in zip(chosen, out, strict=True)}
 
     def known_samples(self) -> dict[int, int]:
         return {robot.robot: robot.num_samples for robot in self.fleet.robots}

@@ -305,18 +305,27 @@ def robot_step(
     config: RoundConfig,
     seed: int,
     probe: Probe | None = None,
+    trained: tuple[Params, dict[str, float], float] | None = None,
 ) -> Update:
     """One round on a robot: start from the global weights, train locally, align if asked.
 
     ``core`` is this robot's working module (its weights are overwritten with ``global_params``).
     ``probe``: the robot's own windows behind ``probe(params) -> Trace``, for a probe merger's round
     (activation matching, RegMean): the robot matches its units to the global model's on them, and
-    for RegMean adds the Gram matrices of its inputs to the update.
+    for RegMean adds the Gram matrices of its inputs to the update. ``trained``: this robot's local
+    training already done (weights, metrics, seconds), as grouped training does it for a whole
+    round (``fleet.grouped``); the rest of the round runs as after :func:`train`.
     """
     start = time.perf_counter()
-    generator = torch.Generator().manual_seed(seed)
-    core.load_state_dict({k: v.to(next(core.parameters()).device) for k, v in global_params.items()})
-    metrics = train(core, robot, config.local_steps, config.train, generator)
+    device = next(core.parameters()).device
+    if trained is None:
+        generator = torch.Generator().manual_seed(seed)
+        core.load_state_dict({k: v.to(device) for k, v in global_params.items()})
+        metrics = train(core, robot, config.local_steps, config.train, generator)
+    else:
+        core.load_state_dict({k: v.to(device) for k, v in trained[0].items()})
+        metrics = dict(trained[1])
+        start -= trained[2]
     params = {k: v.detach().clone() for k, v in core.state_dict().items()}
     grams: dict[str, torch.Tensor] = {}
     if aligns_on_robot(config.method, config.align_on_robot):
