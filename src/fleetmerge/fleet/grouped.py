@@ -12,7 +12,7 @@ draws its batches from its own generator in the same order as :func:`fleetmerge.
 
 The results equal robot-by-robot training up to floating-point rounding (a batched matrix product
 sums in another order), not bit for bit; ``tests/test_grouped.py`` holds them to that and
-``benchmarks/grouped_training.py`` measures the speed. So it is an option, off by default, and
+``perf/grouped_training.py`` measures the speed. So it is an option, off by default, and
 in-process only: a Flower node is one robot. Architectures it does not cover (a PointNet encoder)
 train robot by robot as before (:func:`supported`).
 """
