@@ -138,3 +138,24 @@ def test_a_fleet_trained_grouped_is_the_fleet_trained_robot_by_robot(tmp_path: P
         assert runs[True]["methods"][m]["score_mean"] == pytest.approx(
             runs[False]["methods"][m]["score_mean"], abs=0.05
         )
+
+
+def test_flower_refuses_grouped_robots_a_node_is_one_robot(tmp_path: Path) -> None:
+    pytest.importorskip("flwr")
+    from fleetmerge.cli.main import main
+
+    argv = ["flower", "simulate", "--benchmark", "linear", "--preset", "smoke", "--grouped-robots"]
+    with pytest.raises(SystemExit, match="a Flower node is one robot"):
+        main([*argv, "--out", str(tmp_path / "run")])
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_run_command_takes_the_option() -> None:
+    from fleetmerge.cli.main import build_parser, config_from_args
+
+    args = build_parser().parse_args(
+        ["run", "--benchmark", "linear", "--preset", "smoke", "--grouped-robots"]
+    )
+    assert config_from_args(args).grouped_robots
+    plain = build_parser().parse_args(["run", "--benchmark", "linear", "--preset", "smoke"])
+    assert not config_from_args(plain).grouped_robots
