@@ -27,6 +27,7 @@ import torch
 from fleetmerge.data import WindowBatch
 from fleetmerge.fleet.benchmark import LossKind, bc_loss
 from fleetmerge.fleet.config import TrainConfig
+from fleetmerge.fleet.robot import Robot
 from fleetmerge.policies import PolicyConfig
 from fleetmerge.policies.core import ACTIVATIONS
 from fleetmerge.symmetry.spec import Params
@@ -154,7 +155,7 @@ class _GroupedOptimiser:
 def train_grouped(
     config: PolicyConfig,
     starts: Sequence[Mapping[str, torch.Tensor]],
-    robots: Sequence,  # Sequence[fleetmerge.fleet.robot.Robot]; not imported (robot imports this)
+    robots: Sequence[Robot],
     steps: int,
     train: TrainConfig,
     generators: Sequence[torch.Generator],
