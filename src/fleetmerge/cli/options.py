@@ -234,7 +234,7 @@ def _output_and_machine(out: argparse._ArgumentGroup) -> None:
         "--grouped-robots",
         action="store_true",
         help="train the robots of a round (and the local policies) as one batched computation: the "
-        "same training up to floating-point rounding, much faster for many small robots (in process "
+        "same training up to floating-point rounding, faster for many small robots (in process "
         "only; docs/fleet.md, 'Grouped training')",
     )
     out.add_argument(

@@ -294,8 +294,8 @@ class FleetConfig:
     """``auto`` (CUDA when available), ``cpu`` or ``cuda``."""
     grouped_robots: bool = False
     """Train the robots of a round (and the local policies) as one batched computation
-    (``--grouped-robots``; ``fleet.grouped``): the same training up to floating-point rounding, many
-    times faster where each robot's step is small. In process only (a Flower node is one robot);
+    (``--grouped-robots``; ``fleet.grouped``): the same training up to floating-point rounding,
+    1.2–1.8 × faster on a quiet core (more where processes share the cores; docs/fleet.md). In process only (a Flower node is one robot);
     off by default, so that a run's numbers stay bit for bit those of robot-by-robot training."""
 
     def __post_init__(self) -> None:
