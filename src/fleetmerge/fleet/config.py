@@ -295,8 +295,9 @@ class FleetConfig:
     grouped_robots: bool = False
     """Train the robots of a round (and the local policies) as one batched computation
     (``--grouped-robots``; ``fleet.grouped``): the same training up to floating-point rounding,
-    1.2–1.8 × faster on a quiet core (more where processes share the cores; docs/fleet.md). In process only (a Flower node is one robot);
-    off by default, so that a run's numbers stay bit for bit those of robot-by-robot training."""
+    1.2–1.8 × faster on a quiet core (more where processes share the cores; docs/fleet.md). In
+    process only (a Flower node is one robot); off by default, so that a run's numbers stay bit for
+    bit those of robot-by-robot training."""
 
     def __post_init__(self) -> None:
         unknown = [m for m in self.methods if m not in KNOWN_METHODS]
