@@ -2,8 +2,8 @@
 
 A round of the in-process fleet trains every chosen robot from its start for the same number of
 steps, with the same policy architecture; robot by robot that is ``robots × steps`` small forward
-and backward passes, each too small to keep a CPU core busy (MT50 merging after every step: 50 of
-them a round, about 13 ms each, almost all of it per-call overhead). Here the robots' weights are
+and backward passes (MT50 merging after every step: 50 of them a round, about 13 ms each on a
+shared core), each paying its own per-call overhead. Here the robots' weights are
 stacked along a leading robot axis and one batched pass (``bmm`` per layer and time step) computes
 every robot's loss; each robot's loss depends on its own slice alone, so the gradient of their sum
 is each robot's own gradient. Clipping and the optimiser step are applied per robot, exactly as
@@ -11,9 +11,10 @@ is each robot's own gradient. Clipping and the optimiser step are applied per ro
 draws its batches from its own generator in the same order as :func:`fleetmerge.fleet.robot.train`.
 
 The results equal robot-by-robot training up to floating-point rounding (a batched matrix product
-sums in another order), not bit for bit; ``tests/test_grouped.py`` holds them to that and
-``perf/grouped_training.py`` measures the speed. So it is an option, off by default, and
-in-process only: a Flower node is one robot. Architectures it does not cover (a PointNet encoder)
+sums in another order), not bit for bit, and the gain is modest on a quiet core (1.2–1.8 ×: at
+these sizes the matrix products themselves are most of the work); ``tests/test_grouped.py``
+holds them to that and ``perf/grouped_training.py`` measures the speed. So it is an option, off by
+default, and in-process only: a Flower node is one robot. Architectures it does not cover (a PointNet encoder)
 train robot by robot as before (:func:`supported`).
 """
 
