@@ -6,9 +6,11 @@ and backward passes (MT50 merging after every step: 50 of them a round, about 13
 shared core), each paying its own per-call overhead. Here the robots' weights are
 stacked along a leading robot axis and one batched pass (``bmm`` per layer and time step) computes
 every robot's loss; each robot's loss depends on its own slice alone, so the gradient of their sum
-is each robot's own gradient. Clipping and the optimiser step are applied per robot, exactly as
-``torch.nn.utils.clip_grad_norm_`` and ``torch.optim.SGD`` / ``AdamW`` do them, and every robot
-draws its batches from its own generator in the same order as :func:`fleetmerge.fleet.robot.train`.
+is each robot's own gradient. Clipping is applied per robot, as ``clip_grad_norm_`` applies it
+to one; the optimiser is torch's own SGD or AdamW (``fleetmerge.fleet.robot.optimiser_for``, the
+one :func:`~fleetmerge.fleet.robot.train` makes), whose updates are element by element, so each
+robot's slice moves as its own optimiser would move it; and every robot draws its batches from
+its own generator in the same order as :func:`fleetmerge.fleet.robot.train`.
 
 The results equal robot-by-robot training up to floating-point rounding (a batched matrix product
 sums in another order), not bit for bit, and the gain is modest on a quiet core (1.2–1.8 ×: at
@@ -20,22 +22,18 @@ train robot by robot as before (:func:`supported`).
 
 from __future__ import annotations
 
-import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import torch
 
 from fleetmerge.data import WindowBatch
 from fleetmerge.fleet.benchmark import LossKind, bc_loss
 from fleetmerge.fleet.config import TrainConfig
-from fleetmerge.fleet.robot import Robot
+from fleetmerge.fleet.robot import Robot, optimiser_for
 from fleetmerge.policies import PolicyConfig
 from fleetmerge.policies.core import ACTIVATIONS
 from fleetmerge.symmetry.spec import Params
 
-ADAM_BETAS = (0.9, 0.999)
-ADAM_EPS = 1e-8
-"""``torch.optim.AdamW``'s defaults, which :func:`fleetmerge.fleet.robot.train` uses."""
 CLIP_EPS = 1e-6
 """``clip_grad_norm_``'s guard: the clip factor is ``max_norm / (norm + 1e-6)``, at most 1."""
 
@@ -45,19 +43,21 @@ def supported(config: PolicyConfig) -> bool:
     return config.encoder_type == "mlp"
 
 
-def _activation(name: str, x: torch.Tensor) -> torch.Tensor:
-    return ACTIVATIONS[name]()(x)
-
-
-def _mlp(x: torch.Tensor, params: Mapping[str, torch.Tensor], prefix: str, layers: int,
-         activation: str, final_activation: bool) -> torch.Tensor:  # fmt: skip
+def _mlp(
+    x: torch.Tensor,
+    params: Mapping[str, torch.Tensor],
+    prefix: str,
+    layers: int,
+    activation: Callable[[torch.Tensor], torch.Tensor],
+    final_activation: bool,
+) -> torch.Tensor:
     """``x`` ``(R, N, d)`` through the stacked Linear layers ``prefix.{0,2,4…}`` (an activation
     between them, as ``policies.core._mlp`` builds them)."""
     for i in range(layers):
         weight, bias = params[f"{prefix}.{2 * i}.weight"], params[f"{prefix}.{2 * i}.bias"]
         x = torch.baddbmm(bias[:, None, :], x, weight.transpose(1, 2))
         if final_activation or i < layers - 1:
-            x = _activation(activation, x)
+            x = activation(x)
     return x
 
 
@@ -71,7 +71,8 @@ def grouped_forward(
         raise ValueError(f"grouped training covers MLP encoders, not {config.encoder_type!r}")
     robots, batch, length, _ = obs.shape
     x = obs.reshape(robots, batch * length, -1)
-    x = _mlp(x, params, "encoder", len(config.encoder), config.activation, final_activation=True)
+    act = ACTIVATIONS[config.activation]()  # one module for every layer (they hold no weights)
+    x = _mlp(x, params, "encoder", len(config.encoder), act, final_activation=True)
     x = x.reshape(robots, batch, length, -1)
     for layer in range(config.layers):
         w_ih, w_hh = params[f"rnn.weight_ih_l{layer}"], params[f"rnn.weight_hh_l{layer}"]
@@ -98,7 +99,7 @@ def grouped_forward(
             steps.append(h)
         x = torch.stack(steps, dim=2)
     out = _mlp(x.reshape(robots, batch * length, -1), params, "head", len(config.head) + 1,
-               config.activation, final_activation=False)  # fmt: skip
+               act, final_activation=False)  # fmt: skip
     return out.reshape(robots, batch, length, -1)
 
 
@@ -118,39 +119,6 @@ def _clip(grads: list[torch.Tensor], max_norm: float) -> None:
     factor = torch.clamp(max_norm / (norms + CLIP_EPS), max=1.0)
     for g in grads:
         g.mul_(factor.view(-1, *([1] * (g.dim() - 1))))
-
-
-class _GroupedOptimiser:
-    """``torch.optim.SGD`` (no momentum, L2 weight decay) or ``AdamW`` on stacked tensors: every
-    robot's slice is updated as its own optimiser would update it (a fresh one per local phase)."""
-
-    def __init__(self, params: list[torch.Tensor], config: TrainConfig) -> None:
-        self.params, self.config, self.t = params, config, 0
-        adam = config.optimizer == "adamw"
-        self.m = [torch.zeros_like(p) for p in params] if adam else []
-        self.v = [torch.zeros_like(p) for p in params] if adam else []
-
-    @torch.no_grad()
-    def step(self, grads: list[torch.Tensor | None]) -> None:
-        """One step; a tensor without a gradient (``None``: the loss does not use it, as a BC loss
-        does not use a Gaussian head's ``log_std``) is left alone, as torch's optimisers leave it."""
-        lr, decay = self.config.lr, self.config.weight_decay
-        if self.config.optimizer == "sgd":
-            for p, g in zip(self.params, grads, strict=True):
-                if g is not None:
-                    p.add_(g.add(p, alpha=decay) if decay else g, alpha=-lr)
-            return
-        self.t += 1
-        beta1, beta2 = ADAM_BETAS
-        step_size = lr / (1 - beta1**self.t)
-        root = math.sqrt(1 - beta2**self.t)
-        for p, g, m, v in zip(self.params, grads, self.m, self.v, strict=True):
-            if g is None:
-                continue
-            p.mul_(1 - lr * decay)
-            m.lerp_(g, 1 - beta1)
-            v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
-            p.addcdiv_(m, (v.sqrt() / root).add_(ADAM_EPS), value=-step_size)
 
 
 def train_grouped(
@@ -173,7 +141,9 @@ def train_grouped(
     keys = list(starts[0])
     stacked = {k: torch.stack([s[k].detach() for s in starts]).clone().requires_grad_(True) for k in keys}
     tensors = [stacked[k] for k in keys]
-    optimiser = _GroupedOptimiser(tensors, train)
+    # torch's own optimiser (as train makes it): SGD and AdamW update element by element with one
+    # step count, so on stacked tensors every robot's slice moves as its own optimiser would move it
+    optimiser = optimiser_for(tensors, train)
     losses = torch.empty(steps, len(robots))
     kind = robots[0].loss_kind
     for i in range(steps):
@@ -181,10 +151,11 @@ def train_grouped(
         obs = torch.stack([b.obs["state"] for b in batches])
         out = grouped_forward(config, stacked, obs)
         each = _losses(out, batches, kind)
-        grads: list[torch.Tensor | None] = list(torch.autograd.grad(each.sum(), tensors, allow_unused=True))
+        optimiser.zero_grad(set_to_none=True)
+        each.sum().backward()  # each robot's slice gets its own loss's gradient
         if train.grad_clip > 0:
-            _clip([g for g in grads if g is not None], train.grad_clip)
-        optimiser.step(grads)
+            _clip([t.grad for t in tensors if t.grad is not None], train.grad_clip)
+        optimiser.step()  # a tensor the loss does not use (no grad) is left alone, as in train
         losses[i] = each.detach().cpu()
     out_params: list[tuple[Params, dict[str, float]]] = []
     for r in range(len(robots)):

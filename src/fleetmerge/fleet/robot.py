@@ -11,7 +11,7 @@ import hashlib
 import logging
 import math
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -261,6 +261,14 @@ def make_robot(
     return Robot(robot, windows, starts, loss_kind, raw_nbytes(episodes), len(episodes))
 
 
+def optimiser_for(params: Iterable[torch.Tensor], config: TrainConfig) -> torch.optim.Optimizer:
+    """The local optimiser of :class:`TrainConfig` (a fresh one per local phase): plain SGD with L2
+    weight decay, or AdamW with torch's defaults."""
+    if config.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=config.lr, weight_decay=config.weight_decay)
+    return torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+
+
 def train(
     core: RecurrentCore,
     robot: Robot,
@@ -269,11 +277,7 @@ def train(
     generator: torch.Generator,
 ) -> dict[str, float]:
     """``steps`` optimiser steps of behaviour cloning on the robot's windows; returns loss metrics."""
-    optimiser: torch.optim.Optimizer
-    if config.optimizer == "sgd":
-        optimiser = torch.optim.SGD(core.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    else:
-        optimiser = torch.optim.AdamW(core.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    optimiser = optimiser_for(core.parameters(), config)
     core.train()
     # One preallocated buffer, written in place: a new tensor kept per step (a list of losses)
     # interleaves tiny long-lived blocks with each step's freed activations, and the heap

@@ -301,12 +301,10 @@ AGAINST_OWN = [
 ]
 
 
-def _interval(values_a: Sequence[float], values_b: Sequence[float], digits: int = 3) -> str:
-    d = paired_difference(values_a, values_b)
-    if digits == 3:
-        text = signed(d.mean)
-        return text if d.n < 2 else f"{text} [{signed(d.low)}, {signed(d.high)}]"
-    return f"{d.mean:+.1f}" if d.n < 2 else f"{d.mean:+.1f} [{d.low:+.1f}, {d.high:+.1f}]"
+def _interval(a: Sequence[float], b: Sequence[float], fmt: Callable[[float], str] = signed) -> str:
+    """``a − b`` paired seed by seed: its mean and 95 % t interval (one seed: the mean alone)."""
+    d = paired_difference(a, b)
+    return fmt(d.mean) if d.n < 2 else f"{fmt(d.mean)} [{fmt(d.low)}, {fmt(d.high)}]"
 
 
 def against_own(later: dict[str, Any], own: dict[str, Any]) -> list[list[str]]:
@@ -332,7 +330,7 @@ def against_own(later: dict[str, Any], own: dict[str, Any]) -> list[list[str]]:
                 _interval(m["per_seed"], o["per_seed"]),
                 f"{o['solved_on_mean']} / {o['tasks']}; " + ", ".join(map(str, o["solved_per_seed"])),
                 f"{m['solved_on_mean']} / {m['tasks']}; " + ", ".join(map(str, m["solved_per_seed"])),
-                _interval(m["solved_per_seed"], o["solved_per_seed"], digits=1),
+                _interval(m["solved_per_seed"], o["solved_per_seed"], lambda v: f"{v:+.1f}"),
             ]
         )
     return out
