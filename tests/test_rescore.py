@@ -128,6 +128,20 @@ def test_seeds_evaluated_in_processes_score_as_in_this_one(tmp_path: Path) -> No
     assert here["methods"] == apart["methods"] and labels == ["seed 0: fedavg", "seed 1: fedavg"]
     with pytest.raises(ValueError, match="jobs must be at least 1"):
         rescore_run(run, 6, cache_dir=cache, make_benchmark=make_benchmark, jobs=0)
+    # a subset of the seeds: scored alone, beside the run's own figures for those seeds only
+    one = rescore_run(run, 6, cache_dir=cache, make_benchmark=make_benchmark, seeds=[1])
+    assert one["seeds"] == [1] and one["file"] == "episodes_6_seeds_1.json"
+    assert one["methods"]["fedavg"]["per_seed"] == here["methods"]["fedavg"]["per_seed"][1:]
+    assert one["methods"]["fedavg"]["run_per_seed"] == here["methods"]["fedavg"]["run_per_seed"][1:]
+    assert one["methods"]["fedavg"]["run_score_mean"] == here["methods"]["fedavg"]["run_per_seed"][1]
+    assert json.loads((run / "evaluations" / "episodes_6.json").read_text())["seeds"] == [0, 1]
+    for bad, why in (([2], r"did not run seeds \[2\]"), ([1, 1], "twice"), ([], "at least one")):
+        with pytest.raises(ValueError, match=why):
+            rescore_run(run, 6, cache_dir=cache, make_benchmark=make_benchmark, seeds=bad)
+    page = tmp_path / "page.md"
+    argv = ["evaluate", str(run), "--episodes", "6", "--seeds", "1", "--cache", str(cache)]
+    assert main([*argv, "--out", str(page)]) == 0
+    assert "--seeds 1 " in page.read_text() and "Seeds [1]" in page.read_text()
 
 
 def _scoring(first: int, per_seed: list[float], solved: list[int]) -> dict[str, object]:

@@ -18,6 +18,7 @@ from fleetmerge.cli.options import (
     add_fleet_options,
     config_from_args,
     csv_list,
+    seeds_list,
 )
 from fleetmerge.cli.progress import progress_bar
 from fleetmerge.cli.run import command_run
@@ -139,6 +140,12 @@ def _add_evaluate_parser(sub: Any) -> None:
         "first episodes; e.g. 1000 for fresh ones no page has used, 500000 for validation episodes)",
     )
     evaluate.add_argument("--methods", type=csv_list, help="a subset of the run's methods (default: all)")
+    evaluate.add_argument(
+        "--seeds",
+        type=seeds_list,
+        help="a subset of the run's seeds, separated by commas (default: all), e.g. the seeds a figure "
+        "was reported on",
+    )
     evaluate.add_argument("--out", type=Path, help="also write a Markdown page, e.g. docs/results/x.md")
     evaluate.add_argument("--title", default="fleetmerge evaluation")
     evaluate.add_argument(
@@ -192,7 +199,6 @@ def command_evaluate(args: argparse.Namespace) -> int:
         AGAINST_OWN,
         HEADER,
         against_own,
-        episodes_label,
         rescore_run,
         rows,
         write_page,
@@ -223,6 +229,7 @@ def command_evaluate(args: argparse.Namespace) -> int:
                             progress=progress,
                             jobs=args.jobs,
                             first_episode=first,
+                            seeds=args.seeds,
                         )
                     )
     except (FileNotFoundError, ValueError, SeedProcessError) as err:
@@ -233,14 +240,14 @@ def command_evaluate(args: argparse.Namespace) -> int:
     if own:
         pairs = [r for a, b in zip(later, own, strict=True) for r in against_own(a, b)]
         print(plain_table(AGAINST_OWN, pairs))
-    label = episodes_label(args.episodes, args.first_episode)
-    for run_dir in args.run_dirs:
-        print(f"evaluations: {run_dir / 'evaluations' / f'{label}.json'}")
+    for run_dir, result in zip(args.run_dirs, later, strict=True):
+        print(f"evaluations: {run_dir / 'evaluations' / result['file']}")
     if args.out is not None:
         command = "fleetmerge evaluate " + " ".join(str(d) for d in args.run_dirs)
         command += f" --episodes {args.episodes}"
         command += f" --first-episode {args.first_episode}" if args.first_episode else ""
         command += f" --methods {','.join(args.methods)}" if args.methods else ""
+        command += f" --seeds {','.join(map(str, args.seeds))}" if args.seeds else ""
         command += f" --out {args.out} --title {shlex.quote(args.title)}"
         print(write_page(later, args.out, args.title, command, own))
     return 0

@@ -30,7 +30,7 @@ def csv_list(text: str) -> tuple[str, ...]:
     return tuple(x.strip() for x in text.split(",") if x.strip())
 
 
-def _seeds(text: str) -> tuple[int, ...]:
+def seeds_list(text: str) -> tuple[int, ...]:
     """``--seeds``: always a list (``7`` is seed 7; ``0,4,7`` three seeds)."""
     try:
         return tuple(int(x) for x in csv_list(text))
@@ -101,7 +101,7 @@ def _what_to_run(what: argparse._ArgumentGroup) -> None:
     what.add_argument("--robots", type=int, help="robots in the fleet (the preset's)")
     seeds = what.add_mutually_exclusive_group()
     seeds.add_argument(
-        "--seeds", type=_seeds, help="the seeds, separated by commas: 0,4,7 (7 alone is seed 7)"
+        "--seeds", type=seeds_list, help="the seeds, separated by commas: 0,4,7 (7 alone is seed 7)"
     )
     seeds.add_argument("--num-seeds", type=_count, help="seeds 0 to N-1 (--num-seeds 3 = --seeds 0,1,2)")
     what.add_argument(

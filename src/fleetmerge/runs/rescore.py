@@ -72,18 +72,24 @@ def rescore_run(
     progress: Callable[[str], None] | None = None,
     jobs: int = 1,
     first_episode: int = 0,
+    seeds: Sequence[int] | None = None,
 ) -> dict[str, Any]:
-    """Evaluate every finished method of every seed of ``run_dir`` with ``episodes`` per task;
+    """Evaluate every finished method of every seed of ``run_dir`` (or of ``seeds``, a subset of the
+    run's) with ``episodes`` per task;
     ``jobs > 1`` evaluates that many seeds at once, each in its own process (as ``run --jobs``).
     ``first_episode > 0`` scores episodes ``first_episode, ...`` of each seed's evaluation range
     instead of the first ones (fresh or validation episodes that no run has scored).
 
-    Returns (and writes to ``run_dir/evaluations/episodes_<n>.json``) per method: the score of each
+    Returns (and writes to ``run_dir/evaluations/<file>``, ``episodes_<n>.json`` or with the first
+    episode and a subset of seeds in its name) per method: the score of each
     seed, their mean and std, the mean per task, and the tasks at success >= 0.5 on the mean and on
     each seed, beside the run's own score. The data comes from the cache as the run's did.
     """
     run_dir = Path(run_dir)
     config, summary, chosen, skipped = _checked(run_dir, episodes, first_episode, methods, jobs)
+    run_seeds = list(config.seeds)
+    if seeds is not None:
+        config = replace(config, seeds=_subset(seeds, config.seeds, run_dir))
     run_episodes, benchmark = _rescoring_benchmark(config, make_benchmark, episodes, first_episode)
     device = resolve_device(config.device)
     emit = progress or (lambda _: None)
@@ -97,6 +103,9 @@ def rescore_run(
             label = partial(_labelled, emit, seed)
             scores[seed] = work(config, benchmark, seed, run_dir, cache_dir, str(device), progress=label)
     per_seed = {m: [scores[seed][m] for seed in config.seeds] for m in chosen}
+    at = [run_seeds.index(seed) for seed in config.seeds]  # where the run's own figures list them
+    subset = "" if list(config.seeds) == run_seeds else "_seeds_" + "_".join(map(str, config.seeds))
+    file = f"{stored_as}{subset}.json"
     result = {
         "run": run_dir.name,
         "benchmark": config.benchmark,
@@ -104,11 +113,25 @@ def rescore_run(
         "episodes": episodes,
         "first_episode": first_episode,
         "run_episodes": run_episodes,
-        "methods": {m: _summarise(per_seed[m], summary["methods"].get(m, {})) for m in chosen},
+        "methods": {m: _summarise(per_seed[m], summary["methods"].get(m, {}), at) for m in chosen},
         "not_rescored": skipped,
+        "file": file,
     }
-    write_json_atomic(result, run_dir / "evaluations" / f"{stored_as}.json")
+    write_json_atomic(result, run_dir / "evaluations" / file)
     return result
+
+
+def _subset(seeds: Sequence[int], run_seeds: Sequence[int], run_dir: Path) -> tuple[int, ...]:
+    """``seeds`` as asked, refused unless they are distinct seeds of the run."""
+    chosen = tuple(int(s) for s in seeds)
+    if not chosen:
+        raise ValueError("seeds: name at least one of the run's seeds, or leave the option out")
+    if len(set(chosen)) != len(chosen):
+        raise ValueError(f"seeds: {list(chosen)} names a seed twice")
+    missing = sorted(set(chosen) - set(run_seeds))
+    if missing:
+        raise ValueError(f"{run_dir.name} did not run seeds {missing}; it ran seeds {list(run_seeds)}")
+    return chosen
 
 
 def _checked(
@@ -239,8 +262,12 @@ def _evaluate(fleet: Fleet, method: str, episodes: int) -> dict[str, Any]:
     return {"method": method, "episodes": episodes, "per_task": per_task}
 
 
-def _summarise(seeds: list[dict[str, float]], original: dict[str, Any]) -> dict[str, Any]:
+def _summarise(seeds: list[dict[str, float]], original: dict[str, Any], at: Sequence[int]) -> dict[str, Any]:
+    """``seeds``' scores beside the run's own, read at positions ``at`` of the run's seeds."""
     scores = [float(np.mean(list(s.values()))) for s in seeds]
+    theirs = original.get("per_seed")
+    if theirs is not None:
+        theirs = [theirs[i] for i in at]
     tasks = sorted(seeds[0])
     mean = {t: float(np.mean([s[t] for s in seeds])) for t in tasks}
     return {
@@ -251,8 +278,8 @@ def _summarise(seeds: list[dict[str, float]], original: dict[str, Any]) -> dict[
         "solved_on_mean": sum(v >= SOLVED for v in mean.values()),
         "solved_per_seed": [sum(v >= SOLVED for v in s.values()) for s in seeds],
         "tasks": len(tasks),
-        "run_score_mean": original.get("score_mean"),
-        "run_per_seed": original.get("per_seed"),
+        "run_score_mean": original.get("score_mean") if theirs is None else float(np.mean(theirs)),
+        "run_per_seed": theirs,
     }
 
 
