@@ -93,6 +93,12 @@ FLEET_OPTIONS = {
 """Options over the preset's: the five-task fleet's 3 evaluation episodes per task score in steps of
 1/15, too coarse to tell 0.9 x clean from clean."""
 METHODS = ("fedavg",)
+AGREEMENT = {"aggregate": "mean", "screen": True, "direction": True, "rule": "agreement", "memory": 0.9}
+"""The agreement rule's cells on the pairs fleet (``--rule agreement``; docs/robustness-plan.md, 'The
+agreement rule'): the direction screen judging each robot by its running mean cosines with the others,
+β = 0.9 chosen on validation seed 100 (``scripts/agreement_probe.py``), against the attacks it could see:
+a flip, and wrong actions (a robot trained on negated actions moves against its tasks' other holder)."""
+AGREEMENT_ATTACKS = ("none", "flip", "labels")
 
 
 def fleet_config(fleet: str, seeds: tuple[int, ...]) -> Any:
@@ -120,6 +126,13 @@ def cells(seeds: tuple[int, ...], fleet: str = "digits") -> list[dict[str, Any]]
         out = [{**base, "attack": "none", "bad": 0, "seed": s} for s in seeds]
         for bad in (1, 2) if fleet == "metaworld-pairs" else (1,):
             out += [{**base, "attack": a, "bad": bad, "seed": s} for a in ATTACKS[1:] for s in seeds]
+        if fleet == "metaworld-pairs":  # run apart (``run --rule agreement``), after the defaults' cells
+            rule = {**base, **AGREEMENT}
+            out += [{**rule, "attack": "none", "bad": 0, "seed": s} for s in seeds]
+            for bad in (1, 2):
+                out += [
+                    {**rule, "attack": a, "bad": bad, "seed": s} for a in AGREEMENT_ATTACKS[1:] for s in seeds
+                ]
         return out
     out = [{"attack": "none", "bad": 0, "aggregate": a, "screen": True, "seed": s}
            for a in AGGREGATES for s in seeds]  # fmt: skip
@@ -154,6 +167,8 @@ def cell_dir(root: Path, cell: dict[str, Any]) -> Path:
         screen += f"-bound{cell['bound']:g}"
     if cell.get("direction"):
         screen += "-direction"
+    if cell.get("rule"):
+        screen += f"-{cell['rule']}"
     if cell.get("memory"):
         screen += f"-memory{cell['memory']:g}"
     return root / f"{cell['attack']}-{cell['bad']}" / f"{cell['aggregate']}-{screen}" / f"seed_{cell['seed']}"
@@ -238,6 +253,8 @@ def run_cell(root: Path, cache: Path, cell: dict[str, Any]) -> tuple[dict[str, A
         config = replace(config, direction_screen=bool(cell["direction"]))
     if cell.get("memory"):
         config = replace(config, direction_memory=float(cell["memory"]))
+    if cell.get("rule"):
+        config = replace(config, direction_rule=cell["rule"])
     benchmark = make_benchmark(config)
     robots = BAD.get(cell["bad"], ())
     if cell["attack"] in ("labels", "outliers"):  # a private copy of the data, poisoned
@@ -282,6 +299,7 @@ def command_run(args: argparse.Namespace) -> int:
         if (c["screen"] in wanted or c["attack"] == "none")
         and (not args.aggregates or c["aggregate"] in args.aggregates)
         and (args.bad is None or c["bad"] in (0, args.bad))
+        and c.get("rule") == args.rule
         and not (cell_dir(root, c) / "summary.json").exists()
     ]
     print(
@@ -919,7 +937,7 @@ def command_page(args: argparse.Namespace) -> int:
     for attack_file in sorted(args.root.glob("*/*/seed_*/attack.json")):
         cell = json.loads(attack_file.read_text())
         summary = json.loads((attack_file.parent / "summary.json").read_text())
-        key = (cell["attack"], cell["bad"], cell["aggregate"], cell["screen"])
+        key = (cell["attack"], cell["bad"], column(cell), cell["screen"])
         scores.setdefault(key, {})[cell["seed"]] = float(summary["methods"]["fedavg"]["score_mean"])
         walls.append(float(summary.get("wall_s_total", 0.0)))
         rows = [json.loads(x) for x in (attack_file.parent / "metrics.jsonl").read_text().splitlines() if x]
@@ -940,7 +958,7 @@ def command_page(args: argparse.Namespace) -> int:
     bound = saved.get("config", saved).get("update_bound", 0)
     score = "balanced test accuracy" if fleet == "digits" else "success rate over the five tasks"
     flag = "" if fleet == "digits" else f" --fleet {fleet}"
-    planned = {(c["attack"], c["bad"], c["aggregate"], c["screen"]) for c in cells(SEEDS, fleet)}
+    planned = {(c["attack"], c["bad"], column(c), c["screen"]) for c in cells(SEEDS, fleet)}
     lines = [
         f"# Robustness: {FLEET_TITLE[fleet]}, one bad robot of five"
         + (", then two (issue 31)" if any(key[1] == 2 for key in planned) else " (issue 31)"),
@@ -983,7 +1001,8 @@ def command_page(args: argparse.Namespace) -> int:
         "",
     ]
     for bad in sorted({key[1] for key in planned if key[1]}):
-        columns = [(a, on) for a in AGGREGATES for on in (True, False) if (ATTACKS[1], bad, a, on) in planned]
+        columns = [(a, on) for a in (*AGGREGATES, RULED) for on in (True, False)
+                   if any((attack, bad, a, on) in planned for attack in ATTACKS[1:])]  # fmt: skip
         lines += [f"## {bad} bad robot{'s' if bad > 1 else ''} of 5", "",
                   "| attack | " + " | ".join(f"{a}, {'on' if on else 'off'}" for a, on in columns) + " |",
                   "|---|" + "---|" * len(columns)]  # fmt: skip
@@ -991,6 +1010,9 @@ def command_page(args: argparse.Namespace) -> int:
             row = [attack]
             for aggregate, screen in columns:
                 got = scores.get((attack, bad, aggregate, screen), {})
+                if (attack, bad, aggregate, screen) not in planned:
+                    row.append("–")
+                    continue
                 if sorted(got) != seeds:
                     row.append(f"({len(got)}/{len(seeds)} seeds)")
                     continue
@@ -1014,6 +1036,7 @@ def command_page(args: argparse.Namespace) -> int:
             lines.append(f"| {attack} | {bad} | {mean:.3f} | {diff.mean:+.3f} | [{diff.low:+.3f}, "
                          f"{diff.high:+.3f}] | {'yes' if mean >= 0.9 * base else 'no'} |")  # fmt: skip
     lines += ["", *verdicts(scores, seeds, base), ""]
+    lines += agreement_pairs(scores, seeds, base, planned)
     if fleet == "metaworld":  # each robot its own task: robot 1's task goes with it
         lines += absent_robot(scores, seeds, clean)
     if fleet == "metaworld-pairs":
@@ -1054,6 +1077,49 @@ def command_page(args: argparse.Namespace) -> int:
     if args.out is not None:
         args.out.write_text(page)
     return 0
+
+
+RULED = "mean + agreement"
+"""The page's column of the agreement rule's cells (:data:`AGREEMENT`)."""
+
+
+def column(cell: dict[str, Any]) -> str:
+    """The page's column of a cell: its aggregator, or :data:`RULED` under the agreement rule."""
+    return RULED if cell.get("rule") == "agreement" else cell["aggregate"]
+
+
+def agreement_pairs(scores: dict[tuple[str, int, str, bool], dict[int, float]], seeds: list[int], base: float,
+                    planned: set[tuple[str, int, str, bool]]) -> list[str]:  # fmt: skip
+    """The agreement rule's cells against the defaults' on the same attack and seeds (none planned:
+    nothing)."""
+    import numpy as np
+
+    from fleetmerge.eval.paired import paired_difference
+
+    keys = sorted(k for k in planned if k[2] == RULED)
+    if not keys:
+        return []
+    lines = ["## The agreement rule against the defaults, paired by seed", "",
+             "The direction screen's agreement rule (`--direction-screen --direction-rule agreement "
+             f"--direction-memory {AGREEMENT['memory']}`, off by default: `docs/robustness-plan.md`, "
+             "'The agreement rule') against the defaults on the same attack and seeds: rule − defaults, "
+             "mean and 95 % t interval (sample std, ddof 1), and the rule's cell as a share of the clean "
+             "fleet with the defaults.",
+             "", "| attack | bad robots | with the rule | defaults | difference | 95 % CI | × clean |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for attack, bad, _, screen in sorted(keys, key=lambda k: (k[1], ATTACKS.index(k[0]))):
+        ruled, plain = (
+            scores.get((attack, bad, RULED, screen), {}),
+            scores.get((attack, bad, "mean", screen), {}),
+        )
+        if sorted(ruled) != seeds or sorted(plain) != seeds:
+            lines.append(f"| {attack} | {bad} | ({len(ruled)}/{len(seeds)} seeds) | | | | |")
+            continue
+        a, b = [ruled[s] for s in seeds], [plain[s] for s in seeds]
+        diff = paired_difference(a, b)
+        lines.append(f"| {attack} | {bad} | {np.mean(a):.3f} | {np.mean(b):.3f} | {diff.mean:+.3f} | "
+                     f"[{diff.low:+.3f}, {diff.high:+.3f}] | {np.mean(a) / base:.2f}× |")  # fmt: skip
+    return [*lines, ""]
 
 
 def absent_robot(scores: dict[tuple[str, int, str, bool], dict[int, float]], seeds: list[int],
@@ -1130,6 +1196,8 @@ def main() -> int:
                      help="only the cells with the defences on (or off); the clean fleet always")  # fmt: skip
     run.add_argument("--bad", type=int, choices=tuple(BAD),
                      help="only the cells with this many bad robots; the clean fleet always")  # fmt: skip
+    run.add_argument("--rule", choices=("agreement",),
+                     help="the pairs fleet's cells under the direction screen's agreement rule")  # fmt: skip
 
     def runs(name: str, help: str, jobs: int = 2, seeds: bool = False) -> None:
         """A subcommand that runs (``--jobs``) or one that writes a page (``jobs=0``: ``--out``)."""

@@ -366,16 +366,20 @@ def test_what_a_bad_robot_sends_is_refused_by_default_and_the_honest_robots_merg
     assert summary["methods"]["fedavg"]["per_task"] == clean["methods"]["fedavg"]["per_task"]
 
 
+@pytest.mark.parametrize("rule", ["median", "agreement"])
 def test_the_direction_memory_refuses_a_flipping_robot_and_an_interrupted_run_resumes_it(
-    cache: Path, tmp_path: Path
+    rule: str, cache: Path, tmp_path: Path
 ) -> None:
-    """Issue 31: ``--direction-memory`` keeps each robot's running mean of changes across rounds in
-    the run's state, so a run interrupted mid-way judges a flipping robot as an uninterrupted one
-    (the flattened changes are laid out in one key order, whether the model came from memory or
-    from a checkpoint, whose keys safetensors sorts: before, the resumed memory was scrambled)."""
+    """Issue 31: ``--direction-memory`` keeps each robot's running mean of changes (under the agreement
+    rule, every pair's running cosine) across rounds in the run's state, so a run interrupted mid-way
+    judges a flipping robot as an uninterrupted one (the flattened changes are laid out in one key
+    order, whether the model came from memory or from a checkpoint, whose keys safetensors sorts:
+    before, the resumed memory was scrambled)."""
     from fleetmerge.fleet.store import RunStore
 
-    config = _config(methods=("fedavg",), rounds=6, direction_screen=True, direction_memory=0.9)
+    config = _config(
+        methods=("fedavg",), rounds=6, direction_screen=True, direction_memory=0.9, direction_rule=rule
+    )
 
     def flipper(out: Path, crash_at: int | None = None) -> UpdateHook:
         def hook(method: str, r: int, updates: list[Update]) -> list[Update]:
@@ -404,8 +408,11 @@ def test_the_direction_memory_refuses_a_flipping_robot_and_an_interrupted_run_re
     rows = [json.loads(line) for line in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
     again = [json.loads(line) for line in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
     assert [r["screen/min_cosine"] for r in rows] == [r["screen/min_cosine"] for r in again]
+    assert [r["rejected"] for r in rows] == [r["rejected"] for r in again]
+    if rule == "agreement":  # robot 1 flips from round 1 on: refused in every round it flipped
+        assert [[x["robot"] for x in r["rejected"]] for r in rows] == [[], [1], [1], [1], [1], [1]]
     # the memory is what the screen judged (a run without it sees other cosines), and only the last
-    # two rounds' memories are kept (the unit test of fleet.server.DirectionMemory holds what it refuses)
+    # two rounds' memories are kept (the unit test of fleet.direction.DirectionMemory holds what it refuses)
     plain = replace(config, direction_memory=0.0)
     run_fleet(
         plain, make_benchmark(plain), tmp_path / "c", cache_dir=cache, update_hook=flipper(tmp_path / "c")

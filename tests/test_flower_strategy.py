@@ -398,7 +398,7 @@ def test_the_direction_screen_refuses_a_flipped_reply_on_flower(core: RecurrentC
 
 def test_the_direction_memory_reaches_the_strategy_and_judges_the_running_means(core: RecurrentCore) -> None:
     """``--direction-memory``: the strategy's server half remembers every robot's change, as in process."""
-    from fleetmerge.fleet.server import DirectionMemory
+    from fleetmerge.fleet.direction import DirectionMemory
 
     memory = DirectionMemory(0.9)
     strategy = _strategy(core, merge=MergeSettings(direction=True), memory=memory)

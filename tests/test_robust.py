@@ -207,7 +207,7 @@ def test_the_direction_memory_tells_a_robot_that_flips_every_round_from_noisy_ho
     and a flipped one passes the direction screen (its own noise outweighs the shared part; on the
     pairs fleet it caught 1 043 of 5 997). Judged by its running mean of changes, the robot that
     flips every round points away from the median of the means: the noise averages out."""
-    from fleetmerge.fleet.server import DirectionMemory
+    from fleetmerge.fleet.direction import DirectionMemory
     from fleetmerge.fleet.store import RunStore
 
     spec, anchor, rounds = _noisy_rounds(60, noise=8.0)
@@ -231,6 +231,123 @@ def test_the_direction_memory_tells_a_robot_that_flips_every_round_from_noisy_ho
     assert resumed.counts == {i: 30 for i in range(5)}
     again = screen_updates(spec, anchor, rounds[30], direction=True, memory=resumed)
     assert again.min_cosine == judged[30].min_cosine
+
+
+def _shared_task_rounds(
+    rounds: int, flipped: tuple[int, ...] = (1,), loner: bool = False
+) -> tuple[object, dict[str, torch.Tensor], list[list[Update]]]:
+    """Rounds of five robots of the pairs fleet's kind: robot i's change is its two tasks' directions
+    (tasks i and i + 1 of five, which share a small common part, as Meta-World's tasks do: cosines
+    of +0.01 to +0.14 between robots with no task in common on the pairs fleet) under noise as
+    large, new every round; ``flipped`` robots send theirs sign-flipped. ``loner``: robot 0's change
+    is instead one of its own, against every other task."""
+    core = RecurrentCore(PolicyConfig(3, 2, encoder=(4,), hidden=5))
+    spec, anchor = core.permutation_spec(), core.state_dict()
+    g = torch.Generator().manual_seed(5)
+    common = {k: torch.randn(v.shape, generator=g) for k, v in anchor.items()}
+    tasks = [{k: 0.2 * common[k] + torch.randn(v.shape, generator=g) for k, v in anchor.items()}
+             for _ in range(5)]  # fmt: skip
+    out = []
+    for _ in range(rounds):
+        changes = []
+        for i in range(5):
+            own = (
+                {k: -sum(t[k] for t in tasks[1:]) / 2 for k in anchor}
+                if loner and i == 0
+                else {k: tasks[i][k] + tasks[(i + 1) % 5][k] for k in anchor}
+            )
+            change = {k: 0.01 * (v + 1.5 * torch.randn(v.shape, generator=g)) for k, v in own.items()}
+            changes.append({k: -v for k, v in change.items()} if i in flipped else change)
+        out.append([Update(i, {k: anchor[k] + c[k] for k in anchor}, 10) for i, c in enumerate(changes)])
+    return spec, anchor, out
+
+
+def test_the_agreement_rule_refuses_a_robot_that_moves_against_the_robots_sharing_its_tasks(
+    tmp_path: Path,
+) -> None:
+    """Issue 31, the pairs fleet (every task on two robots): a flipped robot cancels its tasks'
+    other holders, and neither the median rule nor its memory sees it (0.69 x clean). Under the
+    agreement rule the robots judge each other: the flipped one's running cosines with the robots
+    sharing its tasks are negative, and once it is refused, the honest neighbour it dragged down is
+    kept. Checkpointed and resumed, the memory judges as an uninterrupted one."""
+    from fleetmerge.fleet.direction import AgreementMemory
+    from fleetmerge.fleet.store import RunStore
+
+    spec, anchor, rounds = _shared_task_rounds(40)
+    median = [screen_updates(spec, anchor, u, direction=True) for u in rounds]
+    assert sum(any(x.robot == 1 for x in s.rejected) for s in median) < 10  # the median rule misses it
+    memory = AgreementMemory(0.9)
+    judged = [screen_updates(spec, anchor, u, direction=True, memory=memory) for u in rounds]
+    assert all([x.robot for x in s.rejected] == [1] for s in judged[3:])  # the flipper, only
+    assert not any(x.robot != 1 for s in judged for x in s.rejected)  # no honest update, ever
+    assert "point away from the other robots'" in judged[-1].rejected[0].reason
+    assert all(s.min_cosine is not None and s.min_cosine < 0 for s in judged[3:])
+    clean = AgreementMemory(0.9)
+    spec, start, honest = _shared_task_rounds(40, flipped=())
+    assert not any(screen_updates(spec, start, u, direction=True, memory=clean).rejected for u in honest)
+    # two flipped robots of five (1 and 3, agreeing with each other): both refused, the rest kept
+    spec, start, two = _shared_task_rounds(40, flipped=(1, 3))
+    pair = AgreementMemory(0.9)
+    late = [screen_updates(spec, start, u, direction=True, memory=pair) for u in two][5:]
+    assert all(sorted(x.robot for x in s.rejected) == [1, 3] for s in late)
+    # checkpointed and resumed: the memory after round 19 judges round 20 as the uninterrupted one did
+    store = RunStore(tmp_path / "run")
+    saved = AgreementMemory(0.9, store, lambda r: f"direction_{r:04d}")
+    for r, updates in enumerate(rounds[:20]):
+        screen_updates(spec, anchor, updates, direction=True, memory=saved)
+        saved.save(r)
+    assert store.record("direction_0017") is None and store.record("direction_0019") is not None
+    resumed = AgreementMemory(0.9, store, lambda r: f"direction_{r:04d}")
+    resumed.resume(20)
+    assert torch.equal(resumed.counts, saved.counts) and int(resumed.counts[0, 1]) == 20
+    again = screen_updates(spec, anchor, rounds[20], direction=True, memory=resumed)
+    assert again.min_cosine == judged[20].min_cosine and again.rejected == judged[20].rejected
+
+
+def test_the_agreement_rule_refuses_an_honest_robot_unlike_every_other_so_it_is_not_a_default() -> None:
+    """What the agreement rule cannot tell apart: an honest robot whose task pulls against every other
+    robot's (Meta-World's five-task fleet: reach against the other four, cosines -0.03 to -0.11 at
+    100 local steps, validation seed 100) is refused as a flipped one would be. Hence off by default
+    and for fleets whose robots share tasks (``docs/robustness-plan.md``)."""
+    from fleetmerge.fleet.direction import AgreementMemory
+
+    spec, anchor, rounds = _shared_task_rounds(20, flipped=(), loner=True)
+    memory = AgreementMemory(0.9)
+    judged = [screen_updates(spec, anchor, u, direction=True, memory=memory) for u in rounds]
+    assert all([x.robot for x in s.rejected] == [0] for s in judged[3:])
+
+
+def test_the_pairwise_cosines_are_those_of_the_flattened_changes() -> None:
+    from fleetmerge.fleet.direction import change_cosines
+
+    spec, anchor, rounds = _shared_task_rounds(1)
+    updates = rounds[0] + [Update(5, {k: v.clone() for k, v in anchor.items()}, 10)]  # no change at all
+    keys = sorted(anchor)
+    flat = torch.stack(
+        [torch.cat([(u.params[k].double() - anchor[k].double()).flatten() for k in keys]) for u in updates]
+    )
+    unit = flat[:5] / flat[:5].norm(dim=1, keepdim=True)
+    cos = change_cosines(anchor, updates)
+    assert torch.allclose(cos[:5, :5], unit @ unit.T, atol=1e-12)
+    assert torch.equal(cos[5], torch.zeros(6, dtype=torch.float64))  # a change of zero: cosine 0
+
+
+def test_the_direction_rule_is_a_run_setting_that_needs_the_direction_screen() -> None:
+    from fleetmerge.cli.main import build_parser
+    from fleetmerge.cli.options import config_from_args
+
+    with pytest.raises(ValueError, match="give --direction-screen too"):
+        resolve_config("digits", "smoke", {"direction_rule": "agreement"})
+    with pytest.raises(ValueError, match="unknown direction rule 'majority'"):
+        resolve_config("digits", "smoke", {"direction_rule": "majority", "direction_screen": True})
+    argv = ["run", "--benchmark", "digits", "--preset", "smoke", "--direction-screen", "--direction-rule",
+            "agreement", "--direction-memory", "0.9"]  # fmt: skip
+    config = config_from_args(build_parser().parse_args(argv))
+    assert (config.direction_screen, config.direction_rule, config.direction_memory) == (
+        True,
+        "agreement",
+        0.9,
+    )
 
 
 def test_the_direction_memory_is_a_run_setting_that_needs_the_direction_screen() -> None:

@@ -4,6 +4,7 @@ on its own."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -57,8 +58,16 @@ def test_the_rule_turns_the_screen_on_only_when_every_check_passes(robustness: A
 def test_the_pairs_fleet_runs_two_bad_robots_and_every_task_keeps_an_honest_holder(robustness: Any) -> None:
     from fleetmerge.benchmarks.registry import make_benchmark
 
-    pairs = robustness.cells((0,), "metaworld-pairs")
+    every = robustness.cells((0,), "metaworld-pairs")
+    pairs = [c for c in every if not c.get("rule")]
     assert {c["bad"] for c in pairs} == {0, 1, 2} and len(pairs) == 1 + 2 * (len(robustness.ATTACKS) - 1)
+    # the agreement rule's cells, apart: clean, and each attack it could see with one and two bad robots
+    ruled = [c for c in every if c.get("rule") == "agreement"]
+    assert [(c["attack"], c["bad"]) for c in ruled] == [("none", 0), ("flip", 1), ("labels", 1), ("flip", 2),
+                                                        ("labels", 2)]  # fmt: skip
+    assert all(c["direction"] and c["memory"] == 0.9 for c in ruled)
+    where = robustness.cell_dir(Path("/r"), ruled[1])
+    assert where == Path("/r/flip-1/mean-screened-direction-agreement-memory0.9/seed_0")
     assert {c["bad"] for c in robustness.cells((0,), "metaworld")} == {0, 1}  # the five-task fleet: one
     fleet = make_benchmark(robustness.fleet_config("metaworld-pairs", (0,)))
     held = fleet.robot_tasks()

@@ -338,6 +338,8 @@ def _with_alignment_switches(config: FleetConfig, args: argparse.Namespace) -> F
         config = replace(config, direction_screen=True)
     if getattr(args, "direction_memory", None) is not None:
         config = replace(config, direction_memory=args.direction_memory)
+    if getattr(args, "direction_rule", None) is not None:
+        config = replace(config, direction_rule=args.direction_rule)
     if getattr(args, "grouped_robots", False):
         config = replace(config, grouped_robots=True)
     return config

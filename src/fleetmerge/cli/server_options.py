@@ -53,6 +53,14 @@ def add_server_options(server: argparse._ArgumentGroup) -> None:
         "round's change alone; for rounds of one or a few local steps, whose single changes are noise",
     )
     server.add_argument(
+        "--direction-rule",
+        choices=["median", "agreement"],
+        help="with --direction-screen: median (default) judges each change against the round's median "
+        "change; agreement has the robots judge each other (the running mean cosine of every pair's "
+        "changes, with --direction-memory as its BETA; a robot refused while its mean with the others "
+        "is negative), for fleets whose robots share tasks (docs/fleet.md, 'Bad updates')",
+    )
+    server.add_argument(
         "--server-opt",
         choices=["none", "momentum", "adam"],
         help="server optimiser on each merge: none (default), momentum (FedAvgM) or adam (FedAdam); "

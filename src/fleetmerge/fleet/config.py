@@ -59,6 +59,9 @@ seeds, never on reported ones (``docs/robustness-plan.md``, 'The update bound';
 its clean score with one robot of five sending random weights, above the farthest honest update
 seen on digits and Meta-World (1.13 and 1.10 x the round's median)."""
 
+DIRECTION_RULES = ("median", "agreement")
+"""How the direction screen judges an update (``--direction-rule``; ``fleet.direction``)."""
+
 
 @dataclass(frozen=True)
 class MergeSettings:
@@ -280,7 +283,13 @@ class FleetConfig:
     coordinate-wise median of the round's robots' means, instead of by this round's change alone.
     At one local step a round an honest change is one noisy gradient step whose cosine with the
     median scatters around zero; a robot that flips every round keeps pointing away on average
-    (``fleet.server.DirectionMemory``). 0 (the default): this round's change alone."""
+    (``fleet.direction.DirectionMemory``). 0 (the default): this round's change alone. Under the
+    agreement rule, the weight on the past of each pair of robots' running mean cosine."""
+    direction_rule: str = "median"
+    """How the direction screen judges (``--direction-rule``): ``median``, the cosine of a robot's
+    change (or running mean) with the round's median change; ``agreement``, the robots' running
+    mean cosines with each other, a robot refused while its mean with the robots kept is negative
+    (``fleet.direction``). ``agreement`` needs the direction screen on."""
     compress: Compression = Compression()
     """How the rounds' updates and broadcasts travel (``--compress``; docs/compression.md; default
     float32 weights)."""
@@ -355,6 +364,15 @@ class FleetConfig:
             raise ValueError(
                 "direction_memory (--direction-memory) is the running mean's weight on the past, in "
                 f"[0, 1), got {self.direction_memory}"
+            )
+        if self.direction_rule not in DIRECTION_RULES:
+            raise ValueError(
+                f"unknown direction rule {self.direction_rule!r}; choose one of {list(DIRECTION_RULES)}"
+            )
+        if self.direction_rule != "median" and not (self.direction_screen and self.screen):
+            raise ValueError(
+                f"--direction-rule {self.direction_rule} is the direction screen's rule: give "
+                "--direction-screen too (and not --no-screen)"
             )
         if self.direction_memory and not (self.direction_screen and self.screen):
             raise ValueError(

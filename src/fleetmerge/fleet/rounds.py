@@ -22,9 +22,9 @@ import torch
 
 from fleetmerge.comm.channel import Channel
 from fleetmerge.fleet.config import FleetConfig, MergeSettings
+from fleetmerge.fleet.direction import AgreementMemory, DirectionMemory, ScreenMemory
 from fleetmerge.fleet.robot import Update, derive_seed
 from fleetmerge.fleet.server import (
-    DirectionMemory,
     Rejection,
     ServerOptimiser,
     ServerResult,
@@ -254,12 +254,16 @@ def warn_bounded(method: str, records: Sequence[Mapping[str, Any]]) -> dict[str,
 
 def direction_memory(
     cfg: FleetConfig, store: RunStore, key: Callable[[int], str], start_round: int
-) -> DirectionMemory | None:
-    """The direction screen's memory of a run (``--direction-memory``), after round
-    ``start_round - 1`` when resuming; ``None`` without one."""
-    if not cfg.direction_memory:
+) -> ScreenMemory | None:
+    """The direction screen's memory of a run (``--direction-memory``; the agreement rule's always),
+    after round ``start_round - 1`` when resuming; ``None`` without one."""
+    memory: ScreenMemory
+    if cfg.direction_screen and cfg.direction_rule == "agreement":
+        memory = AgreementMemory(cfg.direction_memory, store, key)
+    elif cfg.direction_memory:
+        memory = DirectionMemory(cfg.direction_memory, store, key)
+    else:
         return None
-    memory = DirectionMemory(cfg.direction_memory, store, key)
     memory.resume(start_round)
     return memory
 
@@ -287,7 +291,7 @@ def one_round(
     global_params: Params,
     server: ServerOptimiser,
     channel: Channel | None = None,
-    memory: DirectionMemory | None = None,
+    memory: ScreenMemory | None = None,
 ) -> tuple[Params, dict[str, Any]]:
     """Round ``r``: sample, the robots' updates, the server's merge and step, the round's record.
     With a ``channel`` the robots start from its broadcast and their updates travel compressed;
@@ -348,7 +352,7 @@ def server_merge(
     dropped: Sequence[Rejection] = (),
     base: Params | None = None,
     probes: Mapping[int, Probe] | None = None,
-    memory: DirectionMemory | None = None,
+    memory: ScreenMemory | None = None,
 ) -> tuple[Params, ServerResult]:
     """The server's half of round ``r``, in process and on Flower alike: screen and merge the updates
     around the global model (:func:`merge_updates` with ``settings``), then the server optimiser's
@@ -358,7 +362,8 @@ def server_merge(
     when the robots started from a compressed broadcast ``global_params`` of it: the merge's move
     from the broadcast is applied to ``base`` (what the broadcast missed is kept, not lost).
     ``probes``: robot -> its probe, for a probe merger. ``memory``: the direction screen's running
-    means of each robot's changes (``--direction-memory``), checkpointed after the merge.
+    means (``--direction-memory``, ``--direction-rule``; ``fleet.direction``), checkpointed after the
+    merge.
 
     Returns the next global model and the merge (``accepted``, ``rejected``, ``info``)."""
     result = merge_updates(

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from fleetmerge.fleet.config import UPDATE_BOUND, ServerOptConfig
+from fleetmerge.fleet.direction import ScreenMemory, direction_screen
 from fleetmerge.fleet.methods import MergeContext, aligns_on_robot, fleet_method, merge_models
 from fleetmerge.fleet.probes import probe_round_bytes
 from fleetmerge.fleet.robot import Update
@@ -150,67 +151,13 @@ class Screened:
     max_ratio: float | None = None
     """The farthest kept update's distance from the anchor, in medians of the round (before bounding)."""
     min_cosine: float | None = None
-    """The direction screen's smallest cosine to the round's median change (``None``: not run)."""
+    """The direction screen's closest call (``None``: not run): the smallest cosine to the round's
+    median change, or under the agreement rule the lowest mean running cosine with the others
+    (``fleet.direction.direction_screen``)."""
 
 
 WARNED_BOUNDED: set[int] = set()
 """Robots whose bounded update this process has warned about (the rest are logged at INFO)."""
-
-
-@dataclass
-class DirectionMemory:
-    """Each robot's running mean of the changes it sent, which the direction screen judges instead
-    of the round's change alone (``--direction-memory``), checkpointed in ``store`` under
-    ``key(round)``.
-
-    ``m_i ← β m_i + (1 − β) Δ_i`` over the rounds robot ``i`` took part in, bias-corrected by
-    ``1 − β^n_i`` (``n_i`` its updates so far), so a robot's first rounds are judged by the mean of
-    what it has sent. Every update that passed the distance screens is remembered, the refused ones
-    too (the memory is of what the robot sends, not of what was merged). Saved before the round's
-    record, as the server optimiser's state, so a resumed run judges as an uninterrupted one would;
-    the last two rounds' states are kept.
-    """
-
-    beta: float
-    store: RunStore | None = None
-    key: Callable[[int], str] | None = None
-    means: dict[int, torch.Tensor] = field(default_factory=dict)
-    counts: dict[int, int] = field(default_factory=dict)
-
-    def resume(self, rounds_done: int) -> None:
-        """Load the memory after round ``rounds_done - 1`` (none before the first round)."""
-        self.means, self.counts = {}, {}
-        if self.store is None or self.key is None or not rounds_done:
-            return
-        record = self.store.record(self.key(rounds_done - 1))
-        if record is None:
-            return
-        tensors = self.store.params(self.key(rounds_done - 1))
-        self.counts = {int(i): int(n) for i, n in record["counts"].items()}
-        self.means = {i: tensors[f"robot_{i}"] for i in self.counts}
-
-    def remember(self, robot: int, change: torch.Tensor) -> torch.Tensor:
-        """Add ``robot``'s change of this round; its bias-corrected running mean."""
-        past = self.means.get(robot)
-        change = change.to(torch.float32)
-        mean = (
-            (1 - self.beta) * change
-            if past is None
-            else self.beta * past.to(change.device) + (1 - self.beta) * change
-        )
-        self.means[robot], self.counts[robot] = mean, self.counts.get(robot, 0) + 1
-        return mean.double() / (1 - self.beta ** self.counts[robot])
-
-    def save(self, r: int) -> None:
-        """Checkpoint the memory after round ``r``."""
-        if self.store is None or self.key is None:
-            return
-        tensors = {f"robot_{i}": m.cpu() for i, m in sorted(self.means.items())}
-        self.store.save(
-            self.key(r), tensors, {"round": r, "counts": {str(i): n for i, n in self.counts.items()}}
-        )
-        if r >= 2:
-            self.store.remove(self.key(r - 2))
 
 
 def screen_updates(
@@ -222,7 +169,7 @@ def screen_updates(
     screen: bool = True,
     bound: float = UPDATE_BOUND,
     direction: bool = False,
-    memory: DirectionMemory | None = None,
+    memory: ScreenMemory | None = None,
 ) -> Screened:
     """The updates that can be merged with ``anchor``, and the others refused (each reason logged).
 
@@ -250,8 +197,9 @@ def screen_updates(
     of such a run (``fleet.rounds.warn_bounded``).
 
     Refused with ``direction`` (off by default): an update whose change points away from the round's
-    median change (:func:`_direction_screen`); with a ``memory``, each robot's running mean of its
-    changes is judged instead of this round's (:class:`DirectionMemory`).
+    median change; with a ``memory``, each robot's running mean of its changes is judged instead of
+    this round's; with an agreement memory, a robot whose changes point away from the other robots'
+    (``fleet.direction``).
     """
     good, rejected = [], []
     seen: set[int] = set()
@@ -270,8 +218,8 @@ def screen_updates(
         good, far, bounded, max_ratio = _scale_screens(anchor, good, bound)
         rejected += far
     if screen and direction:
-        good, away, min_cosine = _direction_screen(anchor, good, memory)
-        rejected += away
+        good, away, min_cosine = direction_screen(anchor, good, memory)
+        rejected += [Rejection(robot, reason) for robot, reason in away]
     for rejection in rejected:
         log.warning("rejected update: %s", rejection.reason)
     for note in bounded:
@@ -282,38 +230,6 @@ def screen_updates(
         log.warning("bounded update: %s (this robot's later ones are logged at INFO; the round records "
                     "list every one)", note.reason)  # fmt: skip
     return Screened(good, sorted(rejected, key=lambda x: x.robot), bounded, max_ratio, min_cosine)
-
-
-def _direction_screen(
-    anchor: Mapping[str, torch.Tensor], updates: list[Update], memory: DirectionMemory | None = None
-) -> tuple[list[Update], list[Rejection], float | None]:
-    """With three updates or more, those whose change from ``anchor`` has a non-negative cosine with
-    the round's coordinate-wise median change (the others refused), and the smallest cosine. The
-    median of the changes follows the honest majority coordinate by coordinate, so a sign-flipped
-    update (``anchor - delta``) points away from it while an honest one does not. With a
-    ``memory`` every update's change is remembered first (fewer than three too), and each robot's
-    running mean stands for its change."""
-    keys = sorted(k for k, v in anchor.items() if torch.is_floating_point(v))  # one order, resumed or not
-    flat = [torch.cat([(u.params[k].double() - anchor[k].double()).flatten() for k in keys]) for u in updates]
-    if memory is not None:
-        flat = [memory.remember(u.robot, change) for u, change in zip(updates, flat, strict=True)]
-    if len(updates) < 3:
-        return updates, [], None
-    changes = torch.stack(flat)
-    median = changes.median(dim=0).values
-    norms = changes.norm(dim=1) * median.norm()
-    cosines = [float(c @ median / n) if n > 0 else 0.0 for c, n in zip(changes, norms, strict=True)]
-    kept, away = [], []
-    for update, cos in zip(updates, cosines, strict=True):
-        if cos < 0:
-            what = "its running mean of changes" if memory is not None else "its change"
-            reason = (
-                f"robot {update.robot}: {what} points away from the round's median change (cosine {cos:.3f})"
-            )
-            away.append(Rejection(update.robot, reason))
-        else:
-            kept.append(update)
-    return kept, away, min(cosines)
 
 
 def _claim_refused(update: Update, seen: set[int], known_samples: Mapping[int, int] | None) -> str | None:
@@ -386,7 +302,7 @@ def merge_updates(
     bound: float = UPDATE_BOUND,
     probes: Mapping[int, Probe] | None = None,
     direction: bool = False,
-    memory: DirectionMemory | None = None,
+    memory: ScreenMemory | None = None,
 ) -> ServerResult:
     """Merge the valid updates; an invalid one is rejected with a logged reason, the rest go on.
 

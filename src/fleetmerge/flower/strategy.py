@@ -25,11 +25,12 @@ from fleetmerge.comm.channel import Channel, server_decode
 from fleetmerge.comm.codec import MalformedPayload, Payload
 from fleetmerge.comm.settings import Compression
 from fleetmerge.fleet.config import MergeSettings
+from fleetmerge.fleet.direction import ScreenMemory
 from fleetmerge.fleet.methods import fleet_method
 from fleetmerge.fleet.probes import round_probe_seed
 from fleetmerge.fleet.robot import RoundConfig, Update, derive_seed
 from fleetmerge.fleet.rounds import choose_robots, server_merge
-from fleetmerge.fleet.server import DirectionMemory, Rejection, ServerOptimiser, round_record
+from fleetmerge.fleet.server import Rejection, ServerOptimiser, round_record
 from fleetmerge.flower.codec import (
     ARRAYS,
     CONFIG,
@@ -86,8 +87,8 @@ class FleetMergeStrategy(FedAvg):
         compression: how the instructions and replies carry weights (``FleetConfig.compress``;
             ``None``: float32 weights). The strategy keeps the server's side of the in-process
             :class:`~fleetmerge.comm.channel.Channel`; the nodes keep theirs in ``Context.state``.
-        memory: the direction screen's running means of each robot's changes
-            (``--direction-memory``; ``fleet.server.DirectionMemory``), checkpointed every round.
+        memory: the direction screen's running means of each robot's changes, or of every pair's
+            cosines under the agreement rule (``fleet.direction``), checkpointed every round.
     """
 
     def __init__(
@@ -107,7 +108,7 @@ class FleetMergeStrategy(FedAvg):
         known_samples: Mapping[int, int] | None = None,
         merge: MergeSettings | None = None,
         compression: Compression | None = None,
-        memory: DirectionMemory | None = None,
+        memory: ScreenMemory | None = None,
     ) -> None:
         super().__init__(
             fraction_train=fraction,

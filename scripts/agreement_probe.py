@@ -1,0 +1,187 @@
+"""Issue 31's probe of the agreement rule (``--direction-rule agreement``) on validation seeds: how
+often it would refuse honest robots, and a flipping one, on each of the robustness grid's fleets.
+
+    python scripts/agreement_probe.py run --root /tmp/probe                       # every probe run
+    python scripts/agreement_probe.py page --root /tmp/probe --out docs/results/robustness-agreement-probe.md
+
+``run`` trains each fleet once per attack (``none``, and ``flip``: robot 1 sends its change sign-flipped
+from round 1 on, as the grid's attack) on validation seed 100 with the defaults, and records every
+round's matrix of cosines between the changes the robots sent (``fleet.direction.change_cosines``,
+after the attack, before any screen) in ``<root>/<fleet>-<attack>-seed<seed>/cosines.json``. Nothing
+is screened by direction, so one run serves every memory: ``page`` replays the recorded cosines
+through the rule itself (``AgreementMemory`` and ``agreement_refusals``) at each candidate memory
+and counts the updates it would have refused, robot by robot. Runs are skipped when finished.
+The fleets: the grid's three (``scripts/robustness.py``) and MT10, ten robots of one task each, at
+10 x 120 and at its one-step FedAdam recipe.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+FLEETS = ("metaworld-pairs", "digits", "metaworld", "mt10-10x120", "mt10-onestep")
+ATTACKS = {"metaworld-pairs": ("none", "flip"), "digits": ("none", "flip"), "metaworld": ("none", "flip"),
+           "mt10-10x120": ("none",), "mt10-onestep": ("none",)}  # fmt: skip
+"""MT10's runs are clean: whether the rule refuses an honest robot of the project's main fleet."""
+SEED = 100
+MEMORIES = (0.0, 0.5, 0.9, 0.99)
+FLIPPED = 1
+
+
+def fleet_config(fleet: str, seed: int) -> Any:
+    """The robustness grid's fleet (``scripts/robustness.py``), or MT10 at 10 x 120 or one step."""
+    from fleetmerge.benchmarks.presets import resolve_config
+    from fleetmerge.fleet.config import ServerOptConfig
+
+    if not fleet.startswith("mt10"):
+        import robustness
+
+        return robustness.fleet_config(fleet, (seed,))
+    overrides: dict[str, Any] = {"methods": ("fedavg",), "seeds": (seed,)}
+    if fleet == "mt10-onestep":
+        server = ServerOptConfig(name="adam", lr=3e-3, client_opt="sgd", client_lr=0.1)
+        overrides |= {"rounds": 2000, "local_steps": 1, "eval_every": 2000, "server": server}
+    else:
+        overrides |= {"rounds": 10, "local_steps": 120, "eval_every": 10}
+    return resolve_config("metaworld", "mt10", overrides)
+
+
+def run_dir(root: Path, fleet: str, attack: str, seed: int = SEED) -> Path:
+    return root / f"{fleet}-{attack}-seed{seed}"
+
+
+def probe(root: Path, fleet: str, attack: str, seed: int = SEED) -> Path:
+    """One probe run (skipped when its cosines are on disk); the path of its cosines."""
+    import torch
+
+    from fleetmerge.benchmarks.registry import make_benchmark
+    from fleetmerge.fleet.direction import change_cosines
+    from fleetmerge.fleet.robot import Update
+    from fleetmerge.fleet.store import RunStore
+    from fleetmerge.policies.policy import write_json_atomic
+    from fleetmerge.runs.run import run_fleet
+
+    out = run_dir(root, fleet, attack, seed)
+    path = out / "cosines.json"
+    if path.exists():
+        return path
+    if out.exists():  # an interrupted probe: its early rounds' cosines are lost with it, so again
+        shutil.rmtree(out)
+    torch.set_num_threads(1)
+    config = fleet_config(fleet, seed)
+    benchmark = make_benchmark(config)
+    rows: list[dict[str, Any]] = []
+
+    def watch(method: str, r: int, updates: list[Update]) -> list[Update]:
+        if r == 0:  # the model the robots started from is on disk from round 1 on
+            return updates
+        anchor = RunStore(out).params(f"seed_{seed}/{method}/round_{r - 1:04d}")
+        if attack == "flip":
+            updates = [
+                Update(u.robot, {k: 2 * anchor[k] - v for k, v in u.params.items()}, u.num_samples, u.metrics)
+                if u.robot == FLIPPED
+                else u
+                for u in updates
+            ]
+        cosines = change_cosines(anchor, updates)
+        rows.append({"round": r, "robots": [u.robot for u in updates], "cosines": cosines.tolist()})
+        return updates
+
+    summary = run_fleet(config, benchmark, out, cache_dir=root / f"cache-{fleet}", update_hook=watch)
+    score = summary["methods"]["fedavg"]["score_mean"]
+    write_json_atomic({"fleet": fleet, "attack": attack, "seed": seed, "score": score, "rounds": rows}, path)
+    return path
+
+
+def replay(record: dict[str, Any], memory: float) -> dict[int, int]:
+    """Robot -> rounds in which the agreement rule at ``memory`` would have refused it."""
+    import torch
+
+    from fleetmerge.fleet.direction import AgreementMemory, agreement_refusals
+
+    state = AgreementMemory(memory)
+    refused: dict[int, int] = {}
+    for row in record["rounds"]:
+        robots = row["robots"]
+        agree = state.remember(robots, torch.tensor(row["cosines"], dtype=torch.float64))
+        if len(robots) >= 3:
+            for i, _ in agreement_refusals(agree)[1]:
+                refused[robots[i]] = refused.get(robots[i], 0) + 1
+    return refused
+
+
+def command_run(args: argparse.Namespace) -> int:
+    for fleet in args.fleets:
+        for attack in ATTACKS[fleet]:
+            print(f"{fleet}, {attack}: {probe(args.root, fleet, attack)}", file=sys.stderr)
+    return 0
+
+
+def command_page(args: argparse.Namespace) -> int:
+    from fleetmerge.eval.report import markdown_table, plain_table
+    from fleetmerge.policies.policy import write_text_atomic
+
+    header = ["fleet", "attack", "rounds judged", "score", *(f"refused at β = {m:g}" for m in MEMORIES)]
+    body = []
+    for fleet in FLEETS:
+        for attack in ATTACKS[fleet]:
+            path = run_dir(args.root, fleet, attack) / "cosines.json"
+            if not path.exists():
+                body.append([fleet, attack, "(not run)", "–", *("–" for _ in MEMORIES)])
+                continue
+            record = json.loads(path.read_text())
+            cells = []
+            for memory in MEMORIES:
+                refused = replay(record, memory)
+                cells.append(", ".join(f"{i}: {n}" for i, n in sorted(refused.items())) or "none")
+            body.append([fleet, attack, str(len(record["rounds"])), f"{record['score']:.3f}", *cells])
+    print(plain_table(header, body))
+    if args.out is None:
+        return 0
+    command = f"python scripts/agreement_probe.py page --root ROOT --out {args.out}"
+    lines = [
+        "# The agreement rule probed on validation seed 100 (issue 31; not results)",
+        "",
+        f"Generated by `{command}` from the run directories of `python scripts/agreement_probe.py run "
+        "--root ROOT` (what they are: the script's docstring; the plan: `docs/robustness-plan.md`, "
+        "'The agreement rule'). Do not edit by hand.",
+        "",
+        "Each fleet trained once per attack on validation seed 100 with the defaults and no direction "
+        f"screen; *flip*: robot {FLIPPED} sends its change sign-flipped from round 1 on. Every round's "
+        "cosines between the robots' changes were recorded and replayed through the rule "
+        "(`fleet.direction.AgreementMemory`, `agreement_refusals`) at each memory β: each cell lists "
+        "robot: rounds in which the rule would have refused it, of the rounds judged (round 0 is not "
+        "judged). Honest robots refused are the rule's cost; the flipped robot refused, what it buys. "
+        "*score*: the fleet's final success (the run was not screened, so it is the same for every β).",
+        "",
+        markdown_table(header, body),
+        "",
+    ]
+    write_text_atomic("\n".join(lines), args.out)
+    print(args.out)
+    return 0
+
+
+def main() -> int:
+    raw = argparse.RawDescriptionHelpFormatter
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=raw)
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="the probe runs (skipped when finished)")
+    run.add_argument("--root", type=Path, required=True)
+    run.add_argument("--fleets", nargs="+", choices=FLEETS, default=list(FLEETS))
+    page = sub.add_parser("page", help="replay the recorded cosines through the rule at each memory")
+    page.add_argument("--root", type=Path, required=True)
+    page.add_argument("--out", type=Path)
+    args = parser.parse_args()
+    return {"run": command_run, "page": command_page}[args.command](args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
