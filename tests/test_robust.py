@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -200,6 +201,27 @@ def _noisy_rounds(rounds: int, noise: float) -> tuple[object, dict[str, torch.Te
     return spec, anchor, out
 
 
+def _saved_and_resumed(make: Any, spec: object, anchor: dict[str, torch.Tensor], rounds: list[list[Update]],
+                       tmp_path: Path) -> tuple[Any, Any]:  # fmt: skip
+    """A memory ``make(store, key)`` that judged ``rounds`` and was checkpointed after each (only the
+    last two rounds' states are kept), and a second one resumed from its checkpoint."""
+    from fleetmerge.fleet.store import RunStore
+
+    store = RunStore(tmp_path / "run")
+    saved = make(store, lambda r: f"direction_{r:04d}")
+    for r, updates in enumerate(rounds):
+        screen_updates(spec, anchor, updates, direction=True, memory=saved)
+        saved.save(r)
+    last = len(rounds) - 1
+    assert (
+        store.record(f"direction_{last - 2:04d}") is None
+        and store.record(f"direction_{last:04d}") is not None
+    )
+    resumed = make(store, lambda r: f"direction_{r:04d}")
+    resumed.resume(len(rounds))
+    return saved, resumed
+
+
 def test_the_direction_memory_tells_a_robot_that_flips_every_round_from_noisy_honest_ones(
     tmp_path: Path,
 ) -> None:
@@ -208,7 +230,6 @@ def test_the_direction_memory_tells_a_robot_that_flips_every_round_from_noisy_ho
     pairs fleet it caught 1 043 of 5 997). Judged by its running mean of changes, the robot that
     flips every round points away from the median of the means: the noise averages out."""
     from fleetmerge.fleet.direction import DirectionMemory
-    from fleetmerge.fleet.store import RunStore
 
     spec, anchor, rounds = _noisy_rounds(60, noise=8.0)
     alone = [screen_updates(spec, anchor, u, direction=True) for u in rounds]
@@ -220,14 +241,9 @@ def test_the_direction_memory_tells_a_robot_that_flips_every_round_from_noisy_ho
     assert not any(x.robot != 4 for s in judged for x in s.rejected)  # no honest update, ever
     assert all("its running mean of changes points away" in s.rejected[0].reason for s in late)
     # checkpointed and resumed: the memory after round 29 judges round 30 as the uninterrupted one did
-    store = RunStore(tmp_path / "run")
-    saved = DirectionMemory(0.97, store, lambda r: f"direction_{r:04d}")
-    for r, updates in enumerate(rounds[:30]):
-        screen_updates(spec, anchor, updates, direction=True, memory=saved)
-        saved.save(r)
-    assert store.record("direction_0027") is None and store.record("direction_0029") is not None
-    resumed = DirectionMemory(0.97, store, lambda r: f"direction_{r:04d}")
-    resumed.resume(30)
+    _, resumed = _saved_and_resumed(
+        lambda *at: DirectionMemory(0.97, *at), spec, anchor, rounds[:30], tmp_path
+    )
     assert resumed.counts == {i: 30 for i in range(5)}
     again = screen_updates(spec, anchor, rounds[30], direction=True, memory=resumed)
     assert again.min_cosine == judged[30].min_cosine
@@ -271,7 +287,6 @@ def test_the_agreement_rule_refuses_a_robot_that_moves_against_the_robots_sharin
     sharing its tasks are negative, and once it is refused, the honest neighbour it dragged down is
     kept. Checkpointed and resumed, the memory judges as an uninterrupted one."""
     from fleetmerge.fleet.direction import AgreementMemory
-    from fleetmerge.fleet.store import RunStore
 
     spec, anchor, rounds = _shared_task_rounds(40)
     median = [screen_updates(spec, anchor, u, direction=True) for u in rounds]
@@ -291,14 +306,9 @@ def test_the_agreement_rule_refuses_a_robot_that_moves_against_the_robots_sharin
     late = [screen_updates(spec, start, u, direction=True, memory=pair) for u in two][5:]
     assert all(sorted(x.robot for x in s.rejected) == [1, 3] for s in late)
     # checkpointed and resumed: the memory after round 19 judges round 20 as the uninterrupted one did
-    store = RunStore(tmp_path / "run")
-    saved = AgreementMemory(0.9, store, lambda r: f"direction_{r:04d}")
-    for r, updates in enumerate(rounds[:20]):
-        screen_updates(spec, anchor, updates, direction=True, memory=saved)
-        saved.save(r)
-    assert store.record("direction_0017") is None and store.record("direction_0019") is not None
-    resumed = AgreementMemory(0.9, store, lambda r: f"direction_{r:04d}")
-    resumed.resume(20)
+    saved, resumed = _saved_and_resumed(
+        lambda *at: AgreementMemory(0.9, *at), spec, anchor, rounds[:20], tmp_path
+    )
     assert torch.equal(resumed.counts, saved.counts) and int(resumed.counts[0, 1]) == 20
     again = screen_updates(spec, anchor, rounds[20], direction=True, memory=resumed)
     assert again.min_cosine == judged[20].min_cosine and again.rejected == judged[20].rejected
