@@ -410,6 +410,22 @@ def test_the_direction_memory_reaches_the_strategy_and_judges_the_running_means(
     )
 
 
+def test_the_agreement_rule_reaches_the_strategy_and_judges_the_robots_by_each_other(
+    core: RecurrentCore,
+) -> None:
+    """``--direction-rule agreement``: the strategy's server half keeps every pair's running cosine."""
+    from fleetmerge.fleet.direction import AgreementMemory
+
+    memory = AgreementMemory(0.9)
+    strategy = _strategy(core, merge=MergeSettings(direction=True), memory=memory)
+    _, metrics = strategy.aggregate_train(1, _flipped_replies(strategy, core))
+    assert metrics is not None and metrics["rejected"] == 1 and int(memory.counts[0, 2]) == 1
+    assert strategy.current is not None
+    record = strategy.current.record
+    assert "robot 2: its changes point away from the other robots'" in record["rejected"][0]["reason"]
+    assert record["screen/min_cosine"] < 0
+
+
 def test_the_round_record_holds_the_robots_own_seconds_apart_from_the_round(core: RecurrentCore) -> None:
     strategy, anchor = _strategy(core), _anchor(core)
     sent = _round(strategy, anchor)
