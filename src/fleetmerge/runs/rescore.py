@@ -363,6 +363,14 @@ def against_own(later: dict[str, Any], own: dict[str, Any]) -> list[list[str]]:
     return out
 
 
+def _read_on(result: dict[str, Any]) -> str:
+    """Which of the run's own episodes its figures were read on, beside a re-scoring of its first N."""
+    read = result.get("run_episodes")
+    if read is None or read >= result["episodes"]:
+        return "the ones its figures were read on"
+    return f"of which the run's own figures read the first {read}"
+
+
 def write_page(
     results: Sequence[dict[str, Any]],
     out: Path,
@@ -384,8 +392,8 @@ def write_page(
             "## Later episodes against the run's own",
             "",
             f"The same final weights scored on the run's own first {results[0]['episodes']} episodes "
-            f"per task (episodes 0 to {results[0]['episodes'] - 1}, the ones its figures were read "
-            f"on) and on episodes from {first} (none of which any page had scored); the differences "
+            f"per task (episodes 0 to {results[0]['episodes'] - 1}, {_read_on(results[0])}) and on "
+            f"episodes from {first} (none of which any page had scored); the differences "
             "are later − the run's, paired seed by seed, with the sample std (ddof = 1) and a 95 % "
             "Student-t interval (a single seed has none).",
             "",
