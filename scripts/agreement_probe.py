@@ -117,6 +117,26 @@ def replay(record: dict[str, Any], memory: float) -> dict[int, int]:
     return refused
 
 
+def mean_cosines(record: dict[str, Any]) -> dict[int, tuple[tuple[int, float], tuple[int, float]]]:
+    """Robot -> (the robot its changes had the highest mean cosine with, and that mean; the lowest),
+    over the rounds both took part in (``none`` runs: how the fleet's honest robots relate)."""
+    import numpy as np
+
+    sums: dict[tuple[int, int], list[float]] = {}
+    for row in record["rounds"]:
+        robots = row["robots"]
+        for a, i in enumerate(robots):
+            for b, j in enumerate(robots):
+                if i != j:
+                    sums.setdefault((i, j), []).append(row["cosines"][a][b])
+    out = {}
+    for i in sorted({i for i, _ in sums}):
+        means = {j: float(np.mean(v)) for (k, j), v in sums.items() if k == i}
+        high, low = max(means, key=means.__getitem__), min(means, key=means.__getitem__)
+        out[i] = ((high, means[high]), (low, means[low]))
+    return out
+
+
 def command_run(args: argparse.Namespace) -> int:
     for fleet in args.fleets:
         for attack in ATTACKS[fleet]:
@@ -163,7 +183,22 @@ def command_page(args: argparse.Namespace) -> int:
         "",
         markdown_table(header, body),
         "",
+        "## How the clean fleets' robots move together",
+        "",
+        "Each robot's highest and lowest mean cosine with another robot's change over the rounds judged "
+        "(the clean runs): where robots share tasks their changes agree even at one local step; where "
+        "each robot holds its own task, one may pull against every other.",
+        "",
     ]
+    for fleet in FLEETS:
+        path = run_dir(args.root, fleet, "none") / "cosines.json"
+        if not path.exists():
+            continue
+        pairs = mean_cosines(json.loads(path.read_text()))
+        rows = [
+            [str(i), f"{hj} ({h:+.3f})", f"{lj} ({low:+.3f})"] for i, ((hj, h), (lj, low)) in pairs.items()
+        ]
+        lines += [f"`{fleet}`:", "", markdown_table(["robot", "highest with", "lowest with"], rows), ""]
     write_text_atomic("\n".join(lines), args.out)
     print(args.out)
     return 0

@@ -253,8 +253,9 @@ def _shared_task_rounds(
     rounds: int, flipped: tuple[int, ...] = (1,), loner: bool = False
 ) -> tuple[object, dict[str, torch.Tensor], list[list[Update]]]:
     """Rounds of five robots of the pairs fleet's kind: robot i's change is its two tasks' directions
-    (tasks i and i + 1 of five, which share a small common part, as Meta-World's tasks do: cosines
-    of +0.01 to +0.14 between robots with no task in common on the pairs fleet) under noise as
+    (tasks i and i + 1 of five, which share a small common part, as Meta-World's tasks do: small
+    positive mean cosines between robots with no task in common on the pairs fleet, +0.01 to +0.02
+    at the lowest) under noise as
     large, new every round; ``flipped`` robots send theirs sign-flipped. ``loner``: robot 0's change
     is instead one of its own, against every other task."""
     core = RecurrentCore(PolicyConfig(3, 2, encoder=(4,), hidden=5))

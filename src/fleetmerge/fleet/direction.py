@@ -9,9 +9,10 @@ Two rules (``--direction-rule``; the screen is off by default, ``--direction-scr
 - ``agreement``: the robots judge each other. For every pair of robots the server keeps the running
   mean of the cosine between their changes (:class:`AgreementMemory`, ``β`` from
   ``--direction-memory``), and refuses, worst first, a robot whose mean of those with the robots it
-  still keeps is negative. Robots that share tasks move together from round to round (cosines of
-  +0.4 to +0.6 between one-step changes on the pairs fleet); a flipped one moves against exactly
-  those, which no median of five robots of different tasks shows (``docs/robustness-plan.md``).
+  still keeps is negative. Robots that share tasks move together from round to round (each robot's
+  highest mean cosine with another's one-step changes +0.44 to +0.50 on the pairs fleet,
+  ``docs/results/robustness-agreement-probe.md``); a flipped one moves against exactly those, which
+  no median of five robots of different tasks shows (``docs/robustness-plan.md``).
 
 What each measured, and where they fail, is in ``docs/robustness-plan.md``; a robot whose own task is
 unlike every other robot's may point away from all of them honestly, so neither rule is a default.
