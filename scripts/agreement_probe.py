@@ -33,21 +33,20 @@ ATTACKS = {"metaworld-pairs": ("none", "flip"), "digits": ("none", "flip"), "met
 SEED = 100
 MEMORIES = (0.0, 0.5, 0.9, 0.99)
 FLIPPED = 1
+"""The robot that flips (the grid's one bad robot, ``robustness.BAD[1]``)."""
 
 
 def fleet_config(fleet: str, seed: int) -> Any:
     """The robustness grid's fleet (``scripts/robustness.py``), or MT10 at 10 x 120 or one step."""
+    import robustness
+
     from fleetmerge.benchmarks.presets import resolve_config
-    from fleetmerge.fleet.config import ServerOptConfig
 
     if not fleet.startswith("mt10"):
-        import robustness
-
         return robustness.fleet_config(fleet, (seed,))
-    overrides: dict[str, Any] = {"methods": ("fedavg",), "seeds": (seed,)}
+    overrides: dict[str, Any] = {"methods": robustness.METHODS, "seeds": (seed,)}
     if fleet == "mt10-onestep":
-        server = ServerOptConfig(name="adam", lr=3e-3, client_opt="sgd", client_lr=0.1)
-        overrides |= {"rounds": 2000, "local_steps": 1, "eval_every": 2000, "server": server}
+        overrides |= robustness.one_step_recipe()
     else:
         overrides |= {"rounds": 10, "local_steps": 120, "eval_every": 10}
     return resolve_config("metaworld", "mt10", overrides)
@@ -59,6 +58,7 @@ def run_dir(root: Path, fleet: str, attack: str, seed: int = SEED) -> Path:
 
 def probe(root: Path, fleet: str, attack: str, seed: int = SEED) -> Path:
     """One probe run (skipped when its cosines are on disk); the path of its cosines."""
+    import robustness
     import torch
 
     from fleetmerge.benchmarks.registry import make_benchmark
@@ -79,17 +79,14 @@ def probe(root: Path, fleet: str, attack: str, seed: int = SEED) -> Path:
     benchmark = make_benchmark(config)
     rows: list[dict[str, Any]] = []
 
+    attacked = robustness.attack_hook(attack, robustness.BAD[1], out, seed)  # the grid's own attack
+
     def watch(method: str, r: int, updates: list[Update]) -> list[Update]:
+        if attacked is not None:
+            updates = attacked(method, r, updates)
         if r == 0:  # the model the robots started from is on disk from round 1 on
             return updates
         anchor = RunStore(out).params(f"seed_{seed}/{method}/round_{r - 1:04d}")
-        if attack == "flip":
-            updates = [
-                Update(u.robot, {k: 2 * anchor[k] - v for k, v in u.params.items()}, u.num_samples, u.metrics)
-                if u.robot == FLIPPED
-                else u
-                for u in updates
-            ]
         cosines = change_cosines(anchor, updates)
         rows.append({"round": r, "robots": [u.robot for u in updates], "cosines": cosines.tolist()})
         return updates

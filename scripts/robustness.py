@@ -101,17 +101,25 @@ a flip, and wrong actions (a robot trained on negated actions moves against its 
 AGREEMENT_ATTACKS = ("none", "flip", "labels")
 
 
+def one_step_recipe() -> dict[str, Any]:
+    """MT10's one-step FedAdam recipe as run settings (``docs/notes/metaworld.md``; ``MT10_RUNS`` has
+    it as command-line options): 2 000 rounds of one SGD step of 0.1 on the robots, Adam 3e-3 on the
+    server."""
+    from fleetmerge.fleet.config import ServerOptConfig
+
+    server = ServerOptConfig(name="adam", lr=3e-3, client_opt="sgd", client_lr=0.1)
+    return {"rounds": 2000, "local_steps": 1, "eval_every": 2000, "server": server}
+
+
 def fleet_config(fleet: str, seeds: tuple[int, ...]) -> Any:
     """A fleet's run settings: its preset's, its options (``FLEET_OPTIONS``) and, for the pairs
     fleet, MT10's one-step FedAdam recipe (``docs/notes/metaworld.md``), chosen there and not tuned on
     this grid (``docs/robustness-plan.md``)."""
     from fleetmerge.benchmarks.presets import resolve_config
-    from fleetmerge.fleet.config import ServerOptConfig
 
     overrides: dict[str, Any] = {"methods": METHODS, "seeds": seeds}
     if fleet == "metaworld-pairs":
-        server = ServerOptConfig(name="adam", lr=3e-3, client_opt="sgd", client_lr=0.1)
-        overrides |= {"rounds": 2000, "local_steps": 1, "eval_every": 2000, "server": server}
+        overrides |= one_step_recipe()
     config = resolve_config(*FLEETS[fleet], overrides)
     extra = FLEET_OPTIONS.get(fleet)
     return replace(config, options={**config.options, **extra}) if extra else config
@@ -196,7 +204,7 @@ def _poison(cache: Path, robots: tuple[int, ...], attack: str, data: Any) -> Non
         write_episodes(path, episodes, env_meta=meta)
 
 
-def _hook(attack: str, robots: tuple[int, ...], out: Path, seed: int) -> Any:
+def attack_hook(attack: str, robots: tuple[int, ...], out: Path, seed: int) -> Any:
     """The update hook that makes ``robots`` send ``attack``'s updates (None: the data attacks).
 
     ``flip`` needs the model the robots started from: the run's checkpoint of the previous round
@@ -278,7 +286,7 @@ def run_cell(root: Path, cache: Path, cell: dict[str, Any]) -> tuple[dict[str, A
         out,
         cache_dir=cache,
         resume=resume,
-        update_hook=_hook(cell["attack"], robots, out, cell["seed"]),
+        update_hook=attack_hook(cell["attack"], robots, out, cell["seed"]),
     )
     (out / "attack.json").write_text(json.dumps({**cell, "faulty_robots": list(robots)}, indent=2) + "\n")
     return cell, time.perf_counter() - start
@@ -442,7 +450,7 @@ def command_direction_page(args: argparse.Namespace) -> int:
         count = refused.setdefault(key, [0, 0, 0])
         count[0] += got["honest_refused"]
         count[1] += got["faulty_refused"]
-        count[2] += got["faulty_sent"]  # flipped: rounds 1 on (_hook)
+        count[2] += got["faulty_sent"]  # flipped: rounds 1 on (attack_hook)
         if got["min_cosine"] is not None:
             cosines.setdefault(key, []).append(got["min_cosine"])
     clean = scores.get(("none", 0, False), {})
@@ -1036,7 +1044,7 @@ def command_page(args: argparse.Namespace) -> int:
             lines.append(f"| {attack} | {bad} | {mean:.3f} | {diff.mean:+.3f} | [{diff.low:+.3f}, "
                          f"{diff.high:+.3f}] | {'yes' if mean >= 0.9 * base else 'no'} |")  # fmt: skip
     lines += ["", *verdicts(scores, seeds, base), ""]
-    lines += agreement_pairs(scores, seeds, base, planned)
+    lines += agreement_pairs(scores, seeds, base, planned, refused)
     if fleet == "metaworld":  # each robot its own task: robot 1's task goes with it
         lines += absent_robot(scores, seeds, clean)
     if fleet == "metaworld-pairs":
@@ -1052,8 +1060,8 @@ def command_page(args: argparse.Namespace) -> int:
         diff = paired_difference([got[s] for s in seeds], [clean[s] for s in seeds])
         lines.append(f"| {aggregate} | {np.mean([got[s] for s in seeds]):.3f} | {diff.mean:+.3f} | "
                      f"[{diff.low:+.3f}, {diff.high:+.3f}] |")  # fmt: skip
-    clean_refused = sum(n for key, n in refused.items() if key[0] == "none")
-    clean_bounded = sum(n for key, n in bounded.items() if key[0] == "none")
+    clean_refused = sum(n for key, n in refused.items() if key[0] == "none" and key[2] != RULED)
+    clean_bounded = sum(n for key, n in bounded.items() if key[0] == "none" and key[2] != RULED)
     bads = sorted({key[1] for key in planned if key[1]})
     lines += ["", "## Updates the screens refused and bounded", "",
               f"On the clean fleet: {clean_refused} refused, {clean_bounded} bounded (every aggregator, "
@@ -1089,9 +1097,10 @@ def column(cell: dict[str, Any]) -> str:
 
 
 def agreement_pairs(scores: dict[tuple[str, int, str, bool], dict[int, float]], seeds: list[int], base: float,
-                    planned: set[tuple[str, int, str, bool]]) -> list[str]:  # fmt: skip
-    """The agreement rule's cells against the defaults' on the same attack and seeds (none planned:
-    nothing)."""
+                    planned: set[tuple[str, int, str, bool]],
+                    refused: dict[tuple[str, int, str, bool], int]) -> list[str]:  # fmt: skip
+    """The agreement rule's cells against the defaults' on the same attack and seeds, with the updates
+    each refused over all rounds of all seeds (none planned: nothing)."""
     import numpy as np
 
     from fleetmerge.eval.paired import paired_difference
@@ -1103,22 +1112,25 @@ def agreement_pairs(scores: dict[tuple[str, int, str, bool], dict[int, float]], 
              "The direction screen's agreement rule (`--direction-screen --direction-rule agreement "
              f"--direction-memory {AGREEMENT['memory']}`, off by default: `docs/robustness-plan.md`, "
              "'The agreement rule') against the defaults on the same attack and seeds: rule − defaults, "
-             "mean and 95 % t interval (sample std, ddof 1), and the rule's cell as a share of the clean "
-             "fleet with the defaults.",
-             "", "| attack | bad robots | with the rule | defaults | difference | 95 % CI | × clean |",
-             "|---|---|---|---|---|---|---|"]  # fmt: skip
+             "mean and 95 % t interval (sample std, ddof 1), the rule's cell as a share of the clean "
+             "fleet with the defaults, and the updates refused with the rule over all rounds of all seeds "
+             "(on the clean fleet, every one honest).",
+             "",
+             "| attack | bad robots | with the rule | defaults | difference | 95 % CI | × clean | refused |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for attack, bad, _, screen in sorted(keys, key=lambda k: (k[1], ATTACKS.index(k[0]))):
         ruled, plain = (
             scores.get((attack, bad, RULED, screen), {}),
             scores.get((attack, bad, "mean", screen), {}),
         )
         if sorted(ruled) != seeds or sorted(plain) != seeds:
-            lines.append(f"| {attack} | {bad} | ({len(ruled)}/{len(seeds)} seeds) | | | | |")
+            lines.append(f"| {attack} | {bad} | ({len(ruled)}/{len(seeds)} seeds) | | | | | |")
             continue
         a, b = [ruled[s] for s in seeds], [plain[s] for s in seeds]
         diff = paired_difference(a, b)
         lines.append(f"| {attack} | {bad} | {np.mean(a):.3f} | {np.mean(b):.3f} | {diff.mean:+.3f} | "
-                     f"[{diff.low:+.3f}, {diff.high:+.3f}] | {np.mean(a) / base:.2f}× |")  # fmt: skip
+                     f"[{diff.low:+.3f}, {diff.high:+.3f}] | {np.mean(a) / base:.2f}× | "
+                     f"{refused.get((attack, bad, RULED, screen), 0)} |")  # fmt: skip
     return [*lines, ""]
 
 

@@ -360,6 +360,24 @@ class FleetConfig:
             raise ValueError(
                 f"--aggregate {self.aggregate} combines hard-aligned models unit by unit: drop --soft-merge"
             )
+        self._check_screens()
+        if self.eval_every < 1:
+            raise ValueError(f"eval_every must be >= 1, got {self.eval_every}")
+        if not self.seeds:
+            raise ValueError("at least one seed is needed")
+        twice = sorted({s for s in self.seeds if list(self.seeds).count(s) > 1})
+        if twice:
+            raise ValueError(
+                f"seeds {twice} are given twice: each seed is one run of the fleet, list it once"
+            )
+        if any(s < 0 for s in self.seeds):
+            raise ValueError(f"seeds must be >= 0, got {list(self.seeds)}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+
+    def _check_screens(self) -> None:
+        """The screens' settings: the update bound, and the direction screen's memory and rule,
+        which need the screen on."""
         if not 0 <= self.direction_memory < 1:
             raise ValueError(
                 "direction_memory (--direction-memory) is the running mean's weight on the past, in "
@@ -384,19 +402,6 @@ class FleetConfig:
                 "update_bound (--update-bound) must be 0 (off) or a finite ratio >= 1 to the round's "
                 f"median distance, got {self.update_bound}"
             )
-        if self.eval_every < 1:
-            raise ValueError(f"eval_every must be >= 1, got {self.eval_every}")
-        if not self.seeds:
-            raise ValueError("at least one seed is needed")
-        twice = sorted({s for s in self.seeds if list(self.seeds).count(s) > 1})
-        if twice:
-            raise ValueError(
-                f"seeds {twice} are given twice: each seed is one run of the fleet, list it once"
-            )
-        if any(s < 0 for s in self.seeds):
-            raise ValueError(f"seeds must be >= 0, got {list(self.seeds)}")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
 
     @property
     def resolved_oneshot_steps(self) -> int:
