@@ -2,13 +2,17 @@
 
     python scripts/bytes.py run --root /work/runs            # the grid, one run directory per codec
     python scripts/bytes.py page --out docs/results/bytes.md /work/runs/bytes-mt10-none \\
-        /work/runs/bytes-mt10-int8 /work/runs/bytes-mt10-topk [/work/runs/bytes-mt10-int4]
+        /work/runs/bytes-mt10-int8 /work/runs/bytes-mt10-topk [/work/runs/bytes-mt10-int4] \\
+        [--wrench /work/runs/a29-wrench-headline /work/runs/a32-wrench-int8]
 
 ``run`` starts the plan's runs one after the other (each resumable: rerun with the same arguments
 and it adds ``--resume`` where a run directory exists). ``page`` reads the run directories: every
 seed's score and bytes (up and down, from ``metrics.jsonl``: the encoded sizes the rounds recorded),
 joint training's score and the pooled data's bytes from the uncompressed run, each codec's paired
 difference to the uncompressed rounds, the issue's target, and a plot of score against bytes.
+``--wrench`` adds the second fleet (the wrench over five tools, FedAvg at the ``dart`` recipe; its
+uncompressed run first): the same table against the issue's wrench target, the pooled data's bytes
+being the ones that run recorded.
 """
 
 from __future__ import annotations
@@ -43,6 +47,11 @@ GRID = {
 TARGET_SHARE, TARGET_BYTES = 0.9, 1 / 20
 """Issue 32: >= 0.9 x joint with <= 1/20 of the uncompressed recipe's bytes."""
 
+WRENCH_RECIPE = "--benchmark tools --preset dart --option episodes=160 --methods fedavg --num-seeds 5"
+WRENCH_SCHEDULE, WRENCH_TARGET = (10, 120), 0.73
+"""Issue 32's wrench: today's best merged level (0.73, FedAvg at the ``dart`` recipe with 160
+demonstrations a tool, 10 rounds x 120 steps) with fewer bytes than pooling the data."""
+
 
 def run(args: argparse.Namespace) -> int:
     root = Path(args.root)
@@ -68,10 +77,11 @@ def seed_bytes(run_dir: Path, method: str) -> dict[int, tuple[int, int]]:
     return out
 
 
-def load(spec: str) -> dict[str, Any]:
+def load(spec: str, grid: tuple[int, int] = (2000, 1)) -> dict[str, Any]:
     """One run, ``DIR`` (its FedAvg) or ``DIR:METHOD``: its label, seeds, the method's scores and
-    bytes by seed, and joint training's result if the run has it. A run of another method or
-    schedule than the grid's is labelled with them."""
+    bytes by seed, joint training's result if the run has it, and the pooled data's bytes it
+    recorded. A run of another method or schedule than the grid's (``grid``: rounds, local steps)
+    is labelled with them."""
     path, _, method = spec.partition(":") if ":" in Path(spec).name else (spec, "", "")
     run_dir, method = Path(path), method or "fedavg"
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -81,7 +91,7 @@ def load(spec: str) -> dict[str, Any]:
     if label == "topk":
         label = f"topk {compress['topk']:g}"
     schedule = (int(config["rounds"]), int(config["local_steps"]))
-    if method != "fedavg" or schedule != (2000, 1):
+    if method != "fedavg" or schedule != grid:
         label = f"{method}, {schedule[0]} × {schedule[1]}, {config.get('start', 'shared')} start, {label}"
     seeds = list(config["seeds"])
     if method not in summary["methods"]:
@@ -96,7 +106,8 @@ def load(spec: str) -> dict[str, Any]:
     return {
         "name": run_dir.name, "label": label, "seeds": seeds, "scores": list(result["per_seed"]),
         "up": [by_seed[s][0] for s in seeds], "down": [by_seed[s][1] for s in seeds],
-        "joint": summary["methods"].get("joint"), "grid": method == "fedavg" and schedule == (2000, 1),
+        "joint": summary["methods"].get("joint"), "grid": method == "fedavg" and schedule == grid,
+        "pooling_bytes": summary.get("pooling_bytes"), "options": config.get("options", {}),
     }  # fmt: skip
 
 
@@ -181,8 +192,15 @@ def codec_pairs(runs: list[dict[str, Any]]) -> list[str]:
     return ["", *lines] if lines else []
 
 
-def plot(runs: list[dict[str, Any]], joint: float, pooled: float, path: Path) -> None:
-    """Score against total bytes per seed, one point per codec, with the pooled data's bytes."""
+def plot(
+    runs: list[dict[str, Any]],
+    levels: list[tuple[float, str, str]],
+    pooled: float,
+    path: Path,
+    fleet: str = "MT10's tasks",
+) -> None:
+    """Score against total bytes per seed, one point per codec, with the pooled data's bytes and the
+    ``levels`` (score, label, line style) drawn across."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -193,16 +211,15 @@ def plot(runs: list[dict[str, Any]], joint: float, pooled: float, path: Path) ->
         total = np.add(r["up"], r["down"])
         ax.errorbar(total.mean(), np.mean(r["scores"]), yerr=np.std(r["scores"], ddof=1), fmt="o", capsize=3,
                     color=f"C{i}", label=f"FedAvg, {r['label']}" if r["grid"] else r["label"])  # fmt: skip
-    ax.axhline(joint, color="gray", linestyle="--", linewidth=1)
-    ax.annotate("joint", (0.01, joint), xycoords=("axes fraction", "data"), fontsize=7, va="bottom")
-    ax.axhline(TARGET_SHARE * joint, color="gray", linestyle=":", linewidth=1)
-    ax.annotate("0.9 × joint", (0.01, TARGET_SHARE * joint), xycoords=("axes fraction", "data"), fontsize=7,
-                va="top")  # fmt: skip
+    for level, name, style in levels:
+        ax.axhline(level, color="gray", linestyle=style, linewidth=1)
+        ax.annotate(name, (0.01, level), xycoords=("axes fraction", "data"), fontsize=7,
+                    va="bottom" if style == "--" else "top")  # fmt: skip
     ax.axvline(pooled, color="gray", linewidth=1)
     ax.annotate("pooled data", (pooled, 0.02), fontsize=7, rotation=90)
     ax.set_xscale("log")
     ax.set_xlabel("bytes per seed (all robots, up and down; encoded sizes)")
-    ax.set_ylabel("success rate (mean over MT10's tasks)")
+    ax.set_ylabel(f"success rate (mean over {fleet})")
     ax.set_ylim(-0.02, 1.05)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
@@ -211,6 +228,22 @@ def plot(runs: list[dict[str, Any]], joint: float, pooled: float, path: Path) ->
 
 
 def page(args: argparse.Namespace) -> int:
+    if not args.runs:  # the wrench's page alone
+        if not args.wrench:
+            raise SystemExit("give the MT10 runs, the wrench's runs (--wrench DIR ...), or both")
+        out = Path(args.out)
+        command = f"python scripts/bytes.py page --out {args.out} --wrench {' '.join(args.wrench)}"
+        lines = [
+            "# Fewer bytes per skill: compressed rounds on the wrench over five tools (issue 32)",
+            "",
+            f"Generated by `{command}` from the run directories (the grid and its reasons: "
+            "`docs/bytes-plan.md`, 'The wrench half', written before any run of it; the codecs: "
+            "`docs/compression.md`; MT10's half: `bytes.md`). Do not edit by hand.",
+            "",
+            *wrench_section(args.wrench, out)[2:],
+        ]
+        out.write_text("\n".join(lines))
+        return 0
     runs = [load(r) for r in args.runs]
     base = next((r for r in runs if r["label"] == "none"), None)
     if base is None or base["joint"] is None:
@@ -219,7 +252,7 @@ def page(args: argparse.Namespace) -> int:
     pooled = float(base["joint"]["comm_bytes"])
     out = Path(args.out)
     figure = out.parent / out.stem / "frontier.png"
-    plot(runs, joint, pooled, figure)
+    plot(runs, [(joint, "joint", "--"), (TARGET_SHARE * joint, "0.9 × joint", ":")], pooled, figure)
     header = ["codec", "score (mean ± sample std)", "× joint", "up", "down", "total", "fewer bytes",
               "− uncompressed, 95 % CI", "target"]  # fmt: skip
     ran = ", ".join(f"`{r['label']}`" for r in runs)
@@ -267,9 +300,93 @@ def page(args: argparse.Namespace) -> int:
         ),
         "",
     ]
+    if args.wrench:
+        lines += wrench_section(args.wrench, out)
     out.write_text("\n".join(lines))
     print(table)
     return 0
+
+
+def wrench_rows(runs: list[dict[str, Any]], pooled: float) -> list[list[str]]:
+    """The wrench's table: one row per codec, paired with the first (uncompressed) run."""
+    base = runs[0]
+    rows = []
+    for r in runs:
+        scores, total = np.array(r["scores"]), np.add(r["up"], r["down"])
+        if r is base:
+            diff = "–"
+        else:
+            if r["seeds"] != base["seeds"]:
+                raise SystemExit(f"{r['name']} has seeds {r['seeds']}, the uncompressed run {base['seeds']}")
+            d = paired_difference(r["scores"], base["scores"])
+            diff = f"{signed(d.mean)} [{signed(d.low)}, {signed(d.high)}]"
+        level = mean_interval(scores)
+        met = scores.mean() >= WRENCH_TARGET and total.mean() < pooled
+        rows.append([
+            r["label"], f"{scores.mean():.3f} ± {scores.std(ddof=1):.3f}",
+            f"[{level.low:.3f}, {level.high:.3f}]", format_bytes(float(np.mean(r["up"]))),
+            format_bytes(float(np.mean(r["down"]))), format_bytes(float(total.mean())),
+            f"{pooled / total.mean():.1f} ×", diff, "yes" if met else "no",
+        ])  # fmt: skip
+    return rows
+
+
+def wrench_section(specs: list[str], out: Path) -> list[str]:
+    """The page's second fleet: the wrench over five tools, each codec against the issue's target."""
+    runs = [load(s, WRENCH_SCHEDULE) for s in specs]
+    base = runs[0]
+    if base["label"] != "none":
+        raise SystemExit(f"--wrench: the uncompressed run comes first; {base['name']} is {base['label']}")
+    if len({r["label"] for r in runs}) != len(runs):
+        raise SystemExit("--wrench: two runs have the same codec; give each codec's run once")
+    pooled = float(base["pooling_bytes"])
+    figure = out.parent / out.stem / "frontier-wrench.png"
+    plot(runs, [(WRENCH_TARGET, f"target {WRENCH_TARGET}", ":")], pooled, figure, fleet="the five tools")
+    header = ["codec", "score (mean ± sample std)", "mean's 95 % CI", "up", "down", "total",
+              "fewer than pooling", "− uncompressed, 95 % CI", "target"]  # fmt: skip
+    rows = wrench_rows(runs, pooled)
+    both = [r["label"] for r, row in zip(runs, rows, strict=True) if row[-1] == "yes"]
+    lean = [r["label"] for r in runs if np.mean(np.add(r["up"], r["down"])) < pooled]
+    skilled = [r["label"] for r in runs if np.mean(r["scores"]) >= WRENCH_TARGET]
+    said = ", ".join(f"`{x}`" for x in skilled) or "no run"
+    lean_said = ", ".join(f"`{x}`" for x in lean) or "no run"
+    met = f"**Met** by {', '.join(f'`{x}`' for x in both)}." if both else "**Not met**: no run does both."
+    names = ", ".join("`" + r["name"] + "`" for r in runs)
+    print(markdown_table(header, rows))
+    return [
+        "## The wrench over five tools",
+        "",
+        f"Fleet: the wrench over five tools, one tool a robot, FedAvg at the `dart` recipe "
+        f"(`{WRENCH_RECIPE}`; {WRENCH_SCHEDULE[0]} rounds × {WRENCH_SCHEDULE[1]} local steps, shared start), "
+        f"each codec with error feedback on the robots and on the broadcast. Runs: {names}. "
+        f"Seeds {base['seeds']} (evaluation seeds; nothing was tuned on them); each seed scored as the run "
+        "scored it, on its own 10 evaluation episodes a tool (the scoring the issue's 0.73 was reported "
+        "with; `docs/bytes-plan.md`, 'The wrench half', says why not 0–19).",
+        "",
+        f"Pooling the robots' demonstrations moves {format_bytes(pooled)} (the uncompressed run's record "
+        f"of its data files: {base['options'].get('episodes')} demonstrations a tool at "
+        f"{base['options'].get('points')} points; the issue's 99.9 MB was joint "
+        "training's data at 80 demonstrations and 128 points). *Target* (issue 32): a mean of ≥ "
+        f"{WRENCH_TARGET} with fewer bytes than pooling. *Fewer than pooling* is the pooled data's bytes "
+        "over the run's total. Bytes are per seed, the mean over seeds: the encoded sizes of every "
+        "round's messages (up: the robots' updates; down: the broadcasts), as the rounds recorded them. "
+        "The difference is the codec's score less the uncompressed run's, paired by seed, with a 95 % t "
+        "interval (sample std, ddof 1); the mean's interval is the 95 % t interval over seeds.",
+        "",
+        markdown_table(header, rows),
+        "",
+        f"Target: {met} At ≥ {WRENCH_TARGET}: {said}. Fewer bytes than pooling: {lean_said}.",
+        "",
+        f"![score against bytes, the wrench]({out.stem}/{figure.name})",
+        "",
+        "Per seed:",
+        "",
+        markdown_table(
+            ["codec", *(f"seed {s}" for s in base["seeds"])],
+            [[r["label"], *(f"{x:.2f}" for x in r["scores"])] for r in runs],
+        ),
+        "",
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -282,7 +399,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--codecs", default="none,int8,topk,int4")
     p = sub.add_parser("page", help="the results page from the run directories")
     p.add_argument("--out", default="docs/results/bytes.md")
-    p.add_argument("runs", nargs="+")
+    p.add_argument("runs", nargs="*", help="MT10's runs, the uncompressed one (with joint training) first")
+    p.add_argument("--wrench", nargs="+", metavar="DIR", help="the wrench's runs, the uncompressed one first")
     args = parser.parse_args(argv)
     return run(args) if args.command == "run" else page(args)
 

@@ -1,0 +1,58 @@
+"""The wrench's half of issue 32's bytes page (``scripts/bytes.py page --wrench``): its scores, the
+bytes the rounds recorded, the paired difference and the target, read from run directories."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from script_module import load_script
+
+
+@pytest.fixture(scope="module")
+def bytes_script() -> Any:
+    return load_script("scripts/bytes.py", "bytes_script")
+
+
+def _run_dir(root: Path, name: str, codec: str, scores: list[float], per_round: int) -> Path:
+    """A finished wrench run's files, as ``fleetmerge run`` writes them (only the keys the page reads)."""
+    out = root / name
+    out.mkdir()
+    seeds = list(range(len(scores)))
+    config = {"compress": {"codec": codec, "topk": 0.01}, "rounds": 10, "local_steps": 120, "seeds": seeds,
+              "start": "shared", "options": {"episodes": 160, "points": 256}}  # fmt: skip
+    (out / "config.json").write_text(json.dumps({"config": config}))
+    summary = {"methods": {"fedavg": {"per_seed": scores}}, "pooling_bytes": 100_000_000}
+    (out / "summary.json").write_text(json.dumps(summary))
+    rows = [{"method": "fedavg", "seed": s, "round": r, "comm/bytes_up": per_round, "comm/bytes_down": per_round}
+            for s in seeds for r in range(10)]  # fmt: skip
+    (out / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
+    return out
+
+
+def test_the_wrench_page_pairs_the_codecs_and_reads_the_target(bytes_script: Any, tmp_path: Path) -> None:
+    none = _run_dir(tmp_path, "none", "none", [0.6, 0.7, 0.5, 0.5, 0.2], 2_000_000)
+    int8 = _run_dir(tmp_path, "int8", "int8", [0.8, 0.8, 0.7, 0.7, 0.7], 500_000)
+    out = tmp_path / "page.md"
+    assert bytes_script.main(["page", "--out", str(out), "--wrench", str(none), str(int8)]) == 0
+    text = out.read_text()
+    # 10 rounds x 2 MB each way: 40 MB a seed, 2.5 x fewer than the 100 MB of pooled data
+    assert "| none | 0.500 ± 0.187 |" in text and "| 20.0 MB | 20.0 MB | 40.0 MB | 2.5 × | – | no |" in text
+    # int8: mean 0.74 >= 0.73 at 10 MB < 100 MB; paired difference +0.24
+    assert "| int8 | 0.740 ± 0.055 |" in text and "| 10.0 MB | 10.0 × | +0.240 [" in text
+    assert "**Met** by `int8`." in text and "Fewer bytes than pooling: `none`, `int8`." in text
+    assert (tmp_path / "page" / "frontier-wrench.png").stat().st_size > 0
+
+
+def test_the_wrench_page_refuses_a_compressed_run_first(bytes_script: Any, tmp_path: Path) -> None:
+    none = _run_dir(tmp_path, "none", "none", [0.6, 0.7], 2_000_000)
+    int8 = _run_dir(tmp_path, "int8", "int8", [0.8, 0.8], 500_000)
+    with pytest.raises(SystemExit, match="the uncompressed run comes first; int8 is int8"):
+        bytes_script.main(["page", "--out", str(tmp_path / "p.md"), "--wrench", str(int8), str(none)])
+    with pytest.raises(SystemExit, match="two runs have the same codec"):
+        bytes_script.main(["page", "--out", str(tmp_path / "p.md"), "--wrench", str(none), str(none)])
+    with pytest.raises(SystemExit, match="give the MT10 runs"):
+        bytes_script.main(["page", "--out", str(tmp_path / "p.md")])
