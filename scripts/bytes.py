@@ -117,6 +117,16 @@ def joint_of(run: dict[str, Any], joint: float) -> float:
     return float(np.mean(run["joint"]["per_seed"])) if run["joint"] is not None else joint
 
 
+def against(r: dict[str, Any], base: dict[str, Any]) -> str:
+    """``r``'s score less the uncompressed run's, paired by seed, with its 95 % t interval."""
+    if r is base:
+        return "–"
+    if r["seeds"] != base["seeds"]:
+        raise SystemExit(f"{r['name']} has seeds {r['seeds']}, the uncompressed run {base['seeds']}")
+    d = paired_difference(r["scores"], base["scores"])
+    return f"{signed(d.mean)} [{signed(d.low)}, {signed(d.high)}]"
+
+
 def rows_of(runs: list[dict[str, Any]], joint: float, base: dict[str, Any]) -> list[list[str]]:
     """The table: one row per codec."""
     rows = []
@@ -124,13 +134,7 @@ def rows_of(runs: list[dict[str, Any]], joint: float, base: dict[str, Any]) -> l
     for r in runs:
         scores, total = np.array(r["scores"]), np.add(r["up"], r["down"])
         std = float(scores.std(ddof=1)) if len(scores) > 1 else float("nan")
-        if r is base:
-            diff = "–"
-        else:
-            if r["seeds"] != base["seeds"]:
-                raise SystemExit(f"{r['name']} has seeds {r['seeds']}, the uncompressed run {base['seeds']}")
-            d = paired_difference(r["scores"], base["scores"])
-            diff = f"{signed(d.mean)} [{signed(d.low)}, {signed(d.high)}]"
+        diff = against(r, base)
         share, fewer = scores.mean() / joint_of(r, joint), base_total / total.mean()
         met = share >= TARGET_SHARE and total.mean() <= TARGET_BYTES * base_total
         up, down = format_bytes(float(np.mean(r["up"]))), format_bytes(float(np.mean(r["down"])))
@@ -313,13 +317,7 @@ def wrench_rows(runs: list[dict[str, Any]], pooled: float) -> list[list[str]]:
     rows = []
     for r in runs:
         scores, total = np.array(r["scores"]), np.add(r["up"], r["down"])
-        if r is base:
-            diff = "–"
-        else:
-            if r["seeds"] != base["seeds"]:
-                raise SystemExit(f"{r['name']} has seeds {r['seeds']}, the uncompressed run {base['seeds']}")
-            d = paired_difference(r["scores"], base["scores"])
-            diff = f"{signed(d.mean)} [{signed(d.low)}, {signed(d.high)}]"
+        diff = against(r, base)
         level = mean_interval(scores)
         met = scores.mean() >= WRENCH_TARGET and total.mean() < pooled
         rows.append([
