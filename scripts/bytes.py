@@ -220,12 +220,16 @@ def plot(
         ax.annotate(name, (0.01, level), xycoords=("axes fraction", "data"), fontsize=7,
                     va="bottom" if style == "--" else "top")  # fmt: skip
     ax.axvline(pooled, color="gray", linewidth=1)
-    ax.annotate("pooled data", (pooled, 0.02), fontsize=7, rotation=90)
+    ax.annotate("pooled data", (pooled, 0.98), xycoords=("data", "axes fraction"), fontsize=7, rotation=90,
+                ha="right", va="top")  # fmt: skip
     ax.set_xscale("log")
+    totals = [float(np.mean(np.add(r["up"], r["down"]))) for r in runs] + [pooled]
+    ax.set_xlim(min(totals) / 2, max(totals) * 2)
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.set_xlabel("bytes per seed (all robots, up and down; encoded sizes)")
     ax.set_ylabel(f"success rate (mean over {fleet})")
     ax.set_ylim(-0.02, 1.05)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -349,6 +353,13 @@ def wrench_section(specs: list[str], out: Path) -> list[str]:
     said = ", ".join(f"`{x}`" for x in skilled) or "no run"
     lean_said = ", ".join(f"`{x}`" for x in lean) or "no run"
     met = f"**Met** by {', '.join(f'`{x}`' for x in both)}." if both else "**Not met**: no run does both."
+    if not skilled and len(lean) == len(runs):  # every codec is lean enough: the score is what limits
+        level = mean_interval(np.asarray(base["scores"], dtype=float))
+        met += (
+            " What limits it is the score, not the bytes: every run sends fewer bytes than pooling, and "
+            f"the uncompressed run's mean, {level.mean:.3f} (95 % t interval [{level.low:.3f}, "
+            f"{level.high:.3f}]), is below {WRENCH_TARGET}."
+        )
     names = ", ".join("`" + r["name"] + "`" for r in runs)
     print(markdown_table(header, rows))
     return [
@@ -369,13 +380,15 @@ def wrench_section(specs: list[str], out: Path) -> list[str]:
         "over the run's total. Bytes are per seed, the mean over seeds: the encoded sizes of every "
         "round's messages (up: the robots' updates; down: the broadcasts), as the rounds recorded them. "
         "The difference is the codec's score less the uncompressed run's, paired by seed, with a 95 % t "
-        "interval (sample std, ddof 1); the mean's interval is the 95 % t interval over seeds.",
+        "interval (sample std, ddof 1); the mean's interval is the 95 % t interval over seeds. A "
+        "compressed run's first broadcast is the whole float32 model (no robot holds one yet to apply a "
+        "delta to, `docs/compression.md`), so its bytes down exceed its bytes up.",
         "",
         markdown_table(header, rows),
         "",
         f"Target: {met} At ≥ {WRENCH_TARGET}: {said}. Fewer bytes than pooling: {lean_said}.",
         "",
-        f"![score against bytes, the wrench]({out.stem}/{figure.name})",
+        f"![score against bytes, the wrench (bars: sample std over seeds)]({out.stem}/{figure.name})",
         "",
         "Per seed:",
         "",

@@ -56,3 +56,16 @@ def test_the_wrench_page_refuses_a_compressed_run_first(bytes_script: Any, tmp_p
         bytes_script.main(["page", "--out", str(tmp_path / "p.md"), "--wrench", str(none), str(none)])
     with pytest.raises(SystemExit, match="give the MT10 runs"):
         bytes_script.main(["page", "--out", str(tmp_path / "p.md")])
+
+
+def test_the_wrench_page_says_the_score_limits_when_every_run_is_lean(
+    bytes_script: Any, tmp_path: Path
+) -> None:
+    none = _run_dir(tmp_path, "none", "none", [0.6, 0.7, 0.5, 0.5, 0.2], 2_000_000)
+    int8 = _run_dir(tmp_path, "int8", "int8", [0.6, 0.7, 0.5, 0.4, 0.3], 500_000)
+    out = tmp_path / "page.md"
+    assert bytes_script.main(["page", "--out", str(out), "--wrench", str(none), str(int8)]) == 0
+    text = out.read_text()
+    assert "**Not met**: no run does both. What limits it is the score, not the bytes" in text
+    assert "the uncompressed run's mean, 0.500 (95 % t interval [0.268, 0.732]), is below 0.73." in text
+    assert "At ≥ 0.73: no run." in text
