@@ -324,16 +324,30 @@ def run_cells(root: Path, cache: Path, todo: list[dict[str, Any]], jobs: int) ->
 
 def run_jobs(todo: list[tuple[Path, Path, dict[str, Any]]], jobs: int) -> None:
     """Each ``(root, cache, cell)`` of ``todo``, ``jobs`` at once, each in its own process; a line as
-    each finishes."""
+    each finishes. A cell that fails is reported and the others go on (a failure ending the pool
+    would kill the cells running beside it mid-write); the grid then ends non-zero, naming them."""
     start = time.perf_counter()
+    failed = []
     with multiprocessing.get_context("spawn").Pool(jobs) as pool:
-        for i, (cell, wall) in enumerate(pool.imap_unordered(_run_star, todo)):
+        for i, (cell, wall, error) in enumerate(pool.imap_unordered(run_job, todo)):
             done = time.perf_counter() - start
-            print(f"[{i + 1}/{len(todo)}] {cell} {wall:.0f} s (elapsed {done / 60:.1f} min)", file=sys.stderr)
+            what = f"FAILED: {error}" if error else f"{wall:.0f} s"
+            print(f"[{i + 1}/{len(todo)}] {cell} {what} (elapsed {done / 60:.1f} min)", file=sys.stderr)
+            if error:
+                failed.append((cell, error))
+    if failed:
+        lines = "\n".join(f"  {cell}: {error}" for cell, error in failed)
+        raise SystemExit(f"{len(failed)} of {len(todo)} cells failed (the others ran):\n{lines}")
 
 
-def _run_star(job: tuple[Path, Path, dict[str, Any]]) -> tuple[dict[str, Any], float]:
-    return run_cell(*job)
+def run_job(job: tuple[Path, Path, dict[str, Any]]) -> tuple[dict[str, Any], float, str | None]:
+    """One ``(root, cache, cell)`` job: the cell, its wall seconds and ``None``, or the cell, 0 and
+    what stopped it."""
+    try:
+        cell, wall = run_cell(*job)
+    except Exception as err:  # reported by the parent, which lets the other cells finish
+        return job[2], 0.0, f"{type(err).__name__}: {err}"
+    return cell, wall, None
 
 
 def run_metaworld_clean(out: Path, cache: Path) -> float:

@@ -297,3 +297,27 @@ def test_a_flower_node_leaves_out_the_episode_the_in_process_fleet_leaves_out(tm
                 fleet.robots[1].num_samples,
                 fleet.robots[1].raw_bytes,
             )
+
+
+def test_a_start_killed_while_writing_its_configuration_leaves_a_directory_a_new_start_takes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Found by the robustness grid: a seed process killed between creating its directory and
+    renaming ``config.json`` into place left the lock and the half-written file, and every later
+    start refused the directory as "not a fleetmerge run directory"."""
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / ".lock").write_text("fleetmerge process 1\n")
+    (out / ".config.json.k1ll3d.tmp").write_text('{"config": {')  # killed mid-write
+    run = ["run", "--benchmark", "linear", "--preset", "smoke", "--cache", str(tmp_path / "cache")]
+    assert "--resume: " + str(out) + " holds no run" in _fails([*run, "--out", str(out), "--resume"], capsys)
+    assert main([*run, "--out", str(out)]) == 0
+    assert (out / "summary.json").exists() and not list(out.glob(".config.json.*.tmp"))
+    other = tmp_path / "other"  # anything else in the directory still refuses it
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    (other / ".config.json.k1ll3d.tmp").write_text("{")
+    assert "is not a fleetmerge run directory" in _fails([*run, "--out", str(other)], capsys)
+    assert (other / "notes.txt").exists() and (
+        other / ".config.json.k1ll3d.tmp"
+    ).exists()  # refused untouched

@@ -74,3 +74,17 @@ def test_the_pairs_fleet_runs_two_bad_robots_and_every_task_keeps_an_honest_hold
     for bad in robustness.BAD.values():
         honest = {task for robot, tasks in enumerate(held) if robot not in bad for task in tasks}
         assert honest == set(fleet.task_list), bad
+
+
+def test_a_cell_that_fails_is_reported_and_does_not_end_the_grid(robustness: Any, tmp_path: Path) -> None:
+    """Found when one cell's refusal ended the pool and killed the cell running beside it mid-write:
+    a failing cell comes back as an error for the parent to report, not as an exception."""
+    cell = robustness.cells((0,), "digits")[0]
+    where = robustness.cell_dir(tmp_path, cell)
+    where.parent.mkdir(parents=True)
+    where.write_text("not a directory")  # a cell the run refuses at once
+    back, wall, error = robustness.run_job((tmp_path, tmp_path / "cache", cell))
+    assert back == cell and wall == 0.0
+    assert (
+        error is not None and error.startswith("RunDirError: ") and "is a file, not a run directory" in error
+    )

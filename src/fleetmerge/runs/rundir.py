@@ -77,13 +77,15 @@ def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
 
     ``resume`` on a directory that does not exist (or is empty) is refused: a mistyped ``--out``
     would otherwise start the whole run afresh. A directory that holds state but no ``config.json``
-    (state copied in to assemble a run from others) is started there and its steps reused."""
+    (state copied in to assemble a run from others) is started there and its steps reused. What a
+    start killed before its ``config.json`` was in place leaves (the lock and the half-written file
+    beside it) is removed: the directory holds no run, and a new start may begin there."""
     config_path = out / "config.json"
     _refuse_a_file(out)
     if resume and not config_path.exists() and not _holds_anything(out):
         raise RunDirError(
-            f"--resume: {out} does not exist, so there is no run to continue; check the path, or drop "
-            "--resume to start a run there"
+            f"--resume: {out} {'holds no run' if out.is_dir() else 'does not exist'}, so there is no run "
+            "to continue; check the path, or drop --resume to start a run there"
         )
     if config_path.exists():
         if not resume:
@@ -106,6 +108,8 @@ def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
         )
         raise RunDirError(f"{out} exists and is not a fleetmerge run directory{hint}; choose another --out")
     out.mkdir(parents=True, exist_ok=True)
+    for leftover in _interrupted_start(out):  # the directory holds nothing else: no run
+        leftover.unlink()
     write_json_atomic({"config": config.to_json(), "versions": versions()}, config_path)
 
 
@@ -118,9 +122,17 @@ def _refuse_a_file(out: Path) -> None:
         raise RunDirError(f"{out} is a file, not a run directory: choose another --out")
 
 
+def _interrupted_start(out: Path) -> list[Path]:
+    """The half-written ``config.json`` files that a start killed while writing it left in ``out``
+    (:func:`~fleetmerge.policies.policy.write_atomic`'s temporary names)."""
+    return sorted(out.glob(".config.json.*.tmp")) if out.is_dir() else []
+
+
 def _holds_anything(out: Path) -> bool:
-    """Whether ``out`` is a directory with anything in it but its lock file."""
-    return out.is_dir() and any(p.name != LOCK for p in out.iterdir())
+    """Whether ``out`` is a directory with anything in it but its lock file and an interrupted
+    start's half-written configuration."""
+    leftovers = set(_interrupted_start(out))
+    return out.is_dir() and any(p.name != LOCK and p not in leftovers for p in out.iterdir())
 
 
 @contextlib.contextmanager
