@@ -307,6 +307,7 @@ def command_run(args: argparse.Namespace) -> int:
         if (c["screen"] in wanted or c["attack"] == "none")
         and (not args.aggregates or c["aggregate"] in args.aggregates)
         and (args.bad is None or c["bad"] in (0, args.bad))
+        and (not args.attacks or c["attack"] in ("none", *args.attacks))
         and c.get("rule") == args.rule
         and not (cell_dir(root, c) / "summary.json").exists()
     ]
@@ -1224,6 +1225,8 @@ def main() -> int:
                      help="only the cells with this many bad robots; the clean fleet always")  # fmt: skip
     run.add_argument("--rule", choices=("agreement",),
                      help="the pairs fleet's cells under the direction screen's agreement rule")  # fmt: skip
+    run.add_argument("--attacks", nargs="+", choices=ATTACKS[1:],
+                     help="only these attacks' cells; the clean fleet always")  # fmt: skip
 
     def runs(name: str, help: str, jobs: int = 2, seeds: bool = False) -> None:
         """A subcommand that runs (``--jobs``) or one that writes a page (``jobs=0``: ``--out``)."""
