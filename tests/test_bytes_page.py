@@ -17,15 +17,26 @@ def bytes_script() -> Any:
     return load_script("scripts/bytes.py", "bytes_script")
 
 
-def _run_dir(root: Path, name: str, codec: str, scores: list[float], per_round: int) -> Path:
-    """A finished wrench run's files, as ``fleetmerge run`` writes them (only the keys the page reads)."""
+def _run_dir(
+    root: Path,
+    name: str,
+    codec: str,
+    scores: list[float],
+    per_round: int,
+    schedule: tuple[int, int] = (10, 120),
+) -> Path:
+    """A finished run's files, as ``fleetmerge run`` writes them (only the keys the page reads): the
+    wrench's schedule unless told, MT10's grid (2 000 x 1) with joint training."""
     out = root / name
     out.mkdir()
     seeds = list(range(len(scores)))
-    config = {"compress": {"codec": codec, "topk": 0.01}, "rounds": 10, "local_steps": 120, "seeds": seeds,
-              "start": "shared", "options": {"episodes": 160, "points": 256}}  # fmt: skip
+    config = {"compress": {"codec": codec, "topk": 0.01}, "rounds": schedule[0], "local_steps": schedule[1],
+              "seeds": seeds, "start": "shared", "options": {"episodes": 160, "points": 256}}  # fmt: skip
     (out / "config.json").write_text(json.dumps({"config": config}))
-    summary = {"methods": {"fedavg": {"per_seed": scores}}, "pooling_bytes": 100_000_000}
+    methods: dict[str, Any] = {"fedavg": {"per_seed": scores}}
+    if schedule != (10, 120):
+        methods["joint"] = {"per_seed": [0.9] * len(scores), "comm_bytes": 2_600_000}
+    summary = {"methods": methods, "pooling_bytes": 100_000_000}
     (out / "summary.json").write_text(json.dumps(summary))
     rows = [{"method": "fedavg", "seed": s, "round": r, "comm/bytes_up": per_round, "comm/bytes_down": per_round}
             for s in seeds for r in range(10)]  # fmt: skip
@@ -69,3 +80,19 @@ def test_the_wrench_page_says_the_score_limits_when_every_run_is_lean(
     assert "**Not met**: no run does both. What limits it is the score, not the bytes" in text
     assert "the uncompressed run's mean, 0.500 (95 % t interval [0.268, 0.732]), is below 0.73." in text
     assert "At ≥ 0.73: no run." in text
+
+
+def test_with_mt10s_runs_the_wrench_is_a_second_section_of_one_page(
+    bytes_script: Any, tmp_path: Path
+) -> None:
+    mt10 = _run_dir(tmp_path, "bytes-mt10-none", "none", [0.8, 0.85, 0.9], 1_000_000, schedule=(2000, 1))
+    none = _run_dir(tmp_path, "none", "none", [0.6, 0.7, 0.5], 2_000_000)
+    out = tmp_path / "bytes.md"
+    assert bytes_script.main(["page", "--out", str(out), str(mt10), "--wrench", str(none)]) == 0
+    text = out.read_text()
+    assert text.startswith("# Fewer bytes per skill: compressed rounds on MT10 (issue 32)")
+    assert "Joint training on the pooled data (the uncompressed run's): **0.900**" in text
+    assert "\n## The wrench over five tools\n" in text and "| none | 0.600 ± 0.100 |" in text
+    assert (tmp_path / "bytes" / "frontier.png").exists() and (
+        tmp_path / "bytes" / "frontier-wrench.png"
+    ).exists()
