@@ -1133,6 +1133,7 @@ def agreement_pairs(scores: dict[tuple[str, int, str, bool], dict[int, float]], 
              "",
              "| attack | bad robots | with the rule | defaults | difference | 95 % CI | × clean | refused |",
              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    judged: dict[str, tuple[float, Any]] = {}  # the plan's criterion: the clean and the flip cells
     for attack, bad, _, screen in sorted(keys, key=lambda k: (k[1], ATTACKS.index(k[0]))):
         ruled, plain = (
             scores.get((attack, bad, RULED, screen), {}),
@@ -1143,9 +1144,21 @@ def agreement_pairs(scores: dict[tuple[str, int, str, bool], dict[int, float]], 
             continue
         a, b = [ruled[s] for s in seeds], [plain[s] for s in seeds]
         diff = paired_difference(a, b)
+        if (attack, bad) in (("none", 0), ("flip", 1)):
+            judged[attack] = (float(np.mean(a)) / base, diff)
         lines.append(f"| {attack} | {bad} | {np.mean(a):.3f} | {np.mean(b):.3f} | {diff.mean:+.3f} | "
                      f"[{diff.low:+.3f}, {diff.high:+.3f}] | {np.mean(a) / base:.2f}× | "
                      f"{refused.get((attack, bad, RULED, screen), 0)} |")  # fmt: skip
+    if len(judged) == 2:
+        (share, _), (_, clean) = judged["flip"], judged["none"]
+        holds, kept = share >= 0.9, clean.high >= 0  # the interval includes zero or lies above it
+        lines += ["", "The plan's criterion for this fleet (`docs/robustness-plan.md`, 'The agreement "
+                  f"rule'): one flipping robot with the rule keeps {share:.3f} × clean (needs ≥ 0.9: "
+                  f"{'yes' if holds else 'no'}), and the clean fleet with the rule − without it is "
+                  f"{clean.mean:+.3f} [{clean.low:+.3f}, {clean.high:+.3f}] (needs an interval that includes "
+                  f"zero or lies above it: {'yes' if kept else 'no'}): the rule "
+                  + ("**earns its place** on this fleet, as an option." if holds and kept
+                     else "**does not earn its place** on this fleet.")]  # fmt: skip
     return [*lines, ""]
 
 

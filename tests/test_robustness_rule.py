@@ -88,3 +88,21 @@ def test_a_cell_that_fails_is_reported_and_does_not_end_the_grid(robustness: Any
     assert (
         error is not None and error.startswith("RunDirError: ") and "is a file, not a run directory" in error
     )
+
+
+def test_the_pairs_page_judges_the_agreement_rule_by_the_plans_criterion(robustness: Any) -> None:
+    seeds, ruled = [0, 1, 2], robustness.RULED
+    planned = {("none", 0, ruled, True), ("flip", 1, ruled, True)}
+
+    def page(clean_rule: list[float], flip_rule: list[float]) -> str:
+        scores = {("none", 0, "mean", True): dict(enumerate([0.80, 0.70, 0.75])),
+                  ("flip", 1, "mean", True): dict(enumerate([0.50, 0.55, 0.60])),
+                  ("none", 0, ruled, True): dict(enumerate(clean_rule)),
+                  ("flip", 1, ruled, True): dict(enumerate(flip_rule))}  # fmt: skip
+        return "\n".join(robustness.agreement_pairs(scores, seeds, 0.75, planned, {}))
+
+    assert "keeps 0.907 × clean (needs ≥ 0.9: yes)" in page([0.80, 0.70, 0.76], [0.68, 0.68, 0.68])
+    assert "the rule **earns its place** on this fleet" in page([0.80, 0.70, 0.76], [0.68, 0.68, 0.68])
+    assert "(needs ≥ 0.9: no)" in page([0.80, 0.70, 0.76], [0.60, 0.68, 0.68])
+    lower = page([0.70, 0.60, 0.66], [0.68, 0.68, 0.68])  # the rule costs the clean fleet 0.1 on every seed
+    assert "lies above it: no" in lower and "**does not earn its place**" in lower
