@@ -72,18 +72,24 @@ CUTS = {
 }
 """What each Meta-World page says of the cells it does not have."""
 TIES = (
-    "**Why wrong actions are a tie.** Robot 1's tasks, push and pick-place, have one other holder each",
-    "(robots 0 and 2). A robot that trains honestly on negated actions sends an update that disagrees",
-    "with the other holder on those tasks alone, and the three robots that do not hold them have",
-    "nothing to say about them. One against one, the server cannot",
-    "tell which holder is right without a reference of its own (held-out demonstrations, or a third",
-    "holder): on those tasks' weights a majority rule or a median sees a tie (an argument, not a",
-    "measurement). A sign flip is different in kind: it negates the robot's whole change, the part it",
-    "shares with every robot included, which a direction screen can see",
-    "(`docs/results/robustness-direction.md`). An observation out of all scale no longer reaches the",
-    "server at all: robot 1 leaves the episode that holds it out of its own training (the robots'",
-    "episode screen, `docs/data.md`, a default since 2026-12-24; the outlier row ran with it, and the",
-    "row before it, 0.653 or 0.84 x clean, is in `docs/robustness-plan.md`).",
+    "**Why wrong actions are a tie for the median rules.** Robot 1's tasks, push and pick-place, have",
+    "one other holder each (robots 0 and 2). A robot that trains honestly on negated actions sends an",
+    "update that disagrees with the other holder on those tasks alone, and the three robots that do",
+    "not hold them have nothing to say about them. One against one, the server cannot tell which",
+    "holder is right without a reference of its own (held-out demonstrations, or a third holder): on",
+    "those tasks' weights a majority rule or a median sees a tie (an argument, not a measurement). A",
+    "sign flip is different in kind: it negates the robot's whole change, the part it shares with",
+    "every robot included, which a direction screen can see (`docs/results/robustness-direction.md`).",
+    "An observation out of all scale no longer reaches the server at all: robot 1 leaves the episode",
+    "that holds it out of its own training (the robots' episode screen, `docs/data.md`, a default",
+    "since 2026-12-24; the outlier row ran with it, and the row before it, 0.653 or 0.84 x clean, is",
+    "in `docs/robustness-plan.md`). The agreement rule (last section) does not take a median: it",
+    "refuses the robot whose changes run against the robots it moves with. Task by task wrong actions",
+    "are still a tie, but over the fleet they are not: robot 1 moves against both of its tasks' other",
+    "holders (robots 0 and 2), while each of those still moves with its own other neighbour (robot 4",
+    "shares reach with robot 0, robot 3 door-open with robot 2), so robot 1's mean is the lowest (an",
+    "argument from the ring of task pairs, not a measurement; what the rule refused is counted in its",
+    "table).",
 )
 """The pairs page's reading of its data attacks."""
 FLEET_OPTIONS = {
