@@ -142,6 +142,7 @@ def write_atomic(path: str | Path, write: Any) -> None:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    # the names unfinished_writes looks for
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
@@ -153,6 +154,13 @@ def write_atomic(path: str | Path, write: Any) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def unfinished_writes(path: str | Path) -> list[Path]:
+    """The temporary files :func:`write_atomic` left beside ``path`` when its process was killed
+    before the rename (a write that fails otherwise removes its own)."""
+    path = Path(path)
+    return sorted(path.parent.glob(f".{path.name}.*.tmp")) if path.parent.is_dir() else []
 
 
 def _umask() -> int:

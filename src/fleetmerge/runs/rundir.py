@@ -15,7 +15,7 @@ import torch
 
 import fleetmerge
 from fleetmerge.fleet.config import FleetConfig
-from fleetmerge.policies import write_json_atomic
+from fleetmerge.policies import unfinished_writes, write_json_atomic
 
 
 class RunDirError(ValueError):
@@ -108,7 +108,7 @@ def prepare_run_dir(out: Path, config: FleetConfig, resume: bool) -> None:
         )
         raise RunDirError(f"{out} exists and is not a fleetmerge run directory{hint}; choose another --out")
     out.mkdir(parents=True, exist_ok=True)
-    for leftover in _interrupted_start(out):  # the directory holds nothing else: no run
+    for leftover in unfinished_writes(config_path):  # the directory holds nothing else: no run
         leftover.unlink()
     write_json_atomic({"config": config.to_json(), "versions": versions()}, config_path)
 
@@ -122,16 +122,10 @@ def _refuse_a_file(out: Path) -> None:
         raise RunDirError(f"{out} is a file, not a run directory: choose another --out")
 
 
-def _interrupted_start(out: Path) -> list[Path]:
-    """The half-written ``config.json`` files that a start killed while writing it left in ``out``
-    (:func:`~fleetmerge.policies.policy.write_atomic`'s temporary names)."""
-    return sorted(out.glob(".config.json.*.tmp")) if out.is_dir() else []
-
-
 def _holds_anything(out: Path) -> bool:
     """Whether ``out`` is a directory with anything in it but its lock file and an interrupted
     start's half-written configuration."""
-    leftovers = set(_interrupted_start(out))
+    leftovers = set(unfinished_writes(out / "config.json"))
     return out.is_dir() and any(p.name != LOCK and p not in leftovers for p in out.iterdir())
 
 
