@@ -248,7 +248,7 @@ def page(args: argparse.Namespace) -> int:
             "`docs/bytes-plan.md`, 'The wrench half', written before any run of it; the codecs: "
             "`docs/compression.md`; MT10's half: `bytes.md`). Do not edit by hand.",
             "",
-            *wrench_section(args.wrench, out)[2:],
+            *wrench_section(args.wrench, out, heading=False),
         ]
         out.write_text("\n".join(lines))
         return 0
@@ -333,8 +333,9 @@ def wrench_rows(runs: list[dict[str, Any]], pooled: float) -> list[list[str]]:
     return rows
 
 
-def wrench_section(specs: list[str], out: Path) -> list[str]:
-    """The page's second fleet: the wrench over five tools, each codec against the issue's target."""
+def wrench_section(specs: list[str], out: Path, heading: bool = True) -> list[str]:
+    """The page's second fleet: the wrench over five tools, each codec against the issue's target
+    (``heading``: under a heading of its own, as a section of MT10's page)."""
     runs = [load(s, WRENCH_SCHEDULE) for s in specs]
     base = runs[0]
     if base["label"] != "none":
@@ -363,8 +364,7 @@ def wrench_section(specs: list[str], out: Path) -> list[str]:
     names = ", ".join("`" + r["name"] + "`" for r in runs)
     print(markdown_table(header, rows))
     return [
-        "## The wrench over five tools",
-        "",
+        *(["## The wrench over five tools", ""] if heading else []),
         f"Fleet: the wrench over five tools, one tool a robot, FedAvg at the `dart` recipe "
         f"(`{WRENCH_RECIPE}`; {WRENCH_SCHEDULE[0]} rounds × {WRENCH_SCHEDULE[1]} local steps, shared start), "
         f"each codec with error feedback on the robots and on the broadcast. Runs: {names}. "
