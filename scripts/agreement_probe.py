@@ -10,7 +10,9 @@ round's matrix of cosines between the changes the robots sent (``fleet.direction
 after the attack, before any screen) in ``<root>/<fleet>-<attack>-seed<seed>/cosines.json``. Nothing
 is screened by direction, so one run serves every memory: ``page`` replays the recorded cosines
 through the rule itself (``AgreementMemory`` and ``agreement_refusals``) at each candidate memory
-and counts the updates it would have refused, robot by robot. Runs are skipped when finished.
+and counts the updates it would have refused, robot by robot, under the ``agreement`` rule and under
+``holders`` (each robot judged only by the robots that hold one of its tasks; the tasks are read
+from the run's data). Runs are skipped when finished.
 The fleets: the grid's three (``scripts/robustness.py``) and MT10, ten robots of one task each, at
 10 x 120 and at its one-step FedAdam recipe.
 """
@@ -97,21 +99,35 @@ def probe(root: Path, fleet: str, attack: str, seed: int = SEED) -> Path:
     return path
 
 
-def replay(record: dict[str, Any], memory: float) -> dict[int, int]:
-    """Robot -> rounds in which the agreement rule at ``memory`` would have refused it."""
+def replay(
+    record: dict[str, Any], memory: float, holders: dict[int, frozenset[str]] | None = None
+) -> dict[int, int]:
+    """Robot -> rounds in which the agreement rule at ``memory`` would have refused it (with
+    ``holders``, the ``holders`` rule: each robot judged by the robots that share a task with it)."""
     import torch
 
-    from fleetmerge.fleet.direction import AgreementMemory, agreement_refusals
+    from fleetmerge.fleet.direction import AgreementMemory, agreement_refusals, task_peers
 
-    state = AgreementMemory(memory)
+    state = AgreementMemory(memory, holders=holders)
     refused: dict[int, int] = {}
     for row in record["rounds"]:
         robots = row["robots"]
         agree = state.remember(robots, torch.tensor(row["cosines"], dtype=torch.float64))
         if len(robots) >= 3:
-            for i, _ in agreement_refusals(agree)[1]:
+            peers = None if holders is None else task_peers(holders, robots)
+            for i, _ in agreement_refusals(agree, peers)[1]:
                 refused[robots[i]] = refused.get(robots[i], 0) + 1
     return refused
+
+
+def robot_tasks(root: Path, fleet: str, attack: str, seed: int = SEED) -> dict[int, frozenset[str]]:
+    """Robot -> the tasks of its data in a probe run (from the probe's dataset cache)."""
+    from fleetmerge.benchmarks.registry import make_benchmark
+    from fleetmerge.runs.rundir import read_run_config
+
+    config = read_run_config(run_dir(root, fleet, attack, seed))
+    data = make_benchmark(config).prepare(root / f"cache-{fleet}", seed)
+    return {d.robot: frozenset(d.tasks) for d in data.robots}
 
 
 def mean_cosines(record: dict[str, Any]) -> dict[int, tuple[tuple[int, float], tuple[int, float]]]:
@@ -146,7 +162,7 @@ def command_page(args: argparse.Namespace) -> int:
     from fleetmerge.policies.policy import write_text_atomic
 
     header = ["fleet", "attack", "rounds judged", "score", *(f"refused at β = {m:g}" for m in MEMORIES)]
-    body = []
+    body, scoped = [], []
     for fleet in FLEETS:
         for attack in ATTACKS[fleet]:
             path = run_dir(args.root, fleet, attack) / "cosines.json"
@@ -154,12 +170,13 @@ def command_page(args: argparse.Namespace) -> int:
                 body.append([fleet, attack, "(not run)", "–", *("–" for _ in MEMORIES)])
                 continue
             record = json.loads(path.read_text())
-            cells = []
-            for memory in MEMORIES:
-                refused = replay(record, memory)
-                cells.append(", ".join(f"{i}: {n}" for i, n in sorted(refused.items())) or "none")
-            body.append([fleet, attack, str(len(record["rounds"])), f"{record['score']:.3f}", *cells])
+            holders = robot_tasks(args.root, fleet, attack)
+            first = [fleet, attack, str(len(record["rounds"])), f"{record['score']:.3f}"]
+            body.append([*first, *(_cell(replay(record, memory)) for memory in MEMORIES)])
+            scoped.append([*first, *(_cell(replay(record, memory, holders)) for memory in MEMORIES)])
     print(plain_table(header, body))
+    print("\nthe holders rule:")
+    print(plain_table(header, scoped))
     if args.out is None:
         return 0
     command = f"python scripts/agreement_probe.py page --root ROOT --out {args.out}"
@@ -180,6 +197,16 @@ def command_page(args: argparse.Namespace) -> int:
         "",
         markdown_table(header, body),
         "",
+        "## The holders rule",
+        "",
+        "The same rounds replayed through the `holders` rule (`--direction-rule holders`, added "
+        "2026-12-25 after the agreement rule's grid, `docs/robustness-plan.md`, 'The holders rule'): "
+        "each robot judged only by the robots whose data holds one of its tasks, and only when two or "
+        "more of them are kept; a robot whose tasks no other robot holds is not judged. The tasks are "
+        "read from each run's data.",
+        "",
+        markdown_table(header, scoped),
+        "",
         "## How the clean fleets' robots move together",
         "",
         "Each robot's highest and lowest mean cosine with another robot's change over the rounds judged "
@@ -199,6 +226,10 @@ def command_page(args: argparse.Namespace) -> int:
     write_text_atomic("\n".join(lines), args.out)
     print(args.out)
     return 0
+
+
+def _cell(refused: dict[int, int]) -> str:
+    return ", ".join(f"{i}: {n}" for i, n in sorted(refused.items())) or "none"
 
 
 def main() -> int:

@@ -1113,8 +1113,9 @@ RULED = "mean + agreement"
 
 
 def column(cell: dict[str, Any]) -> str:
-    """The page's column of a cell: its aggregator, or :data:`RULED` under the agreement rule."""
-    return RULED if cell.get("rule") == "agreement" else cell["aggregate"]
+    """The page's column of a cell: its aggregator, or :data:`RULED` under the agreement rule (the
+    holders rule's cells are `scripts/holders_grid.py`'s, in their own column should they share a root)."""
+    return {"agreement": RULED, "holders": "mean + holders"}.get(cell.get("rule", ""), cell["aggregate"])
 
 
 def agreement_pairs(scores: dict[tuple[str, int, str, bool], dict[int, float]], seeds: list[int], base: float,

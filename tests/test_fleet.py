@@ -366,7 +366,7 @@ def test_what_a_bad_robot_sends_is_refused_by_default_and_the_honest_robots_merg
     assert summary["methods"]["fedavg"]["per_task"] == clean["methods"]["fedavg"]["per_task"]
 
 
-@pytest.mark.parametrize("rule", ["median", "agreement"])
+@pytest.mark.parametrize("rule", ["median", "agreement", "holders"])
 def test_the_direction_memory_refuses_a_flipping_robot_and_an_interrupted_run_resumes_it(
     rule: str, cache: Path, tmp_path: Path
 ) -> None:
@@ -409,7 +409,8 @@ def test_the_direction_memory_refuses_a_flipping_robot_and_an_interrupted_run_re
     again = [json.loads(line) for line in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
     assert [r["screen/min_cosine"] for r in rows] == [r["screen/min_cosine"] for r in again]
     assert [r["rejected"] for r in rows] == [r["rejected"] for r in again]
-    if rule == "agreement":  # robot 1 flips from round 1 on: refused in every round it flipped
+    if rule != "median":  # robot 1 flips from round 1 on: refused in every round it flipped
+        # (digits robots share most digits: under holders every robot judges the others)
         assert [[x["robot"] for x in r["rejected"]] for r in rows] == [[], [1], [1], [1], [1], [1]]
     # the memory is what the screen judged (a run without it sees other cosines), and only the last
     # two rounds' memories are kept (the unit test of fleet.direction.DirectionMemory holds what it refuses)

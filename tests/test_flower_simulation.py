@@ -146,6 +146,25 @@ def test_flower_simulate_with_int8_updates_matches_fleetmerge_run_and_measures_i
             assert mine[f"comm/bytes_{way}"] < row[f"comm/bytes_{way}"] < 1.15 * mine[f"comm/bytes_{way}"]
 
 
+@pytest.mark.slow
+def test_flower_simulate_judges_by_the_holders_rule_as_fleetmerge_run_does(tmp_path: Path) -> None:
+    """``--direction-rule holders`` on Flower: the server takes each robot's tasks from the fleet's
+    data and its memory judges every round as the in-process loop's (the same closest calls)."""
+    common = ["--benchmark", "digits", "--preset", "smoke", "--robots", "3", "--rounds", "3", "--local-steps", "2",
+              "--seeds", "0,", "--methods", "fedavg", "--device", "cpu", "--cache", str(tmp_path / "cache"),
+              "--direction-screen", "--direction-rule", "holders", "--direction-memory", "0.9"]  # fmt: skip
+    assert main(["flower", "simulate", *common, "--out", str(tmp_path / "flower")]) == 0
+    assert main(["run", *common, "--out", str(tmp_path / "inproc")]) == 0
+    rows = [json.loads(line) for line in (tmp_path / "flower" / "metrics.jsonl").read_text().splitlines()]
+    ours = [json.loads(line) for line in (tmp_path / "inproc" / "metrics.jsonl").read_text().splitlines()]
+    closest = [row["screen/min_cosine"] for row in rows]
+    assert all(c is not None for c in closest[1:])  # every robot shares digits with the others: judged
+    assert closest == pytest.approx([mine["screen/min_cosine"] for mine in ours], abs=1e-6)
+    merged = RunStore(tmp_path / "flower").params("seed_0/fedavg/round_0002")
+    local = RunStore(tmp_path / "inproc").params("seed_0/fedavg/round_0002")
+    assert max(float((merged[k] - local[k]).abs().max()) for k in local) < 1e-5
+
+
 def test_robot_resources_ray_cannot_give_are_refused_before_the_run_directory(tmp_path: Path) -> None:
     import torch
 

@@ -426,6 +426,24 @@ def test_the_agreement_rule_reaches_the_strategy_and_judges_the_robots_by_each_o
     assert record["screen/min_cosine"] < 0
 
 
+def test_the_holders_rule_on_flower_takes_each_robots_tasks_from_the_fleets_data(tmp_path: Path) -> None:
+    """The server's ``holders`` judges: the tasks of each robot's data where the data is here, and
+    what each node reported where the robots hold their own files (one reported task each here)."""
+    from fleetmerge.benchmarks.hdf5 import HDF5Fleet
+    from fleetmerge.benchmarks.presets import resolve_config
+    from fleetmerge.benchmarks.registry import make_benchmark
+    from fleetmerge.flower.server_app import RobotInfo, robot_tasks
+    from fleetmerge.flower.settings import FlowerSettings
+
+    config = resolve_config("digits", "smoke", {"device": "cpu"})
+    settings = FlowerSettings(config, 0, "fedavg", str(tmp_path / "run"), str(tmp_path / "cache"))
+    benchmark = make_benchmark(config)
+    data = benchmark.prepare(tmp_path / "cache", 0)
+    assert robot_tasks(benchmark, {}, settings) == {d.robot: frozenset(d.tasks) for d in data.robots}
+    infos = {0: RobotInfo(3, 2, ("lift",), 10), 1: RobotInfo(3, 2, ("can",), 10)}
+    assert robot_tasks(HDF5Fleet(robots=2), infos, settings) == {0: {"lift"}, 1: {"can"}}
+
+
 def test_the_round_record_holds_the_robots_own_seconds_apart_from_the_round(core: RecurrentCore) -> None:
     strategy, anchor = _strategy(core), _anchor(core)
     sent = _round(strategy, anchor)

@@ -328,6 +328,70 @@ def test_the_agreement_rule_refuses_an_honest_robot_unlike_every_other_so_it_is_
     assert all([x.robot for x in s.rejected] == [0] for s in judged[3:])
 
 
+RING = {i: frozenset({f"task_{i}", f"task_{(i + 1) % 5}"}) for i in range(5)}
+"""The pairs fleet's tasks: robot i holds tasks i and i + 1 of five."""
+
+
+def test_the_holders_rule_judges_each_robot_by_the_robots_that_hold_its_tasks() -> None:
+    """``--direction-rule holders``: on the pairs fleet the flipped robot is refused by the two
+    robots that share its tasks, every round, and no honest robot ever is. The reason names the
+    judges. Two flipped robots (1 and 3, every task keeping an honest holder) are both refused in
+    most rounds, but not all: robot 2's only judges are the two flippers, so its mean is as low as
+    theirs, and when worst-first refuses it first, the flippers are left with one judge each and
+    go unjudged (2 of these 35 rounds; the agreement rule, judging by every robot, does not)."""
+    from fleetmerge.fleet.direction import AgreementMemory
+
+    spec, anchor, rounds = _shared_task_rounds(40)
+    memory = AgreementMemory(0.9, holders=RING)
+    judged = [screen_updates(spec, anchor, u, direction=True, memory=memory) for u in rounds]
+    assert all([x.robot for x in s.rejected] == [1] for s in judged[3:])
+    assert not any(x.robot != 1 for s in judged for x in s.rejected)
+    assert "point away from those of the robots that hold its tasks" in judged[-1].rejected[0].reason
+    assert "with the 2 of them kept" in judged[-1].rejected[0].reason
+    spec, start, honest = _shared_task_rounds(40, flipped=())
+    clean = AgreementMemory(0.9, holders=RING)
+    assert not any(screen_updates(spec, start, u, direction=True, memory=clean).rejected for u in honest)
+    spec, start, two = _shared_task_rounds(40, flipped=(1, 3))
+    pair = AgreementMemory(0.9, holders=RING)
+    screened = [screen_updates(spec, start, u, direction=True, memory=pair) for u in two]
+    late = [sorted(x.robot for x in s.rejected) for s in screened[5:]]
+    assert sum(refused == [1, 3] for refused in late) == 33
+    assert all(refused in ([1, 3], [0, 2], [2, 4]) for refused in late)  # robot 2 first, then a neighbour
+
+
+def test_the_holders_rule_leaves_a_robot_whose_tasks_no_other_holds_unjudged() -> None:
+    """What the agreement rule refuses (an honest robot whose own task pulls against every other's,
+    the test above) the holders rule does not judge: robot 0 holds a task no other robot holds. A
+    fleet where every robot holds its own task (MT10, the five-task fleet, the wrench) has no robot
+    to judge, so the screen there keeps every update, and says it judged none."""
+    from fleetmerge.fleet.direction import AgreementMemory, agreement_refusals
+
+    spec, anchor, rounds = _shared_task_rounds(20, flipped=(), loner=True)
+    apart = {0: frozenset({"reach"})} | {
+        i: frozenset({f"task_{i}", f"task_{i % 4 + 1}"}) for i in range(1, 5)
+    }
+    memory = AgreementMemory(0.9, holders=apart)
+    assert not any(screen_updates(spec, anchor, u, direction=True, memory=memory).rejected for u in rounds)
+    spec, anchor, rounds = _shared_task_rounds(20)  # robot 1 flips, but no robot shares a task
+    alone = AgreementMemory(0.9, holders={i: frozenset({f"task_{i}"}) for i in range(5)})
+    judged = [screen_updates(spec, anchor, u, direction=True, memory=alone) for u in rounds]
+    assert not any(s.rejected for s in judged) and all(s.min_cosine is None for s in judged)
+    agree = torch.full((3, 3), -0.5, dtype=torch.float64)
+    assert agreement_refusals(agree, torch.zeros(3, 3, dtype=torch.bool)) == ([0, 1, 2], [], None)
+
+
+def test_the_holders_rule_needs_a_fleet_that_says_which_robot_holds_which_task(tmp_path: Path) -> None:
+    from fleetmerge.fleet.direction import AgreementMemory
+    from fleetmerge.fleet.rounds import direction_memory
+    from fleetmerge.fleet.store import RunStore
+
+    config = resolve_config("digits", "smoke", {"direction_screen": True, "direction_rule": "holders"})
+    with pytest.raises(ValueError, match="does not say which robot holds which task"):
+        direction_memory(config, RunStore(tmp_path), lambda r: f"d_{r}", 0)
+    memory = direction_memory(config, RunStore(tmp_path), lambda r: f"d_{r}", 0, lambda: RING)
+    assert isinstance(memory, AgreementMemory) and memory.holders == RING
+
+
 def test_the_pairwise_cosines_are_those_of_the_flattened_changes() -> None:
     from fleetmerge.fleet.direction import change_cosines
 
@@ -349,6 +413,8 @@ def test_the_direction_rule_is_a_run_setting_that_needs_the_direction_screen() -
 
     with pytest.raises(ValueError, match="give --direction-screen too"):
         resolve_config("digits", "smoke", {"direction_rule": "agreement"})
+    with pytest.raises(ValueError, match="give --direction-screen too"):
+        resolve_config("digits", "smoke", {"direction_rule": "holders"})
     with pytest.raises(ValueError, match="unknown direction rule 'majority'"):
         resolve_config("digits", "smoke", {"direction_rule": "majority", "direction_screen": True})
     argv = ["run", "--benchmark", "digits", "--preset", "smoke", "--direction-screen", "--direction-rule",

@@ -54,11 +54,13 @@ def add_server_options(server: argparse._ArgumentGroup) -> None:
     )
     server.add_argument(
         "--direction-rule",
-        choices=["median", "agreement"],
+        choices=["median", "agreement", "holders"],
         help="with --direction-screen: median (default) judges each change against the round's median "
         "change; agreement has the robots judge each other (the running mean cosine of every pair's "
         "changes, with --direction-memory as its BETA; a robot refused while its mean with the others "
-        "is negative), for fleets whose robots share tasks (docs/fleet.md, 'Bad updates')",
+        "is negative), for fleets whose robots share tasks; holders is agreement with each robot "
+        "judged only by the robots that hold one of its tasks, and not at all when fewer than two "
+        "do (docs/fleet.md, 'Bad updates')",
     )
     server.add_argument(
         "--server-opt",

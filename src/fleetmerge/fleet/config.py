@@ -59,7 +59,7 @@ seeds, never on reported ones (``docs/robustness-plan.md``, 'The update bound';
 its clean score with one robot of five sending random weights, above the farthest honest update
 seen on digits and Meta-World (1.13 and 1.10 x the round's median)."""
 
-DIRECTION_RULES = ("median", "agreement")
+DIRECTION_RULES = ("median", "agreement", "holders")
 """How the direction screen judges an update (``--direction-rule``; ``fleet.direction``)."""
 
 
@@ -289,7 +289,9 @@ class FleetConfig:
     """How the direction screen judges (``--direction-rule``): ``median``, the cosine of a robot's
     change (or running mean) with the round's median change; ``agreement``, the robots' running
     mean cosines with each other, a robot refused while its mean with the robots kept is negative
-    (``fleet.direction``). ``agreement`` needs the direction screen on."""
+    (``fleet.direction``); ``holders``, the agreement rule with each robot judged only by the
+    robots that hold one of its tasks (two or more of them; a robot whose tasks no other holds is
+    not judged). ``agreement`` and ``holders`` need the direction screen on."""
     compress: Compression = Compression()
     """How the rounds' updates and broadcasts travel (``--compress``; docs/compression.md; default
     float32 weights)."""

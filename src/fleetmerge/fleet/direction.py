@@ -13,9 +13,14 @@ Two rules (``--direction-rule``; the screen is off by default, ``--direction-scr
   highest mean cosine with another's one-step changes +0.44 to +0.50 on the pairs fleet,
   ``docs/results/robustness-agreement-probe.md``); a flipped one moves against exactly those, which
   no median of five robots of different tasks shows (``docs/robustness-plan.md``).
+- ``holders``: the agreement rule, each robot judged only by the robots that hold one of its tasks
+  (``AgreementMemory.holders``), and only when two or more of them are kept. A robot whose tasks
+  no other robot holds is not judged: its changes may point away from every other robot's
+  honestly (Meta-World's reach robot), and nothing in the fleet can tell that from a flip.
 
 What each measured, and where they fail, is in ``docs/robustness-plan.md``; a robot whose own task is
-unlike every other robot's may point away from all of them honestly, so neither rule is a default.
+unlike every other robot's may point away from all of them honestly, so neither ``median`` nor
+``agreement`` is a default.
 """
 
 from __future__ import annotations
@@ -118,6 +123,9 @@ class AgreementMemory:
     beta: float
     store: RunStore | None = None
     key: Callable[[int], str] | None = None
+    holders: Mapping[int, frozenset[str]] | None = None
+    """Robot -> its tasks, for the ``holders`` rule: a robot is judged only by those that share one
+    (a robot missing here shares none); ``None``: every robot judges every other (``agreement``)."""
     means: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 0, dtype=torch.float64))
     counts: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 0, dtype=torch.int64))
 
@@ -216,26 +224,37 @@ def change_cosines(anchor: Mapping[str, torch.Tensor], updates: Sequence[Update]
     return torch.where(scale > 0, gram / scale.clamp_min(1e-300), torch.zeros_like(gram))
 
 
-def agreement_refusals(agree: torch.Tensor) -> tuple[list[int], list[tuple[int, float]], float]:
-    """The agreement rule on a matrix of running mean cosines among three robots or more (indices
-    into it): robots refused one at a time, the one whose mean with the robots still kept is
-    lowest, while it is negative. A refused robot's cosines no longer count for the others, so the
-    honest robot that shares tasks with a flipped one is kept once the flipped one is refused.
-    Returns the kept indices, the refused ones with their means, and the closest call (the lowest
-    mean of the first pass)."""
+def agreement_refusals(
+    agree: torch.Tensor, peers: torch.Tensor | None = None
+) -> tuple[list[int], list[tuple[int, float]], float | None]:
+    """The agreement rule on a matrix of running mean cosines (indices into it): robots refused one
+    at a time, the one whose mean with the robots still kept that judge it is lowest, while it is
+    negative. A robot is judged by two kept robots or more: every other one, or with ``peers`` (a
+    boolean matrix: ``peers[i, j]``, robot ``j`` holds one of robot ``i``'s tasks) those that share
+    a task with it. A refused robot's cosines no longer count for the others, so the honest robot
+    that shares tasks with a flipped one is kept once the flipped one is refused. Returns the kept
+    indices, the refused ones with their means, and the closest call (the lowest mean of the first
+    pass; ``None`` when no robot could be judged)."""
     kept = list(range(len(agree)))
     refused: list[tuple[int, float]] = []
     closest: float | None = None
     while len(kept) >= 3:
         block = agree[kept][:, kept]
-        means = (block.sum(dim=1) - block.diagonal()) / (len(kept) - 1)
+        if peers is None:
+            means = (block.sum(dim=1) - block.diagonal()) / (len(kept) - 1)
+        else:
+            judge = peers[kept][:, kept] & ~torch.eye(len(kept), dtype=torch.bool)
+            judges = judge.sum(dim=1)
+            if not bool((judges >= 2).any()):
+                break
+            means = torch.where(judge, block, 0.0).sum(dim=1) / judges.clamp_min(1)
+            means = torch.where(judges >= 2, means, torch.inf)
         worst = int(means.argmin())
         low = float(means[worst])
         closest = low if closest is None else closest
         if low >= 0:
             break
         refused.append((kept.pop(worst), low))
-    assert closest is not None, "the agreement rule judges three robots or more"
     return kept, refused, closest
 
 
@@ -249,15 +268,30 @@ def _agreement_screen(
     agree = memory.remember([u.robot for u in updates], change_cosines(anchor, updates))
     if len(updates) < 3:
         return updates, [], None
-    kept, refused, closest = agreement_refusals(agree)
+    peers = None if memory.holders is None else task_peers(memory.holders, [u.robot for u in updates])
+    kept, refused, closest = agreement_refusals(agree, peers)
     others = len(updates) - 1
     away = []
-    for i, low in refused:
+    for n, (i, low) in enumerate(refused):
         robot = updates[i].robot
-        reason = (
-            f"robot {robot}: its changes point away from the other robots' (mean running cosine "
-            f"{low:.3f} with the {others} others kept)"
-        )
-        away.append((robot, reason))
+        if peers is None:
+            whom = f"the other robots' (mean running cosine {low:.3f} with the {others} others kept)"
+        else:  # those that judged it: the robots kept then, the ones refused after it too
+            judges = sum(bool(peers[i, j]) for j in [*kept, *(k for k, _ in refused[n + 1 :])])
+            whom = (
+                f"those of the robots that hold its tasks (mean running cosine {low:.3f} with the "
+                f"{judges} of them kept)"
+            )
+        away.append((robot, f"robot {robot}: its changes point away from {whom}"))
         others -= 1
     return [updates[i] for i in kept], away, closest
+
+
+def task_peers(holders: Mapping[int, frozenset[str]], robots: Sequence[int]) -> torch.Tensor:
+    """The ``holders`` rule's judges among ``robots``: ``[i, j]`` is true when robot ``robots[j]``
+    holds one of robot ``robots[i]``'s tasks (never on the diagonal)."""
+    tasks = [holders.get(r, frozenset()) for r in robots]
+    return torch.tensor(
+        [[a != b and bool(tasks[a] & tasks[b]) for b in range(len(robots))] for a in range(len(robots))],
+        dtype=torch.bool,
+    )

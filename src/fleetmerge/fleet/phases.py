@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -315,6 +315,9 @@ class BCRounds(Rounds[Fleet]):
 
     def starts_apart(self, r: int) -> bool:
         return self.apart(r)
+
+    def holders(self) -> Mapping[int, frozenset[str]]:
+        return {d.robot: frozenset(d.tasks) for d in self.fleet.data.robots}
 
     def robot_updates(self, r: int, chosen: list[int], global_params: Params) -> list[Update]:
         fleet, apart = self.fleet, self.apart(r)

@@ -123,6 +123,11 @@ class Rounds(Generic[F]):
         """What this fleet's round record adds (losses, returns, environment steps)."""
         return {}
 
+    def holders(self) -> Mapping[int, frozenset[str]] | None:
+        """Robot -> the tasks its data holds, for the direction screen's ``holders`` rule; ``None``
+        (the default): the fleet does not say."""
+        return None
+
     def probes(self) -> Mapping[int, Probe] | None:
         """Robot -> its probe (its own windows behind ``probe(params) -> Trace``) when the server's
         merge reads the robots' data in every round (the zip; activation matching's and RegMean's
@@ -195,7 +200,7 @@ def run_rounds(rounds: Rounds[Any]) -> tuple[Params, dict[str, Any]]:
     )
     server.resume(start_round)
     memory = direction_memory(
-        cfg, fleet.store, lambda r: fleet.key(method, f"direction_{r:04d}"), start_round
+        cfg, fleet.store, lambda r: fleet.key(method, f"direction_{r:04d}"), start_round, rounds.holders
     )
     channel = open_channel(fleet, method, start_round)
     for r in range(start_round, cfg.rounds):
@@ -253,13 +258,24 @@ def warn_bounded(method: str, records: Sequence[Mapping[str, Any]]) -> dict[str,
 
 
 def direction_memory(
-    cfg: FleetConfig, store: RunStore, key: Callable[[int], str], start_round: int
+    cfg: FleetConfig,
+    store: RunStore,
+    key: Callable[[int], str],
+    start_round: int,
+    holders: Callable[[], Mapping[int, frozenset[str]] | None] = lambda: None,
 ) -> ScreenMemory | None:
-    """The direction screen's memory of a run (``--direction-memory``; the agreement rule's always),
-    after round ``start_round - 1`` when resuming; ``None`` without one."""
+    """The direction screen's memory of a run (``--direction-memory``; the agreement rules' always),
+    after round ``start_round - 1`` when resuming; ``None`` without one. ``holders`` gives each
+    robot's tasks, which the ``holders`` rule judges by (a fleet that cannot say is refused)."""
     memory: ScreenMemory
-    if cfg.direction_screen and cfg.direction_rule == "agreement":
-        memory = AgreementMemory(cfg.direction_memory, store, key)
+    if cfg.direction_screen and cfg.direction_rule in ("agreement", "holders"):
+        tasks = holders() if cfg.direction_rule == "holders" else None
+        if cfg.direction_rule == "holders" and tasks is None:
+            raise ValueError(
+                "--direction-rule holders judges each robot by the robots that hold its tasks, and "
+                "this fleet does not say which robot holds which task: use --direction-rule agreement"
+            )
+        memory = AgreementMemory(cfg.direction_memory, store, key, tasks)
     elif cfg.direction_memory:
         memory = DirectionMemory(cfg.direction_memory, store, key)
     else:

@@ -271,6 +271,19 @@ def fleet_on_nodes(
     return benchmark.joined(tuple(saved["widths"]), saved["tasks"])
 
 
+def robot_tasks(
+    benchmark: Benchmark, infos: dict[int, RobotInfo], settings: FlowerSettings
+) -> dict[int, frozenset[str]]:
+    """Robot -> its tasks, for the direction screen's ``holders`` rule: as its node reported them
+    for a fleet whose robots hold their files, else as the fleet's data here says."""
+    from fleetmerge.benchmarks.hdf5 import HDF5Fleet
+
+    if isinstance(benchmark, HDF5Fleet) and benchmark.on_robots:
+        return {robot: frozenset(info.tasks) for robot, info in infos.items()}
+    data = benchmark.prepare(Path(settings.cache), settings.seed)
+    return {d.robot: frozenset(d.tasks) for d in data.robots}
+
+
 def fleet_reported(store: RunStore, settings: FlowerSettings) -> dict[str, Any] | None:
     """What the nodes of a fleet on the robots reported: ``widths``, ``tasks`` and
     ``pooling_bytes`` (``None``: the fleet's data is here)."""
@@ -429,8 +442,9 @@ def run_server(grid: Grid, settings: FlowerSettings) -> tuple[dict[str, Any], Be
     )
     server.resume(len(done))
     memory = direction_memory(
-        cfg, store, lambda r: settings.key(settings.method, f"direction_{r:04d}"), len(done)
-    )
+        cfg, store, lambda r: settings.key(settings.method, f"direction_{r:04d}"), len(done),
+        lambda: robot_tasks(benchmark, infos, settings),
+    )  # fmt: skip
     base = FleetMergeStrategy(
         RecurrentCore(benchmark.policy_config()).permutation_spec(), round_cfg, seed=settings.seed,
         num_robots=cfg.robots, fraction=cfg.fraction, robot_of_node=robot_of_node, normalizers=norms,

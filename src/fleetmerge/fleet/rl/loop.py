@@ -15,7 +15,7 @@ Meta-World's success rate. Every method also reports the mean return (``return_m
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -221,6 +221,9 @@ class RLRounds(Rounds[RLFleet]):
             )
             for i in chosen
         ]
+
+    def holders(self) -> Mapping[int, frozenset[str]]:
+        return {i: frozenset({task}) for i, task in enumerate(self.fleet.tasks)}
 
     def describe(self, updates: list[Update]) -> dict[str, Any]:
         record: dict[str, Any] = {"env_steps": int(sum(u.metrics.get("train/env_steps", 0) for u in updates))}
