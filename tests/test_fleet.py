@@ -521,3 +521,22 @@ def test_a_run_keeps_the_weights_of_its_last_and_evaluated_rounds_only(cache: Pa
 
     with pytest.raises(ValueError, match="was not kept.*--eval-every"):
         RunStore(tmp_path / "run").params("seed_0/fedavg/round_0002")
+
+
+def test_barrier_points_zero_runs_no_barriers_and_one_point_is_refused(cache: Path, tmp_path: Path) -> None:
+    """A seed's barriers score episodes at every point of a path (half an hour a seed on the wrench);
+    ``--barrier-points 0`` leaves them out, and says so by their absence, not by an empty curve."""
+    from fleetmerge.cli.main import build_parser
+    from fleetmerge.cli.options import config_from_args
+
+    config = _config(methods=("local", "oneshot_fedavg"), barrier_points=0)
+    summary = run_fleet(config, make_benchmark(config), tmp_path / "run", cache_dir=cache)
+    assert not any(summary["barriers"].values())
+    assert not (tmp_path / "run" / "state" / "seed_0" / "barriers").exists()
+    assert "oneshot_fedavg" in summary["methods"]
+    with pytest.raises(ValueError, match=r"--barrier-points is 0 \(no barriers\) or .* at least 2; got 1"):
+        _config(barrier_points=1)
+    args = build_parser().parse_args(
+        ["run", "--benchmark", "digits", "--preset", "smoke", "--barrier-points", "0"]
+    )
+    assert config_from_args(args).barrier_points == 0

@@ -132,6 +132,13 @@ def _rounds_of_merging(rounds: argparse._ArgumentGroup) -> None:
         "--eval-every", type=int, help="evaluate the global policy every N rounds, and at the end"
     )
     rounds.add_argument(
+        "--barrier-points",
+        type=int,
+        help="points on the linear path between two robots' local policies for the loss and score "
+        "barriers (default: the preset's; 0: no barriers, which on a simulated fleet saves scoring "
+        "episodes at every point)",
+    )
+    rounds.add_argument(
         "--finetune-steps",
         type=int,
         help="after the last merge, each robot fine-tunes the merged policy this many steps on its own "
@@ -275,6 +282,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         "rounds_after_merge": getattr(args, "rounds_after_merge", None),
         "joint_steps": getattr(args, "joint_steps", None),
         "eval_every": getattr(args, "eval_every", None),
+        "barrier_points": getattr(args, "barrier_points", None),
         "round_align_steps": getattr(args, "round_align_steps", None),
         "align_on_robot": _align_on_robot(getattr(args, "align_objective", None)),
         "device": args.device,

@@ -298,7 +298,9 @@ class FleetConfig:
     eval_every: int = 5
     """Evaluate the global model of iterative methods every this many rounds (and at the end)."""
     barrier_points: int = 11
-    """Points on the linear path for loss barriers (score barriers use half as many)."""
+    """Points on the linear path for loss barriers (score barriers use half as many); 0
+    (``--barrier-points 0``): no barriers. A score barrier runs the policy's episodes at every point
+    (on the wrench about half an hour of a loaded core per seed)."""
     options: Mapping[str, Any] = field(default_factory=dict)
     """Benchmark-specific settings (e.g. ``alpha`` for digits, ``spread`` for linear)."""
     device: str = "auto"
@@ -365,6 +367,11 @@ class FleetConfig:
         self._check_screens()
         if self.eval_every < 1:
             raise ValueError(f"eval_every must be >= 1, got {self.eval_every}")
+        if self.barrier_points == 1 or self.barrier_points < 0:
+            raise ValueError(
+                f"--barrier-points is 0 (no barriers) or the points on the path, at least 2; got "
+                f"{self.barrier_points}"
+            )
         if not self.seeds:
             raise ValueError("at least one seed is needed")
         twice = sorted({s for s in self.seeds if list(self.seeds).count(s) > 1})

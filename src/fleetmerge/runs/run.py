@@ -96,7 +96,7 @@ def run_seed(fleet: Fleet) -> tuple[list[dict[str, Any]], list[dict[str, Any]], 
     results, locals_, merged = done.results, done.locals_, done.merged
     save_final_policies(fleet, results, locals_, merged)
     barriers: dict[str, Any] = {}
-    if len(locals_) >= 2:
+    if len(locals_) >= 2 and fleet.config.barrier_points:
         barriers = fleet.store.computed(
             fleet.key("barriers", "result"), lambda: fleet_barriers(fleet, locals_, merged)
         )
