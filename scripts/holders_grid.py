@@ -18,7 +18,6 @@ cell as a share of the clean fleet with the defaults, and the plan's verdict.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -70,10 +69,7 @@ def command_run(args: argparse.Namespace) -> int:
 def read_cells(root: Path) -> dict[tuple[str, bool], dict[int, tuple[float, int]]]:
     """(attack, under the rule) -> seed -> (score, updates refused over the run's rounds)."""
     out: dict[tuple[str, bool], dict[int, tuple[float, int]]] = {}
-    for attack_file in sorted(root.glob("*/*/seed_*/attack.json")):
-        cell = json.loads(attack_file.read_text())
-        summary = json.loads((attack_file.parent / "summary.json").read_text())
-        rows = [json.loads(x) for x in (attack_file.parent / "metrics.jsonl").read_text().splitlines() if x]
+    for _, cell, summary, rows in robustness.finished_cells(root):
         refused = sum(len(row.get("rejected", [])) for row in rows)
         score = float(summary["methods"]["fedavg"]["score_mean"])
         out.setdefault((cell["attack"], cell.get("rule") == "holders"), {})[cell["seed"]] = (score, refused)

@@ -953,6 +953,21 @@ def command_validate_page(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------------------- the page
 
 
+Cell = tuple[Path, dict[str, Any], dict[str, Any], list[dict[str, Any]]]
+"""A finished cell: its run directory, ``attack.json``, ``summary.json`` and rounds' metric rows."""
+
+
+def finished_cells(root: Path) -> list[Cell]:
+    """Every finished cell under ``root`` (a cell writes ``attack.json`` last, once its run is done)."""
+    out = []
+    for attack_file in sorted(root.glob("*/*/seed_*/attack.json")):
+        run = attack_file.parent
+        rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x]
+        summary = json.loads((run / "summary.json").read_text())
+        out.append((run, json.loads(attack_file.read_text()), summary, rows))
+    return out
+
+
 def command_page(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -963,17 +978,14 @@ def command_page(args: argparse.Namespace) -> int:
     bounded: dict[tuple[str, int, str, bool], int] = {}
     honest: list[float] = []
     walls = []
-    for attack_file in sorted(args.root.glob("*/*/seed_*/attack.json")):
-        cell = json.loads(attack_file.read_text())
-        summary = json.loads((attack_file.parent / "summary.json").read_text())
+    for run, cell, summary, rows in finished_cells(args.root):
         key = (cell["attack"], cell["bad"], column(cell), cell["screen"])
         scores.setdefault(key, {})[cell["seed"]] = float(summary["methods"]["fedavg"]["score_mean"])
         walls.append(float(summary.get("wall_s_total", 0.0)))
-        rows = [json.loads(x) for x in (attack_file.parent / "metrics.jsonl").read_text().splitlines() if x]
         refused[key] = refused.get(key, 0) + sum(len(row.get("rejected", [])) for row in rows)
         bounded[key] = bounded.get(key, 0) + sum(len(row.get("bounded", [])) for row in rows)
         if cell["attack"] == "none":
-            honest += _max_ratios(attack_file.parent)
+            honest += _max_ratios(run)
     clean = scores.get(("none", 0, "mean", True), {})
     if not clean:
         raise SystemExit(f"{args.root} has no finished clean cell (none-0/mean-screened)")

@@ -240,7 +240,7 @@ def agreement_refusals(
     closest: float | None = None
     while len(kept) >= 3:
         block = agree[kept][:, kept]
-        if peers is None:
+        if peers is None:  # every other robot judges: the arithmetic the agreement rule's results had
             means = (block.sum(dim=1) - block.diagonal()) / (len(kept) - 1)
         else:
             judge = peers[kept][:, kept] & ~torch.eye(len(kept), dtype=torch.bool)
