@@ -9,13 +9,14 @@
     python scripts/merge_limits.py page --root /work/runs/limits --out docs/results/trained-apart-limits.md
 
 ``run`` takes ``fleetmerge run``'s fleet options and builds each seed's fleet as that run would,
-trains its local policies (stored under ``<root>/<name>/seed_<k>``, so a rerun reuses them), merges
-them once with each method exactly as a run's one-shot merge does (``fleet.phases.merge_apart``: the
-same probes and seeds), and, for every robot on 256 windows of its own data drawn apart from the
-merge's, gives every linear map's unreproduced share of its output variance, one layer and
-propagated (:mod:`fleetmerge.eval.layer_gap`). With RegMean among the methods, the *aligned average*
-(RegMean's alignment, the weights averaged) is measured too. No episode is played. ``page`` writes
-the tables and the plan's reading of each merge.
+trains its local policies (stored under ``<root>/<name>/state`` as a run directory's state, so a
+rerun reuses them and a run can start from them), merges them once with each method exactly as a
+run's one-shot merge does (``fleet.phases.merge_apart``: the same probes and seeds), and, for every
+robot on 256 windows of its own data drawn apart from the merge's, gives every linear map's
+unreproduced share of its output variance, one layer and propagated
+(:mod:`fleetmerge.eval.layer_gap`). With RegMean among the methods, the *aligned average* (RegMean's
+alignment, the weights averaged) is measured too. No episode is played. ``page`` writes the tables
+and the plan's reading of each merge.
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ def measure_seed(args: argparse.Namespace, seed: int) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     config = replace(config_from_args(args), seeds=(seed,))
-    store = RunStore(args.root / args.name / f"seed_{seed}")
+    store = RunStore(args.root / args.name)  # <name>/state laid out as a run directory's
     fleet = build_fleet(config, make_benchmark(config), seed, cache_dir=default_cache(), store=store,
                         device=torch.device("cpu"))  # fmt: skip
     locals_ = run_local(fleet)

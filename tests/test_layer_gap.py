@@ -84,6 +84,8 @@ def test_merge_limits_measures_a_digits_fleet_and_reads_it_by_the_plans_rule(
             "local,oneshot_fedavg,oneshot_regmean", "--root", str(tmp_path / "limits")]  # fmt: skip
     assert limits.main(args) == 0
     assert "seed 0: action error share fedavg" in capsys.readouterr().out
+    # the local policies are stored as a run directory's state, so a run can start from them
+    assert (tmp_path / "limits" / "tiny" / "state" / "seed_0" / "local" / "robot_0.safetensors").exists()
     assert limits.main(args) == 0  # a second run measures nothing again
     assert "1 seeds done, 0 to measure" in capsys.readouterr().out
     out = tmp_path / "page.md"
