@@ -17,7 +17,7 @@ ALIGNMENT_PAGE = "docs/results/alignment.md"
 """The page that measures where alignment pays (named where a run cannot show it)."""
 
 ALIGNERS = ("fleet_merge", "git_rebasin")
-PROBE_MERGERS = ("activation_match", "regmean", "zip_merge", "fleet_merge_regmean")
+PROBE_MERGERS = ("activation_match", "regmean", "zip_merge", "fleet_merge_regmean", "regmean_sequential")
 """The mergers that read each robot's data (opt-in): they count among the merges a run compares."""
 NAMES = {
     "fleet_merge": "FLEET-MERGE",
@@ -27,6 +27,7 @@ NAMES = {
     "regmean": "RegMean",
     "zip_merge": "the zip",
     "fleet_merge_regmean": "FLEET-MERGE + RegMean",
+    "regmean_sequential": "sequential RegMean",
 }
 
 

@@ -21,7 +21,7 @@ METHODS = (
 )
 """The methods a run compares by default: local-only, iterative merging, one-shot merging, pooled data."""
 
-PROBE_MERGERS = ("activation_match", "regmean", "fleet_merge_regmean", "zip_merge")
+PROBE_MERGERS = ("activation_match", "regmean", "fleet_merge_regmean", "zip_merge", "regmean_sequential")
 """Mergers that read each robot's data through a probe (``fleetmerge.merge.activations``); a fleet
 runs them as one merge of policies trained apart (``oneshot_activation_match``, ...)."""
 
@@ -29,6 +29,7 @@ ROUND_PROBE_MERGERS = ("activation_match", "regmean", "zip_merge")
 """Probe mergers that also merge a round's updates (not in the RL fleet). In a round of activation
 matching or RegMean each robot aligns its update to the broadcast on its own windows (and sends its
 Gram matrices for RegMean); the zip's steps run over the robots' probes in process only.
+``regmean_sequential`` is one-shot only (each of its steps is a round trip of its own).
 ``fleet_merge_regmean`` is one-shot only: in rounds its robots align their own updates, and the
 server would only average them."""
 

@@ -91,6 +91,9 @@ METHODS: Mapping[str, FleetMethod] = {
         grams=True,
     ),
     "zip_merge": FleetMethod("zip_merge", lambda context: {"probes": context.probes}, probes=True),
+    "regmean_sequential": FleetMethod(
+        "regmean_sequential", _probe_options, probes=True, reference_down=True, grams=True
+    ),
 }
 """Merge method name -> how a fleet runs it."""
 

@@ -32,6 +32,7 @@ if TYPE_CHECKING:
     from fleetmerge.merge.rebasin import git_rebasin
     from fleetmerge.merge.result import MergeInputError, MergeResult, check_models
     from fleetmerge.merge.robust import aligned_models, robust_average
+    from fleetmerge.merge.sequential import regmean_sequential
     from fleetmerge.merge.settings import AlignConfig
     from fleetmerge.merge.sinkhorn import SinkhornWarmStart, sinkhorn, sinkhorn_unrolled
     from fleetmerge.merge.zipping import zip_merge
@@ -49,6 +50,7 @@ HOMES = {
     "rebasin": ("git_rebasin",),
     "result": ("MergeInputError", "MergeResult", "check_models"),
     "robust": ("aligned_models", "robust_average"),
+    "sequential": ("regmean_sequential",),
     "settings": ("AlignConfig",),
     "sinkhorn": ("SinkhornWarmStart", "sinkhorn", "sinkhorn_unrolled"),
     "zipping": ("zip_merge",),
@@ -86,6 +88,7 @@ def __getattr__(name: str) -> Any:
             "regmean": __getattr__("regmean"),
             "fleet_merge_regmean": __getattr__("fleet_merge_regmean"),
             "zip_merge": __getattr__("zip_merge"),
+            "regmean_sequential": __getattr__("regmean_sequential"),
         }
     elif name == "Merger":
         value = Callable[..., __getattr__("MergeResult")]
@@ -126,6 +129,7 @@ __all__ = [
     "git_rebasin",
     "interpolate",
     "matching_objective",
+    "regmean_sequential",
     "robust_average",
     "sinkhorn",
     "sinkhorn_unrolled",
