@@ -128,7 +128,7 @@ def _aligned_perms(
             )
         matched = {name: match_units(theirs.units[name], mine.units[name], margin) for name in spec.sizes}
         perms.append({name: p for name, (p, _) in matched.items()})
-        scores.append(float(np.mean([c for _, c in matched.values()])))
+        scores.append(float(np.mean([c for _, c in matched.values()])) if matched else 1.0)  # none to match
     return perms, scores
 
 
