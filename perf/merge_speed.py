@@ -14,6 +14,8 @@ Part 1 merges N randomly initialised LSTM policies (``Linear(39→H)`` + tanh en
   synthetic batch; the probes' forward passes are inside the timed call;
 - ``zip_merge`` with its defaults (every robot's probe at each of the N - 1 steps) and
   ``zip_merge_partial`` (``within=True``, the partial slots), probed the same way;
+- ``regmean_sequential``: RegMean, then every map solved again on the merged policy's own inputs
+  (every robot's probe at each map's step), probed the same way;
 
 for N ∈ {2, 10, 50} and H ∈ {128, 256, 512}, each with its defaults (``AlignConfig()``, and the anchor
 mode ``fleet_merge`` picks by itself; both are recorded with the results). Only the merge call is timed.
@@ -88,9 +90,9 @@ FULL_NS, FULL_HS = (2, 10, 50), (128, 256, 512)
 QUICK_NS, QUICK_HS = (2, 10), (128,)
 METHODS = (
     "fedavg", "git_rebasin", "fleet_merge", "fleet_merge_data", "activation_match", "regmean", "zip_merge",
-    "zip_merge_partial",
+    "zip_merge_partial", "regmean_sequential",
 )  # fmt: skip
-PROBE_METHODS = ("activation_match", "regmean", "zip_merge", "zip_merge_partial")
+PROBE_METHODS = ("activation_match", "regmean", "zip_merge", "zip_merge_partial", "regmean_sequential")
 """Mergers that read each robot's data through a probe: timed with the probes (every robot's forward
 passes run here one after another; in a fleet each robot runs its own)."""
 TARGETS: dict[tuple[str, int, int], float] = {
@@ -341,13 +343,14 @@ def probe_fleet(
 
 def worker(method: str, n: int, hidden: int, threads: int, seed: int = 0) -> dict[str, Any]:
     """One measurement in this process: build the fleet, time the merge, read the peak RSS."""
-    from fleetmerge.merge import activation_match, regmean, zip_merge
+    from fleetmerge.merge import activation_match, regmean, regmean_sequential, zip_merge
 
     torch.set_num_threads(threads)
     if method in PROBE_METHODS:
         spec, models, probes = probe_fleet(n, hidden, seed)
         mergers = {"activation_match": activation_match, "regmean": regmean, "zip_merge": zip_merge,
-                   "zip_merge_partial": functools.partial(zip_merge, within=True)}  # fmt: skip
+                   "zip_merge_partial": functools.partial(zip_merge, within=True),
+                   "regmean_sequential": regmean_sequential}  # fmt: skip
         base = peak_rss_mb()
         start = time.perf_counter()
         result = mergers[method](spec, models, probes=probes)
