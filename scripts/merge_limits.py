@@ -36,6 +36,10 @@ COMPOUNDING = 2.0
 more than this many times the largest one-layer share of any map; by *interference within a layer*
 otherwise."""
 ALIGNED_AVERAGE = "aligned_average"
+RULED = ("fedavg", ALIGNED_AVERAGE, "regmean", "fleet_merge_regmean", "activation_match")
+"""The merges the plan's rule reads: each fits (or averages) every map on the robots' own inputs.
+``regmean_sequential`` fits each map to the merged policy's own inputs by design, so its one-layer
+share is not what it minimises; its action error is given without a reading."""
 
 
 def measure_seed(args: argparse.Namespace, seed: int) -> dict[str, Any]:
@@ -166,6 +170,10 @@ def _section(name: str, seeds: list[dict[str, Any]]) -> list[str]:
     lines += ["", "Read by the plan's rule (the head's propagated share is the action error):", ""]
     for merge in merges:
         limit, head, widest = reading(per[merge])
+        if merge not in RULED:
+            lines.append(f"- {merge}: action error {head:.3f} of the actions' variance (its maps are fitted "
+                         "to the merged policy's own inputs: the rule does not read it).")  # fmt: skip
+            continue
         lines.append(f"- {merge}: action error {head:.3f} of the actions' variance; the largest one-layer "
                      f"share {widest:.3f}; limited by **{limit}**.")  # fmt: skip
     return [*lines, ""]
@@ -195,8 +203,11 @@ def command_page(args: argparse.Namespace) -> int:
         "without alignment; the aligned average uses RegMean's alignment with the weights averaged. "
         f"The plan's rule: a merge is limited by *compounding* where its action error is more than "
         f"{COMPOUNDING:g} × the largest one-layer share of any map, by *interference within a layer* "
-        "otherwise. The scores of these merges are those of `docs/results/trained-apart.md`; no "
-        "episode is played here.",
+        "otherwise; it reads the merges that fit each map on the robots' own inputs, not "
+        "`regmean_sequential`, which fits each map to the merged policy's own inputs (added after the "
+        "plan, as the merge this measurement led to; `docs/trained-apart-plan.md`, 'Sequential RegMean'). "
+        "The scores of these merges are on `docs/results/trained-apart.md` and "
+        "`docs/results/trained-apart-sequential.md`; no episode is played here.",
         "",
     ]
     for name, seeds in runs.items():
