@@ -90,6 +90,9 @@ def test_moments_and_solve_of_one_map_are_least_squares_with_a_bias() -> None:
     # a large ridge keeps the map where it was
     kept = solve_map("m.weight", start, [moments], [1.0], ridge=1e6)
     assert float(kept["m.weight"].abs().max()) < 1e-3
+    # a map no robot's windows reach keeps its weights
+    empty = (torch.zeros(4, 4, dtype=torch.float64), torch.zeros(4, 2, dtype=torch.float64))
+    assert solve_map("m.weight", start, [empty], [1.0], ridge=1e-4) == {}
 
 
 def test_its_steps_are_counted_in_bytes_and_bad_settings_are_refused() -> None:

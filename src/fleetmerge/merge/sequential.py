@@ -80,7 +80,10 @@ def solve_map(
     now = current[key].detach().cpu().double()
     if bias is not None:
         now = torch.cat([now, current[bias].detach().cpu().double()[:, None]], dim=1)
-    lam = ridge * float(torch.diagonal(lhs).mean())
+    scale = float(torch.diagonal(lhs).mean())
+    if scale == 0.0:  # no robot's windows reach this map: it keeps its weights
+        return {}
+    lam = ridge * scale
     eye = torch.eye(len(lhs), dtype=torch.float64)
     solved = torch.linalg.solve(lhs + lam * eye, rhs + lam * now.T).T
     width = current[key].shape[1]
