@@ -145,24 +145,52 @@ def _zip_seed(seed: int, root: Path) -> dict[str, float]:
     return scores
 
 
-def validate_zip(args: argparse.Namespace) -> int:
+@dataclass
+class _Choice:
+    """A validation's scores per seed, their means, and the candidate its rule chose."""
+
+    seeds: list[int]
+    per_seed: dict[int, dict[str, float]]
+    means: dict[str, float]
+    chosen: dict[str, Any]
+
+
+def _choose(
+    args: argparse.Namespace,
+    prefix: str,
+    candidates: tuple[dict[str, Any], ...],
+    name: Any,
+    measure: Any,
+    reference: str,
+    tie_order: Any,
+) -> _Choice:
+    """Every candidate scored on each validation seed (``measure(seed, root)``, stored under
+    ``root/<prefix>_scores_<seed>.json`` so a rerun reuses it), and the one with the best mean; a tie
+    within :data:`TIE` goes to the smallest ``tie_order(candidate)``."""
     seeds = [int(s) for s in args.seeds.split(",")]
     root = Path(args.root)
     root.mkdir(parents=True, exist_ok=True)
     per_seed = {}
     for seed in seeds:
-        path = root / f"zip_scores_{seed}.json"
+        path = root / f"{prefix}_scores_{seed}.json"
         scores = json.loads(path.read_text()) if path.exists() else {}
-        if any(_zip_name(o) not in scores for o in ZIP_CANDIDATES):
-            scores = _zip_seed(seed, root)
+        if any(name(o) not in scores for o in candidates):
+            scores = measure(seed, root)
             path.write_text(json.dumps(scores, indent=1))
         per_seed[seed] = scores
-    names = ["activation_match", *(_zip_name(o) for o in ZIP_CANDIDATES)]
+    names = [reference, *(name(o) for o in candidates)]
     means = {n: float(np.mean([per_seed[s][n] for s in seeds])) for n in names}
-    best = max(means[_zip_name(o)] for o in ZIP_CANDIDATES)
+    best = max(means[name(o)] for o in candidates)
+    chosen = min((o for o in candidates if means[name(o)] >= best - TIE), key=tie_order)
+    return _Choice(seeds, per_seed, means, chosen)
+
+
+def validate_zip(args: argparse.Namespace) -> int:
     # a tie goes to data=own (fewer bytes), then renormalise off, then within on
-    tied = [o for o in ZIP_CANDIDATES if means[_zip_name(o)] >= best - TIE]
-    chosen = min(tied, key=lambda o: (o["data"] != "own", o["renormalise"], not o["within"]))
+    choice = _choose(args, "zip", ZIP_CANDIDATES, _zip_name, _zip_seed, "activation_match",
+                     lambda o: (o["data"] != "own", o["renormalise"], not o["within"]))  # fmt: skip
+    seeds, per_seed, means, chosen = choice.seeds, choice.per_seed, choice.means, choice.chosen
+    names = ["activation_match", *(_zip_name(o) for o in ZIP_CANDIDATES)]
     lines = [
         "# The partial zip's settings, chosen on validation seeds (issue 28, item 3)",
         "",
@@ -205,23 +233,11 @@ def _sequential_seed(seed: int, root: Path) -> dict[str, float]:
 
 
 def validate_sequential(args: argparse.Namespace) -> int:
-    seeds = [int(s) for s in args.seeds.split(",")]
-    root = Path(args.root)
-    root.mkdir(parents=True, exist_ok=True)
-    per_seed = {}
-    for seed in seeds:
-        path = root / f"sequential_scores_{seed}.json"
-        scores = json.loads(path.read_text()) if path.exists() else {}
-        if any(_sequential_name(o) not in scores for o in SEQUENTIAL_CANDIDATES):
-            scores = _sequential_seed(seed, root)
-            path.write_text(json.dumps(scores, indent=1))
-        per_seed[seed] = scores
-    names = ["regmean", *(_sequential_name(o) for o in SEQUENTIAL_CANDIDATES)]
-    means = {n: float(np.mean([per_seed[s][n] for s in seeds])) for n in names}
-    best = max(means[_sequential_name(o)] for o in SEQUENTIAL_CANDIDATES)
     # a tie goes to fewer passes (fewer round trips), then to the smaller ridge (RegMean's own first)
-    tied = [o for o in SEQUENTIAL_CANDIDATES if means[_sequential_name(o)] >= best - TIE]
-    chosen = min(tied, key=lambda o: (o["passes"], o["ridge"]))
+    choice = _choose(args, "sequential", SEQUENTIAL_CANDIDATES, _sequential_name, _sequential_seed, "regmean",
+                     lambda o: (o["passes"], o["ridge"]))  # fmt: skip
+    seeds, per_seed, means, chosen = choice.seeds, choice.per_seed, choice.means, choice.chosen
+    names = ["regmean", *(_sequential_name(o) for o in SEQUENTIAL_CANDIDATES)]
     lines = [
         "# Sequential RegMean's settings, chosen on validation seeds (issue 28)",
         "",

@@ -39,3 +39,34 @@ def test_each_fleet_meets_or_misses_its_own_target(trained_apart: Any, tmp_path:
     assert "| `mt10` | merged / joint ≥ 0.5 | oneshot_regmean | 0.41 | no |" in rows
     assert "| `wrench` | merged ≥ 0.4 | oneshot_regmean | 0.39 | no |" in rows
     assert not any("mw-default` | merged / joint" in row for row in rows)
+
+
+def test_a_validation_scores_each_seed_once_and_breaks_a_tie_by_its_rule(
+    trained_apart: Any, tmp_path: Path
+) -> None:
+    import argparse
+
+    candidates = trained_apart.SEQUENTIAL_CANDIDATES
+    name = trained_apart._sequential_name
+    calls = []
+
+    def measure(seed: int, root: Path) -> dict[str, float]:
+        calls.append(seed)
+        # two passes score best by 0.003: a tie, which goes to one pass, then to the smaller ridge
+        scores = {name(o): 0.8 + (0.003 if o["passes"] == 2 else 0.0) for o in candidates}
+        return {"regmean": 0.7, **scores}
+
+    args = argparse.Namespace(seeds="100,101", root=str(tmp_path))
+    pick = lambda o: (o["passes"], o["ridge"])  # noqa: E731
+    choice = trained_apart._choose(args, "sequential", candidates, name, measure, "regmean", pick)
+    assert choice.chosen == {"ridge": 1e-4, "passes": 1} and calls == [100, 101]
+    assert choice.means["regmean"] == pytest.approx(0.7)
+    again = trained_apart._choose(args, "sequential", candidates, name, measure, "regmean", pick)
+    assert again.chosen == choice.chosen and calls == [100, 101]  # read back, not scored again
+
+    def clear(seed: int, root: Path) -> dict[str, float]:
+        return {"regmean": 0.7, **{name(o): 0.8 + (0.01 if o["passes"] == 2 else 0.0) for o in candidates}}
+
+    args = argparse.Namespace(seeds="100", root=str(tmp_path / "other"))
+    assert trained_apart._choose(args, "sequential", candidates, name, clear, "regmean", pick).chosen == {
+        "ridge": 1e-4, "passes": 2}  # fmt: skip
