@@ -82,7 +82,7 @@ def measure_seed(args: argparse.Namespace, seed: int) -> dict[str, Any]:
             layer_gaps(apply_permutation(fleet.spec, p, own), merged, probe)
             for own, p, probe in zip(locals_, perms, probes, strict=True)
         ]
-        keys = list(per_robot[0])
+        keys = [k for k in per_robot[0] if all(k in g for g in per_robot)]  # a flat map is not measured
         out["merges"][name] = {
             key: {
                 "one_layer": float(np.mean([g[key].one_layer for g in per_robot])),
@@ -108,6 +108,7 @@ def _seed_file(root: Path, name: str, seed: int) -> Path:
 
 def command_run(args: argparse.Namespace) -> int:
     from fleetmerge.cli.options import config_from_args
+    from fleetmerge.policies.policy import write_json_atomic
 
     config = config_from_args(args)
     oneshot_merges(config.methods)
@@ -117,10 +118,7 @@ def command_run(args: argparse.Namespace) -> int:
     print(f"{args.name}: {len(config.seeds) - len(todo)} seeds done, {len(todo)} to measure", flush=True)
     with ProcessPoolExecutor(max_workers=max(1, min(args.jobs, len(todo) or 1))) as pool:
         for seed, result in zip(todo, pool.map(measure_seed, [args] * len(todo), todo), strict=True):
-            path = _seed_file(args.root, args.name, seed)
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(result, indent=1))
-            tmp.replace(path)
+            write_json_atomic(result, _seed_file(args.root, args.name, seed))
             head = {n: m[list(m)[-1]]["propagated"] for n, m in result["merges"].items()}
             print(f"seed {seed}: action error share " + ", ".join(f"{n} {v:.3f}" for n, v in head.items()),
                   flush=True)  # fmt: skip

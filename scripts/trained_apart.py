@@ -150,6 +150,8 @@ class _Choice:
     """A validation's scores per seed, their means, and the candidate its rule chose."""
 
     seeds: list[int]
+    names: list[str]
+    """The reference, then each candidate's name."""
     per_seed: dict[int, dict[str, float]]
     means: dict[str, float]
     chosen: dict[str, Any]
@@ -182,15 +184,15 @@ def _choose(
     means = {n: float(np.mean([per_seed[s][n] for s in seeds])) for n in names}
     best = max(means[name(o)] for o in candidates)
     chosen = min((o for o in candidates if means[name(o)] >= best - TIE), key=tie_order)
-    return _Choice(seeds, per_seed, means, chosen)
+    return _Choice(seeds, names, per_seed, means, chosen)
 
 
 def validate_zip(args: argparse.Namespace) -> int:
     # a tie goes to data=own (fewer bytes), then renormalise off, then within on
     choice = _choose(args, "zip", ZIP_CANDIDATES, _zip_name, _zip_seed, "activation_match",
                      lambda o: (o["data"] != "own", o["renormalise"], not o["within"]))  # fmt: skip
-    seeds, per_seed, means, chosen = choice.seeds, choice.per_seed, choice.means, choice.chosen
-    names = ["activation_match", *(_zip_name(o) for o in ZIP_CANDIDATES)]
+    seeds, names, per_seed = choice.seeds, choice.names, choice.per_seed
+    means, chosen = choice.means, choice.chosen
     lines = [
         "# The partial zip's settings, chosen on validation seeds (issue 28, item 3)",
         "",
@@ -236,8 +238,8 @@ def validate_sequential(args: argparse.Namespace) -> int:
     # a tie goes to fewer passes (fewer round trips), then to the smaller ridge (RegMean's own first)
     choice = _choose(args, "sequential", SEQUENTIAL_CANDIDATES, _sequential_name, _sequential_seed, "regmean",
                      lambda o: (o["passes"], o["ridge"]))  # fmt: skip
-    seeds, per_seed, means, chosen = choice.seeds, choice.per_seed, choice.means, choice.chosen
-    names = ["regmean", *(_sequential_name(o) for o in SEQUENTIAL_CANDIDATES)]
+    seeds, names, per_seed = choice.seeds, choice.names, choice.per_seed
+    means, chosen = choice.means, choice.chosen
     lines = [
         "# Sequential RegMean's settings, chosen on validation seeds (issue 28)",
         "",

@@ -19,12 +19,10 @@ own inputs.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass
 
-import torch
-
 from fleetmerge.merge import Probe
+from fleetmerge.merge.sequential import map_output
 from fleetmerge.symmetry.spec import Params
 
 __all__ = ["LayerGap", "layer_gaps"]
@@ -38,15 +36,6 @@ class LayerGap:
     propagated: float
 
 
-def _output(params: Mapping[str, torch.Tensor], key: str, x: torch.Tensor) -> torch.Tensor:
-    """Map ``key`` (with its bias, if it has one) applied to inputs ``x`` ``(samples, in)``, float64."""
-    y = x.double() @ params[key].double().T
-    bias = key.replace("weight", "bias")
-    if bias != key and bias in params:
-        y = y + params[bias].double()
-    return y
-
-
 def layer_gaps(own: Params, merged: Params, probe: Probe) -> dict[str, LayerGap]:
     """Every linear map's :class:`LayerGap` (in the order the policy applies them) between a robot's
     ``own`` policy, already in ``merged``'s unit order, and ``merged``, on the windows ``probe`` runs
@@ -56,11 +45,11 @@ def layer_gaps(own: Params, merged: Params, probe: Probe) -> dict[str, LayerGap]
         raise ValueError("the two policies' probes saw different maps: they are not the same architecture")
     out = {}
     for key, x_own in own_trace.inputs.items():
-        y = _output(own, key, x_own)
+        y = map_output(own, key, x_own)
         spread = float(((y - y.mean(dim=0)) ** 2).sum())
         if spread == 0.0:
             continue  # a map whose output does not vary on this data: no share to measure
-        one = float(((_output(merged, key, x_own) - y) ** 2).sum()) / spread
-        prop = float(((_output(merged, key, merged_trace.inputs[key]) - y) ** 2).sum()) / spread
+        one = float(((map_output(merged, key, x_own) - y) ** 2).sum()) / spread
+        prop = float(((map_output(merged, key, merged_trace.inputs[key]) - y) ** 2).sum()) / spread
         out[key] = LayerGap(one, prop)
     return out

@@ -23,8 +23,8 @@ In a fleet each step is a round trip: the robot gets the merged policy as it sta
 its own policy over its windows, and sends ``Σ x̃ᵢᵀx̃ᵢ / n`` and ``Σ x̃ᵢᵀyᵢ / n`` (float64, ``(d+1)²``
 and ``(d+1) × out`` numbers); no window leaves it. ``info["moved_bytes"]`` counts those steps (the
 policy down, the moments up, for every robot and map); RegMean's own start moves what RegMean moves.
-Like the zip, it runs in process (one-shot, or a round's merge over the robots' probes), not on
-Flower.
+It runs in process and one-shot only (a round of the fleet's loop, in process or on Flower, is one
+round trip; this merge is one per map).
 """
 
 from __future__ import annotations
@@ -39,12 +39,20 @@ from fleetmerge.merge.result import MergeResult, normalise_weights
 from fleetmerge.symmetry.spec import Params, PermutationSpec, apply_permutation
 from fleetmerge.threads import with_cpu_threads
 
-__all__ = ["map_moments", "regmean_sequential", "solve_map"]
+__all__ = ["map_moments", "map_output", "regmean_sequential", "solve_map"]
 
 
 def _with_bias(params: Mapping[str, torch.Tensor], key: str) -> str | None:
     bias = key.replace("weight", "bias")
     return bias if bias != key and bias in params else None
+
+
+def map_output(params: Mapping[str, torch.Tensor], key: str, inputs: torch.Tensor) -> torch.Tensor:
+    """Map ``key`` of ``params`` (with its bias, where it has one) on ``inputs`` ``(samples, in)``,
+    float64 on the CPU."""
+    y = inputs.double() @ params[key].detach().cpu().double().T
+    bias = _with_bias(params, key)
+    return y if bias is None else y + params[bias].detach().cpu().double()
 
 
 def map_moments(
@@ -57,9 +65,7 @@ def map_moments(
     bias = _with_bias(own, key)
     if bias is not None:
         x = torch.cat([x, torch.ones(len(x), 1, dtype=torch.float64)], dim=1)
-    y = own_inputs.double() @ own[key].detach().cpu().double().T
-    if bias is not None:
-        y = y + own[bias].detach().cpu().double()
+    y = map_output(own, key, own_inputs)
     n = max(1, len(x))
     return x.T @ x / n, x.T @ y / n
 
